@@ -1,0 +1,60 @@
+"""Pictures a person looks at: dataset contact sheets (more figures come with later stages)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from kpnerf_jax.data.store import Dataset  # noqa: E402
+from kpnerf_jax.errors import KpnerfError  # noqa: E402
+
+
+def save_figure(fig, out: str | os.PathLike) -> pathlib.Path:
+  """Saves `fig` as PNG through a temporary file, so a crash leaves no half-written picture."""
+  out = pathlib.Path(out)
+  out.parent.mkdir(parents=True, exist_ok=True)
+  tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
+  try:
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    tmp.replace(out)
+  finally:
+    plt.close(fig)
+    tmp.unlink(missing_ok=True)
+  return out
+
+
+def contact_sheet(ds: Dataset, out: str | os.PathLike, episodes: int = 2, columns: int = 8) -> pathlib.Path:
+  """Fixed (and moving) views across the first `episodes` test episodes, one row per view."""
+  eps = (list(ds.meta["splits"]["test"]) + list(ds.meta["splits"]["train"]))[:episodes]
+  if not eps:
+    raise KpnerfError(f"{ds.path} has no episodes to show")
+  views = ["fixed"] + (["moving"] if "moving_rgb" in ds.arrays else [])
+  steps = ds.meta["counts"]["steps"]
+  cols = np.unique(np.linspace(0, steps - 1, min(columns, steps)).round().astype(int))
+  rows = [(e, v) for e in eps for v in views]
+  fig, axes = plt.subplots(len(rows), len(cols), figsize=(1.5 * len(cols), 1.6 * len(rows)),
+                           squeeze=False)
+  episode, step = np.asarray(ds["episode"]), np.asarray(ds["step"])
+  moved = np.asarray(ds["moved"])
+  for r, (e, view) in enumerate(rows):
+    for c, t in enumerate(cols):
+      i = int(np.nonzero((episode == e) & (step == t))[0][0])
+      ax = axes[r, c]
+      ax.imshow(ds[f"{view}_rgb"][i], interpolation="nearest")
+      ax.set_xticks([])
+      ax.set_yticks([])
+      if r == 0 or view == "fixed":
+        ax.set_title(f"t={t}" + (" *" if moved[i] else ""), fontsize=7)
+      if c == 0:
+        ax.set_ylabel(f"ep {e}\n{view}", fontsize=7)
+  cfg = ds.meta["config"]
+  fig.suptitle(f"{cfg['env']}: {ds.meta['counts']['frames']} frames, {cfg['size']}px; "
+               f"objects move in {100 * ds.meta['stats']['moving_fraction']:.0f}% of frames "
+               "(* = moved this step)", fontsize=8)
+  return save_figure(fig, out)

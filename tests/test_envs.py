@@ -1,0 +1,188 @@
+"""The MJX scenes: API, bounds, MuJoCo C agreement, scripted pushes, goals and success."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import BLOCK_PUSH, DOOR_PUSH
+from kpnerf_jax import KpnerfError, make_env
+from kpnerf_jax._mjx import mujoco
+
+TASKS = ("block", "door")
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
+  sim = sims[name]
+  env = sim.env
+  keys = jax.random.split(jax.random.PRNGKey(0), 4)
+  states = jax.vmap(sim.reset)(keys)
+  assert states.data.qpos.shape == (4, env.mj_model.nq)
+  assert states.truth["hand_pos"].shape == (4, 3)
+  step = jax.jit(jax.vmap(env.step))
+  rng = np.random.default_rng(0)
+  for _ in range(15):
+    states = step(states, jnp.asarray(rng.uniform(-3, 3, (4, 3)), jnp.float32))
+  for leaf in jax.tree.leaves(states):
+    if jnp.issubdtype(leaf.dtype, jnp.floating):
+      assert jnp.all(jnp.isfinite(leaf))
+  lo, hi = np.asarray(env.cfg.hand_low), np.asarray(env.cfg.hand_high)
+  assert np.all(np.asarray(states.setpoint) >= lo - 1e-6) and np.all(np.asarray(states.setpoint) <= hi + 1e-6)
+  # The position controller tracks the set point within 2 cm (it lags while moving).
+  assert np.all(np.abs(np.asarray(states.truth["hand_pos"]) - np.asarray(states.setpoint)) < 0.02)
+  assert np.all(np.asarray(states.t) == 15)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_action_moves_set_point_at_most_max_delta(sims, name):
+  sim = sims[name]
+  state = sim.configured([(slice(0, 3), [0.0, -0.1, 0.15])])
+  nxt = sim.step(state, jnp.array([5.0, -5.0, 0.3]))
+  delta = np.asarray(nxt.setpoint - state.setpoint)
+  np.testing.assert_allclose(delta, [0.02, -0.02, 0.006], atol=1e-6)
+
+
+def _c_rollout(env, states):
+  """Replays the set points of an MJX trajectory in MuJoCo C; returns qpos per control step."""
+  m = env.mj_model
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(states[0].data.qpos, np.float64)
+  mujoco.mj_forward(m, d)
+  out = [d.qpos.copy()]
+  for s in states[1:]:
+    d.ctrl[:] = np.asarray(s.setpoint, np.float64)
+    for _ in range(env.cfg.frame_skip):
+      mujoco.mj_step(m, d)
+    out.append(d.qpos.copy())
+  return np.array(out)
+
+
+# Tolerances: MJX runs in float32 with its own collision routines; C in float64. Free motion
+# agrees to ~1e-5 m; through a push the objects stay within a few millimetres.
+@pytest.mark.parametrize("name,push,obj,tol", [
+    ("block", BLOCK_PUSH, slice(3, 6), 5e-3),  # target block centre, metres
+    ("door", DOOR_PUSH, slice(3, 4), 2e-2),  # hinge angle, radians
+])
+def test_mjx_matches_mujoco_c(sims, name, push, obj, tol):
+  sim = sims[name]
+  states = sim.drive(sim.configured(push[0]), push[1])
+  c = _c_rollout(sim.env, states)
+  mjx_q = np.array([np.asarray(s.data.qpos) for s in states])
+  assert len(states) > 20
+  hand_err = np.abs(mjx_q[:, :3] - c[:, :3]).max()
+  obj_err = np.abs(mjx_q[:, obj] - c[:, obj]).max()
+  assert hand_err < 2e-3, hand_err
+  assert obj_err < tol, obj_err
+  # The objects really moved, so the comparison covered contact.
+  assert np.abs(c[-1, obj] - c[0, obj]).max() > 0.05
+
+
+def test_mjx_matches_mujoco_c_free_motion(sims):
+  sim = sims["block"]
+  plan = [((0.2, 0.2, 0.2), 10), ((-0.2, 0.1, 0.12), 15), ((0.0, -0.2, 0.2), 15)]
+  states = sim.drive(sim.configured([(slice(0, 3), [0.0, 0.0, 0.15])]), plan)
+  c = _c_rollout(sim.env, states)
+  mjx_q = np.array([np.asarray(s.data.qpos) for s in states])
+  assert np.abs(mjx_q - c).max() < 1e-4
+
+
+def test_scripted_push_moves_target_block(sims):
+  sim = sims["block"]
+  states = sim.drive(sim.configured(BLOCK_PUSH[0]), BLOCK_PUSH[1])
+  start, end = states[0].truth["block_pos"], states[-1].truth["block_pos"]
+  assert end[0, 0] - start[0, 0] > 0.1  # pushed 10+ cm along +x
+  assert abs(float(end[0, 2]) - 0.025) < 2e-3  # slid on the table, not tipped or lifted
+  np.testing.assert_allclose(end[1], start[1], atol=1e-3)  # the other block stayed
+
+
+def test_scripted_push_closes_door(sims):
+  sim = sims["door"]
+  states = sim.drive(sim.configured(DOOR_PUSH[0]), DOOR_PUSH[1])
+  assert float(states[0].truth["door_angle"]) == pytest.approx(1.0, abs=1e-5)
+  assert float(states[-1].truth["door_angle"]) < 0.3
+
+
+def test_block_success_criteria(sims):
+  env = sims["block"].env
+  state = sims["block"].configured(BLOCK_PUSH[0])
+  pos = np.asarray(state.truth["block_pos"][0])
+  for offset, ok, strict in [(0.0, True, True), (0.04, True, True), (0.07, True, False),
+                             (0.12, False, False)]:
+    res = env.success(state, jnp.asarray(pos + np.array([offset, 0.0, 0.0])))
+    assert bool(res["success"]) == ok and bool(res["success_strict"]) == strict
+    assert float(res["error"]) == pytest.approx(offset, abs=1e-5)
+
+
+def test_door_success_criteria(sims):
+  env = sims["door"].env
+  state = sims["door"].configured([(3, 0.5)])
+  for goal, ok in [(0.5, True), (0.45, True), (0.35, False), (0.0, False)]:
+    assert bool(env.success(state, jnp.asarray(goal))["success"]) == ok
+
+
+def test_block_goals_are_reachable_and_goal_state_succeeds(sims):
+  sim = sims["block"]
+  env = sim.env
+  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
+  goals = jax.vmap(env.sample_goal)(jax.random.split(jax.random.PRNGKey(2), 64), states)
+  goals = np.asarray(goals)
+  assert np.all(np.abs(goals[:, :2]) <= env.cfg.goal_range + 1e-6)
+  np.testing.assert_allclose(goals[:, 2], 0.025)
+  dist = np.linalg.norm(goals[:, :2] - np.asarray(states.truth["block_pos"][:, 0, :2]), axis=-1)
+  assert np.all(dist <= env.cfg.goal_dist[1] + 1e-6) and np.median(dist) > env.cfg.goal_dist[0]
+  other = np.linalg.norm(goals[:, :2] - np.asarray(states.truth["block_pos"][:, 1, :2]), axis=-1)
+  assert np.mean(other >= env.cfg.block_gap) > 0.9
+  one = jax.tree.map(lambda a: a[0], states)
+  g = env.goal_state(one, jnp.asarray(goals[0]))
+  np.testing.assert_allclose(np.asarray(g.truth["block_pos"][0]), goals[0], atol=1e-5)
+  np.testing.assert_allclose(np.asarray(g.truth["hand_pos"]), env.cfg.home, atol=1e-5)
+  assert bool(env.success(g, jnp.asarray(goals[0]))["success_strict"])
+  assert not bool(env.success(one, jnp.asarray(goals[0]))["success_strict"]) or dist[0] < 0.05
+
+
+def test_door_goals_are_more_closed_and_goal_state_succeeds(sims):
+  sim = sims["door"]
+  env = sim.env
+  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
+  goals = np.asarray(jax.vmap(env.sample_goal)(jax.random.split(jax.random.PRNGKey(2), 64), states))
+  angle = np.asarray(states.truth["door_angle"])
+  assert np.all(goals >= 0) and np.all(goals <= angle - env.cfg.door_goal_margin + 1e-6)
+  lo, hi = env.cfg.door_init
+  assert np.all((angle >= lo) & (angle <= hi))
+  one = jax.tree.map(lambda a: a[0], states)
+  g = env.goal_state(one, jnp.asarray(goals[0]))
+  assert float(g.truth["door_angle"]) == pytest.approx(goals[0], abs=1e-5)
+  assert bool(env.success(g, jnp.asarray(goals[0]))["success"])
+
+
+def test_block_starts_are_apart(sims):
+  sim = sims["block"]
+  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(3), 64))
+  pos = np.asarray(states.truth["block_pos"])
+  assert np.all(np.linalg.norm(pos[:, 0, :2] - pos[:, 1, :2], axis=-1) >= sim.env.cfg.block_gap - 1e-6)
+
+
+def test_step_compiles_once(sims):
+  """States from reset, step and set_configuration share one compiled step."""
+  sim = sims["block"]
+  traces = []
+
+  def counted(state, action):
+    traces.append(1)  # runs once per trace, i.e. per compile
+    return sim.env.step(state, action)
+
+  step = jax.jit(counted)
+  states = [sim.reset(jax.random.PRNGKey(0)), sim.configured(BLOCK_PUSH[0])]
+  for i, state in enumerate(states):
+    for j in range(3):
+      state = step(state, jnp.asarray(np.full(3, 0.1 * (i + j), np.float32)))
+  assert len(traces) == 1
+
+
+def test_make_env_rejects_unknown_task_and_preset():
+  with pytest.raises(KpnerfError, match="unknown task"):
+    make_env("drawer")
+  with pytest.raises(KpnerfError, match="unknown preset"):
+    make_env("block", "huge")
+  assert make_env("block") is make_env("block")
