@@ -22,12 +22,12 @@ from kpnerf_jax.config import DataConfig, EnvConfig, data_config, env_config
 from kpnerf_jax.data.generate import generate
 from kpnerf_jax.data.store import Dataset
 from kpnerf_jax.data.store import load as load_dataset
-from kpnerf_jax.envs import (Camera, Env, GeomPoses, Image, Raycaster, State, camera_matrices,
+from kpnerf_jax.envs import (Camera, Env, GeomPoses, Image, Raycaster, State, camera_matrices, raycaster,
                              make_env, sample_moving_pose)
 from kpnerf_jax.errors import KpnerfError
 
 __version__ = "0.1.0"
 
 __all__ = ["Camera", "DataConfig", "Dataset", "Env", "EnvConfig", "GeomPoses", "Image",
-           "KpnerfError", "Raycaster", "State", "camera_matrices", "data_config", "env_config",
+           "KpnerfError", "Raycaster", "State", "camera_matrices", "raycaster", "data_config", "env_config",
            "generate", "load_dataset", "make_env", "sample_moving_pose"]

@@ -1,0 +1,142 @@
+"""The mjx.ray renderer against MuJoCo's OpenGL renderer, and the camera math."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kpnerf_jax import GeomPoses, camera_matrices, raycaster, sample_moving_pose
+from kpnerf_jax._mjx import mujoco
+from kpnerf_jax.config import CameraConfig
+from kpnerf_jax.data.rollout import fixed_camera
+from kpnerf_jax.envs import camera as cam_lib
+
+SIZE = 48
+
+
+def _mujoco_images(m, d, camera, size):
+  """(depth, geom id) from mujoco.Renderer; background id -1."""
+  r = mujoco.Renderer(m, size, size)
+  try:
+    r.enable_depth_rendering()
+    r.update_scene(d, camera=camera)
+    depth = r.render().copy()
+    r.disable_depth_rendering()
+    r.enable_segmentation_rendering()
+    r.update_scene(d, camera=camera)
+    seg = r.render().copy()
+  finally:
+    r.close()
+  geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+  return depth, geom
+
+
+@pytest.fixture(scope="module")
+def renderers(sims):
+  out = {}
+  for name, sim in sims.items():
+    rc = raycaster(sim.env)
+    out[name] = (rc, jax.jit(lambda p, c, rc=rc: rc.render(p, c, SIZE, SIZE)))
+  return out
+
+
+@pytest.mark.parametrize("name", ["block", "door"])
+@pytest.mark.parametrize("camera", ["fixed", "moving"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_matches_mujoco_renderer(sims, renderers, name, camera, seed):
+  sim = sims[name]
+  m = sim.env.mj_model
+  state = sim.reset(jax.random.PRNGKey(seed))
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(state.data.qpos)
+  if camera == "moving":  # pose MuJoCo's "moving" camera where our sampler puts it
+    pose = sample_moving_pose(jax.random.PRNGKey(10 + seed), CameraConfig())
+    cid = m.camera("moving").id
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.asarray(pose.xmat, np.float64).ravel())
+    m.cam_pos[cid], m.cam_quat[cid] = np.asarray(pose.pos), quat
+  mujoco.mj_forward(m, d)
+  cam = jax.tree.map(jnp.asarray, cam_lib.named_camera(m, d, camera))
+  _, render = renderers[name]
+  img = render(GeomPoses.of(state.data), cam)
+  depth, geom = _mujoco_images(m, d, camera, SIZE)
+  ours_seg, ours_depth = np.asarray(img.seg), np.asarray(img.depth)
+  seg_agree = np.mean(ours_seg == geom)
+  both = (geom >= 0) & (ours_seg >= 0)
+  depth_agree = np.mean(np.where(both, np.abs(depth - ours_depth) < 0.01, (geom < 0) & (ours_seg < 0)))
+  assert seg_agree >= 0.98, seg_agree
+  assert depth_agree >= 0.99, depth_agree
+  assert 0.02 < np.mean(geom < 0) < 0.9  # the view holds both scene and background
+  rgb = np.asarray(img.rgb)
+  assert rgb.min() >= 0 and rgb.max() <= 1
+  np.testing.assert_allclose(rgb[ours_seg < 0], np.broadcast_to(renderers[name][0].background,
+                                                                rgb[ours_seg < 0].shape), atol=1e-6)
+
+
+def test_render_vmaps_over_scenes_and_cameras(sims, renderers):
+  sim = sims["block"]
+  rc, _ = renderers["block"]
+  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+  cams = jax.vmap(lambda k: sample_moving_pose(k, CameraConfig()))(jax.random.split(jax.random.PRNGKey(1), 2))
+  fn = jax.jit(jax.vmap(jax.vmap(lambda p, c: rc.render(p, c, 16, 16), (None, 0)), (0, None)))
+  img = fn(GeomPoses.of(states.data), cams)
+  assert img.rgb.shape == (3, 2, 16, 16, 3) and img.seg.shape == (3, 2, 16, 16)
+  single = jax.jit(lambda p, c: rc.render(p, c, 16, 16))(
+      GeomPoses.of(jax.tree.map(lambda a: a[1], states.data)), jax.tree.map(lambda a: a[0], cams))
+  np.testing.assert_allclose(img.rgb[1, 0], single.rgb, atol=1e-5)
+  np.testing.assert_array_equal(img.seg[1, 0], single.seg)
+
+
+def test_shadow_ray_darkens_some_pixels(sims):
+  from kpnerf_jax.config import RenderConfig
+  sim = sims["block"]
+  state = sim.reset(jax.random.PRNGKey(0))
+  cam = fixed_camera(sim.env)
+  lit = raycaster(sim.env, RenderConfig(shadows=False)).render(GeomPoses.of(state.data), cam, 24, 24)
+  shaded = raycaster(sim.env, RenderConfig(shadows=True)).render(GeomPoses.of(state.data), cam, 24, 24)
+  diff = np.asarray(lit.rgb - shaded.rgb)
+  assert diff.min() >= -1e-6 and (diff.max(axis=-1) > 0.05).mean() > 0.005
+  np.testing.assert_array_equal(lit.seg, shaded.seg)
+
+
+@pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])
+def test_project_unproject_are_inverses(xp):
+  rng = np.random.default_rng(0)
+  pos = np.array([0.3, -0.5, 0.4])
+  cam = cam_lib.Camera(pos=xp.asarray(pos), xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray([0.0, 0.0, 0.05]), xp=xp),
+                       fovy=xp.asarray(45.0))
+  K, c2w = camera_matrices(cam, 64, 48, xp=xp)
+  uv = xp.asarray(rng.uniform(0, 64, (100, 2)))
+  depth = xp.asarray(rng.uniform(0.2, 2.0, 100))
+  pts = cam_lib.unproject(uv, depth, K, c2w, xp=xp)
+  uv2, depth2 = cam_lib.project(pts, K, c2w, xp=xp)
+  np.testing.assert_allclose(np.asarray(uv2), np.asarray(uv), atol=1e-3)
+  np.testing.assert_allclose(np.asarray(depth2), np.asarray(depth), atol=1e-5)
+  R = np.asarray(c2w[:3, :3])
+  np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-6)
+
+
+def test_pixel_rays_pass_through_pixel_centres():
+  pos = jnp.array([0.0, -0.6, 0.5])
+  cam = cam_lib.Camera(pos=pos, xmat=cam_lib.look_at(pos, jnp.zeros(3)), fovy=jnp.asarray(40.0))
+  W, H = 20, 12
+  origins, dirs = cam_lib.pixel_rays(cam, W, H)
+  K, c2w = camera_matrices(cam, W, H)
+  uv, depth = cam_lib.project(origins + 0.7 * dirs, K, c2w)
+  vv, uu = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+  np.testing.assert_allclose(np.asarray(uv[..., 0]), uu, atol=1e-4)
+  np.testing.assert_allclose(np.asarray(uv[..., 1]), vv, atol=1e-4)
+  assert np.all(np.asarray(depth) > 0)
+  np.testing.assert_allclose(np.linalg.norm(np.asarray(dirs), axis=-1), 1.0, atol=1e-6)
+
+
+def test_moving_poses_lie_on_the_cap_and_look_at_the_centre():
+  cfg = CameraConfig()
+  cams = jax.vmap(lambda k: sample_moving_pose(k, cfg))(jax.random.split(jax.random.PRNGKey(0), 200))
+  rel = np.asarray(cams.pos) - np.asarray(cfg.center)
+  r = np.linalg.norm(rel, axis=-1)
+  assert np.all((r >= cfg.radius[0] - 1e-5) & (r <= cfg.radius[1] + 1e-5))
+  el = np.degrees(np.arcsin(rel[:, 2] / r))
+  assert np.all((el >= cfg.elevation_deg[0] - 1e-3) & (el <= cfg.elevation_deg[1] + 1e-3))
+  forward = -np.asarray(cams.xmat)[:, :, 2]
+  np.testing.assert_allclose(forward, -rel / r[:, None], atol=1e-5)
