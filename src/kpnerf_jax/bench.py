@@ -35,10 +35,14 @@ def device_info() -> dict[str, Any]:
           "host": platform.machine(), "python": sys.version.split()[0], "packages": package_versions()}
 
 
-def bench_sim(tasks=("block", "door"), batches=(1, 16, 64), sizes=(64, 128), steps: int = 20,
-              repeats: int = 3, log: Callable[[str], None] = print) -> dict[str, Any]:
-  """env-steps/s of `vmap(env.step)` scanned over `steps` control steps, and frames/s."""
-  results: dict[str, Any] = {"device": device_info(), "steps_per_call": steps, "sim": [], "render": []}
+def bench_sim(tasks=("block", "door"), batches=(1, 16, 64), render_batches=(1, 16),
+              sizes=(64, 128), steps: int = 20, repeats: int = 3,
+              log: Callable[[str], None] = print) -> dict[str, Any]:
+  """env-steps/s of `vmap(env.step)` scanned over `steps` control steps, and frames/s of
+  `vmap(render)` over moving-camera views of as many different scenes."""
+  results: dict[str, Any] = {"device": device_info(), "steps_per_call": steps, "repeats": repeats,
+                             "shadow_rays": RenderConfig().shadows,
+                             "sim": [], "render": []}
   for task in tasks:
     env = make_env(task)
     raycaster = make_raycaster(env, RenderConfig())
@@ -57,7 +61,9 @@ def bench_sim(tasks=("block", "door"), batches=(1, 16, 64), sizes=(64, 128), ste
       results["sim"].append(row)
       log(f"sim    {task:5s} batch {b:5d}: {row['env_steps_per_s']:12,.0f} env-steps/s "
           f"({row['physics_steps_per_s']:,.0f} physics steps/s)")
-      poses = GeomPoses.of(states.data)
+    for b in render_batches:
+      keys = jax.random.split(jax.random.PRNGKey(0), b)
+      poses = GeomPoses.of(jax.jit(jax.vmap(env.reset))(keys).data)
       cams = moving_cameras(CameraConfig(), jax.random.PRNGKey(2), b)
       for size in sizes:
         render = make_frame_renderer(raycaster, size)

@@ -66,11 +66,11 @@ def cmd_show_data(args) -> int:
 def cmd_bench(args) -> int:
   from kpnerf_jax.bench import bench_sim
 
-  for name in ("batch", "sizes"):
+  for name in ("batch", "render_batch", "sizes"):
     if any(v <= 0 for v in getattr(args, name)):
-      raise KpnerfError(f"--{name} values must be positive")
-  results = bench_sim(batches=tuple(args.batch), sizes=tuple(args.sizes), steps=args.steps,
-                      repeats=args.repeats)
+      raise KpnerfError(f"--{name.replace('_', '-')} values must be positive")
+  results = bench_sim(batches=tuple(args.batch), render_batches=tuple(args.render_batch),
+                      sizes=tuple(args.sizes), steps=args.steps, repeats=args.repeats)
   if args.out:
     _write_json(pathlib.Path(args.out), results)
     print(f"wrote {args.out}")
@@ -108,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
   b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s and frames/s)",
                      description="Batched env-steps/s and rendered frames/s on the default JAX device.")
   b.add_argument("what", choices=["sim"], help="what to measure")
-  b.add_argument("--batch", type=int, nargs="+", default=[1, 16, 64], help="batch sizes")
+  b.add_argument("--batch", type=int, nargs="+", default=[1, 16, 64], help="scenes stepped at once")
+  b.add_argument("--render-batch", type=int, nargs="+", default=[1, 16], help="frames rendered at once")
   b.add_argument("--sizes", type=int, nargs="+", default=[64, 128], help="image sizes")
   b.add_argument("--steps", type=int, default=20, help="control steps per timed call")
   b.add_argument("--repeats", type=int, default=3, help="timed calls (best is kept)")
