@@ -77,6 +77,47 @@ def cmd_bench(args) -> int:
   return 0
 
 
+def cmd_train_render(args) -> int:
+  from kpnerf_jax import config
+  from kpnerf_jax.data.store import load
+  from kpnerf_jax.train.render import train_render
+
+  over = dict(steps=args.steps, seed=args.seed, frames_per_step=args.frames, rays_per_frame=args.rays,
+              fixed_ray_fraction=args.fixed_ray_fraction, keypoint_separation=args.keypoint_separation)
+  if args.bf16:
+    over["field_bf16"] = True
+  cfg = config.render_config(args.model, args.preset, **over)
+  ds = load(args.data)
+  if args.env and ds.meta["config"]["env"] != args.env:
+    raise KpnerfError(f"--env {args.env} but {args.data} holds the {ds.meta['config']['env']} task")
+  out = pathlib.Path(args.out or f"runs/{ds.meta['config']['env']}_{args.model}_{args.preset}")
+  row = train_render(cfg, args.data, out, resume=args.resume, progress=not args.quiet)
+  print(f"trained {out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.5f}, "
+        f"train PSNR {row.get('train/psnr', float('nan')):.2f} dB, "
+        f"{row.get('perf/rays_per_s', 0):,.0f} rays/s")
+  return 0
+
+
+def cmd_eval_render(args) -> int:
+  from kpnerf_jax.eval.render_eval import evaluate_render
+
+  out = pathlib.Path(args.out or pathlib.Path(args.run) / f"eval_{args.split}.json")
+  grid = out.with_suffix(".png")
+  res = evaluate_render(args.run, args.data, args.split, max_frames=args.max_frames, grid=grid,
+                        progress=not args.quiet)
+  _write_json(out, res)
+  line = (f"{res['task']} {res['model']} ({res['frames']} {args.split} frames): PSNR {res['psnr']:.2f} dB, "
+          f"MSE {res['mse']:.4f}, SSIM {res['ssim']:.3f}; object pixels PSNR {res['object_psnr']:.2f} dB; "
+          f"static-scene floor {res['static_floor_psnr']:.2f} dB")
+  if "keypoint_binding" in res:
+    kb = res["keypoint_binding"]
+    line += (f"; keypoints follow {', '.join(kb['bodies_followed']) or 'nothing'}"
+             f" ({kb['collapsed']} of {len(kb['keypoints'])} collapsed)")
+  print(line)
+  print(f"wrote {out} and {grid}")
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = _Parser(prog="kpnerf", description="Keypoint-conditioned NeRF, dynamics and MPC in JAX.")
   sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
@@ -104,6 +145,36 @@ def build_parser() -> argparse.ArgumentParser:
   s.add_argument("--columns", type=int, default=8, help="frames per episode (default 8)")
   s.add_argument("--no-verify", action="store_true", help="skip the sha256 checks")
   s.set_defaults(fn=cmd_show_data)
+
+  t = sub.add_parser("train-render", help="train KP-NeRF or a baseline on a multi-view dataset",
+                     description="Fit a scene model (encoder + conditioned radiance field) with the "
+                     "L2 loss of eq. (5); orbax checkpoints, metrics.jsonl and config.json in --out.")
+  t.add_argument("--data", required=True, help="multi-view dataset folder (kpnerf data --views multi)")
+  t.add_argument("--env", help="task the dataset must hold (block or door; checked)")
+  t.add_argument("--model", default="kpnerf", help="kpnerf | kpnerf_nolocal | nerf | nerf_lowdim")
+  t.add_argument("--preset", default="tiny", help="tiny (CPU) or paper (100,000 steps, 8x256 trunk)")
+  t.add_argument("--steps", type=int, help="training steps (default: the preset's)")
+  t.add_argument("--frames", type=int, help="frames per step")
+  t.add_argument("--rays", type=int, help="rays per frame")
+  t.add_argument("--fixed-ray-fraction", type=float, help="share of rays from the fixed camera")
+  t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
+  t.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the field")
+  t.add_argument("--seed", type=int, help="random seed")
+  t.add_argument("--out", help="run folder (default runs/<env>_<model>_<preset>)")
+  t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+  t.add_argument("--quiet", action="store_true", help="no progress bar")
+  t.set_defaults(fn=cmd_train_render)
+
+  e = sub.add_parser("eval-render", help="novel-view PSNR/MSE/SSIM and keypoint binding of a run",
+                     description="Render the moving-camera views of held-out episodes; write JSON and a "
+                     "Figure-3-style PNG grid beside it.")
+  e.add_argument("--run", required=True, help="train-render run folder")
+  e.add_argument("--data", required=True, help="multi-view dataset folder")
+  e.add_argument("--split", default="test", help="train | val | test (default test)")
+  e.add_argument("--max-frames", type=int, help="evaluate at most this many frames (evenly spaced)")
+  e.add_argument("--out", help="JSON path (default RUN/eval_<split>.json); the grid goes beside it")
+  e.add_argument("--quiet", action="store_true", help="no progress bar")
+  e.set_defaults(fn=cmd_eval_render)
 
   b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s and frames/s)",
                      description="Batched env-steps/s and rendered frames/s on the default JAX device.")

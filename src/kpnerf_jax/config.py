@@ -160,3 +160,93 @@ def data_config(env: str, preset: str = "tiny", views: str = "multi", **override
 def to_dict(cfg: Any) -> dict[str, Any]:
   """A JSON-ready dict of a (nested) config dataclass."""
   return dataclasses.asdict(cfg)
+
+
+@dataclasses.dataclass(frozen=True)
+class FieldConfig:
+  """A scene model: an encoder of the fixed image and a conditioned radiance field."""
+
+  model: str = "kpnerf"  # kpnerf | kpnerf_nolocal | nerf | nerf_lowdim
+  num_keypoints: int = 6
+  embed_dim: int = 128  # nerf; nerf_lowdim uses lowdim_embed
+  lowdim_embed: int = 18
+  width: int = 128
+  depth: int = 4
+  pos_freqs: int = 6
+  kp_freqs: int = 4
+  view_freqs: int = 2
+  use_position: bool = True  # kpnerf: x is an input beside the local encoding (eq. 6)
+  encoder_features: tuple[int, ...] = (32, 32, 64, 64)
+  encoder_strides: tuple[int, ...] = (1, 2, 1, 1)
+  softmax_temperature: float = 1.0
+  depth_scale: float = 0.2
+  n_samples: int = 32
+  n_fine: int = 0  # hierarchical samples (0: none)
+  bf16: bool = False  # bfloat16 matmuls in the field
+  # Scene box (world metres) that bounds the rays and maps to [-1, 1]^3.
+  box_lo: tuple[float, float, float] = (-0.5, -0.5, -0.02)
+  box_hi: tuple[float, float, float] = (0.5, 0.5, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderTrainConfig:
+  """`kpnerf train-render`: the scene model and its optimisation."""
+
+  field: FieldConfig = FieldConfig()
+  steps: int = 1500
+  frames_per_step: int = 8
+  rays_per_frame: int = 64
+  fixed_ray_fraction: float = 0.5  # rays drawn from the fixed camera too (every model alike)
+  lr: float = 1e-3
+  encoder_lr: float = 1e-3
+  warmup: int = 100
+  final_lr_fraction: float = 0.1
+  grad_clip: float = 1.0
+  keypoint_separation: float = 0.0  # weight of an auxiliary loss keeping keypoints apart
+  seed: int = 0
+  log_every: int = 50
+  ckpt_every: int = 500
+  eval_chunk: int = 4096  # rays per jitted call when rendering full images
+
+
+RENDER_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(),
+    "paper": dict(steps=100_000, frames_per_step=32, rays_per_frame=128, lr=5e-4, encoder_lr=5e-4,
+                  warmup=2000, log_every=500, ckpt_every=5000, eval_chunk=16384,
+                  field=FieldConfig(width=256, depth=8, pos_freqs=10, kp_freqs=6, view_freqs=4,
+                                    n_samples=64, n_fine=64)),
+}
+
+
+def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderTrainConfig:
+  """The train-render config of `preset` for field `model`, with overrides; validated."""
+  from kpnerf_jax.models.fields import MODELS
+
+  _check_preset(preset)
+  if model not in MODELS:
+    raise KpnerfError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
+  base = RenderTrainConfig(**RENDER_PRESETS[preset])
+  field_over = {k[len("field_"):]: overrides.pop(k) for k in list(overrides) if k.startswith("field_")}
+  cfg = replace(base, **overrides)
+  cfg = dataclasses.replace(cfg, field=replace(cfg.field, model=model, **field_over))
+  for name in ("steps", "frames_per_step", "rays_per_frame", "log_every", "ckpt_every", "eval_chunk"):
+    if getattr(cfg, name) <= 0:
+      raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+  if not 0.0 <= cfg.fixed_ray_fraction <= 1.0:
+    raise KpnerfError(f"fixed_ray_fraction must be in [0, 1], got {cfg.fixed_ray_fraction}")
+  return cfg
+
+
+def from_dict(cls: type[T], d: dict[str, Any]) -> T:
+  """Rebuilds a (nested) config dataclass from `to_dict` output (lists back to tuples)."""
+  kwargs = {}
+  for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+    if f.name not in d:
+      continue
+    v = d[f.name]
+    if dataclasses.is_dataclass(f.default):
+      v = from_dict(type(f.default), v)
+    elif isinstance(v, list):
+      v = tuple(v)
+    kwargs[f.name] = v
+  return cls(**kwargs)

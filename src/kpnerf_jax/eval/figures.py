@@ -58,3 +58,37 @@ def contact_sheet(ds: Dataset, out: str | os.PathLike, episodes: int = 2, column
                f"objects move in {100 * ds.meta['stats']['moving_fraction']:.0f}% of frames "
                "(* = moved this step)", fontsize=8)
   return save_figure(fig, out)
+
+
+KP_COLOURS = plt.cm.tab10(np.arange(10))[:, :3]
+
+
+def _overlay(ax, uv, size):
+  if uv is None:
+    return
+  for j, (u, v) in enumerate(uv):
+    if 0 <= u <= size and 0 <= v <= size:
+      ax.scatter([u - 0.5], [v - 0.5], s=18, color=KP_COLOURS[j % 10], edgecolors="white", linewidths=0.6)
+
+
+def render_grid(fixed, truth, pred, kp_fixed=None, kp_moving=None, title: str = "",
+                out: str | os.PathLike = "grid.png") -> pathlib.Path:
+  """Figure-3-style grid: fixed input (with keypoints), moving-view truth, render (with the
+  keypoints projected into the moving view); one column per frame."""
+  n = len(truth)
+  size = truth.shape[1]
+  rows = [("fixed input", fixed, kp_fixed), ("moving: truth", truth, None), ("moving: render", pred, kp_moving)]
+  fig, axes = plt.subplots(len(rows), n, figsize=(1.7 * n, 1.8 * len(rows)), squeeze=False)
+  for r, (label, imgs, kps) in enumerate(rows):
+    for c in range(n):
+      ax = axes[r, c]
+      ax.imshow(np.clip(imgs[c], 0, 1) if imgs.dtype != np.uint8 else imgs[c], interpolation="nearest")
+      _overlay(ax, None if kps is None else kps[c], size)
+      ax.set_xlim(-0.5, size - 0.5)
+      ax.set_ylim(size - 0.5, -0.5)
+      ax.set_xticks([])
+      ax.set_yticks([])
+      if c == 0:
+        ax.set_ylabel(label, fontsize=7)
+  fig.suptitle(title, fontsize=8)
+  return save_figure(fig, out)

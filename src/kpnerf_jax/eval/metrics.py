@@ -1,0 +1,95 @@
+"""Image metrics (MSE, PSNR, SSIM) and the keypoint-binding measure."""
+
+from __future__ import annotations
+
+import jax
+import jax.scipy.signal
+import jax.numpy as jnp
+import numpy as np
+
+
+def mse(a: jax.Array, b: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+  """Mean squared error over (..., H, W, C), optionally over masked pixels (..., H, W) only."""
+  err = jnp.mean((a - b) ** 2, axis=-1)
+  if mask is None:
+    return jnp.mean(err, axis=(-1, -2))
+  return jnp.sum(err * mask, axis=(-1, -2)) / jnp.maximum(jnp.sum(mask, axis=(-1, -2)), 1)
+
+
+def psnr(err: jax.Array) -> jax.Array:
+  """PSNR in dB of images in [0, 1] from their mean squared error."""
+  return -10.0 * jnp.log10(jnp.maximum(err, 1e-10))
+
+
+def _gaussian(size: int = 11, sigma: float = 1.5) -> jax.Array:
+  x = jnp.arange(size) - (size - 1) / 2
+  g = jnp.exp(-(x ** 2) / (2 * sigma ** 2))
+  return g / g.sum()
+
+
+def ssim(a: jax.Array, b: jax.Array, size: int = 11, sigma: float = 1.5, k1: float = 0.01,
+         k2: float = 0.03) -> jax.Array:
+  """Structural similarity (Wang et al. 2004) of (..., H, W, C) images in [0, 1], averaged over
+  the valid pixels and channels; a separable Gaussian window (11, 1.5) as in the paper."""
+  g = _gaussian(min(size, a.shape[-3], a.shape[-2]), sigma)
+  n = g.shape[0]
+
+  window = jnp.outer(g, g)
+
+  def blur(x):  # (..., H, W, C) -> (..., H - n + 1, W - n + 1, C), 'valid' filtering
+    lead, (H, W, C) = x.shape[:-3], x.shape[-3:]
+    planes = jnp.moveaxis(x.reshape((-1, H, W, C)), -1, 1).reshape(-1, H, W)
+    out = jax.vmap(lambda im: jax.scipy.signal.convolve2d(im, window, mode="valid"))(planes)
+    out = jnp.moveaxis(out.reshape(-1, C, H - n + 1, W - n + 1), 1, -1)
+    return out.reshape(lead + out.shape[1:])
+
+  c1, c2 = (k1 ** 2), (k2 ** 2)
+  mu_a, mu_b = blur(a), blur(b)
+  saa = blur(a * a) - mu_a ** 2
+  sbb = blur(b * b) - mu_b ** 2
+  sab = blur(a * b) - mu_a * mu_b
+  num = (2 * mu_a * mu_b + c1) * (2 * sab + c2)
+  den = (mu_a ** 2 + mu_b ** 2 + c1) * (saa + sbb + c2)
+  return jnp.mean(num / den, axis=(-1, -2, -3))
+
+
+def keypoint_binding(kp: np.ndarray, bodies: np.ndarray, episode: np.ndarray, names: list[str]) -> dict:
+  """How well each keypoint follows a moving body.
+
+  kp (N, k, 3) and bodies (N, B, 3) world positions over frames, `episode` (N,) ids. For each
+  keypoint and body: mean distance, and the correlation of their frame-to-frame displacements
+  within episodes (sum dkp . dbody / sqrt(sum |dkp|^2 sum |dbody|^2), 1 = moves with it). The
+  keypoint's spread is its std over frames. Each keypoint is assigned the body it follows best.
+  """
+  same = episode[1:] == episode[:-1]
+  dk = (kp[1:] - kp[:-1])[same]  # (M, k, 3)
+  db = (bodies[1:] - bodies[:-1])[same]  # (M, B, 3)
+  num = np.einsum("mkc,mbc->kb", dk, db)
+  den = np.sqrt(np.einsum("mkc,mkc->k", dk, dk)[:, None] * np.einsum("mbc,mbc->b", db, db)[None, :])
+  corr = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
+  dist = np.linalg.norm(kp[:, :, None, :] - bodies[:, None, :, :], axis=-1).mean(0)  # (k, B)
+  spread = np.linalg.norm(kp.std(axis=0), axis=-1)  # (k,)
+  rows = []
+  for j in range(kp.shape[1]):
+    b = int(np.argmax(corr[j]))
+    rows.append({"keypoint": j, "spread_cm": float(100 * spread[j]), "follows": names[b],
+                 "displacement_corr": float(corr[j, b]), "distance_cm": float(100 * dist[j, b]),
+                 "corr": {n: float(corr[j, i]) for i, n in enumerate(names)},
+                 "distance_cm_to": {n: float(100 * dist[j, i]) for i, n in enumerate(names)}})
+  best = {n: float(corr[:, i].max()) for i, n in enumerate(names)}
+  return {"keypoints": rows, "best_corr_per_body": best,
+          "bodies_followed": sorted({r["follows"] for r in rows if r["displacement_corr"] > 0.5}),
+          "collapsed": int(np.sum(spread < 0.01))}
+
+
+def linear_probe_r2(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray,
+                    ridge: float = 1e-3) -> float:
+  """R^2 on test frames of a ridge regression from representations x (N, D) to targets y (N, T)."""
+  mu_x, mu_y = x_train.mean(0), y_train.mean(0)
+  sd = x_train.std(0) + 1e-8
+  a = (x_train - mu_x) / sd
+  w = np.linalg.solve(a.T @ a + ridge * len(a) * np.eye(a.shape[1]), a.T @ (y_train - mu_y))
+  pred = ((x_test - mu_x) / sd) @ w + mu_y
+  ss_res = np.sum((y_test - pred) ** 2)
+  ss_tot = np.sum((y_test - y_test.mean(0)) ** 2)
+  return float(1.0 - ss_res / max(ss_tot, 1e-12))

@@ -1,0 +1,177 @@
+"""`kpnerf eval-render`: novel-view synthesis on held-out episodes, and keypoint binding.
+
+For every frame of the split: encode the fixed-camera image, render the moving camera's full
+image (a host loop over one jitted chunk function, so memory is bounded at any resolution), and
+compare with the truth: PSNR, MSE and SSIM over the image, and MSE/PSNR over the pixels of the
+moving bodies (hand, arm, blocks, door). Beside them, the floor that a render of the static
+scene alone (everything that moves removed) already reaches. For keypoint models, how well each
+keypoint follows the nearest moving body, and a linear probe from keypoints to body positions.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kpnerf_jax._mjx import mujoco
+from kpnerf_jax.config import RenderConfig
+from kpnerf_jax.data import store
+from kpnerf_jax.envs.base import make_env
+from kpnerf_jax.envs.camera import Camera, project
+from kpnerf_jax.envs.raycast import GeomPoses, raycaster
+from kpnerf_jax.eval import metrics
+from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel, final
+from kpnerf_jax.render.rays import make_rays
+from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.train.render import load_run
+
+TRACKED = {"block": ("hand", "block_target", "block_other"), "door": ("hand", "door_panel", "door_handle")}
+
+
+def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """World geom positions (N, G, 3) and rotations (N, G, 3, 3) by MuJoCo C kinematics."""
+  m = env.mj_model
+  d = mujoco.MjData(m)
+  xpos, xmat = [], []
+  for q in qpos:
+    d.qpos[:] = q
+    mujoco.mj_kinematics(m, d)
+    xpos.append(d.geom_xpos.copy())
+    xmat.append(d.geom_xmat.reshape(-1, 3, 3).copy())
+  return np.asarray(xpos, np.float32), np.asarray(xmat, np.float32)
+
+
+def make_encoder_fn(model: SceneModel):
+  return jax.jit(jax.vmap(lambda p, im, K, c2w: model.apply(p, im, K, c2w, method=SceneModel.encode),
+                          in_axes=(None, 0, None, None)))
+
+
+def encode_frames(model: SceneModel, params, images: np.ndarray, K, c2w, batch: int = 64) -> dict[str, np.ndarray]:
+  """Encodes uint8 images (N, S, S, 3) in fixed-size batches (the last one padded)."""
+  fn = make_encoder_fn(model)
+  outs = []
+  n = len(images)
+  for start in range(0, n, batch):
+    idx = np.minimum(np.arange(start, start + batch), n - 1)
+    res = fn(params, jnp.asarray(images[idx], jnp.float32) / 255.0, K, c2w)
+    keep = min(batch, n - start)
+    outs.append(jax.tree.map(lambda a: np.asarray(a)[:keep], {k: v for k, v in res.items() if k != "heatmaps"}))
+  return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def make_chunk_renderer(model: SceneModel):
+  lo, hi = jnp.asarray(model.cfg.box_lo), jnp.asarray(model.cfg.box_hi)
+
+  @jax.jit
+  def render_chunk(params, cond, uv, K, c2w):
+    rays = make_rays(uv, K, c2w, lo, hi)
+    return final(model.apply(params, cond, rays, None, method=SceneModel.render)).rgb
+
+  return render_chunk
+
+
+def render_image(render_chunk, params, cond, K, c2w, size: int, chunk: int) -> np.ndarray:
+  """A full (size, size, 3) image by a host loop over fixed-size ray chunks."""
+  v, u = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5, indexing="ij")
+  uv = np.stack([u, v], -1).reshape(-1, 2).astype(np.float32)
+  n = len(uv)
+  chunk = min(chunk, n)
+  out = np.empty((n, 3), np.float32)
+  for start in range(0, n, chunk):
+    idx = np.minimum(np.arange(start, start + chunk), n - 1)
+    rgb = render_chunk(params, cond, jnp.asarray(uv[idx]), K, c2w)
+    keep = min(chunk, n - start)
+    out[start:start + keep] = np.asarray(rgb)[:keep]
+  return out.reshape(size, size, 3)
+
+
+def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split: str = "test",
+                    max_frames: int | None = None, grid: str | pathlib.Path | None = None,
+                    progress: bool = True) -> dict[str, Any]:
+  ds = store.load(data_dir)
+  if "moving_rgb" not in ds.arrays:
+    raise KpnerfError(f"{ds.path} is a single-view dataset; eval-render needs --views multi")
+  cfg, model, params, step = load_run(run, ds)
+  idx = ds.split(split)
+  if max_frames:
+    idx = idx[np.linspace(0, len(idx) - 1, min(max_frames, len(idx))).round().astype(int)]
+  if idx.size == 0:
+    raise KpnerfError(f"split {split!r} of {ds.path} is empty")
+  task = ds.meta["config"]["env"]
+  env = make_env(task)
+  S = ds.meta["image_size"]
+  K_f, c2w_f = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
+
+  enc = encode_frames(model, params, ds["fixed_rgb"][idx], K_f, c2w_f)
+  render_chunk = make_chunk_renderer(model)
+  t0 = time.perf_counter()
+  preds = np.stack([render_image(render_chunk, params, jnp.asarray(enc["cond"][i]), K_m,
+                                 jnp.asarray(ds["moving_c2w"][f]), S, cfg.eval_chunk)
+                    for i, f in enumerate(idx)])
+  render_s = time.perf_counter() - t0
+  truth = ds["moving_rgb"][idx].astype(np.float32) / 255.0
+
+  # Pixels of moving bodies, and the static-scene floor (moving geoms sent far away).
+  dynamic = np.nonzero(env.mj_model.geom_bodyid != 0)[0]
+  obj_mask = np.isin(ds["moving_seg"][idx], dynamic)
+  xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
+  xpos[:, dynamic] = np.array([0.0, 0.0, -100.0], np.float32)
+  rc = raycaster(env, RenderConfig(**{**ds.meta["config"]["render"],
+                                      "background": tuple(ds.meta["config"]["render"]["background"])}))
+  fovy = ds.meta["cameras"]["moving"]["fovy"]
+  static_fn = jax.jit(jax.vmap(lambda p, pos, rot: rc.render(p, Camera(pos=pos, xmat=rot, fovy=jnp.asarray(fovy, jnp.float32)), S, S).rgb))
+  c2w_m = ds["moving_c2w"][idx]
+  static = np.asarray(static_fn(GeomPoses(xpos=jnp.asarray(xpos), xmat=jnp.asarray(xmat)),
+                                jnp.asarray(c2w_m[:, :3, 3]), jnp.asarray(c2w_m[:, :3, :3])))
+  static = np.round(static * 255) / 255.0
+
+  err = np.asarray(metrics.mse(jnp.asarray(preds), jnp.asarray(truth)))
+  obj_err = np.asarray(metrics.mse(jnp.asarray(preds), jnp.asarray(truth), jnp.asarray(obj_mask)))
+  floor = np.asarray(metrics.mse(jnp.asarray(static), jnp.asarray(truth)))
+  floor_obj = np.asarray(metrics.mse(jnp.asarray(static), jnp.asarray(truth), jnp.asarray(obj_mask)))
+  result: dict[str, Any] = {
+      "run": str(run), "data": str(data_dir), "split": split, "step": step, "model": cfg.field.model,
+      "task": task, "frames": int(idx.size), "image_size": S,
+      "psnr": float(np.mean(metrics.psnr(err))), "mse": float(np.mean(err)),
+      "ssim": float(np.mean(np.asarray(metrics.ssim(jnp.asarray(preds), jnp.asarray(truth))))),
+      "object_mse": float(np.mean(obj_err)), "object_psnr": float(np.mean(metrics.psnr(obj_err))),
+      "object_pixel_fraction": float(obj_mask.mean()),
+      "static_floor_psnr": float(np.mean(metrics.psnr(floor))), "static_floor_mse": float(np.mean(floor)),
+      "static_floor_object_mse": float(np.mean(floor_obj)),
+      "render_seconds": render_s, "rays_per_s": idx.size * S * S / max(render_s, 1e-9)}
+
+  if cfg.field.model in KEYPOINT_MODELS:
+    names = list(TRACKED[task])
+    gid = [env.mj_model.geom(n).id for n in names]
+    geo_all, _ = geom_poses_from_qpos(env, ds["qpos"][idx])
+    bodies = geo_all[:, gid]
+    result["keypoint_binding"] = metrics.keypoint_binding(enc["keypoints"], bodies, ds["episode"][idx], names)
+    train_idx = ds.split("train")
+    train_idx = train_idx[np.linspace(0, len(train_idx) - 1, min(2000, len(train_idx))).round().astype(int)]
+    enc_train = encode_frames(model, params, ds["fixed_rgb"][train_idx], K_f, c2w_f)
+    geo_train, _ = geom_poses_from_qpos(env, ds["qpos"][train_idx])
+    flat = lambda a: a.reshape(len(a), -1)
+    result["linear_probe_r2"] = {
+        n: metrics.linear_probe_r2(flat(enc_train["keypoints"]), geo_train[:, g], flat(enc["keypoints"]), bodies[:, b])
+        for b, (n, g) in enumerate(zip(names, gid))}
+  if grid:
+    from kpnerf_jax.eval.figures import render_grid
+    pick = np.linspace(0, len(idx) - 1, min(6, len(idx))).round().astype(int)
+    kp_uv_moving = None
+    kp_uv_fixed = enc.get("uv")
+    if "keypoints" in enc:
+      kp_uv_moving = np.stack([np.asarray(project(jnp.asarray(enc["keypoints"][i]), K_m, jnp.asarray(c2w_m[i]))[0])
+                               for i in range(len(idx))])
+    render_grid(ds["fixed_rgb"][idx][pick], truth[pick], preds[pick],
+                None if kp_uv_fixed is None else kp_uv_fixed[pick],
+                None if kp_uv_moving is None else kp_uv_moving[pick],
+                title=f"{task} {cfg.field.model} step {step}: PSNR {result['psnr']:.2f} dB "
+                      f"(static floor {result['static_floor_psnr']:.2f})", out=grid)
+    result["grid"] = str(grid)
+  return result

@@ -1,0 +1,89 @@
+"""Image encoders: the keypoint encoder F_enc (paper Section II-B) and the global CNN encoder.
+
+F_enc: a fully convolutional backbone gives k heatmap logits and k depth maps; a spatial
+softmax turns each logit map into a probability heatmap H_i; the keypoint's image position is
+the expectation of pixel coordinates under H_i and its depth the expectation of the depth map
+D_i under H_i; unprojection through the fixed camera gives k 3-D keypoints in world frame.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from kpnerf_jax.envs.camera import unproject
+
+
+def spatial_softmax(logits: jax.Array, temperature: float | jax.Array = 1.0) -> tuple[jax.Array, jax.Array]:
+  """Heatmaps and their expected pixel positions.
+
+  logits (..., h, w, k) -> heatmaps (..., h, w, k) summing to 1 over (h, w), and uv (..., k, 2)
+  in the pixel coordinates of the map (u right, v down, centre of pixel (0, 0) at (0.5, 0.5)).
+  """
+  *batch, h, w, k = logits.shape
+  flat = logits.reshape(*batch, h * w, k) / temperature
+  heat = jax.nn.softmax(flat, axis=-2).reshape(*batch, h, w, k)
+  u = jnp.arange(w) + 0.5
+  v = jnp.arange(h) + 0.5
+  eu = jnp.einsum("...hwk,w->...k", heat, u)
+  ev = jnp.einsum("...hwk,h->...k", heat, v)
+  return heat, jnp.stack([eu, ev], axis=-1)
+
+
+class Backbone(nn.Module):
+  """Conv-ReLU stack; `strides` set the output resolution."""
+
+  features: Sequence[int] = (32, 32, 64, 64)
+  strides: Sequence[int] = (1, 2, 1, 1)
+
+  @nn.compact
+  def __call__(self, image: jax.Array) -> jax.Array:
+    x = image
+    for f, s in zip(self.features, self.strides):
+      x = nn.relu(nn.Conv(f, (3, 3), strides=(s, s), padding="SAME")(x))
+    return x
+
+
+class KeypointEncoder(nn.Module):
+  """image (H, W, 3) in [0, 1] -> dict(keypoints (k, 3) world, uv (k, 2) pixels, depth (k,),
+  heatmaps (h, w, k)). Batch with vmap or leading axes."""
+
+  num_keypoints: int = 6
+  features: Sequence[int] = (32, 32, 64, 64)
+  strides: Sequence[int] = (1, 2, 1, 1)
+  temperature: float = 1.0
+  depth_center: float = 0.7  # metres: the fixed camera's distance to the workspace centre
+  depth_scale: float = 0.2  # metres per unit of the depth head (linear, unbounded)
+
+  @nn.compact
+  def __call__(self, image: jax.Array, K: jax.Array, c2w: jax.Array) -> dict[str, jax.Array]:
+    H, W = image.shape[-3], image.shape[-2]
+    feat = Backbone(self.features, self.strides)(image * 2.0 - 1.0)
+    logits = nn.Conv(self.num_keypoints, (1, 1), name="heat")(feat)
+    depth_map = nn.Conv(self.num_keypoints, (1, 1), name="depth",
+                        kernel_init=nn.initializers.zeros)(feat)
+    heat, uv_map = spatial_softmax(logits, self.temperature)
+    h, w = logits.shape[-3], logits.shape[-2]
+    uv = uv_map * jnp.array([W / w, H / h])  # map pixels -> image pixels
+    depth = self.depth_center + self.depth_scale * jnp.einsum("...hwk,...hwk->...k", heat, depth_map)
+    keypoints = unproject(uv, depth, K, c2w)
+    return {"keypoints": keypoints, "uv": uv, "depth": depth, "heatmaps": heat}
+
+
+class GlobalEncoder(nn.Module):
+  """image (H, W, 3) -> embedding (dim,): the NeRF baselines' CNN encoder (the same conv stack,
+  one more strided conv, flattened, and a linear layer; flattening keeps where things are)."""
+
+  dim: int = 128
+  features: Sequence[int] = (32, 32, 64, 64)
+  strides: Sequence[int] = (1, 2, 1, 1)
+
+  @nn.compact
+  def __call__(self, image: jax.Array, K: jax.Array | None = None, c2w: jax.Array | None = None) -> dict[str, jax.Array]:
+    feat = Backbone(self.features, self.strides)(image * 2.0 - 1.0)
+    feat = nn.relu(nn.Conv(self.features[-1], (3, 3), strides=(2, 2))(feat))
+    flat = feat.reshape(feat.shape[:-3] + (-1,))
+    return {"embedding": nn.Dense(self.dim)(flat)}

@@ -1,0 +1,86 @@
+"""A scene model: encoder of the fixed image + conditioned field + volume rendering.
+
+`SceneModel.encode(image, K, c2w)` gives the condition (keypoints in normalised scene
+coordinates, or an embedding) and what to report (world keypoints, their pixels and depths);
+`SceneModel.render(cond, rays, key)` renders rays with stratified (and optionally
+hierarchical) samples. Params are explicit: `model.apply(params, ..., method=...)`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from kpnerf_jax.config import FieldConfig
+from kpnerf_jax.models.encoder import GlobalEncoder, KeypointEncoder
+from kpnerf_jax.models.fields import Field
+from kpnerf_jax.render.rays import Rays, sample_pdf, stratified_samples
+from kpnerf_jax.render.volume import Composite, composite
+
+KEYPOINT_MODELS = ("kpnerf", "kpnerf_nolocal")
+
+
+class SceneModel(nn.Module):
+  cfg: FieldConfig
+  background: tuple[float, float, float] = (0.78, 0.84, 0.92)
+  depth_center: float = 0.7
+
+  def setup(self):
+    c = self.cfg
+    if c.model in KEYPOINT_MODELS:
+      self.encoder = KeypointEncoder(num_keypoints=c.num_keypoints, features=c.encoder_features,
+                                     strides=c.encoder_strides, temperature=c.softmax_temperature,
+                                     depth_center=self.depth_center, depth_scale=c.depth_scale)
+    else:
+      dim = c.embed_dim if c.model == "nerf" else c.lowdim_embed
+      self.encoder = GlobalEncoder(dim=dim, features=c.encoder_features, strides=c.encoder_strides)
+    self.field = Field(kind=c.model, width=c.width, depth=c.depth, pos_freqs=c.pos_freqs,
+                       kp_freqs=c.kp_freqs, view_freqs=c.view_freqs, use_position=c.use_position,
+                       dtype=jnp.bfloat16 if c.bf16 else jnp.float32)
+
+  def normalise(self, x: jax.Array) -> jax.Array:
+    """World points -> the scene box mapped to [-1, 1]^3."""
+    lo, hi = jnp.asarray(self.cfg.box_lo), jnp.asarray(self.cfg.box_hi)
+    return (x - (lo + hi) / 2) / ((hi - lo) / 2)
+
+  def encode(self, image: jax.Array, K: jax.Array, c2w: jax.Array) -> dict[str, jax.Array]:
+    """image (H, W, 3) in [0, 1] -> {'cond', and 'keypoints', 'uv', 'depth' or 'embedding'}."""
+    out = self.encoder(image, K, c2w)
+    if self.cfg.model in KEYPOINT_MODELS:
+      out["cond"] = self.normalise(out["keypoints"])
+    else:
+      out["cond"] = out["embedding"]
+    return out
+
+  def _shade(self, cond: jax.Array, rays: Rays, s: jax.Array) -> Composite:
+    R, N = s.shape
+    pts = rays.origins[:, None, :] + s[..., None] * rays.directions[:, None, :]
+    dirs = jnp.broadcast_to(rays.directions[:, None, :], pts.shape)
+    sigma, rgb = self.field(self.normalise(pts).reshape(-1, 3), dirs.reshape(-1, 3), cond)
+    sigma = jnp.where(rays.hit[:, None], sigma.reshape(R, N), 0.0)
+    return composite(sigma, rgb.reshape(R, N, 3), s, rays.far, jnp.asarray(self.background))
+
+  def render(self, cond: jax.Array, rays: Rays, key: jax.Array | None) -> dict[str, Composite]:
+    """Rays (R,) of one scene -> {'coarse'[, 'fine']} composites. key None: deterministic."""
+    k1, k2 = jax.random.split(key) if key is not None else (None, None)
+    s = stratified_samples(k1, rays.near, rays.far, self.cfg.n_samples)
+    out = {"coarse": self._shade(cond, rays, s)}
+    if self.cfg.n_fine:
+      mids = 0.5 * (s[:, 1:] + s[:, :-1])
+      bins = jnp.concatenate([rays.near[:, None], mids, rays.far[:, None]], axis=-1)
+      s_fine = sample_pdf(k2, bins, out["coarse"].weights, self.cfg.n_fine)
+      s_all = jnp.sort(jnp.concatenate([s, s_fine], axis=-1), axis=-1)
+      out["fine"] = self._shade(cond, rays, s_all)
+    return out
+
+  def __call__(self, image, K, c2w, rays: Rays, key: jax.Array | None) -> dict[str, Any]:
+    enc = self.encode(image, K, c2w)
+    return self.render(enc["cond"], rays, key)
+
+
+def final(out: dict[str, Composite]) -> Composite:
+  """The finest composite of a render."""
+  return out.get("fine", out["coarse"])

@@ -1,0 +1,77 @@
+"""Run folders: the resolved config as JSON beside orbax checkpoints and a metrics JSONL.
+
+A run folder is rebuilt from itself: `config.json` rebuilds the networks, `checkpoints/` holds
+the orbax `CheckpointManager` steps, `metrics.jsonl` one line per logged step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+from typing import Any
+
+import orbax.checkpoint as ocp
+
+from kpnerf_jax.errors import KpnerfError
+
+CONFIG = "config.json"
+METRICS = "metrics.jsonl"
+
+
+def write_json(path: pathlib.Path, obj: Any) -> None:
+  """JSON through a temporary file and a rename: never half-written."""
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+  tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
+  tmp.replace(path)
+
+
+def read_json(path: pathlib.Path, what: str) -> Any:
+  if not path.exists():
+    raise KpnerfError(f"{path.parent} is not a {what}: no {path.name}")
+  try:
+    return json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise KpnerfError(f"{path} is not valid JSON ({e})") from None
+
+
+def manager(run: pathlib.Path, max_to_keep: int = 2) -> ocp.CheckpointManager:
+  opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+  return ocp.CheckpointManager((run / "checkpoints").absolute(), options=opts)
+
+
+def save(mgr: ocp.CheckpointManager, step: int, state: Any) -> None:
+  mgr.save(step, args=ocp.args.StandardSave(state))
+  mgr.wait_until_finished()
+
+
+def restore(mgr: ocp.CheckpointManager, abstract_state: Any, step: int | None = None) -> tuple[Any, int]:
+  step = mgr.latest_step() if step is None else step
+  if step is None:
+    raise KpnerfError(f"{mgr.directory} holds no checkpoint")
+  return mgr.restore(step, args=ocp.args.StandardRestore(abstract_state)), int(step)
+
+
+def truncate_metrics(run: pathlib.Path, last_step: int) -> None:
+  """Drops metric lines logged after `last_step` (work lost to a kill), so a resumed run's
+  curve continues from the checkpoint."""
+  path = run / METRICS
+  if not path.exists():
+    return
+  keep = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= last_step]
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+  tmp.write_text("".join(l + "\n" for l in keep))
+  tmp.replace(path)
+
+
+def append_metrics(run: pathlib.Path, row: dict[str, Any]) -> None:
+  with open(run / METRICS, "a") as f:
+    f.write(json.dumps(row, sort_keys=True) + "\n")
+
+
+def read_metrics(run: pathlib.Path) -> list[dict[str, Any]]:
+  path = run / METRICS
+  if not path.exists():
+    return []
+  return [json.loads(l) for l in path.read_text().splitlines() if l.strip()]

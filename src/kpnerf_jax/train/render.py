@@ -1,0 +1,281 @@
+"""`kpnerf train-render`: fit a scene model to multi-view frames with the loss of eq. (5).
+
+Each step draws `frames_per_step` frames, encodes their fixed-camera images, draws
+`rays_per_frame` pixels from each frame (a `fixed_ray_fraction` of them from the fixed camera,
+the rest from the moving camera), renders them and takes an Adam step. The whole step, the
+sampling included, is one jitted function of (state, data); the training split lives on the
+device, and the frame axis of the batch is sharded over all local devices (`jax.sharding`),
+with parameters replicated. Random keys come from (seed, step), so a resumed run repeats the
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import shutil
+import sys
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from tqdm.auto import tqdm
+
+from kpnerf_jax import config as config_lib
+from kpnerf_jax.config import RenderTrainConfig
+from kpnerf_jax.data import store
+from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel, final
+from kpnerf_jax.render.rays import Rays, make_rays
+from kpnerf_jax.render.volume import photometric_loss
+from kpnerf_jax.train import checkpoint as ckpt
+
+
+@struct.dataclass
+class TrainState:
+  step: jax.Array
+  params: Any
+  opt_state: Any
+
+
+@struct.dataclass
+class RenderData:
+  """Frames on the device: uint8 images, moving-camera poses, camera matrices."""
+
+  fixed_rgb: jax.Array  # (N, S, S, 3) uint8
+  moving_rgb: jax.Array  # (N, S, S, 3) uint8
+  moving_c2w: jax.Array  # (N, 4, 4)
+  K_fixed: jax.Array
+  c2w_fixed: jax.Array
+  K_moving: jax.Array
+
+
+def render_data(ds: store.Dataset, split: str) -> RenderData:
+  if "moving_rgb" not in ds.arrays:
+    raise KpnerfError(f"{ds.path} is a single-view dataset; train-render needs --views multi")
+  idx = ds.split(split)
+  if idx.size == 0:
+    raise KpnerfError(f"{ds.path} has no frames in split {split!r}")
+  K_f, c2w_f = ds.camera_matrices("fixed")
+  return RenderData(fixed_rgb=jnp.asarray(ds["fixed_rgb"][idx]), moving_rgb=jnp.asarray(ds["moving_rgb"][idx]),
+                    moving_c2w=jnp.asarray(ds["moving_c2w"][idx]), K_fixed=jnp.asarray(K_f),
+                    c2w_fixed=jnp.asarray(c2w_f),
+                    K_moving=jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32)))
+
+
+def build_model(cfg: RenderTrainConfig, meta: dict[str, Any]) -> SceneModel:
+  """The scene model for a dataset: background colour and fixed-camera distance from its meta."""
+  c2w = np.asarray(meta["cameras"]["fixed"]["c2w"])
+  center = np.asarray(meta["config"]["camera"]["center"])
+  return SceneModel(cfg.field, background=tuple(meta["config"]["render"]["background"]),
+                    depth_center=float(np.linalg.norm(c2w[:3, 3] - center)))
+
+
+def init_params(model: SceneModel, cfg: RenderTrainConfig, data: RenderData) -> Any:
+  S = data.fixed_rgb.shape[1]
+  image = jnp.zeros((S, S, 3))
+  rays = Rays(origins=jnp.zeros((2, 3)), directions=jnp.ones((2, 3)) / jnp.sqrt(3.0),
+              near=jnp.full((2,), 0.1), far=jnp.ones((2,)), hit=jnp.ones((2,), bool))
+  return model.init(jax.random.PRNGKey(cfg.seed), image, data.K_fixed, data.c2w_fixed, rays, None)
+
+
+def make_optimizer(cfg: RenderTrainConfig) -> optax.GradientTransformation:
+  """Adam with linear warm-up and cosine decay; the encoder has its own rate."""
+
+  def schedule(peak):
+    return optax.warmup_cosine_decay_schedule(0.0, peak, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
+                                              end_value=peak * cfg.final_lr_fraction)
+
+  labels = lambda params: {"params": {k: ("encoder" if k == "encoder" else "field") for k in params["params"]}}
+  tx = optax.multi_transform({"encoder": optax.adam(schedule(cfg.encoder_lr)),
+                              "field": optax.adam(schedule(cfg.lr))}, labels)
+  return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
+
+
+def sample_batch(key: jax.Array, data: RenderData, cfg: RenderTrainConfig):
+  """(fixed images (F, S, S, 3) float, rays (F, R), target colours (F, R, 3))."""
+  F, R = cfg.frames_per_step, cfg.rays_per_frame
+  n_fixed = int(round(R * cfg.fixed_ray_fraction))
+  N, S = data.fixed_rgb.shape[0], data.fixed_rgb.shape[1]
+  k_idx, k_pix = jax.random.split(key)
+  idx = jax.random.randint(k_idx, (F,), 0, N)
+  pix = jax.random.randint(k_pix, (F, R, 2), 0, S)
+  uv = pix.astype(jnp.float32) + 0.5
+  use_fixed = jnp.arange(R) < n_fixed  # (R,)
+  lo, hi = jnp.asarray(cfg.field.box_lo), jnp.asarray(cfg.field.box_hi)
+
+  def one(i, pix_f, uv_f):
+    fixed_img, moving_img = data.fixed_rgb[i], data.moving_rgb[i]
+    tf = fixed_img[pix_f[:, 1], pix_f[:, 0]]
+    tm = moving_img[pix_f[:, 1], pix_f[:, 0]]
+    target = jnp.where(use_fixed[:, None], tf, tm).astype(jnp.float32) / 255.0
+    rf = make_rays(uv_f, data.K_fixed, data.c2w_fixed, lo, hi)
+    rm = make_rays(uv_f, data.K_moving, data.moving_c2w[i], lo, hi)
+    rays = jax.tree.map(lambda a, b: jnp.where(use_fixed.reshape((R,) + (1,) * (a.ndim - 1)), a, b), rf, rm)
+    return fixed_img.astype(jnp.float32) / 255.0, rays, target
+
+  return jax.vmap(one)(idx, pix, uv)
+
+
+def keypoint_separation(kp: jax.Array, scale: float = 0.1) -> jax.Array:
+  """Mean Gaussian affinity of keypoint pairs (..., k, 3) in normalised units: small when apart."""
+  d2 = jnp.sum((kp[..., :, None, :] - kp[..., None, :, :]) ** 2, axis=-1)
+  k = kp.shape[-2]
+  off = 1.0 - jnp.eye(k)
+  return jnp.sum(jnp.exp(-d2 / (2 * scale ** 2)) * off, axis=(-1, -2)).mean() / (k * (k - 1))
+
+
+def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
+  def loss_fn(params, images, rays, targets, key, K_fixed, c2w_fixed):
+    enc = jax.vmap(lambda im: model.apply(params, im, K_fixed, c2w_fixed, method=SceneModel.encode))(images)
+    keys = jax.random.split(key, images.shape[0])
+    outs = jax.vmap(lambda c, r, k: model.apply(params, c, r, k, method=SceneModel.render))(enc["cond"], rays, keys)
+    pred = final(outs).rgb
+    mse = photometric_loss(pred, targets)
+    loss = mse
+    stats = {"train/mse": mse, "train/psnr": -10.0 * jnp.log10(jnp.maximum(mse, 1e-10))}
+    if "fine" in outs:
+      coarse = photometric_loss(outs["coarse"].rgb, targets)
+      loss = loss + coarse
+      stats["train/mse_coarse"] = coarse
+    if cfg.field.model in KEYPOINT_MODELS:
+      kp = enc["keypoints"]
+      stats["train/kp_spread_cm"] = 100.0 * jnp.mean(jnp.std(kp, axis=0))
+      if cfg.keypoint_separation > 0:
+        sep = keypoint_separation(enc["cond"])
+        loss = loss + cfg.keypoint_separation * sep
+        stats["train/kp_separation"] = sep
+    stats["train/loss"] = loss
+    return loss, stats
+
+  return loss_fn
+
+
+def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.GradientTransformation,
+                    mesh: Mesh) -> Callable[[TrainState, RenderData], tuple[TrainState, dict]]:
+  loss_fn = make_loss(model, cfg)
+  batch_sharding = NamedSharding(mesh, P("data"))
+  base_key = jax.random.PRNGKey(cfg.seed + 1)
+
+  def step(state: TrainState, data: RenderData):
+    key = jax.random.fold_in(base_key, state.step)
+    k_batch, k_render = jax.random.split(key)
+    images, rays, targets = sample_batch(k_batch, data, cfg)
+    images, rays, targets = jax.lax.with_sharding_constraint((images, rays, targets), batch_sharding)
+    (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state.params, images, rays, targets, k_render, data.K_fixed, data.c2w_fixed)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    stats["train/grad_norm"] = optax.global_norm(grads)
+    return TrainState(step=state.step + 1, params=params, opt_state=opt_state), stats
+
+  return jax.jit(step, donate_argnums=0)
+
+
+def _check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any]) -> None:
+  has_run = (out / ckpt.CONFIG).exists()
+  if resume:
+    if not has_run:
+      raise KpnerfError(f"--resume: {out} holds no run to resume")
+    saved = ckpt.read_json(out / ckpt.CONFIG, "run folder")
+    if saved != resolved:
+      changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
+      raise KpnerfError(f"--resume: the config differs from the run's ({', '.join(changed)})")
+  elif out.exists() and any(out.iterdir()):
+    raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
+
+
+def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str | pathlib.Path,
+                 resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict[str, Any]:
+  """Trains (or resumes) a run in folder `out`; returns the last metrics row.
+
+  `stop_after` ends the loop early after that many steps in this call (used to test resume).
+  """
+  out = pathlib.Path(out)
+  ds = store.load(data_dir)
+  resolved = {"kind": "train-render", "config": config_lib.to_dict(cfg), "data": str(pathlib.Path(data_dir).resolve()),
+              "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}
+  _check_run_folder(out, resume, resolved)
+  n_dev = jax.device_count()
+  if cfg.frames_per_step % n_dev:
+    raise KpnerfError(f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices")
+  data = render_data(ds, "train")
+  model = build_model(cfg, ds.meta)
+  tx = make_optimizer(cfg)
+  params = init_params(model, cfg, data)
+  state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  out.mkdir(parents=True, exist_ok=True)
+  ckpt.write_json(out / ckpt.CONFIG, resolved)
+  mgr = ckpt.manager(out)
+  start = 0
+  if resume and mgr.latest_step() is not None:
+    state, start = ckpt.restore(mgr, state)
+  ckpt.truncate_metrics(out, start)
+
+  mesh = Mesh(np.array(jax.devices()), ("data",))
+  data = jax.device_put(data, NamedSharding(mesh, P()))
+  state = jax.device_put(state, NamedSharding(mesh, P()))
+  step_fn = make_train_step(model, cfg, tx, mesh)
+  rays_per_step = cfg.frames_per_step * cfg.rays_per_frame
+  end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
+  bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.field.model}", unit="step",
+             disable=not progress, file=sys.stderr, dynamic_ncols=True)
+  last_good, row, pending = start, {}, []
+  t_last, s_last = time.perf_counter(), start
+  step = start
+  try:
+    while step < end:
+      state, stats = step_fn(state, data)
+      step += 1
+      pending.append(stats)
+      if step % cfg.log_every == 0 or step == end:
+        host = jax.device_get(pending)
+        pending = []
+        losses = np.array([s["train/loss"] for s in host])
+        if not np.all(np.isfinite(losses)):
+          bad = step - len(host) + int(np.argmin(np.isfinite(losses)))
+          raise KpnerfError(f"non-finite loss at step {bad + 1}; training stopped, the last good "
+                            f"checkpoint (step {last_good}) is intact in {out / 'checkpoints'}")
+        now = time.perf_counter()
+        rate = (step - s_last) / max(now - t_last, 1e-9)
+        t_last, s_last = now, step
+        row = {k: float(np.mean([s[k] for s in host])) for k in host[-1]}
+        row.update(step=step, **{"perf/steps_per_s": rate, "perf/rays_per_s": rate * rays_per_step})
+        ckpt.append_metrics(out, row)
+        bar.set_postfix(loss=f"{row['train/loss']:.4f}", psnr=f"{row['train/psnr']:.1f}",
+                        rays_s=f"{row['perf/rays_per_s']:,.0f}")
+        bar.update(step - bar.n)
+        if step % cfg.ckpt_every == 0 or step == end:
+          ckpt.save(mgr, step, state)
+          last_good = step
+  finally:
+    bar.close()
+    mgr.close()
+  return row
+
+
+def load_run(run: str | pathlib.Path, ds: store.Dataset | None = None, step: int | None = None):
+  """(cfg, model, params, step) of a train-render run folder (the latest checkpoint by default)."""
+  run = pathlib.Path(run)
+  saved = ckpt.read_json(run / ckpt.CONFIG, "train-render run")
+  if saved.get("kind") != "train-render":
+    raise KpnerfError(f"{run} is not a train-render run")
+  cfg = config_lib.from_dict(RenderTrainConfig, saved["config"])
+  ds = ds or store.load(saved["data"])
+  data = render_data(ds, "train")
+  model = build_model(cfg, ds.meta)
+  tx = make_optimizer(cfg)
+  params = init_params(model, cfg, data)
+  state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  mgr = ckpt.manager(run)
+  try:
+    state, got = ckpt.restore(mgr, state, step)
+  finally:
+    mgr.close()
+  return cfg, model, state.params, got
