@@ -361,8 +361,6 @@ def test_positional_encoding_zero_freqs_is_identity():
   np.testing.assert_array_equal(positional_encoding(x, 0), x)
 
 
-@pytest.mark.xfail(strict=True, reason="positional_encoding returns x for num_freqs=0 even when "
-                   "include_input=False (documented output is (..., D*2L) = (..., 0))")
 def test_positional_encoding_zero_freqs_without_input_is_empty():
   """num_freqs=0, include_input=False: no features at all, shape (..., 0)."""
   x = jnp.ones((4, 3), jnp.float32)
@@ -443,9 +441,9 @@ def test_box_bounds_miss_placeholder_interval_is_non_empty(direction):
   """A ray parallel to the y slab but outside it (o_y = -0.5 < lo_y) misses; box_bounds means to
   return the small placeholder interval far = near + 1e-3 for misses, so far > near must hold.
 
-  Exposes a bug: the 1e-9 guard on |d| turns the y slab into t in [0.3e9, 0.7e9], so the missed
-  ray gets near = 3e8, and in float32 3e8 + 1e-3 == 3e8, i.e. far == near (an empty interval,
-  samples ~3e8 away from the camera).
+  Exposes a bug: for a miss, near is kept as the slab maximum, which here is huge (the 1e-9 guard
+  on |d| makes the y slab t in [0.3e9, 0.7e9]; with d_y = 1e-12 it is 3e11), and in float32
+  3e8 + 1e-3 == 3e8: far == near, an empty interval ~3e8 away from the camera.
   """
   n, f, hit = box_bounds(jnp.asarray([-2.0, -0.5, 0.2]), jnp.asarray(direction, jnp.float32),
                          jnp.asarray(BOX_LO), jnp.asarray(BOX_HI))

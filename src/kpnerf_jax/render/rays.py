@@ -32,12 +32,15 @@ def pixel_directions(uv: jax.Array, K: jax.Array, c2w: jax.Array) -> jax.Array:
 def box_bounds(origins: jax.Array, directions: jax.Array, lo: jax.Array, hi: jax.Array,
                min_near: float = 1e-3) -> tuple[jax.Array, jax.Array, jax.Array]:
   """(near, far, hit) of rays against the axis-aligned box [lo, hi] (slab method)."""
-  inv = 1.0 / jnp.where(jnp.abs(directions) < 1e-9, 1e-9, directions)
+  safe = jnp.where(jnp.abs(directions) < 1e-9, jnp.where(directions < 0, -1e-9, 1e-9), directions)
+  inv = 1.0 / safe
   t0 = (lo - origins) * inv
   t1 = (hi - origins) * inv
   near = jnp.maximum(jnp.max(jnp.minimum(t0, t1), axis=-1), min_near)
   far = jnp.min(jnp.maximum(t0, t1), axis=-1)
   hit = far > near
+  # A missed ray gets a short interval at the camera, never one at a huge slab distance.
+  near = jnp.where(hit, near, min_near)
   return near, jnp.where(hit, far, near + 1e-3), hit
 
 
@@ -65,7 +68,7 @@ def stratified_samples(key: jax.Array | None, near: jax.Array, far: jax.Array, n
 def positional_encoding(x: jax.Array, num_freqs: int, include_input: bool = True) -> jax.Array:
   """gamma(x) = [x, sin(2^l pi x), cos(2^l pi x)]_{l<L} (NeRF): (..., D) -> (..., D(2L+1))."""
   if num_freqs == 0:
-    return x
+    return x if include_input else x[..., :0]
   scales = 2.0 ** jnp.arange(num_freqs) * jnp.pi
   xb = (x[..., None, :] * scales[:, None]).reshape(x.shape[:-1] + (-1,))
   enc = jnp.concatenate([jnp.sin(xb), jnp.cos(xb)], axis=-1)

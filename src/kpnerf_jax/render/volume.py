@@ -24,7 +24,7 @@ def alpha_and_transmittance(sigma: jax.Array, s: jax.Array, far: jax.Array) -> t
   s_next = jnp.concatenate([s[..., 1:], far[..., None]], axis=-1)
   delta = jnp.maximum(s_next - s, 0.0)
   tau = sigma * delta
-  alpha = 1.0 - jnp.exp(-tau)
+  alpha = -jnp.expm1(-tau)  # 1 - exp(-tau), exact for small tau
   acc = jnp.cumsum(tau, axis=-1)
   T = jnp.exp(-jnp.concatenate([jnp.zeros_like(acc[..., :1]), acc[..., :-1]], axis=-1))
   return alpha, T

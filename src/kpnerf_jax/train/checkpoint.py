@@ -70,8 +70,8 @@ def append_metrics(run: pathlib.Path, row: dict[str, Any]) -> None:
     f.write(json.dumps(row, sort_keys=True) + "\n")
 
 
-def read_metrics(run: pathlib.Path) -> list[dict[str, Any]]:
-  path = run / METRICS
+def read_metrics(run: str | os.PathLike) -> list[dict[str, Any]]:
+  path = pathlib.Path(run) / METRICS
   if not path.exists():
     return []
   return [json.loads(l) for l in path.read_text().splitlines() if l.strip()]

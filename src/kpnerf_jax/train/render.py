@@ -172,10 +172,13 @@ def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.Gradien
         state.params, images, rays, targets, k_render, data.K_fixed, data.c2w_fixed)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    stats["train/grad_norm"] = optax.global_norm(grads)
+    stats["train/grad_norm"] = _tree_norm(grads)
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), stats
 
   return jax.jit(step, donate_argnums=0)
+
+
+_tree_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
 
 
 def _check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any]) -> None:
@@ -199,8 +202,9 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   """
   out = pathlib.Path(out)
   ds = store.load(data_dir)
-  resolved = {"kind": "train-render", "config": config_lib.to_dict(cfg), "data": str(pathlib.Path(data_dir).resolve()),
-              "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}
+  resolved = json.loads(json.dumps({  # as it reads back from config.json
+      "kind": "train-render", "config": config_lib.to_dict(cfg), "data": str(pathlib.Path(data_dir).resolve()),
+      "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}))
   _check_run_folder(out, resume, resolved)
   n_dev = jax.device_count()
   if cfg.frames_per_step % n_dev:

@@ -1,0 +1,111 @@
+"""Encoders and fields: spatial softmax, unprojection, local-encoding invariance, gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kpnerf_jax.config import FieldConfig
+from kpnerf_jax.envs.camera import Camera, camera_matrices, look_at, project
+from kpnerf_jax.models.encoder import KeypointEncoder, spatial_softmax
+from kpnerf_jax.models.fields import MODELS, Field
+from kpnerf_jax.models.scene import SceneModel
+from kpnerf_jax.render.rays import make_rays
+
+
+def _camera(size=32):
+  pos = jnp.array([0.0, -0.55, 0.5])
+  cam = Camera(pos=pos, xmat=look_at(pos, jnp.array([0.0, 0.0, 0.05])), fovy=jnp.asarray(45.0))
+  return camera_matrices(cam, size, size)
+
+
+@pytest.mark.parametrize("row,col", [(0, 0), (5, 11), (15, 3), (7, 7)])
+def test_spatial_softmax_of_a_delta_returns_its_location(row, col):
+  logits = jnp.full((16, 16, 2), -1e4).at[row, col, 0].set(0.0).at[3, 9, 1].set(0.0)
+  heat, uv = spatial_softmax(logits)
+  np.testing.assert_allclose(np.asarray(uv[0]), [col + 0.5, row + 0.5], atol=1e-4)
+  np.testing.assert_allclose(np.asarray(uv[1]), [9.5, 3.5], atol=1e-4)
+  np.testing.assert_allclose(np.asarray(heat.sum(axis=(0, 1))), 1.0, atol=1e-5)
+
+
+def test_keypoints_project_back_to_their_pixels_and_depths():
+  K, c2w = _camera()
+  enc = KeypointEncoder(num_keypoints=6, features=(8, 8), strides=(1, 2))
+  image = jax.random.uniform(jax.random.PRNGKey(0), (32, 32, 3))
+  params = enc.init(jax.random.PRNGKey(1), image, K, c2w)
+  out = enc.apply(params, image, K, c2w)
+  assert out["keypoints"].shape == (6, 3) and out["uv"].shape == (6, 2)
+  uv, depth = project(out["keypoints"], K, c2w)
+  np.testing.assert_allclose(np.asarray(uv), np.asarray(out["uv"]), atol=1e-3)
+  np.testing.assert_allclose(np.asarray(depth), np.asarray(out["depth"]), atol=1e-5)
+  assert np.all((np.asarray(out["uv"]) >= 0) & (np.asarray(out["uv"]) <= 32))
+
+
+def _field_and_params(kind, use_position=True, cond_dim=None):
+  field = Field(kind=kind, width=32, depth=4, pos_freqs=3, kp_freqs=2, view_freqs=1, use_position=use_position)
+  x = jax.random.uniform(jax.random.PRNGKey(0), (50, 3), minval=-1, maxval=1)
+  d = jax.random.normal(jax.random.PRNGKey(1), (50, 3))
+  d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+  cond = (jax.random.uniform(jax.random.PRNGKey(2), (6, 3), minval=-1, maxval=1) if cond_dim is None
+          else jax.random.normal(jax.random.PRNGKey(2), (cond_dim,)))
+  return field, field.init(jax.random.PRNGKey(3), x, d, cond), x, d, cond
+
+
+def test_local_encoding_is_invariant_to_a_common_shift():
+  """Moving every keypoint and every sample point by one offset leaves kpnerf's output
+  unchanged when only the local encoding {x - kp_i} (eq. 6) carries position."""
+  field, params, x, d, kp = _field_and_params("kpnerf", use_position=False)
+  shift = jnp.array([0.3, -0.2, 0.1])
+  s0, c0 = field.apply(params, x, d, kp)
+  s1, c1 = field.apply(params, x + shift, d, kp + shift)
+  np.testing.assert_allclose(np.asarray(s0), np.asarray(s1), rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(c0), np.asarray(c1), rtol=1e-4, atol=1e-5)
+  # With x as an input too (eq. 6 as written), the same shift does change the output,
+  field_x, params_x, *_ = _field_and_params("kpnerf")
+  a, _ = field_x.apply(params_x, x, d, kp)
+  b, _ = field_x.apply(params_x, x + shift, d, kp + shift)
+  assert np.abs(np.asarray(a - b)).max() > 1e-4
+  # and moving the keypoints alone changes kpnerf's output.
+  s3, _ = field.apply(params, x, d, kp + shift)
+  assert np.abs(np.asarray(s3 - s0)).max() > 1e-4
+
+
+@pytest.mark.parametrize("kind,cond_dim", [("kpnerf", None), ("kpnerf_nolocal", None), ("nerf", 128),
+                                           ("nerf_lowdim", 18)])
+def test_fields_have_the_same_trunk_and_finite_gradients(kind, cond_dim):
+  field, params, x, d, cond = _field_and_params(kind, cond_dim=cond_dim)
+  sigma, rgb = field.apply(params, x, d, cond)
+  assert sigma.shape == (50,) and rgb.shape == (50, 3)
+  assert np.all(np.asarray(sigma) >= 0) and np.all((np.asarray(rgb) >= 0) & (np.asarray(rgb) <= 1))
+  widths = [params["params"][f"trunk_{i}"]["kernel"].shape[1] for i in range(4)]
+  assert widths == [32] * 4
+  grads = jax.grad(lambda p, c: jnp.sum(field.apply(p, x, d, c)[0]) + jnp.sum(field.apply(p, x, d, c)[1]),
+                   argnums=(0, 1))(params, cond)
+  assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+  assert np.abs(np.asarray(grads[1])).max() > 0  # the condition reaches the output
+
+
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("n_fine", [0, 8])
+def test_scene_model_renders_and_has_finite_gradients(model, n_fine):
+  cfg = FieldConfig(model=model, width=32, depth=2, pos_freqs=2, kp_freqs=2, view_freqs=1,
+                    encoder_features=(8, 8), encoder_strides=(1, 2), n_samples=8, n_fine=n_fine)
+  sm = SceneModel(cfg)
+  K, c2w = _camera(16)
+  image = jax.random.uniform(jax.random.PRNGKey(0), (16, 16, 3))
+  uv = jax.random.uniform(jax.random.PRNGKey(1), (20, 2), minval=0, maxval=16)
+  rays = make_rays(uv, K, c2w, jnp.asarray(cfg.box_lo), jnp.asarray(cfg.box_hi))
+  params = sm.init(jax.random.PRNGKey(2), image, K, c2w, rays, None)
+
+  def loss(p):
+    out = sm.apply(p, image, K, c2w, rays, jax.random.PRNGKey(3))
+    return sum(jnp.mean(o.rgb) for o in out.values())
+
+  val, grads = jax.value_and_grad(loss)(params)
+  assert np.isfinite(float(val))
+  assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+  enc_grads = grads["params"]["encoder"]
+  assert max(float(jnp.abs(g).max()) for g in jax.tree.leaves(enc_grads)) > 0  # the encoder learns
+  out = sm.apply(params, image, K, c2w, rays, None)
+  assert set(out) == ({"coarse", "fine"} if n_fine else {"coarse"})
+  assert out["coarse"].rgb.shape == (20, 3)

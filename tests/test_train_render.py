@@ -1,0 +1,145 @@
+"""train-render and eval-render on the tiny dataset: learning, resume, NaN guard, sharding."""
+
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from kpnerf_jax import KpnerfError, data_config, generate
+from kpnerf_jax.cli import main
+from kpnerf_jax.config import render_config
+from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train import render as train_lib
+
+# A field small enough for a CPU test; same code path as the presets.
+SMALL = dict(frames_per_step=2, rays_per_frame=32, log_every=10, ckpt_every=10, warmup=10,
+             field_width=32, field_depth=2, field_pos_freqs=3, field_kp_freqs=2, field_view_freqs=1,
+             field_encoder_features=(8, 8), field_encoder_strides=(1, 2), field_n_samples=12)
+
+
+def small(model="kpnerf", **over):
+  return render_config(model, "tiny", **{**SMALL, **over})
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  run = tmp_path_factory.mktemp("runs") / "kp"
+  train_lib.train_render(small(steps=150), path, run, progress=False)
+  return run
+
+
+def test_tiny_training_lowers_the_loss(trained):
+  rows = ckpt.read_metrics(trained)
+  assert [r["step"] for r in rows] == list(range(10, 151, 10))
+  first, last = rows[0]["train/mse"], rows[-1]["train/mse"]
+  assert last < 0.6 * first and last < 0.03, (first, last)
+  assert rows[-1]["perf/rays_per_s"] > 0
+  saved = json.loads((trained / "config.json").read_text())
+  assert saved["config"]["steps"] == 150 and saved["config"]["field"]["model"] == "kpnerf"
+
+
+def test_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
+  path, _ = tiny_dataset
+  cfg = small(steps=40)
+  train_lib.train_render(cfg, path, tmp_path / "straight", progress=False)
+  train_lib.train_render(cfg, path, tmp_path / "killed", progress=False, stop_after=20)
+  # A kill after step 20's checkpoint but before the end: metrics of the lost work are dropped.
+  ckpt.append_metrics(tmp_path / "killed", {"step": 25, "train/loss": 123.0})
+  train_lib.train_render(cfg, path, tmp_path / "killed", resume=True, progress=False)
+  a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
+  assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
+  np.testing.assert_allclose([r["train/loss"] for r in b], [r["train/loss"] for r in a], rtol=1e-6)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_path, monkeypatch):
+  path, _ = tiny_dataset
+  cfg = small(steps=40)
+  run = tmp_path / "nan"
+  train_lib.train_render(cfg, path, run, progress=False, stop_after=10)
+  monkeypatch.setattr(train_lib, "photometric_loss", lambda pred, target: np.nan * pred.sum())
+  with pytest.raises(KpnerfError, match=r"non-finite loss at step 11.*last good checkpoint \(step 10\)"):
+    train_lib.train_render(cfg, path, run, resume=True, progress=False)
+  mgr = ckpt.manager(run)
+  assert mgr.all_steps() == [10]
+  mgr.close()
+  assert [r["step"] for r in ckpt.read_metrics(run)] == [10]
+
+
+def test_train_step_traces_once(tiny_dataset, tmp_path, monkeypatch):
+  path, _ = tiny_dataset
+  calls = []
+  real = train_lib.sample_batch
+  monkeypatch.setattr(train_lib, "sample_batch", lambda *a: (calls.append(1), real(*a))[1])
+  train_lib.train_render(small(steps=20), path, tmp_path / "once", progress=False)
+  assert len(calls) == 1
+
+
+SHARD_SCRIPT = """
+import json, sys
+import jax
+from kpnerf_jax.config import render_config
+from kpnerf_jax.train import render as t, checkpoint as c
+cfg = render_config("kpnerf", "tiny", **json.loads(sys.argv[3]))
+t.train_render(cfg, sys.argv[1], sys.argv[2], progress=False)
+print(json.dumps({"devices": jax.device_count(), "loss": [r["train/loss"] for r in c.read_metrics(sys.argv[2])]}))
+"""
+
+
+def test_two_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path):
+  path, _ = tiny_dataset
+  over = {**SMALL, "steps": 20, "field_encoder_features": [8, 8], "field_encoder_strides": [1, 2]}
+  env = dict(os.environ)
+  out = {}
+  for n in (1, 2):
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
+    res = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(path), str(tmp_path / f"d{n}"), json.dumps(over)],
+                         capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out[n] = json.loads(res.stdout.strip().splitlines()[-1])
+  assert out[1]["devices"] == 1 and out[2]["devices"] == 2
+  np.testing.assert_allclose(out[2]["loss"], out[1]["loss"], rtol=1e-4)
+
+
+def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_path, capsys):
+  path, _ = tiny_dataset
+  out = tmp_path / "eval.json"
+  assert main(["eval-render", "--run", str(trained), "--data", str(path), "--out", str(out), "--quiet"]) == 0
+  res = json.loads(out.read_text())
+  for key in ("psnr", "mse", "ssim", "object_psnr", "static_floor_psnr"):
+    assert np.isfinite(res[key]), key
+  assert 10 < res["psnr"] < 60 and 0 < res["mse"] < 0.1 and -1 <= res["ssim"] <= 1
+  kb = res["keypoint_binding"]
+  assert len(kb["keypoints"]) == 6 and set(kb["best_corr_per_body"]) == {"hand", "block_target", "block_other"}
+  assert set(res["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
+  assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+  assert "PSNR" in capsys.readouterr().out
+
+
+def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
+  path, _ = tiny_dataset
+  cases = [
+      (["--model", "gan", "--data", str(path)], "unknown model 'gan'"),
+      (["--data", str(path), "--out", str(trained)], "exists; pass --resume"),
+      (["--data", str(path), "--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
+      (["--data", str(path), "--env", "door", "--out", str(tmp_path / "x")], "holds the block task"),
+      (["--data", str(path), "--steps", "0", "--out", str(tmp_path / "y")], "--steps must be positive"),
+      (["--data", str(tmp_path / "missing")], "is not a folder"),
+  ]
+  for args, message in cases:
+    assert main(["train-render", "--quiet"] + args) == 2, args
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, (args, err)
+  assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_single_view_data_is_refused(tmp_path, capsys):
+  single = tmp_path / "single"
+  generate(data_config("block", "tiny", views="single", episodes=3, steps=2, size=16), single, progress=False)
+  assert main(["train-render", "--data", str(single), "--out", str(tmp_path / "r"), "--quiet"]) == 2
+  assert "single-view dataset" in capsys.readouterr().err
