@@ -74,3 +74,75 @@ def bench_sim(tasks=("block", "door"), batches=(1, 16, 64), render_batches=(1, 1
         log(f"render {task:5s} batch {b:5d} {size}x{size}: {row['frames_per_s']:10,.1f} frames/s "
             f"({row['rays_per_s']:,.0f} rays/s)")
   return results
+
+
+def matmul_rate(dtype: str, n: int | None = None, repeats: int = 5) -> float:
+  """Measured FLOP/s of an n x n x n matrix product in `dtype` on the default device."""
+  if n is None:
+    n = 8192 if jax.devices()[0].platform == "gpu" else 1024
+  a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.dtype(dtype))
+  b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.dtype(dtype))
+  f = jax.jit(lambda x, y: x @ y)
+  return 2 * n ** 3 / _time(lambda: f(a, b), repeats)
+
+
+def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 20, repeats: int = 3,
+                 dtypes=("float32", "bfloat16"), size: int | None = None,
+                 log: Callable[[str], None] = print) -> dict[str, Any]:
+  """Training rays/s and field evaluations/s of train-render's jitted step on synthetic frames,
+  with the trunk's FLOPs per step and the fraction of the measured matmul rate they reach."""
+  from jax.sharding import Mesh
+
+  from kpnerf_jax.config import render_config
+  from kpnerf_jax.models.fields import Field
+  from kpnerf_jax.envs.camera import Camera, camera_to_world, intrinsics, look_at
+  from kpnerf_jax.models.scene import SceneModel
+  from kpnerf_jax.train import render as tr
+
+  size = size or (128 if preset == "paper" else 32)
+  n = 64
+  cam_pos = jnp.array([0.0, -0.55, 0.5])
+  fixed = Camera(pos=cam_pos, xmat=look_at(cam_pos, jnp.array([0.0, 0.0, 0.05])), fovy=jnp.asarray(45.0))
+  moving = moving_cameras(CameraConfig(), jax.random.PRNGKey(3), n)
+  K = intrinsics(45.0, size, size)
+  imgs = jax.random.randint(jax.random.PRNGKey(4), (2, n, size, size, 3), 0, 256).astype(jnp.uint8)
+  data = tr.RenderData(fixed_rgb=imgs[0], moving_rgb=imgs[1], moving_c2w=jax.vmap(camera_to_world)(moving),
+                       K_fixed=K, c2w_fixed=camera_to_world(fixed), K_moving=K)
+  mesh = Mesh(np.array(jax.devices()), ("data",))
+  results: dict[str, Any] = {"device": device_info(), "preset": preset, "image_size": size, "rows": []}
+  for dtype in dtypes:
+    rate = matmul_rate(dtype)
+    results.setdefault("matmul_flops_per_s", {})[dtype] = rate
+    log(f"matmul {dtype}: {rate / 1e12:.2f} TFLOP/s measured")
+    for name in models:
+      cfg = render_config(name, preset, steps=10 ** 6, field_bf16=(dtype == "bfloat16"))
+      model = SceneModel(cfg.field)
+      tx = tr.make_optimizer(cfg)
+      params = tr.init_params(model, cfg, data)
+      state = tr.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+      step_fn = tr.make_train_step(model, cfg, tx, mesh)
+
+      held = [state]  # the step donates its state: carry it from call to call
+
+      def run():
+        for _ in range(steps):
+          held[0], stats = step_fn(held[0], data)
+        return stats["train/loss"]
+
+      jax.block_until_ready(run())
+      sec = _time(run, repeats) / steps
+      rays = cfg.frames_per_step * cfg.rays_per_frame
+      f = cfg.field
+      points = rays * (f.n_samples + (f.n_samples + f.n_fine if f.n_fine else 0))
+      dim = f.embed_dim if name == "nerf" else f.lowdim_embed
+      per_point = Field(kind=name, width=f.width, depth=f.depth, pos_freqs=f.pos_freqs, kp_freqs=f.kp_freqs,
+                        view_freqs=f.view_freqs, use_position=f.use_position).trunk_flops(f.num_keypoints, dim)
+      flops = 3 * per_point * points  # forward + backward (about twice the forward)
+      row = {"model": name, "dtype": dtype, "rays_per_step": rays, "points_per_step": points,
+             "step_seconds": sec, "rays_per_s": rays / sec, "field_evals_per_s": points / sec,
+             "field_flops_per_step": flops, "field_flops_per_s": flops / sec,
+             "fraction_of_matmul_rate": flops / sec / rate}
+      results["rows"].append(row)
+      log(f"train  {name:14s} {dtype:8s}: {row['rays_per_s']:12,.0f} rays/s, {row['field_evals_per_s']:14,.0f} "
+          f"field evals/s, {flops / 1e9:8.2f} GFLOP/step = {100 * row['fraction_of_matmul_rate']:5.1f}% of matmul rate")
+  return results

@@ -64,13 +64,19 @@ def cmd_show_data(args) -> int:
 
 
 def cmd_bench(args) -> int:
-  from kpnerf_jax.bench import bench_sim
+  from kpnerf_jax import config
+  from kpnerf_jax.bench import bench_render, bench_sim
 
   for name in ("batch", "render_batch", "sizes"):
     if any(v <= 0 for v in getattr(args, name)):
       raise KpnerfError(f"--{name.replace('_', '-')} values must be positive")
-  results = bench_sim(batches=tuple(args.batch), render_batches=tuple(args.render_batch),
-                      sizes=tuple(args.sizes), steps=args.steps, repeats=args.repeats)
+  if args.what == "sim":
+    results = bench_sim(batches=tuple(args.batch), render_batches=tuple(args.render_batch),
+                        sizes=tuple(args.sizes), steps=args.steps, repeats=args.repeats)
+  else:
+    for m in args.models:
+      config.render_config(m, args.preset)  # validates model and preset names
+    results = bench_render(args.preset, models=tuple(args.models), steps=args.steps, repeats=args.repeats)
   if args.out:
     _write_json(pathlib.Path(args.out), results)
     print(f"wrote {args.out}")
@@ -176,9 +182,13 @@ def build_parser() -> argparse.ArgumentParser:
   e.add_argument("--quiet", action="store_true", help="no progress bar")
   e.set_defaults(fn=cmd_eval_render)
 
-  b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s and frames/s)",
-                     description="Batched env-steps/s and rendered frames/s on the default JAX device.")
-  b.add_argument("what", choices=["sim"], help="what to measure")
+  b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
+                     description="sim: batched env-steps/s and rendered frames/s; render: train-render "
+                     "rays/s, field evaluations/s and the fraction of the measured matmul rate "
+                     "(float32 and bfloat16), on the default JAX device.")
+  b.add_argument("what", choices=["sim", "render"], help="what to measure")
+  b.add_argument("--preset", default="tiny", help="render: the train-render preset to time")
+  b.add_argument("--models", nargs="+", default=["kpnerf", "nerf"], help="render: fields to time")
   b.add_argument("--batch", type=int, nargs="+", default=[1, 16, 64], help="scenes stepped at once")
   b.add_argument("--render-batch", type=int, nargs="+", default=[1, 16], help="frames rendered at once")
   b.add_argument("--sizes", type=int, nargs="+", default=[64, 128], help="image sizes")

@@ -1,0 +1,87 @@
+"""Table I: novel-view synthesis of the four fields on both tasks (paper Section III-A).
+
+  python experiments/table1.py --preset tiny [--steps N] [--out experiments/results]
+
+For each task: the multi-view dataset of the preset (generated if missing, under data/), then
+train-render and eval-render of kpnerf, kpnerf_nolocal, nerf and nerf_lowdim (each resumes its
+run folder if it exists), then `table1.json` and `table1.md` in the paper's layout, with the
+paper's numbers beside ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+from kpnerf_jax import config, generate, load_dataset
+from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.eval.render_eval import evaluate_render
+from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train.render import train_render
+
+MODELS = ("nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf")
+LABELS = {"nerf_lowdim": "NeRF low dim", "nerf": "NeRF", "kpnerf_nolocal": "KP-NeRF w/o local encoding",
+          "kpnerf": "KP-NeRF (ours)"}
+PAPER = {  # Table I of the paper: (PSNR, MSE) for block, door
+    "nerf_lowdim": ((18.30, 0.0154), (23.00, 0.0050)), "nerf": ((20.42, 0.0095), (23.19, 0.0050)),
+    "kpnerf_nolocal": ((12.86, 0.0524), (12.99, 0.0512)), "kpnerf": ((22.85, 0.0054), (23.65, 0.0045))}
+
+
+def markdown(rows: dict, tasks) -> str:
+  head = "| | " + " | ".join(f"{t} PSNR | {t} MSE | {t} object PSNR | paper {t} PSNR | paper {t} MSE" for t in tasks) + " |"
+  sep = "|---" * (1 + 5 * len(tasks)) + "|"
+  lines = [head, sep]
+  for m in MODELS:
+    cells = [LABELS[m]]
+    for i, t in enumerate(tasks):
+      r = rows.get(t, {}).get(m)
+      p = PAPER[m][("block", "door").index(t)]
+      cells += ([f"{r['psnr']:.2f}", f"{r['mse']:.4f}", f"{r['object_psnr']:.2f}"] if r else ["-"] * 3)
+      cells += [f"{p[0]:.2f}", f"{p[1]:.4f}"]
+    lines.append("| " + " | ".join(cells) + " |")
+  floors = [f"{t}: {next(iter(rows[t].values()))['static_floor_psnr']:.2f} dB" for t in tasks if rows.get(t)]
+  lines.append("")
+  lines.append("Static-scene floor (a render of the scene with every moving body removed): " + ", ".join(floors))
+  return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p.add_argument("--preset", default="tiny")
+  p.add_argument("--steps", type=int, help="training steps per model (default: the preset's)")
+  p.add_argument("--tasks", nargs="+", default=["block", "door"])
+  p.add_argument("--models", nargs="+", default=list(MODELS))
+  p.add_argument("--max-frames", type=int, help="evaluate at most this many test frames")
+  p.add_argument("--runs", default="runs/table1")
+  p.add_argument("--out", default="experiments/results")
+  args = p.parse_args(argv)
+  try:
+    rows: dict = {}
+    for task in args.tasks:
+      data = pathlib.Path(f"data/{task}_{args.preset}_multi")
+      if not data.exists():
+        generate(config.data_config(task, args.preset), data)
+      load_dataset(data)
+      for model in args.models:
+        run = pathlib.Path(args.runs) / args.preset / f"{task}_{model}"
+        cfg = config.render_config(model, args.preset, steps=args.steps)
+        train_render(cfg, data, run, resume=(run / ckpt.CONFIG).exists())
+        res = evaluate_render(run, data, "test", max_frames=args.max_frames, grid=run / "eval_test.png")
+        ckpt.write_json(run / "eval_test.json", res)
+        rows.setdefault(task, {})[model] = res
+        print(f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB", flush=True)
+    out = pathlib.Path(args.out)
+    ckpt.write_json(out / "table1.json", {"preset": args.preset, "steps": args.steps, "results": rows,
+                                           "paper": PAPER})
+    (out / "table1.md").write_text(markdown(rows, args.tasks))
+    print((out / "table1.md").read_text())
+  except KpnerfError as e:
+    print(f"table1: error: {e}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
