@@ -14,7 +14,7 @@ import pytest
 from kpnerf_jax import KpnerfError, data_config, generate, load_dataset, make_env
 from kpnerf_jax._mjx import mujoco
 from kpnerf_jax.cli import main
-from kpnerf_jax.config import ExploreConfig, RenderConfig
+from kpnerf_jax.config import ExploreConfig, RenderConfig, from_dict
 from kpnerf_jax.data.rollout import batched_rollout
 from kpnerf_jax.data import store
 from kpnerf_jax.envs.camera import Camera
@@ -58,7 +58,7 @@ def test_frames_match_a_rerender_of_their_state(tiny_dataset, sims):
   m = env.mj_model
   d = mujoco.MjData(m)
   S = ds.meta["image_size"]
-  rc = raycaster(env, RenderConfig(**ds.meta["config"]["render"] | {"background": tuple(ds.meta["config"]["render"]["background"])}))
+  rc = raycaster(env, from_dict(RenderConfig, ds.meta["config"]["render"]))
   for i in (0, len(ds) - 1):
     d.qpos[:] = ds["qpos"][i]
     mujoco.mj_kinematics(m, d)

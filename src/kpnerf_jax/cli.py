@@ -6,13 +6,13 @@ Bad input ends in one line, `kpnerf <verb>: error: ...`, and exit status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import sys
 from typing import Sequence
 
 from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax._util import write_json
 
 
 class _Parser(argparse.ArgumentParser):
@@ -28,13 +28,6 @@ def _enable_compilation_cache() -> None:
   if path and path != "0":
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
-def _write_json(path: pathlib.Path, obj) -> None:
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
-  tmp.replace(path)
 
 
 def cmd_data(args) -> int:
@@ -78,7 +71,7 @@ def cmd_bench(args) -> int:
       config.render_config(m, args.preset)  # validates model and preset names
     results = bench_render(args.preset, models=tuple(args.models), steps=args.steps, repeats=args.repeats)
   if args.out:
-    _write_json(pathlib.Path(args.out), results)
+    write_json(pathlib.Path(args.out), results)
     print(f"wrote {args.out}")
   return 0
 
@@ -111,7 +104,7 @@ def cmd_eval_render(args) -> int:
   grid = out.with_suffix(".png")
   res = evaluate_render(args.run, args.data, args.split, max_frames=args.max_frames, grid=grid,
                         progress=not args.quiet)
-  _write_json(out, res)
+  write_json(out, res)
   line = (f"{res['task']} {res['model']} ({res['frames']} {args.split} frames): PSNR {res['psnr']:.2f} dB, "
           f"MSE {res['mse']:.4f}, SSIM {res['ssim']:.3f}; object pixels PSNR {res['object_psnr']:.2f} dB; "
           f"static-scene floor {res['static_floor_psnr']:.2f} dB")

@@ -21,6 +21,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from kpnerf_jax import config as config_lib
+from kpnerf_jax._util import padded_chunks
 from kpnerf_jax.config import DataConfig
 from kpnerf_jax.data import store
 from kpnerf_jax.data.rollout import (batched_rollout, fixed_camera, make_frame_renderer,
@@ -57,14 +58,12 @@ def _render_all(render, poses, cams: Camera, chunk: int, desc: str, progress: bo
   n = rgb_out.shape[0]
   bar = tqdm(total=n, desc=desc, unit="frame", disable=not progress, file=sys.stderr,
              dynamic_ncols=True)
-  for start in range(0, n, chunk):
-    stop = min(start + chunk, n)
-    idx = np.minimum(np.arange(start, start + chunk), n - 1)
+  for start, count, idx in padded_chunks(n, chunk):
     take = lambda a: jnp.asarray(np.asarray(a)[idx])
     rgb, seg = render(jax.tree.map(take, poses), jax.tree.map(take, cams))
-    rgb_out[start:stop] = np.asarray(rgb)[: stop - start]
-    seg_out[start:stop] = np.asarray(seg)[: stop - start]
-    bar.update(stop - start)
+    rgb_out[start:start + count] = np.asarray(rgb)[:count]
+    seg_out[start:start + count] = np.asarray(seg)[:count]
+    bar.update(count)
   bar.close()
 
 

@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpnerf_jax._mjx import mujoco
-from kpnerf_jax.config import RenderConfig
+from kpnerf_jax._util import padded_chunks
+from kpnerf_jax.config import RenderConfig, from_dict
 from kpnerf_jax.data import store
 from kpnerf_jax.envs.base import make_env
 from kpnerf_jax.envs.camera import Camera, project
@@ -55,12 +56,9 @@ def encode_frames(model: SceneModel, params, images: np.ndarray, K, c2w, batch: 
   """Encodes uint8 images (N, S, S, 3) in fixed-size batches (the last one padded)."""
   fn = make_encoder_fn(model)
   outs = []
-  n = len(images)
-  for start in range(0, n, batch):
-    idx = np.minimum(np.arange(start, start + batch), n - 1)
+  for _, count, idx in padded_chunks(len(images), batch):
     res = fn(params, jnp.asarray(images[idx], jnp.float32) / 255.0, K, c2w)
-    keep = min(batch, n - start)
-    outs.append(jax.tree.map(lambda a: np.asarray(a)[:keep], {k: v for k, v in res.items() if k != "heatmaps"}))
+    outs.append({k: np.asarray(v)[:count] for k, v in res.items() if k != "heatmaps"})
   return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
@@ -79,14 +77,10 @@ def render_image(render_chunk, params, cond, K, c2w, size: int, chunk: int) -> n
   """A full (size, size, 3) image by a host loop over fixed-size ray chunks."""
   v, u = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5, indexing="ij")
   uv = np.stack([u, v], -1).reshape(-1, 2).astype(np.float32)
-  n = len(uv)
-  chunk = min(chunk, n)
-  out = np.empty((n, 3), np.float32)
-  for start in range(0, n, chunk):
-    idx = np.minimum(np.arange(start, start + chunk), n - 1)
+  out = np.empty((len(uv), 3), np.float32)
+  for start, count, idx in padded_chunks(len(uv), chunk):
     rgb = render_chunk(params, cond, jnp.asarray(uv[idx]), K, c2w)
-    keep = min(chunk, n - start)
-    out[start:start + keep] = np.asarray(rgb)[:keep]
+    out[start:start + count] = np.asarray(rgb)[:count]
   return out.reshape(size, size, 3)
 
 
@@ -122,8 +116,7 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   obj_mask = np.isin(ds["moving_seg"][idx], dynamic)
   xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
   xpos[:, dynamic] = np.array([0.0, 0.0, -100.0], np.float32)
-  rc = raycaster(env, RenderConfig(**{**ds.meta["config"]["render"],
-                                      "background": tuple(ds.meta["config"]["render"]["background"])}))
+  rc = raycaster(env, from_dict(RenderConfig, ds.meta["config"]["render"]))
   fovy = ds.meta["cameras"]["moving"]["fovy"]
   static_fn = jax.jit(jax.vmap(lambda p, pos, rot: rc.render(p, Camera(pos=pos, xmat=rot, fovy=jnp.asarray(fovy, jnp.float32)), S, S).rgb))
   c2w_m = ds["moving_c2w"][idx]

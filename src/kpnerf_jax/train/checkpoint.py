@@ -13,18 +13,11 @@ from typing import Any
 
 import orbax.checkpoint as ocp
 
+from kpnerf_jax._util import write_json  # noqa: F401  (re-exported)
 from kpnerf_jax.errors import KpnerfError
 
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
-
-
-def write_json(path: pathlib.Path, obj: Any) -> None:
-  """JSON through a temporary file and a rename: never half-written."""
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
-  tmp.replace(path)
 
 
 def read_json(path: pathlib.Path, what: str) -> Any:

@@ -1,0 +1,29 @@
+"""Small host-side helpers shared by the writers and evaluators."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+  """JSON through a temporary file and a rename: never half-written."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+  tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
+  tmp.replace(path)
+
+
+def padded_chunks(n: int, chunk: int) -> Iterator[tuple[int, int, np.ndarray]]:
+  """(start, count, indices) over range(n) in chunks of exactly `chunk` indices, the last one
+  padded by repeating index n - 1, so one jitted function of a fixed shape serves every chunk.
+  Keep the first `count` results of each."""
+  chunk = min(chunk, n)
+  for start in range(0, n, chunk):
+    yield start, min(chunk, n - start), np.minimum(np.arange(start, start + chunk), n - 1)
