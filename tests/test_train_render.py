@@ -143,3 +143,30 @@ def test_single_view_data_is_refused(tmp_path, capsys):
   generate(data_config("block", "tiny", views="single", episodes=3, steps=2, size=16), single, progress=False)
   assert main(["train-render", "--data", str(single), "--out", str(tmp_path / "r"), "--quiet"]) == 2
   assert "single-view dataset" in capsys.readouterr().err
+
+
+def test_change_masks_find_what_moved():
+  images = np.zeros((4, 8, 8, 3), np.uint8)
+  images[2, 3, 5] = 200  # something appears in frame 2 of episode 0
+  images[3] = 100  # episode 1 has one frame: nothing differs from its median
+  masks = train_lib.change_masks(images, np.array([0, 0, 0, 1]), 0.05)
+  assert masks[2, 3, 5] and masks.sum() == 1
+
+
+def test_change_rays_land_on_changed_pixels(tiny_dataset):
+  import jax
+  import jax.numpy as jnp
+
+  from kpnerf_jax.data.store import load
+  from kpnerf_jax.envs.camera import project
+
+  path, _ = tiny_dataset
+  cfg = small(change_ray_fraction=0.5, fixed_ray_fraction=0.5)  # 16 fixed rays, 8 of them on changes
+  data = train_lib.render_data(load(path), "train", cfg.change_threshold)
+  assert 0 < float(data.fixed_change.mean()) < 0.5  # the real masks mark a small moving part
+  only = jnp.zeros_like(data.fixed_change).at[:, 3, 5].set(True)  # one changed pixel: (u 5, v 3)
+  _, rays, targets = train_lib.sample_batch(jax.random.PRNGKey(0), data.replace(fixed_change=only), cfg)
+  uv, _ = project(rays.origins + rays.directions, data.K_fixed, data.c2w_fixed)
+  pix = np.floor(np.asarray(uv)).astype(int)
+  assert np.all(pix[:, :8] == [5, 3])  # every change ray
+  assert np.mean(np.all(pix[:, 8:16] == [5, 3], axis=-1)) < 0.5  # the other fixed rays: anywhere

@@ -82,7 +82,8 @@ def cmd_train_render(args) -> int:
   from kpnerf_jax.train.render import train_render
 
   over = dict(steps=args.steps, seed=args.seed, frames_per_step=args.frames, rays_per_frame=args.rays,
-              fixed_ray_fraction=args.fixed_ray_fraction, keypoint_separation=args.keypoint_separation)
+              fixed_ray_fraction=args.fixed_ray_fraction, change_ray_fraction=args.change_ray_fraction,
+              keypoint_separation=args.keypoint_separation)
   if args.bf16:
     over["field_bf16"] = True
   cfg = config.render_config(args.model, args.preset, **over)
@@ -156,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--frames", type=int, help="frames per step")
   t.add_argument("--rays", type=int, help="rays per frame")
   t.add_argument("--fixed-ray-fraction", type=float, help="share of rays from the fixed camera")
+  t.add_argument("--change-ray-fraction", type=float,
+                 help="share of fixed-camera rays drawn where the frame differs from its episode's median")
   t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
   t.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the field")
   t.add_argument("--seed", type=int, help="random seed")

@@ -197,6 +197,10 @@ class RenderTrainConfig:
   frames_per_step: int = 8
   rays_per_frame: int = 64
   fixed_ray_fraction: float = 0.5  # rays drawn from the fixed camera too (every model alike)
+  # Of the fixed-camera rays, this share is drawn from pixels that differ from their episode's
+  # median image (where things move), the rest uniformly.
+  change_ray_fraction: float = 0.0
+  change_threshold: float = 0.05
   lr: float = 1e-3
   encoder_lr: float = 1e-3
   warmup: int = 100
@@ -232,8 +236,9 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   for name in ("steps", "frames_per_step", "rays_per_frame", "log_every", "ckpt_every", "eval_chunk"):
     if getattr(cfg, name) <= 0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
-  if not 0.0 <= cfg.fixed_ray_fraction <= 1.0:
-    raise KpnerfError(f"fixed_ray_fraction must be in [0, 1], got {cfg.fixed_ray_fraction}")
+  for name in ("fixed_ray_fraction", "change_ray_fraction"):
+    if not 0.0 <= getattr(cfg, name) <= 1.0:
+      raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
   return cfg
 
 

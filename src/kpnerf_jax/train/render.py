@@ -49,6 +49,7 @@ class RenderData:
   """Frames on the device: uint8 images, moving-camera poses, camera matrices."""
 
   fixed_rgb: jax.Array  # (N, S, S, 3) uint8
+  fixed_change: jax.Array  # (N, S, S) bool: pixel differs from its episode's median image
   moving_rgb: jax.Array  # (N, S, S, 3) uint8
   moving_c2w: jax.Array  # (N, 4, 4)
   K_fixed: jax.Array
@@ -56,14 +57,28 @@ class RenderData:
   K_moving: jax.Array
 
 
-def render_data(ds: store.Dataset, split: str) -> RenderData:
+def change_masks(images: np.ndarray, episode: np.ndarray, threshold: float) -> np.ndarray:
+  """(N, S, S) bool: where a fixed-camera frame differs from its episode's median image by more
+  than `threshold` in some channel, i.e. where something moved."""
+  out = np.zeros(images.shape[:3], bool)
+  for e in np.unique(episode):
+    sel = episode == e
+    frames = images[sel].astype(np.float32) / 255.0
+    out[sel] = np.abs(frames - np.median(frames, axis=0)).max(axis=-1) > threshold
+  return out
+
+
+def render_data(ds: store.Dataset, split: str, change_threshold: float = 0.05) -> RenderData:
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; train-render needs --views multi")
   idx = ds.split(split)
   if idx.size == 0:
     raise KpnerfError(f"{ds.path} has no frames in split {split!r}")
   K_f, c2w_f = ds.camera_matrices("fixed")
-  return RenderData(fixed_rgb=jnp.asarray(ds["fixed_rgb"][idx]), moving_rgb=jnp.asarray(ds["moving_rgb"][idx]),
+  fixed = np.asarray(ds["fixed_rgb"][idx])
+  return RenderData(fixed_rgb=jnp.asarray(fixed),
+                    fixed_change=jnp.asarray(change_masks(fixed, np.asarray(ds["episode"][idx]), change_threshold)),
+                    moving_rgb=jnp.asarray(ds["moving_rgb"][idx]),
                     moving_c2w=jnp.asarray(ds["moving_c2w"][idx]), K_fixed=jnp.asarray(K_f),
                     c2w_fixed=jnp.asarray(c2w_f),
                     K_moving=jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32)))
@@ -103,9 +118,14 @@ def sample_batch(key: jax.Array, data: RenderData, cfg: RenderTrainConfig):
   F, R = cfg.frames_per_step, cfg.rays_per_frame
   n_fixed = int(round(R * cfg.fixed_ray_fraction))
   N, S = data.fixed_rgb.shape[0], data.fixed_rgb.shape[1]
-  k_idx, k_pix = jax.random.split(key)
+  n_change = int(round(n_fixed * cfg.change_ray_fraction))
+  k_idx, k_pix, k_change = jax.random.split(key, 3)
   idx = jax.random.randint(k_idx, (F,), 0, N)
   pix = jax.random.randint(k_pix, (F, R, 2), 0, S)
+  if n_change:  # the first n_change fixed-camera rays land where the frame differs from its episode
+    logits = jnp.log(data.fixed_change[idx].reshape(F, S * S).astype(jnp.float32) + 1e-6)
+    flat = jax.random.categorical(k_change, logits[:, None, :], axis=-1, shape=(F, n_change))
+    pix = pix.at[:, :n_change].set(jnp.stack([flat % S, flat // S], axis=-1))
   uv = pix.astype(jnp.float32) + 0.5
   use_fixed = jnp.arange(R) < n_fixed  # (R,)
   lo, hi = jnp.asarray(cfg.field.box_lo), jnp.asarray(cfg.field.box_hi)
@@ -209,7 +229,7 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   n_dev = jax.device_count()
   if cfg.frames_per_step % n_dev:
     raise KpnerfError(f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices")
-  data = render_data(ds, "train")
+  data = render_data(ds, "train", cfg.change_threshold)
   model = build_model(cfg, ds.meta)
   tx = make_optimizer(cfg)
   params = init_params(model, cfg, data)
