@@ -218,7 +218,7 @@ def test_cli_error_has_no_traceback_in_a_real_process(tmp_path):
   assert "Traceback" not in res.stderr and res.stdout == ""
 
 
-@pytest.mark.parametrize("verb", [[], ["data"], ["show-data"], ["bench"]])
+@pytest.mark.parametrize("verb", [[], ["data"], ["show-data"], ["train-render"], ["eval-render"], ["bench"]])
 def test_every_subcommand_has_help(verb, capsys):
   with pytest.raises(SystemExit) as exc:
     main(verb + ["--help"])

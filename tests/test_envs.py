@@ -19,6 +19,8 @@ def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
   keys = jax.random.split(jax.random.PRNGKey(0), 4)
   states = jax.vmap(sim.reset)(keys)
   assert states.data.qpos.shape == (4, env.mj_model.nq)
+  starts = np.asarray(jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(5), 64)).truth["hand_pos"])
+  assert np.all(starts >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(starts <= np.asarray(env.cfg.hand_high) + 1e-6)
   assert states.truth["hand_pos"].shape == (4, 3)
   step = jax.jit(jax.vmap(env.step))
   rng = np.random.default_rng(0)

@@ -51,6 +51,8 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   train_lib.train_render(cfg, path, tmp_path / "killed", progress=False, stop_after=20)
   # A kill after step 20's checkpoint but before the end: metrics of the lost work are dropped.
   ckpt.append_metrics(tmp_path / "killed", {"step": 25, "train/loss": 123.0})
+  with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:
+    f.write('{"step": 26, "train/lo')  # a line torn by the kill
   train_lib.train_render(cfg, path, tmp_path / "killed", resume=True, progress=False)
   a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
   assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
@@ -63,7 +65,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, 
   run = tmp_path / "nan"
   train_lib.train_render(cfg, path, run, progress=False, stop_after=10)
   monkeypatch.setattr(train_lib, "photometric_loss", lambda pred, target: np.nan * pred.sum())
-  with pytest.raises(KpnerfError, match=r"non-finite loss at step 11.*last good checkpoint \(step 10\)"):
+  with pytest.raises(KpnerfError, match=r"non-finite loss or gradient at step 11.*last good checkpoint \(step 10\)"):
     train_lib.train_render(cfg, path, run, resume=True, progress=False)
   mgr = ckpt.manager(run)
   assert mgr.all_steps() == [10]
@@ -136,6 +138,25 @@ def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err, (args, err)
   assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_config_checks():
+  with pytest.raises(KpnerfError, match="must be a multiple of log_every"):
+    render_config("kpnerf", "tiny", log_every=50, ckpt_every=75)
+  with pytest.raises(KpnerfError, match="change-ray-fraction must be in"):
+    render_config("kpnerf", "tiny", change_ray_fraction=1.5)
+  with pytest.raises(KpnerfError, match="unknown preset"):
+    render_config("kpnerf", "huge")
+
+
+def test_eval_render_bad_input(trained, tiny_dataset, tmp_path, capsys):
+  path, _ = tiny_dataset
+  assert main(["eval-render", "--run", str(trained), "--data", str(path), "--max-frames", "-1",
+               "--out", str(tmp_path / "e.json")]) == 2
+  assert "--max-frames must be positive" in capsys.readouterr().err
+  assert main(["eval-render", "--run", str(tmp_path), "--data", str(path), "--out", str(tmp_path / "e.json")]) == 2
+  assert "is not a train-render run" in capsys.readouterr().err
+  assert not (tmp_path / "e.json").exists()
 
 
 def test_single_view_data_is_refused(tmp_path, capsys):

@@ -130,7 +130,8 @@ def env_config(task: str, preset: str = "tiny", **overrides: Any) -> EnvConfig:
   cfg = EnvConfig(task=task)
   if task == "door":
     # The hand stays in front of the door frame (y = 0.16) and above the door's bottom edge.
-    cfg = dataclasses.replace(cfg, hand_high=(0.25, 0.1, 0.25), hand_low=(-0.25, -0.25, 0.03))
+    cfg = dataclasses.replace(cfg, hand_high=(0.25, 0.1, 0.25), hand_low=(-0.25, -0.25, 0.03),
+                              hand_init_high=(0.2, 0.1, 0.2))
   return replace(cfg, **overrides)
 
 
@@ -236,6 +237,8 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   for name in ("steps", "frames_per_step", "rays_per_frame", "log_every", "ckpt_every", "eval_chunk"):
     if getattr(cfg, name) <= 0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+  if cfg.ckpt_every % cfg.log_every:
+    raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
   for name in ("fixed_ray_fraction", "change_ray_fraction"):
     if not 0.0 <= getattr(cfg, name) <= 1.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")

@@ -63,6 +63,7 @@ class Env(abc.ABC):
     k_hand, k_task = jax.random.split(key)
     hand = jax.random.uniform(k_hand, (3,), minval=jnp.asarray(self.cfg.hand_init_low),
                               maxval=jnp.asarray(self.cfg.hand_init_high))
+    hand = jnp.clip(hand, self.hand_low, self.hand_high)  # starts inside the workspace
     qpos = self.initial_qpos(k_task).at[self.hand_qadr].set(hand)
     return self._make_state(qpos, hand)
 

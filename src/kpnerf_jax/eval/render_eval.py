@@ -24,6 +24,7 @@ from kpnerf_jax.config import RenderConfig, from_dict
 from kpnerf_jax.data import store
 from kpnerf_jax.envs.base import make_env
 from kpnerf_jax.envs.camera import Camera, project
+from kpnerf_jax.data.rollout import make_frame_renderer
 from kpnerf_jax.envs.raycast import GeomPoses, raycaster
 from kpnerf_jax.eval import metrics
 from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel, final
@@ -90,6 +91,8 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   ds = store.load(data_dir)
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; eval-render needs --views multi")
+  if max_frames is not None and max_frames < 1:
+    raise KpnerfError(f"--max-frames must be positive, got {max_frames}")
   cfg, model, params, step = load_run(run, ds)
   idx = ds.split(split)
   if max_frames:
@@ -116,27 +119,34 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   obj_mask = np.isin(ds["moving_seg"][idx], dynamic)
   xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
   xpos[:, dynamic] = np.array([0.0, 0.0, -100.0], np.float32)
-  rc = raycaster(env, from_dict(RenderConfig, ds.meta["config"]["render"]))
-  fovy = ds.meta["cameras"]["moving"]["fovy"]
-  static_fn = jax.jit(jax.vmap(lambda p, pos, rot: rc.render(p, Camera(pos=pos, xmat=rot, fovy=jnp.asarray(fovy, jnp.float32)), S, S).rgb))
-  c2w_m = ds["moving_c2w"][idx]
-  static = np.asarray(static_fn(GeomPoses(xpos=jnp.asarray(xpos), xmat=jnp.asarray(xmat)),
-                                jnp.asarray(c2w_m[:, :3, 3]), jnp.asarray(c2w_m[:, :3, :3])))
-  static = np.round(static * 255) / 255.0
+  render_cfg = from_dict(RenderConfig, ds.meta["config"]["render"])
+  draw = make_frame_renderer(raycaster(env, render_cfg), S)  # the dataset writer's renderer
+  c2w_m = np.asarray(ds["moving_c2w"][idx])
+  fovy = np.float32(ds.meta["cameras"]["moving"]["fovy"])
+  static = np.empty(truth.shape, np.float32)
+  for start, count, sel in padded_chunks(len(idx), render_cfg.chunk):
+    cams = Camera(pos=jnp.asarray(c2w_m[sel, :3, 3]), xmat=jnp.asarray(c2w_m[sel, :3, :3]),
+                  fovy=jnp.full((len(sel),), fovy))
+    rgb, _ = draw(GeomPoses(xpos=jnp.asarray(xpos[sel]), xmat=jnp.asarray(xmat[sel])), cams)
+    static[start:start + count] = np.asarray(rgb)[:count] / 255.0
 
   err = np.asarray(metrics.mse(jnp.asarray(preds), jnp.asarray(truth)))
-  obj_err = np.asarray(metrics.mse(jnp.asarray(preds), jnp.asarray(truth), jnp.asarray(obj_mask)))
   floor = np.asarray(metrics.mse(jnp.asarray(static), jnp.asarray(truth)))
-  floor_obj = np.asarray(metrics.mse(jnp.asarray(static), jnp.asarray(truth), jnp.asarray(obj_mask)))
+  # Object-pixel errors pool the squared error over every masked pixel of the split, so frames
+  # that show no moving body do not count as perfect.
+  n_obj = max(int(obj_mask.sum()), 1)
+  obj_err = float(np.sum(np.mean((preds - truth) ** 2, -1) * obj_mask) / n_obj)
+  floor_obj = float(np.sum(np.mean((static - truth) ** 2, -1) * obj_mask) / n_obj)
   result: dict[str, Any] = {
       "run": str(run), "data": str(data_dir), "split": split, "step": step, "model": cfg.field.model,
       "task": task, "frames": int(idx.size), "image_size": S,
       "psnr": float(np.mean(metrics.psnr(err))), "mse": float(np.mean(err)),
       "ssim": float(np.mean(np.asarray(metrics.ssim(jnp.asarray(preds), jnp.asarray(truth))))),
-      "object_mse": float(np.mean(obj_err)), "object_psnr": float(np.mean(metrics.psnr(obj_err))),
+      "object_mse": obj_err, "object_psnr": float(metrics.psnr(obj_err)),
       "object_pixel_fraction": float(obj_mask.mean()),
+      "frames_with_objects": int(obj_mask.any(axis=(1, 2)).sum()),
       "static_floor_psnr": float(np.mean(metrics.psnr(floor))), "static_floor_mse": float(np.mean(floor)),
-      "static_floor_object_mse": float(np.mean(floor_obj)),
+      "static_floor_object_mse": floor_obj, "static_floor_object_psnr": float(metrics.psnr(floor_obj)),
       "render_seconds": render_s, "rays_per_s": idx.size * S * S / max(render_s, 1e-9)}
 
   if cfg.field.model in KEYPOINT_MODELS:

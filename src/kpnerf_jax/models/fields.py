@@ -33,7 +33,8 @@ def field_inputs(kind: str, x: jax.Array, cond: jax.Array, pos_freqs: int, kp_fr
   parts = [positional_encoding(x, pos_freqs)] if (use_position or kind != "kpnerf") else []
   if kind == "kpnerf":
     local = x[:, None, :] - cond[None, :, :]  # (P, k, 3): eq. (6)
-    parts.append(positional_encoding(local, kp_freqs).reshape(x.shape[0], -1))
+    # Offsets span [-2, 2]; halved, the lowest frequency (period 2) does not alias d with d +- 2.
+    parts.append(positional_encoding(0.5 * local, kp_freqs).reshape(x.shape[0], -1))
   elif kind == "kpnerf_nolocal":
     enc = positional_encoding(cond, kp_freqs).reshape(-1)  # eq. (7)
     parts.append(jnp.broadcast_to(enc, (x.shape[0], enc.shape[0])))

@@ -52,7 +52,7 @@ def truncate_metrics(run: pathlib.Path, last_step: int) -> None:
   path = run / METRICS
   if not path.exists():
     return
-  keep = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= last_step]
+  keep = [json.dumps(r, sort_keys=True) for r in _rows(path) if r["step"] <= last_step]
   tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
   tmp.write_text("".join(l + "\n" for l in keep))
   tmp.replace(path)
@@ -63,8 +63,19 @@ def append_metrics(run: pathlib.Path, row: dict[str, Any]) -> None:
     f.write(json.dumps(row, sort_keys=True) + "\n")
 
 
+def _rows(path: pathlib.Path) -> list[dict[str, Any]]:
+  """The metric rows of a JSONL file, skipping a line torn by a kill mid-write."""
+  rows = []
+  for line in path.read_text().splitlines():
+    try:
+      row = json.loads(line)
+    except json.JSONDecodeError:
+      continue
+    if isinstance(row, dict) and "step" in row:
+      rows.append(row)
+  return rows
+
+
 def read_metrics(run: str | os.PathLike) -> list[dict[str, Any]]:
   path = pathlib.Path(run) / METRICS
-  if not path.exists():
-    return []
-  return [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
+  return _rows(path) if path.exists() else []

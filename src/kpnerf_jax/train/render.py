@@ -167,7 +167,7 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
     if cfg.field.model in KEYPOINT_MODELS:
       kp = enc["keypoints"]
       stats["train/kp_spread_cm"] = 100.0 * jnp.mean(jnp.std(kp, axis=0))
-      if cfg.keypoint_separation > 0:
+      if cfg.keypoint_separation > 0 and kp.shape[-2] > 1:
         sep = keypoint_separation(enc["cond"])
         loss = loss + cfg.keypoint_separation * sep
         stats["train/kp_separation"] = sep
@@ -261,11 +261,13 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
       if step % cfg.log_every == 0 or step == end:
         host = jax.device_get(pending)
         pending = []
-        losses = np.array([s["train/loss"] for s in host])
-        if not np.all(np.isfinite(losses)):
-          bad = step - len(host) + int(np.argmin(np.isfinite(losses)))
-          raise KpnerfError(f"non-finite loss at step {bad + 1}; training stopped, the last good "
-                            f"checkpoint (step {last_good}) is intact in {out / 'checkpoints'}")
+        # The loss is computed before each update, the gradient norm from the same step: both
+        # finite means the update that followed was finite too.
+        finite = np.array([np.isfinite(s["train/loss"]) and np.isfinite(s["train/grad_norm"]) for s in host])
+        if not np.all(finite):
+          bad = step - len(host) + int(np.argmin(finite))
+          raise KpnerfError(f"non-finite loss or gradient at step {bad + 1}; training stopped, the last "
+                            f"good checkpoint (step {last_good}) is intact in {out / 'checkpoints'}")
         now = time.perf_counter()
         rate = (step - s_last) / max(now - t_last, 1e-9)
         t_last, s_last = now, step
