@@ -11,7 +11,6 @@ paper's numbers beside ours.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 

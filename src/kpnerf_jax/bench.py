@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpnerf_jax.data.generate import package_versions
-from kpnerf_jax.data.rollout import fixed_camera, make_frame_renderer, moving_cameras
+from kpnerf_jax.data.rollout import make_frame_renderer, moving_cameras
 from kpnerf_jax.config import CameraConfig, RenderConfig
 from kpnerf_jax.envs.base import make_env
 from kpnerf_jax.envs.raycast import GeomPoses, raycaster as make_raycaster

@@ -11,10 +11,8 @@ uninterrupted one.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
-import shutil
 import sys
 import time
 from typing import Any, Callable
