@@ -189,3 +189,12 @@ def test_change_rays_land_on_changed_pixels(tiny_dataset):
   pix = np.floor(np.asarray(uv)).astype(int)
   assert np.all(pix[:, :8] == [5, 3])  # every change ray
   assert np.mean(np.all(pix[:, 8:16] == [5, 3], axis=-1)) < 0.5  # the other fixed rays: anywhere
+
+
+def test_bench_render_runs_and_counts_flops():
+  from kpnerf_jax.bench import bench_render
+
+  res = bench_render("tiny", models=("nerf",), steps=1, repeats=1, dtypes=("float32",), log=lambda _: None)
+  (row,) = res["rows"]
+  assert row["rays_per_step"] == 8 * 64 and row["points_per_step"] == 8 * 64 * 32
+  assert row["rays_per_s"] > 0 and 0 < row["fraction_of_matmul_rate"]

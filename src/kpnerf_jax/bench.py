@@ -106,7 +106,7 @@ def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 2
   moving = moving_cameras(CameraConfig(), jax.random.PRNGKey(3), n)
   K = intrinsics(45.0, size, size)
   imgs = jax.random.randint(jax.random.PRNGKey(4), (2, n, size, size, 3), 0, 256).astype(jnp.uint8)
-  data = tr.RenderData(fixed_rgb=imgs[0], moving_rgb=imgs[1], moving_c2w=jax.vmap(camera_to_world)(moving),
+  data = tr.RenderData(fixed_rgb=imgs[0], fixed_change=jnp.zeros(imgs.shape[1:4], bool), moving_rgb=imgs[1], moving_c2w=jax.vmap(camera_to_world)(moving),
                        K_fixed=K, c2w_fixed=camera_to_world(fixed), K_moving=K)
   mesh = Mesh(np.array(jax.devices()), ("data",))
   results: dict[str, Any] = {"device": device_info(), "preset": preset, "image_size": size, "rows": []}
@@ -118,8 +118,7 @@ def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 2
       cfg = render_config(name, preset, steps=10 ** 6, field_bf16=(dtype == "bfloat16"))
       model = SceneModel(cfg.field)
       tx = tr.make_optimizer(cfg)
-      params = tr.init_params(model, cfg, data)
-      state = tr.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+      state = tr.initial_state(model, cfg, tx, size, data.K_fixed, data.c2w_fixed)
       step_fn = tr.make_train_step(model, cfg, tx, mesh)
 
       held = [state]  # the step donates its state: carry it from call to call

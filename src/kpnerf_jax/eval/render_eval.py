@@ -117,7 +117,8 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   # Pixels of moving bodies, and the static-scene floor (moving geoms sent far away).
   dynamic = np.nonzero(env.mj_model.geom_bodyid != 0)[0]
   obj_mask = np.isin(ds["moving_seg"][idx], dynamic)
-  xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
+  geom_xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
+  xpos = geom_xpos.copy()
   xpos[:, dynamic] = np.array([0.0, 0.0, -100.0], np.float32)
   render_cfg = from_dict(RenderConfig, ds.meta["config"]["render"])
   draw = make_frame_renderer(raycaster(env, render_cfg), S)  # the dataset writer's renderer
@@ -152,8 +153,7 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   if cfg.field.model in KEYPOINT_MODELS:
     names = list(TRACKED[task])
     gid = [env.mj_model.geom(n).id for n in names]
-    geo_all, _ = geom_poses_from_qpos(env, ds["qpos"][idx])
-    bodies = geo_all[:, gid]
+    bodies = geom_xpos[:, gid]
     result["keypoint_binding"] = metrics.keypoint_binding(enc["keypoints"], bodies, ds["episode"][idx], names)
     train_idx = ds.split("train")
     train_idx = train_idx[np.linspace(0, len(train_idx) - 1, min(2000, len(train_idx))).round().astype(int)]

@@ -90,12 +90,14 @@ def build_model(cfg: RenderTrainConfig, meta: dict[str, Any]) -> SceneModel:
                     depth_center=float(np.linalg.norm(c2w[:3, 3] - center)))
 
 
-def init_params(model: SceneModel, cfg: RenderTrainConfig, data: RenderData) -> Any:
-  S = data.fixed_rgb.shape[1]
-  image = jnp.zeros((S, S, 3))
+def initial_state(model: SceneModel, cfg: RenderTrainConfig, tx: optax.GradientTransformation,
+                  size: int, K_fixed: jax.Array, c2w_fixed: jax.Array) -> TrainState:
+  """Step 0: fresh parameters for fixed images of side `size`, and the optimiser state."""
+  image = jnp.zeros((size, size, 3))
   rays = Rays(origins=jnp.zeros((2, 3)), directions=jnp.ones((2, 3)) / jnp.sqrt(3.0),
               near=jnp.full((2,), 0.1), far=jnp.ones((2,)), hit=jnp.ones((2,), bool))
-  return model.init(jax.random.PRNGKey(cfg.seed), image, data.K_fixed, data.c2w_fixed, rays, None)
+  params = model.init(jax.random.PRNGKey(cfg.seed), image, K_fixed, c2w_fixed, rays, None)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
 
 def make_optimizer(cfg: RenderTrainConfig) -> optax.GradientTransformation:
@@ -230,8 +232,7 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   data = render_data(ds, "train", cfg.change_threshold)
   model = build_model(cfg, ds.meta)
   tx = make_optimizer(cfg)
-  params = init_params(model, cfg, data)
-  state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  state = initial_state(model, cfg, tx, data.fixed_rgb.shape[1], data.K_fixed, data.c2w_fixed)
   out.mkdir(parents=True, exist_ok=True)
   ckpt.write_json(out / ckpt.CONFIG, resolved)
   mgr = ckpt.manager(out)
@@ -292,11 +293,9 @@ def load_run(run: str | pathlib.Path, ds: store.Dataset | None = None, step: int
     raise KpnerfError(f"{run} is not a train-render run")
   cfg = config_lib.from_dict(RenderTrainConfig, saved["config"])
   ds = ds or store.load(saved["data"])
-  data = render_data(ds, "train")
   model = build_model(cfg, ds.meta)
-  tx = make_optimizer(cfg)
-  params = init_params(model, cfg, data)
-  state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  K_fixed, c2w_fixed = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  state = initial_state(model, cfg, make_optimizer(cfg), ds.meta["image_size"], K_fixed, c2w_fixed)
   mgr = ckpt.manager(run)
   try:
     state, got = ckpt.restore(mgr, state, step)
