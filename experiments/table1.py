@@ -11,10 +11,14 @@ paper's numbers beside ours.
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
+import shutil
 import sys
+import time
 
 from kpnerf_jax import config, generate, load_dataset
+from kpnerf_jax._util import provenance
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.eval.render_eval import evaluate_render
 from kpnerf_jax.train import checkpoint as ckpt
@@ -55,26 +59,57 @@ def main(argv=None) -> int:
   p.add_argument("--max-frames", type=int, help="evaluate at most this many test frames")
   p.add_argument("--runs", default="runs/table1")
   p.add_argument("--out", default="experiments/results")
+  p.add_argument("--quiet", action="store_true", help="no progress bars")
+  p.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in every field")
+  p.add_argument("--warmup", type=int, help="learning-rate warm-up steps (default: the preset's)")
+  p.add_argument("--change-ray-fraction", type=float, help="as train-render's (default: the preset's)")
+  p.add_argument("--include", nargs="*", default=[], help="earlier table1.json files whose rows to keep")
+  p.add_argument("--export", nargs="*", default=[], help="models whose run folders to pack as .tar.gz into --out")
   args = p.parse_args(argv)
+  over = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup,
+                                change_ray_fraction=args.change_ray_fraction).items() if v is not None}
+  if args.bf16:
+    over["field_bf16"] = True
   try:
     rows: dict = {}
+    meta: dict = {}
+    for f in args.include:
+      old = json.loads(pathlib.Path(f).read_text())
+      if "results" not in old:
+        raise KpnerfError(f"{f} is not a table1.json (no 'results')")
+      for t, r in old["results"].items():
+        rows[t] = r
+        meta[t] = old.get("runs", {}).get(t, {})
+    out = pathlib.Path(args.out)
     for task in args.tasks:
       data = pathlib.Path(f"data/{task}_{args.preset}_multi")
+      t0 = time.time()
       if not data.exists():
         generate(config.data_config(task, args.preset), data)
       load_dataset(data)
+      rows[task] = {}
+      meta[task] = {"provenance": provenance(), "data_s": round(time.time() - t0, 1), "models": {}}
       for model in args.models:
         run = pathlib.Path(args.runs) / args.preset / f"{task}_{model}"
-        cfg = config.render_config(model, args.preset, steps=args.steps)
-        train_render(cfg, data, run, resume=(run / ckpt.CONFIG).exists())
-        res = evaluate_render(run, data, "test", max_frames=args.max_frames, grid=run / "eval_test.png")
+        cfg = config.render_config(model, args.preset, **over)
+        t0 = time.time()
+        last = train_render(cfg, data, run, resume=(run / ckpt.CONFIG).exists(), progress=not args.quiet)
+        t1 = time.time()
+        res = evaluate_render(run, data, "test", max_frames=args.max_frames, grid=run / "eval_test.png",
+                              progress=not args.quiet)
         ckpt.write_json(run / "eval_test.json", res)
-        rows.setdefault(task, {})[model] = res
-        print(f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB", flush=True)
-    out = pathlib.Path(args.out)
-    ckpt.write_json(out / "table1.json", {"preset": args.preset, "steps": args.steps, "results": rows,
-                                           "paper": PAPER})
-    (out / "table1.md").write_text(markdown(rows, args.tasks))
+        rows[task][model] = res
+        meta[task]["models"][model] = {"config": config.to_dict(cfg), "train_s": round(t1 - t0, 1),
+                                       "eval_s": round(time.time() - t1, 1), "last_metrics": last}
+        print(f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB, "
+              f"train {t1 - t0:.0f} s", flush=True)
+        out.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(run / "eval_test.png", out / f"table1_{task}_{model}.png")
+        if model in args.export:
+          shutil.make_archive(str(out / f"run_{task}_{model}"), "gztar", root_dir=run.parent, base_dir=run.name)
+        ckpt.write_json(out / "table1.json", {"preset": args.preset, "overrides": over, "results": rows,
+                                               "runs": meta, "paper": PAPER})  # after each model
+    (out / "table1.md").write_text(markdown(rows, [t for t in ("block", "door") if t in rows]))
     print((out / "table1.md").read_text())
   except KpnerfError as e:
     print(f"table1: error: {e}", file=sys.stderr)

@@ -27,3 +27,25 @@ def padded_chunks(n: int, chunk: int) -> Iterator[tuple[int, int, np.ndarray]]:
   chunk = min(chunk, n)
   for start in range(0, n, chunk):
     yield start, min(chunk, n - start), np.minimum(np.arange(start, start + chunk), n - 1)
+
+
+def provenance() -> dict[str, Any]:
+  """Where a result came from: git commit, device, versions and time (for results JSON)."""
+  import datetime
+  import platform
+  import subprocess
+
+  import jax
+
+  commit = os.environ.get("KPNERF_GIT_COMMIT")
+  if not commit:
+    try:
+      commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                              cwd=pathlib.Path(__file__).parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+      commit = "unknown"
+  dev = jax.devices()[0]
+  return {"git_commit": commit, "device": getattr(dev, "device_kind", dev.platform),
+          "device_count": jax.device_count(), "platform": dev.platform, "jax": jax.__version__,
+          "python": platform.python_version(),
+          "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
