@@ -118,6 +118,52 @@ def cmd_eval_render(args) -> int:
   return 0
 
 
+def cmd_encode(args) -> int:
+  from kpnerf_jax.train.dynamics import encode_dataset, save_encoding
+
+  if args.batch <= 0:
+    raise KpnerfError(f"--batch must be positive, got {args.batch}")
+  out = pathlib.Path(args.out)
+  if out.exists() and not args.overwrite:
+    raise KpnerfError(f"{out} exists; pass --overwrite to replace it")
+  enc = encode_dataset(args.run, args.data, batch=args.batch, progress=not args.quiet)
+  save_encoding(out, enc)
+  m = enc["meta"]
+  print(f"wrote {out}: {len(enc['z'])} frames of {m['env']} as {m['model']} representations (dim {m['dim']})")
+  return 0
+
+
+def cmd_train_dyn(args) -> int:
+  from kpnerf_jax import config
+  from kpnerf_jax.train.dynamics import train_dyn
+
+  cfg = config.dyn_config(args.preset, steps=args.steps, horizon=args.horizon, batch=args.batch,
+                          width=args.width, depth=args.depth, lr=args.lr, seed=args.seed)
+  row = train_dyn(cfg, args.run, args.data, args.out, resume=args.resume, progress=not args.quiet,
+                  encoding=args.encoding)
+  print(f"trained {args.out}: step {row.get('step')}, eq. (8) loss {row.get('train/loss', float('nan')):.4f} "
+        f"(val {row.get('val/loss', float('nan')):.4f}, H={cfg.horizon}), "
+        f"{row.get('perf/windows_per_s', 0):,.0f} windows/s")
+  return 0
+
+
+def cmd_eval_video(args) -> int:
+  from kpnerf_jax.eval.video import evaluate_video
+
+  out = pathlib.Path(args.out or pathlib.Path(args.dyn) / f"video_{args.split}.json")
+  strip = out.with_suffix(".png")
+  res = evaluate_video(args.run, args.dyn, args.data, horizon=args.horizon, split=args.split,
+                       max_episodes=args.max_episodes, strip=strip, progress=not args.quiet)
+  write_json(out, res)
+  ps = res["per_step"]
+  print(f"{res['task']} {res['model']} ({res['episodes']} {args.split} episodes, {res['horizon']} steps): "
+        f"predicted PSNR {ps['pred_psnr'][1]:.2f} dB at t+1 -> {ps['pred_psnr'][-1]:.2f} dB at t+{res['horizon']} "
+        f"(mean {res['mean_pred_psnr']:.2f}; encoded truth {res['mean_encoded_psnr']:.2f}, "
+        f"no-motion hold {res['mean_hold_psnr']:.2f})")
+  print(f"wrote {out} and {strip}")
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = _Parser(prog="kpnerf", description="Keypoint-conditioned NeRF, dynamics and MPC in JAX.")
   sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
@@ -131,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
   d.add_argument("--episodes", type=int, help="number of episodes (default: the preset's)")
   d.add_argument("--steps", type=int, help="control steps per episode (default: the preset's)")
   d.add_argument("--size", type=int, help="image side in pixels, a multiple of 8 in [16, 512]")
-  d.add_argument("--seed", type=int, help="random seed (default 0); same seed, same bytes")
+  d.add_argument("--seed", type=int, help="random seed (default 0 multi-view, 1 single-view); same seed, same bytes")
   d.add_argument("--out", help="output folder (default data/<env>_<preset>_<views>)")
   d.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
   d.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -177,6 +223,54 @@ def build_parser() -> argparse.ArgumentParser:
   e.add_argument("--out", help="JSON path (default RUN/eval_<split>.json); the grid goes beside it")
   e.add_argument("--quiet", action="store_true", help="no progress bar")
   e.set_defaults(fn=cmd_eval_render)
+
+  c = sub.add_parser("encode", help="the representation of every fixed-camera frame of a dataset",
+                     description="Run a train-render run's encoder over every fixed-camera frame of a "
+                     "dataset (single- or multi-view): keypoints for kpnerf/kpnerf_nolocal, the "
+                     "embedding for nerf/nerf_lowdim. Writes an .npz with z, actions, episodes and the "
+                     "ground truth.")
+  c.add_argument("--run", required=True, help="train-render run folder")
+  c.add_argument("--data", required=True, help="dataset folder (kpnerf data --views single, say)")
+  c.add_argument("--out", required=True, help="output .npz path")
+  c.add_argument("--batch", type=int, default=256, help="frames per jitted call (default 256)")
+  c.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+  c.add_argument("--quiet", action="store_true", help="no progress bar")
+  c.set_defaults(fn=cmd_encode)
+
+  y = sub.add_parser("train-dyn", help="train the keypoint (or embedding) dynamics model F_dyn",
+                     description="Encode DATA with RUN's encoder (kept in OUT/encoded.npz), then fit "
+                     "F_dyn(z_t, a_t) -> z_{t+1} with the H-step loss of eq. (8). Checkpoints, "
+                     "metrics.jsonl and config.json in OUT; --resume continues exactly.")
+  y.add_argument("--run", required=True, help="train-render run folder (its encoder defines z)")
+  y.add_argument("--data", required=True, help="dataset to learn from (the single-view one, paper Sec. III-B)")
+  y.add_argument("--preset", default="tiny", help="tiny (CPU) or paper (4x512 MLP, H=10, 20,000 steps)")
+  y.add_argument("--out", required=True, help="run folder")
+  y.add_argument("--encoding", help="use this kpnerf encode .npz instead of encoding DATA")
+  y.add_argument("--steps", type=int, help="training steps (default: the preset's)")
+  y.add_argument("--horizon", type=int, help="H of eq. (8) (default: the preset's)")
+  y.add_argument("--batch", type=int, help="windows per step")
+  y.add_argument("--width", type=int, help="hidden width")
+  y.add_argument("--depth", type=int, help="hidden layers")
+  y.add_argument("--lr", type=float, help="peak learning rate")
+  y.add_argument("--seed", type=int, help="random seed")
+  y.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+  y.add_argument("--quiet", action="store_true", help="no progress bar")
+  y.set_defaults(fn=cmd_train_dyn)
+
+  v = sub.add_parser("eval-video", help="action-conditioned video prediction PSNR per step (Fig. 4)",
+                     description="From the first frame of each held-out episode, roll the dynamics with "
+                     "the recorded actions, render every predicted step from the fixed and that "
+                     "step's moving camera, and report PSNR per step against the true frames (with "
+                     "the encoded-truth ceiling and the no-motion floor). A Figure-5 strip goes beside.")
+  v.add_argument("--run", required=True, help="train-render run folder")
+  v.add_argument("--dyn", required=True, help="train-dyn run folder")
+  v.add_argument("--data", required=True, help="multi-view dataset folder")
+  v.add_argument("--horizon", type=int, default=20, help="prediction steps (default 20)")
+  v.add_argument("--split", default="test", help="train | val | test (default test)")
+  v.add_argument("--max-episodes", type=int, help="evaluate at most this many episodes")
+  v.add_argument("--out", help="JSON path (default DYN/video_<split>.json); the strip goes beside it")
+  v.add_argument("--quiet", action="store_true", help="no progress bar")
+  v.set_defaults(fn=cmd_eval_video)
 
   b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
                      description="sim: batched env-steps/s and rendered frames/s; render: train-render "

@@ -144,6 +144,8 @@ def data_config(env: str, preset: str = "tiny", views: str = "multi", **override
   base = dict(DATA_PRESETS[preset])
   if preset == "paper" and views == "single":
     base["episodes"] = PAPER_SINGLE_VIEW_EPISODES
+  if views == "single":
+    base["seed"] = 1  # other episodes than the multi-view set's (whose test split eval-video uses)
   cfg = replace(DataConfig(env=env, views=views, **base), **overrides)
   for name in ("episodes", "steps"):
     if getattr(cfg, name) <= 0:
@@ -258,3 +260,49 @@ def from_dict(cls: type[T], d: dict[str, Any]) -> T:
       v = tuple(v)
     kwargs[f.name] = v
   return cls(**kwargs)
+
+
+@dataclasses.dataclass(frozen=True)
+class DynConfig:
+  """`kpnerf train-dyn`: the forward model F_dyn(z_t, a_t) -> z_{t+1} of Section II-C.
+
+  z is the representation of a train-render run: the k keypoints (metres, flattened) for
+  `kpnerf`/`kpnerf_nolocal`, the embedding for `nerf`/`nerf_lowdim`. The MLP predicts the change
+  of z in units normalised by the training set, and is trained with the multi-step loss of
+  eq. (8): rolled `horizon` steps from each start with the recorded actions.
+  """
+
+  width: int = 128
+  depth: int = 2  # hidden layers
+  horizon: int = 5  # H of eq. (8); fits the tiny episodes (12 frames)
+  batch: int = 64  # windows (start, H actions, H targets) per step
+  steps: int = 1500
+  lr: float = 1e-3
+  warmup: int = 50
+  final_lr_fraction: float = 0.05
+  grad_clip: float = 1.0
+  seed: int = 0
+  log_every: int = 50
+  ckpt_every: int = 500
+  encode_batch: int = 64  # frames per jitted encoder call
+
+
+DYN_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(),
+    # The paper's MLP (4 hidden layers of 512). H = 10: the planning horizon of the MPC preset, so
+    # the model is trained on rollouts as long as the ones the planner asks of it.
+    "paper": dict(width=512, depth=4, horizon=10, batch=512, steps=20_000, lr=1e-3, warmup=500,
+                  log_every=500, ckpt_every=5000, encode_batch=512),
+}
+
+
+def dyn_config(preset: str = "tiny", **overrides: Any) -> DynConfig:
+  """The train-dyn config of `preset` with overrides; validated."""
+  _check_preset(preset)
+  cfg = replace(DynConfig(**DYN_PRESETS[preset]), **overrides)
+  for name in ("width", "depth", "horizon", "batch", "steps", "log_every", "ckpt_every", "encode_batch"):
+    if getattr(cfg, name) <= 0:
+      raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+  if cfg.ckpt_every % cfg.log_every:
+    raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+  return cfg

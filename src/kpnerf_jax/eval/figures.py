@@ -92,3 +92,47 @@ def render_grid(fixed, truth, pred, kp_fixed=None, kp_moving=None, title: str = 
         ax.set_ylabel(label, fontsize=7)
   fig.suptitle(title, fontsize=8)
   return save_figure(fig, out)
+
+
+def video_strip(frames: dict, columns: list[int], title: str = "",
+                out: str | os.PathLike = "strip.png") -> pathlib.Path:
+  """Figure-5-style strip: {(view, step): (truth, prediction)} -> per view a truth row above a
+  prediction row, one column per step in `columns`."""
+  views = sorted({v for v, _ in frames}, key=("fixed", "moving").index)
+  rows = [(v, i) for v in views for i in (0, 1)]
+  fig, axes = plt.subplots(len(rows), len(columns), figsize=(1.6 * len(columns), 1.7 * len(rows)), squeeze=False)
+  for r, (v, i) in enumerate(rows):
+    for c, h in enumerate(columns):
+      ax = axes[r, c]
+      ax.imshow(np.clip(frames[(v, h)][i], 0, 1), interpolation="nearest")
+      ax.set_xticks([])
+      ax.set_yticks([])
+      if r == 0:
+        ax.set_title(f"t+{h}", fontsize=7)
+      if c == 0:
+        ax.set_ylabel(f"{v}: {'truth' if i == 0 else 'predicted'}", fontsize=7)
+  fig.suptitle(title, fontsize=8)
+  return save_figure(fig, out)
+
+
+def video_curves(curves: dict[str, dict[str, list[float]]], out: str | os.PathLike = "figure4.png",
+                 title: str = "Action-conditioned video prediction") -> pathlib.Path:
+  """Figure-4-style plot: PSNR against prediction step, one panel per task and one solid line
+  per representation (dashed: the same model's `encoded` ceiling). `curves[task][label]` is a
+  list of PSNRs; labels ending in ' (encoded)' draw dashed."""
+  tasks = list(curves)
+  fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
+  for ax, task in zip(axes[0], tasks):
+    for j, (label, ys) in enumerate(sorted(curves[task].items())):
+      dashed = label.endswith("(encoded)") or label.endswith("(hold)")
+      base = label.split(" (")[0]
+      colour = plt.cm.tab10(sorted({l.split(" (")[0] for l in curves[task]}).index(base) % 10)
+      ax.plot(np.arange(len(ys)), ys, ("--" if label.endswith("(encoded)") else ":" if dashed else "-"),
+              color=colour, label=label, lw=1.6)
+    ax.set_title(task)
+    ax.set_xlabel("prediction step")
+    ax.set_ylabel("PSNR (dB)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+  fig.suptitle(title, fontsize=9)
+  return save_figure(fig, out)

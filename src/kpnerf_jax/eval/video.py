@@ -1,0 +1,129 @@
+"""`kpnerf eval-video`: action-conditioned video prediction (paper Section III-B, Figs. 4-5).
+
+From the first frame of each held-out episode: encode it, roll F_dyn forward with the recorded
+actions for `horizon` steps (one jitted vmap over episodes of a `lax.scan`), render every
+predicted z from the fixed camera and from that step's moving camera, and compare with the true
+frames. Two references are rendered beside the prediction, so a curve can be read:
+  - `encoded`: each true frame encoded and rendered (the render model's own error, the ceiling
+    a perfect dynamics model reaches);
+  - `hold`: the first frame's z held for every step (what predicting no motion scores).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from kpnerf_jax.data import store
+from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.eval import metrics
+from kpnerf_jax.eval.render_eval import make_chunk_renderer, render_image
+from kpnerf_jax.models.dynamics import rollout
+from kpnerf_jax.models.scene import KEYPOINT_MODELS
+from kpnerf_jax.train.dynamics import condition, load_dyn, make_encode_fn
+from kpnerf_jax.train.render import load_run
+
+
+def check_pair(run_cfg, dyn_saved: dict[str, Any], dim: int) -> None:
+  """A dynamics run must have been trained on this render run's kind of representation."""
+  if dyn_saved["model"] != run_cfg.field.model or dyn_saved["dim"] != dim:
+    raise KpnerfError(f"the dynamics model was trained on {dyn_saved['model']} (dim {dyn_saved['dim']}), "
+                      f"not on this run's {run_cfg.field.model} (dim {dim})")
+
+
+def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: str | pathlib.Path,
+                   horizon: int = 20, split: str = "test", max_episodes: int | None = None,
+                   strip: str | pathlib.Path | None = None, progress: bool = True) -> dict[str, Any]:
+  ds = store.load(data_dir)
+  if "moving_rgb" not in ds.arrays:
+    raise KpnerfError(f"{ds.path} is a single-view dataset; eval-video needs --views multi")
+  T = int(ds.meta["config"]["steps"])
+  if not 1 <= horizon <= T - 1:
+    raise KpnerfError(f"--horizon must be in [1, {T - 1}] for episodes of {T} frames, got {horizon}")
+  if max_episodes is not None and max_episodes < 1:
+    raise KpnerfError(f"--max-episodes must be positive, got {max_episodes}")
+  cfg, model, params, step = load_run(run, ds)
+  dcfg, dmodel, dparams, norm, saved = load_dyn(dyn)
+  episodes = np.asarray(ds.meta["splits"].get(split, []))
+  if episodes.size == 0:
+    raise KpnerfError(f"split {split!r} of {ds.path} has no episodes")
+  if max_episodes:
+    episodes = episodes[:max_episodes]
+  first = np.array([np.nonzero((ds["episode"] == e) & (ds["step"] == 0))[0][0] for e in episodes])
+  frames = first[:, None] + np.arange(horizon + 1)  # (E, H+1) frame indices
+  S = ds.meta["image_size"]
+  K_f, c2w_f = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
+
+  encode = make_encode_fn(model)
+  flat = frames.reshape(-1)
+  z_true = np.concatenate([np.asarray(encode(params, jnp.asarray(ds["fixed_rgb"][flat[i:i + 64]], jnp.float32) / 255.0,
+                                             K_f, c2w_f)) for i in range(0, len(flat), 64)])
+  z_true = z_true.reshape(len(episodes), horizon + 1, -1)
+  check_pair(cfg, saved, z_true.shape[-1])
+  actions = jnp.asarray(ds["action"][frames[:, :-1]])
+  roll = jax.jit(jax.vmap(lambda z0, a: rollout(dmodel, dparams, norm, z0, a)))
+  z_pred = np.concatenate([z_true[:, :1], np.asarray(roll(jnp.asarray(z_true[:, 0]), actions))], axis=1)
+
+  render_chunk = make_chunk_renderer(model)
+  cond = jax.jit(lambda z: condition(model, z))
+  views = {"fixed": lambda e, h: c2w_f, "moving": lambda e, h: jnp.asarray(ds["moving_c2w"][frames[e, h]])}
+  Ks = {"fixed": K_f, "moving": K_m}
+  truth_key = {"fixed": "fixed_rgb", "moving": "moving_rgb"}
+  err = {(kind, v): np.zeros((len(episodes), horizon + 1)) for kind in ("pred", "encoded", "hold") for v in views}
+  keep = {}  # the first episode's images, for the strip
+  bar = tqdm(total=len(episodes) * (horizon + 1) * 2, desc=f"eval-video {cfg.field.model}", unit="step",
+             disable=not progress, file=sys.stderr, dynamic_ncols=True)
+  for e in range(len(episodes)):
+    held = {}
+    for h in range(horizon + 1):
+      for v in views:
+        truth = ds[truth_key[v]][frames[e, h]].astype(np.float32) / 255.0
+        c2w = views[v](e, h)
+        pred = render_image(render_chunk, params, cond(jnp.asarray(z_pred[e, h])), Ks[v], c2w, S, cfg.eval_chunk)
+        enc = pred if h == 0 else render_image(render_chunk, params, cond(jnp.asarray(z_true[e, h])), Ks[v],
+                                               c2w, S, cfg.eval_chunk)
+        if v == "fixed":
+          hold = held.setdefault(v, pred) if h == 0 else held[v]
+        else:  # the held z seen from this step's moving camera
+          hold = pred if h == 0 else render_image(render_chunk, params, cond(jnp.asarray(z_true[e, 0])), Ks[v],
+                                                  c2w, S, cfg.eval_chunk)
+        for kind, img in (("pred", pred), ("encoded", enc), ("hold", hold)):
+          err[(kind, v)][e, h] = float(np.mean((img - truth) ** 2))
+        if e == 0:
+          keep[(v, h)] = (truth, pred)
+        bar.update(1)
+  bar.close()
+
+  def curve(kind, v):
+    return [float(x) for x in np.asarray(metrics.psnr(jnp.asarray(err[(kind, v)].mean(0))))]
+
+  per_step = {f"{kind}_{v}_psnr": curve(kind, v) for kind in ("pred", "encoded", "hold") for v in views}
+  for kind in ("pred", "encoded", "hold"):  # both views pooled
+    both = (err[(kind, "fixed")] + err[(kind, "moving")]).mean(0) / 2
+    per_step[f"{kind}_psnr"] = [float(x) for x in np.asarray(metrics.psnr(jnp.asarray(both)))]
+  zerr = np.linalg.norm(z_pred - z_true, axis=-1).mean(0)  # (H+1,)
+  result: dict[str, Any] = {
+      "run": str(run), "dyn": str(dyn), "data": str(data_dir), "split": split, "model": cfg.field.model,
+      "task": ds.meta["config"]["env"], "render_step": step, "horizon": horizon, "episodes": int(len(episodes)),
+      "image_size": S, "per_step": per_step,
+      "representation_error": [float(x) for x in zerr],
+      "mean_pred_psnr": float(np.mean(per_step["pred_psnr"][1:])),
+      "mean_hold_psnr": float(np.mean(per_step["hold_psnr"][1:])),
+      "mean_encoded_psnr": float(np.mean(per_step["encoded_psnr"][1:]))}
+  if cfg.field.model in KEYPOINT_MODELS:
+    result["keypoint_error_cm"] = [100 * float(x) for x in
+                                   np.linalg.norm((z_pred - z_true).reshape(*z_pred.shape[:2], -1, 3), axis=-1).mean((0, 2))]
+  if strip:
+    from kpnerf_jax.eval.figures import video_strip
+    cols = sorted(set(np.linspace(0, horizon, min(6, horizon + 1)).round().astype(int).tolist()))
+    video_strip(keep, cols, title=f"{result['task']} {cfg.field.model}: truth above, prediction below "
+                                  f"(episode {int(episodes[0])})", out=strip)
+    result["strip"] = str(strip)
+  return result

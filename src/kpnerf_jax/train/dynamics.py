@@ -1,0 +1,346 @@
+"""`kpnerf encode` and `kpnerf train-dyn`: the representation of every frame, and F_dyn on it.
+
+`encode_dataset` runs a train-render run's encoder over every fixed-camera frame of a dataset
+(single- or multi-view) in fixed-size jitted batches and keeps z, the flat representation the
+dynamics and the planner work in: the keypoints in metres for `kpnerf`/`kpnerf_nolocal`, the
+embedding for `nerf`/`nerf_lowdim` (`representation`). `condition` turns a z back into what the
+field is conditioned on, so predicted z render like encoded ones.
+
+`train_dyn` fits `models.dynamics.Dynamics` with the multi-step loss of eq. (8) on windows
+(z_t, a_t..a_{t+H-1}, z_{t+1}..z_{t+H}) that stay inside one episode of the train split. One
+jitted step samples the windows on the device (keys from (seed, step), so a resumed run repeats
+the uninterrupted one) and takes an Adam step; the validation loss on fixed val windows is
+logged with the training metrics. The run folder holds config.json, orbax checkpoints (the
+training-set normaliser inside them), metrics.jsonl and the encoding it was trained on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import sys
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from tqdm.auto import tqdm
+
+from kpnerf_jax import config as config_lib
+from kpnerf_jax._util import padded_chunks
+from kpnerf_jax.config import DynConfig
+from kpnerf_jax.data import store
+from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.models.dynamics import Dynamics, Normaliser, multistep_loss
+from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel
+from kpnerf_jax.train import checkpoint as ckpt
+
+ENCODING = "encoded.npz"
+TRUTH_KEYS = ("hand_pos", "block_pos", "block_quat", "door_angle")
+
+
+# --------------------------------------------------------------------------- representation
+
+def representation(kind: str, enc: dict[str, Any]) -> Any:
+  """The flat z (..., D) of an encoder output: keypoints (..., k, 3) flattened, or the embedding."""
+  if kind in KEYPOINT_MODELS:
+    kp = enc["keypoints"]
+    return kp.reshape(*kp.shape[:-2], -1)
+  return enc["embedding"]
+
+
+def condition(model: SceneModel, z: jax.Array) -> jax.Array:
+  """What the field is conditioned on for a flat z (D,): the normalised keypoints or z itself."""
+  if model.cfg.model in KEYPOINT_MODELS:
+    lo, hi = jnp.asarray(model.cfg.box_lo), jnp.asarray(model.cfg.box_hi)
+    return (z.reshape(-1, 3) - (lo + hi) / 2) / ((hi - lo) / 2)
+  return z
+
+
+def make_encode_fn(model: SceneModel) -> Callable:
+  """jit(vmap) of image batch (B, S, S, 3) float -> z (B, D)."""
+  kind = model.cfg.model
+
+  def one(params, image, K, c2w):
+    return representation(kind, model.apply(params, image, K, c2w, method=SceneModel.encode))
+
+  return jax.jit(jax.vmap(one, in_axes=(None, 0, None, None)))
+
+
+def check_compatible(run: str | os.PathLike, ds: store.Dataset) -> None:
+  """The dataset must show the task, image size and fixed camera the run was trained on (checked
+  when the run's training data is still where it was)."""
+  saved = ckpt.read_json(pathlib.Path(run) / ckpt.CONFIG, "train-render run")
+  src = pathlib.Path(saved.get("data", ""))
+  if not (src / store.META).exists():
+    return
+  trained = store.load(src, verify=False).meta
+  for what, a, b in (("task", trained["config"]["env"], ds.meta["config"]["env"]),
+                     ("image size", trained["image_size"], ds.meta["image_size"]),
+                     ("fixed camera", trained["cameras"]["fixed"], ds.meta["cameras"]["fixed"])):
+    if a != b:
+      raise KpnerfError(f"{ds.path} does not match the run's training data: {what} "
+                        f"{b if what != 'fixed camera' else '(differs)'} vs {a if what != 'fixed camera' else ''}".rstrip())
+
+
+def encode_dataset(run: str | os.PathLike, data_dir: str | os.PathLike, batch: int = 64,
+                   progress: bool = True) -> dict[str, Any]:
+  """z of every fixed-camera frame of `data_dir` under the encoder of train-render `run`.
+
+  Returns {'z' (N, D), 'action', 'episode', 'step', 'moved', truth arrays..., 'meta'}.
+  """
+  from kpnerf_jax.train.render import load_run
+
+  ds = store.load(data_dir)
+  check_compatible(run, ds)
+  cfg, model, params, step = load_run(run, ds)
+  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  fn = make_encode_fn(model)
+  images = ds["fixed_rgb"]
+  z = None
+  bar = tqdm(total=len(images), desc=f"encode {cfg.field.model}", unit="frame", disable=not progress,
+             file=sys.stderr, dynamic_ncols=True)
+  for start, count, idx in padded_chunks(len(images), batch):
+    out = np.asarray(fn(params, jnp.asarray(images[idx], jnp.float32) / 255.0, K, c2w))[:count]
+    if z is None:
+      z = np.empty((len(images), out.shape[-1]), np.float32)
+    z[start:start + count] = out
+    bar.update(count)
+  bar.close()
+  enc = {"z": z, "action": np.asarray(ds["action"]), "episode": np.asarray(ds["episode"]),
+         "step": np.asarray(ds["step"]), "moved": np.asarray(ds["moved"])}
+  enc.update({k: np.asarray(ds[k]) for k in TRUTH_KEYS if k in ds.arrays})
+  enc["meta"] = {"run": str(pathlib.Path(run).resolve()), "run_step": step, "model": cfg.field.model,
+                 "data": str(pathlib.Path(data_dir).resolve()), "env": ds.meta["config"]["env"],
+                 "dim": int(z.shape[-1]), "splits": ds.meta["splits"],
+                 "episode_steps": int(ds.meta["config"]["steps"]),
+                 "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}
+  return enc
+
+
+def save_encoding(path: str | os.PathLike, enc: dict[str, Any]) -> None:
+  """An .npz through a temporary file and a rename; meta as a JSON string inside."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
+  arrays = {k: v for k, v in enc.items() if k != "meta"}
+  np.savez(tmp, meta=np.asarray(json.dumps(enc["meta"])), **arrays)
+  tmp.replace(path)
+
+
+def load_encoding(path: str | os.PathLike) -> dict[str, Any]:
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise KpnerfError(f"{path} is not an encoding file (kpnerf encode --out FILE)")
+  try:
+    with np.load(path) as f:
+      enc = {k: f[k] for k in f.files}
+  except (OSError, ValueError) as e:
+    raise KpnerfError(f"{path} is not a readable .npz ({e})") from None
+  if "meta" not in enc or "z" not in enc:
+    raise KpnerfError(f"{path} is not an encoding file: no z/meta")
+  enc["meta"] = json.loads(str(enc["meta"]))
+  return enc
+
+
+# --------------------------------------------------------------------------- windows
+
+def window_starts(enc: dict[str, Any], split: str, horizon: int) -> np.ndarray:
+  """Frame indices t of `split` whose t+1..t+horizon lie in the same episode."""
+  splits = enc["meta"]["splits"]
+  if split not in splits:
+    raise KpnerfError(f"unknown split {split!r}; the encoding has {', '.join(splits)}")
+  T = enc["meta"]["episode_steps"]
+  if horizon > T - 1:
+    raise KpnerfError(f"horizon {horizon} needs episodes of at least {horizon + 1} frames; this "
+                      f"dataset's have {T}")
+  ok = np.isin(enc["episode"], splits[split]) & (enc["step"] <= T - 1 - horizon)
+  return np.nonzero(ok)[0].astype(np.int32)
+
+
+def transitions(enc: dict[str, Any], split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(z_t, a_t, z_{t+1} - z_t) of every one-step transition of `split`."""
+  t = window_starts(enc, split, 1)
+  return enc["z"][t], enc["action"][t], enc["z"][t + 1] - enc["z"][t]
+
+
+def gather_windows(z: jax.Array, action: jax.Array, starts: jax.Array, horizon: int):
+  """(z0 (B, D), actions (B, H, A), targets (B, H, D)) of windows starting at `starts` (B,)."""
+  off = jnp.arange(horizon)
+  return z[starts], action[starts[:, None] + off], z[starts[:, None] + off + 1]
+
+
+# --------------------------------------------------------------------------- training
+
+@struct.dataclass
+class DynState:
+  step: jax.Array
+  params: Any
+  opt_state: Any
+  norm: Normaliser  # the training-set statistics travel in the checkpoint
+
+
+@struct.dataclass
+class DynData:
+  z: jax.Array  # (N, D) every frame
+  action: jax.Array  # (N, A)
+  train_starts: jax.Array  # (M,) window starts of the train split
+  val: tuple  # fixed validation windows (z0, actions, targets)
+
+
+def make_optimizer(cfg: DynConfig) -> optax.GradientTransformation:
+  sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
+                                             end_value=cfg.lr * cfg.final_lr_fraction)
+  tx = optax.adam(sched)
+  return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
+
+
+def build_dynamics(cfg: DynConfig, dim: int) -> Dynamics:
+  return Dynamics(dim=dim, width=cfg.width, depth=cfg.depth)
+
+
+def initial_state(model: Dynamics, cfg: DynConfig, tx: optax.GradientTransformation, norm: Normaliser,
+                  action_dim: int = 3) -> DynState:
+  params = model.init(jax.random.PRNGKey(cfg.seed), jnp.zeros((model.dim,)), jnp.zeros((action_dim,)))
+  return DynState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), norm=norm)
+
+
+def batch_loss(model: Dynamics, params: Any, norm: Normaliser, z0, actions, targets):
+  """Mean over windows of eq. (8); and the mean per-step error (H,)."""
+  loss, per_step = jax.vmap(lambda z, a, t: multistep_loss(model, params, norm, z, a, t))(z0, actions, targets)
+  return jnp.mean(loss), jnp.mean(per_step, axis=0)
+
+
+def make_train_step(model: Dynamics, cfg: DynConfig, tx: optax.GradientTransformation) -> Callable:
+  base_key = jax.random.PRNGKey(cfg.seed + 1)
+
+  def step(state: DynState, data: DynData):
+    key = jax.random.fold_in(base_key, state.step)
+    pick = jax.random.randint(key, (cfg.batch,), 0, data.train_starts.shape[0])
+    z0, actions, targets = gather_windows(data.z, data.action, data.train_starts[pick], cfg.horizon)
+    (loss, per_step), grads = jax.value_and_grad(
+        lambda p: batch_loss(model, p, state.norm, z0, actions, targets), has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    val_loss, val_per_step = batch_loss(model, params, state.norm, *data.val)
+    stats = {"train/loss": loss, "train/grad_norm": optax.global_norm(grads), "val/loss": val_loss,
+             "val/last_step_error": val_per_step[-1], "val/first_step_error": val_per_step[0]}
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), stats
+
+  return jax.jit(step, donate_argnums=0)
+
+
+def _dyn_data(enc: dict[str, Any], cfg: DynConfig, max_val: int = 512) -> DynData:
+  train = window_starts(enc, "train", cfg.horizon)
+  if len(train) == 0:
+    raise KpnerfError("the train split has no windows for this horizon")
+  val = window_starts(enc, "val", cfg.horizon)
+  if len(val) == 0:
+    val = train  # tiny datasets may have no val episode
+  val = val[np.linspace(0, len(val) - 1, min(max_val, len(val))).astype(int)]
+  z, action = jnp.asarray(enc["z"]), jnp.asarray(enc["action"])
+  return DynData(z=z, action=action, train_starts=jnp.asarray(train),
+                 val=gather_windows(z, action, jnp.asarray(val), cfg.horizon))
+
+
+def _resolved(cfg: DynConfig, enc: dict[str, Any]) -> dict[str, Any]:
+  m = enc["meta"]
+  return json.loads(json.dumps({"kind": "train-dyn", "config": config_lib.to_dict(cfg), "run": m["run"],
+                                "run_step": m["run_step"], "model": m["model"], "env": m["env"], "dim": m["dim"],
+                                "data": m["data"], "data_sha": m["data_sha"]}))
+
+
+def train_dyn(cfg: DynConfig, run: str | os.PathLike, data_dir: str | os.PathLike, out: str | os.PathLike,
+              resume: bool = False, progress: bool = True, stop_after: int | None = None,
+              encoding: str | os.PathLike | None = None) -> dict[str, Any]:
+  """Trains (or resumes) F_dyn in folder `out` on the representation of train-render `run` over
+  `data_dir`; returns the last metrics row. The encoding is computed once and kept in
+  `out/encoded.npz` (or read from `encoding`)."""
+  out = pathlib.Path(out)
+  has_run = (out / ckpt.CONFIG).exists()
+  if resume and not has_run:
+    raise KpnerfError(f"--resume: {out} holds no run to resume")
+  if not resume and out.exists() and any(out.iterdir()):
+    raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
+  if encoding is not None:
+    enc = load_encoding(encoding)
+  elif resume and (out / ENCODING).exists():
+    enc = load_encoding(out / ENCODING)
+  else:
+    enc = encode_dataset(run, data_dir, cfg.encode_batch, progress)
+  resolved = _resolved(cfg, enc)
+  if resume:
+    saved = ckpt.read_json(out / ckpt.CONFIG, "train-dyn run")
+    if saved != resolved:
+      changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
+      raise KpnerfError(f"--resume: the config differs from the run's ({', '.join(changed)})")
+  data = _dyn_data(enc, cfg)
+  norm = Normaliser.fit(*transitions(enc, "train"))
+  model = build_dynamics(cfg, enc["meta"]["dim"])
+  tx = make_optimizer(cfg)
+  state = initial_state(model, cfg, tx, norm, enc["action"].shape[-1])
+  out.mkdir(parents=True, exist_ok=True)
+  if not (out / ENCODING).exists():
+    save_encoding(out / ENCODING, enc)
+  ckpt.write_json(out / ckpt.CONFIG, resolved)
+  mgr = ckpt.manager(out)
+  start = 0
+  if resume and mgr.latest_step() is not None:
+    state, start = ckpt.restore(mgr, state)
+  ckpt.truncate_metrics(out, start)
+  step_fn = make_train_step(model, cfg, tx)
+  end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
+  bar = tqdm(total=cfg.steps, initial=start, desc=f"train-dyn {enc['meta']['model']}", unit="step",
+             disable=not progress, file=sys.stderr, dynamic_ncols=True)
+  row, pending, last_good, step = {}, [], start, start
+  t_last, s_last = time.perf_counter(), start
+  try:
+    while step < end:
+      state, stats = step_fn(state, data)
+      step += 1
+      pending.append(stats)
+      if step % cfg.log_every == 0 or step == end:
+        host = jax.device_get(pending)
+        pending = []
+        finite = np.array([np.isfinite(s["train/loss"]) and np.isfinite(s["train/grad_norm"]) for s in host])
+        if not np.all(finite):
+          bad = step - len(host) + int(np.argmin(finite))
+          raise KpnerfError(f"non-finite loss or gradient at step {bad + 1}; training stopped, the last "
+                            f"good checkpoint (step {last_good}) is intact in {out / 'checkpoints'}")
+        now = time.perf_counter()
+        rate = (step - s_last) / max(now - t_last, 1e-9)
+        t_last, s_last = now, step
+        row = {k: float(np.mean([s[k] for s in host])) for k in host[-1]}
+        row.update({"step": step, "perf/steps_per_s": rate, "perf/windows_per_s": rate * cfg.batch})
+        ckpt.append_metrics(out, row)
+        bar.set_postfix(loss=f"{row['train/loss']:.4f}", val=f"{row['val/loss']:.4f}", steps_s=f"{rate:,.0f}")
+        bar.update(step - bar.n)
+        if step % cfg.ckpt_every == 0 or step == end:
+          ckpt.save(mgr, step, state)
+          last_good = step
+  finally:
+    bar.close()
+    mgr.close()
+  return row
+
+
+def load_dyn(dyn: str | os.PathLike, step: int | None = None):
+  """(cfg, model, params, norm, saved config dict) of a train-dyn run folder."""
+  dyn = pathlib.Path(dyn)
+  saved = ckpt.read_json(dyn / ckpt.CONFIG, "train-dyn run")
+  if saved.get("kind") != "train-dyn":
+    raise KpnerfError(f"{dyn} is not a train-dyn run")
+  cfg = config_lib.from_dict(DynConfig, saved["config"])
+  model = build_dynamics(cfg, saved["dim"])
+  zero = Normaliser(*(jnp.zeros((n,)) for n in (saved["dim"], saved["dim"], 3, 3, saved["dim"], saved["dim"])))
+  state = initial_state(model, cfg, make_optimizer(cfg), zero)
+  mgr = ckpt.manager(dyn)
+  try:
+    state, _ = ckpt.restore(mgr, state, step)
+  finally:
+    mgr.close()
+  return cfg, model, state.params, state.norm, saved
