@@ -164,6 +164,42 @@ def cmd_eval_video(args) -> int:
   return 0
 
 
+def cmd_train_vae(args) -> int:
+  from kpnerf_jax import config
+  from kpnerf_jax.train.vae import train_vae
+
+  cfg = config.vae_config(args.preset, steps=args.steps, latent=args.latent, batch=args.batch, seed=args.seed)
+  row = train_vae(cfg, args.data, args.out, resume=args.resume, progress=not args.quiet)
+  print(f"trained {args.out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.1f}, "
+        f"reconstruction MSE {row.get('train/recon_mse', float('nan')):.5f}, "
+        f"{row.get('perf/images_per_s', 0):,.0f} images/s")
+  return 0
+
+
+def cmd_eval_mpc(args) -> int:
+  from kpnerf_jax import config
+  from kpnerf_jax.control.mpc import evaluate_mpc
+
+  cfg = config.mpc_config(args.preset, trials=args.trials, steps=args.steps, seed=args.seed,
+                          cem_population=args.population, cem_iterations=args.iterations,
+                          cem_horizon=args.horizon, cem_cost=args.cost)
+  out = pathlib.Path(args.out)
+  res = evaluate_mpc(args.env, args.method, cfg, args.data, run=args.run, dyn=args.dyn,
+                     gif=None if args.no_gif else out.with_suffix(".gif"))
+  res["config"] = config.to_dict(cfg)
+  write_json(out, res)
+  line = (f"{args.env} {args.method}: success {100 * res['success_rate']:.0f}% of {res['trials']} trials "
+          f"(95% CI {100 * res['success_ci95'][0]:.0f}-{100 * res['success_ci95'][1]:.0f}%)")
+  if "success_rate_strict" in res:
+    line += f", {100 * res['success_rate_strict']:.0f}% within 5 cm"
+  line += (f"; final error {res['final_error_mean']:.3f} {res['error_unit'].split()[0]} (from "
+           f"{res['initial_error_mean']:.3f}); {1000 * res['s_per_control_step']:.1f} ms per control step "
+           f"for all trials")
+  print(line)
+  print(f"wrote {out}" + ("" if args.no_gif else f" and {out.with_suffix('.gif')}"))
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = _Parser(prog="kpnerf", description="Keypoint-conditioned NeRF, dynamics and MPC in JAX.")
   sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
@@ -271,6 +307,43 @@ def build_parser() -> argparse.ArgumentParser:
   v.add_argument("--out", help="JSON path (default DYN/video_<split>.json); the strip goes beside it")
   v.add_argument("--quiet", action="store_true", help="no progress bar")
   v.set_defaults(fn=cmd_eval_video)
+
+  a = sub.add_parser("train-vae", help="train the 2-D VAE baseline on fixed-camera frames",
+                      description="A variational autoencoder of a dataset's fixed-camera images (the "
+                      "paper's 2-D baseline); its mean latent is the representation for train-dyn and "
+                      "eval-mpc --method vae.")
+  a.add_argument("--data", required=True, help="dataset folder (the single-view one, say)")
+  a.add_argument("--out", required=True, help="run folder")
+  a.add_argument("--preset", default="tiny", help="tiny (CPU) or paper")
+  a.add_argument("--steps", type=int, help="training steps (default: the preset's)")
+  a.add_argument("--latent", type=int, help="latent size (default 18, as many numbers as 6 keypoints)")
+  a.add_argument("--batch", type=int, help="images per step")
+  a.add_argument("--seed", type=int, help="random seed")
+  a.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+  a.add_argument("--quiet", action="store_true", help="no progress bar")
+  a.set_defaults(fn=cmd_train_vae)
+
+  m = sub.add_parser("eval-mpc", help="image-goal MPC with CEM: success rates over batched trials (Fig. 7)",
+                     description="Closed-loop trials, all under one vmap: a random start and goal, the goal "
+                     "image's representation as target, each step render -> encode -> CEM on the learned "
+                     "dynamics with the cost of eq. (9) -> the first action in MJX. Writes JSON and a "
+                     "Figure-6 rollout GIF beside it.")
+  m.add_argument("--env", default="block", help="task: block or door")
+  m.add_argument("--method", default="kpnerf", help="kpnerf | nerf | vae | oracle | random")
+  m.add_argument("--run", help="train-render run (kpnerf, nerf) or train-vae run (vae)")
+  m.add_argument("--dyn", help="train-dyn run on that run's representation")
+  m.add_argument("--data", required=True, help="a dataset of the task (sets image size and renderer)")
+  m.add_argument("--preset", default="tiny", help="tiny (4 trials x 10 steps) or paper (100 x 40)")
+  m.add_argument("--trials", type=int, help="trials, all batched (default: the preset's)")
+  m.add_argument("--steps", type=int, help="control steps per trial")
+  m.add_argument("--seed", type=int, help="random seed; same seed, same result")
+  m.add_argument("--population", type=int, help="CEM population")
+  m.add_argument("--iterations", type=int, help="CEM iterations")
+  m.add_argument("--horizon", type=int, help="CEM planning horizon")
+  m.add_argument("--cost", help="eq. (9) summed over the horizon (sum) or at its end (final)")
+  m.add_argument("--out", required=True, help="JSON path; the GIF goes beside it")
+  m.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
+  m.set_defaults(fn=cmd_eval_mpc)
 
   b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
                      description="sim: batched env-steps/s and rendered frames/s; render: train-render "

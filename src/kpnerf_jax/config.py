@@ -35,7 +35,7 @@ class EnvConfig:
   block_range: float = 0.15
   block_gap: float = 0.09
   # block: goals are the target block moved by this distance range, kept on the table.
-  goal_dist: tuple[float, float] = (0.05, 0.15)
+  goal_dist: tuple[float, float] = (0.12, 0.20)  # beyond the 0.10 m success radius
   goal_range: float = 0.2
   success_radius: float = 0.10  # paper: within 0.1 m
   success_radius_strict: float = 0.05  # Meta-World's push threshold
@@ -305,4 +305,100 @@ def dyn_config(preset: str = "tiny", **overrides: Any) -> DynConfig:
       raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
   if cfg.ckpt_every % cfg.log_every:
     raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+  return cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+  """`kpnerf train-vae`: the 2-D VAE baseline on fixed-camera images (Section III-C)."""
+
+  latent: int = 18  # as many numbers as 6 keypoints
+  beta: float = 1.0
+  sigma: float = 0.1  # the decoder's pixel noise: weight 1 / (2 sigma^2) on the squared error
+  batch: int = 16
+  steps: int = 600
+  lr: float = 1e-3
+  warmup: int = 50
+  final_lr_fraction: float = 0.1
+  grad_clip: float = 1.0
+  seed: int = 0
+  log_every: int = 50
+  ckpt_every: int = 300
+
+
+VAE_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(),
+    "paper": dict(batch=64, steps=10_000, lr=5e-4, warmup=500, log_every=500, ckpt_every=5000),
+}
+
+
+def vae_config(preset: str = "tiny", **overrides: Any) -> VAEConfig:
+  _check_preset(preset)
+  cfg = replace(VAEConfig(**VAE_PRESETS[preset]), **overrides)
+  for name in ("latent", "batch", "steps", "log_every", "ckpt_every"):
+    if getattr(cfg, name) <= 0:
+      raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+  if cfg.ckpt_every % cfg.log_every:
+    raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+  return cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class CEMConfig:
+  """The cross-entropy method over action sequences (horizon, 3) in [low, high]."""
+
+  population: int = 32
+  elites: int = 4
+  iterations: int = 2
+  horizon: int = 4
+  init_std: float = 0.7
+  min_std: float = 0.05
+  smoothing: float = 0.1  # mean/std <- smoothing * old + (1 - smoothing) * elites'
+  cost: str = "sum"  # eq. (9) summed over the horizon ("sum") or at its end ("final")
+  low: float = -1.0
+  high: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+  """`kpnerf eval-mpc`: image-goal MPC trials, all batched under one vmap."""
+
+  cem: CEMConfig = CEMConfig()
+  trials: int = 4
+  steps: int = 10  # control steps per trial
+  seed: int = 0
+  # The oracle plans with the MJX simulator itself: fewer samples keep it affordable.
+  oracle_population: int = 16
+  oracle_iterations: int = 2
+  oracle_reach_weight: float = 0.1  # its cost adds this x (hand to object distance)^2
+
+
+MPC_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(),
+    # Fig. 7: 100 trials x 40 control steps.
+    "paper": dict(trials=100, steps=40, oracle_population=64, oracle_iterations=3,
+                  cem=CEMConfig(population=256, elites=25, iterations=4, horizon=10)),
+}
+MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")
+
+
+def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
+  _check_preset(preset)
+  base = MPCConfig(**MPC_PRESETS[preset])
+  cem_over = {k[len("cem_"):]: overrides.pop(k) for k in list(overrides) if k.startswith("cem_")}
+  cfg = replace(base, **overrides)
+  cfg = dataclasses.replace(cfg, cem=replace(cfg.cem, **cem_over))
+  c = cfg.cem
+  for name, v in (("trials", cfg.trials), ("steps", cfg.steps), ("population", c.population),
+                  ("elites", c.elites), ("iterations", c.iterations), ("horizon", c.horizon),
+                  ("oracle-population", cfg.oracle_population), ("oracle-iterations", cfg.oracle_iterations)):
+    if v <= 0:
+      raise KpnerfError(f"--{name} must be positive, got {v}")
+  if c.elites > c.population or c.elites > cfg.oracle_population:
+    raise KpnerfError(f"--elites ({c.elites}) must not exceed the population ({c.population}, oracle "
+                      f"{cfg.oracle_population})")
+  if c.cost not in ("sum", "final"):
+    raise KpnerfError(f"unknown CEM cost {c.cost!r}; choose sum or final")
+  if not c.low < c.high:
+    raise KpnerfError(f"action bounds must satisfy low < high, got [{c.low}, {c.high}]")
   return cfg

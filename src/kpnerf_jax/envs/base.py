@@ -108,6 +108,10 @@ class Env(abc.ABC):
   def success(self, state: State, goal: jax.Array) -> dict[str, jax.Array]:
     """{'success': bool, 'error': distance to the goal, ...} by the paper's criteria."""
 
+  def reach_point(self, state: State) -> jax.Array:
+    """Where the hand must go to act on the task's object (the oracle planner's shaping term)."""
+    return state.truth["hand_pos"]
+
   @abc.abstractmethod
   def exploration_aims(self, key: jax.Array, state: State) -> tuple[jax.Array, jax.Array]:
     """(pre-push point, push-through point) for a directed push at a random object."""

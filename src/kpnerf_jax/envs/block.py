@@ -52,7 +52,8 @@ class BlockEnv(Env):
             "block_quat": data.xquat[self.block_body]}
 
   def sample_goal(self, key: jax.Array, state: State) -> jax.Array:
-    """A target-block position 5-15 cm from where it is, on the table, clear of the other block."""
+    """A target-block position `goal_dist` from where it is (further than the success radius,
+    so no trial starts solved), on the table, clear of the other block."""
     k_ang, k_dist = jax.random.split(key)
     pos = state.truth["block_pos"]
     ang = jax.random.uniform(k_ang, (16,), minval=-jnp.pi, maxval=jnp.pi)
@@ -60,8 +61,9 @@ class BlockEnv(Env):
     g = self.cfg.goal_range
     cand = jnp.clip(pos[0, :2] + dist[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1), -g, g)
     clear = jnp.linalg.norm(cand - pos[1, :2], axis=-1) >= self.cfg.block_gap
-    best = jnp.where(clear.any(), jnp.argmax(clear), 0)
-    return jnp.concatenate([cand[best], jnp.array([HALF])])
+    far = jnp.linalg.norm(cand - pos[0, :2], axis=-1) >= self.cfg.goal_dist[0] - 1e-6  # not clipped short
+    score = 2 * (clear & far) + clear  # clear and far, else clear, else the first
+    return jnp.concatenate([cand[jnp.argmax(score)], jnp.array([HALF])])
 
   def goal_state(self, state: State, goal: jax.Array) -> State:
     adr = int(self.block_qadr[0])
@@ -73,6 +75,9 @@ class BlockEnv(Env):
     error = jnp.linalg.norm(state.truth["block_pos"][0] - goal)
     return {"success": error < self.cfg.success_radius,
             "success_strict": error < self.cfg.success_radius_strict, "error": error}
+
+  def reach_point(self, state: State) -> jax.Array:
+    return state.truth["block_pos"][0]
 
   def exploration_aims(self, key: jax.Array, state: State) -> tuple[jax.Array, jax.Array]:
     k_block, k_dir = jax.random.split(key)

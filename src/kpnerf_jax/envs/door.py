@@ -45,6 +45,11 @@ class DoorEnv(Env):
     error = jnp.abs(state.truth["door_angle"] - goal)
     return {"success": error < self.cfg.door_tolerance, "error": error}
 
+  def reach_point(self, state: State) -> jax.Array:
+    """The middle of the panel's front face, towards its free edge."""
+    rot, origin = state.data.xmat[self.door_body], state.data.xpos[self.door_body]
+    return origin + rot @ jnp.array([0.7 * WIDTH, -FRONT, 0.0]) + jnp.array([0.0, 0.0, 0.1])
+
   def exploration_aims(self, key: jax.Array, state: State) -> tuple[jax.Array, jax.Array]:
     """Points in front of and behind the panel's front face, at a random width and height."""
     k_u, k_z = jax.random.split(key)

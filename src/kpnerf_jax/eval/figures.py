@@ -1,4 +1,5 @@
-"""Pictures a person looks at: dataset contact sheets (more figures come with later stages)."""
+"""Pictures a person looks at: contact sheets, Figure-3 grids, Figure-4 curves and Figure-5 strips,
+Figure-6 rollout GIFs and Figure-7 bars."""
 
 from __future__ import annotations
 
@@ -135,4 +136,107 @@ def video_curves(curves: dict[str, dict[str, list[float]]], out: str | os.PathLi
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
   fig.suptitle(title, fontsize=9)
+  return save_figure(fig, out)
+
+
+def _upscale(img: np.ndarray, k: int) -> np.ndarray:
+  return np.repeat(np.repeat(img, k, axis=0), k, axis=1)
+
+
+def _mark(img: np.ndarray, uv: np.ndarray, k: int) -> np.ndarray:
+  """Draws keypoints (n, 2) of an image upscaled by k as small coloured squares."""
+  out = img.copy()
+  S = img.shape[0]
+  r = max(1, k)
+  for j, (u, v) in enumerate(np.asarray(uv)):
+    x, y = int(u * k), int(v * k)
+    if 0 <= x < S and 0 <= y < S:
+      out[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1] = (KP_COLOURS[j % 10] * 255).astype(np.uint8)
+  return out
+
+
+def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str | os.PathLike,
+                    title: str = "", trial: int = 0, side_seed: int = 7) -> pathlib.Path:
+  """Figure-6-style rollout of one trial as a GIF: the fixed-camera observation at each step,
+  beside a view from another camera (the field's render with the keypoints projected for
+  KP-NeRF and NeRF, the simulator's picture otherwise), and the goal image at the end."""
+  import imageio.v2 as imageio
+  import jax
+  import jax.numpy as jnp
+
+  from kpnerf_jax.config import CameraConfig, from_dict
+  from kpnerf_jax.data.rollout import fixed_camera, make_frame_renderer, moving_cameras
+  from kpnerf_jax.envs.camera import camera_to_world, project
+  from kpnerf_jax.envs.raycast import GeomPoses, raycaster
+  from kpnerf_jax.eval.render_eval import geom_poses_from_qpos, make_chunk_renderer, render_image
+  from kpnerf_jax.models.scene import KEYPOINT_MODELS
+
+  qpos = np.concatenate([out["qpos0"][trial][None], out["traj"]["qpos"][trial]])
+  xpos, xmat = geom_poses_from_qpos(env, qpos)
+  draw = make_frame_renderer(raycaster(env, render_cfg), size)
+  cam_f = fixed_camera(env)
+  cam_side = moving_cameras(from_dict(CameraConfig, ds.meta["config"]["camera"]), jax.random.PRNGKey(side_seed), 1)
+  batch = lambda cam, n: jax.tree.map(lambda a: jnp.broadcast_to(a[0], (n,) + a.shape[1:]), cam)
+  T = len(qpos)
+  poses = GeomPoses(xpos=jnp.asarray(xpos), xmat=jnp.asarray(xmat))
+  fixed = np.asarray(draw(poses, jax.tree.map(lambda a: jnp.broadcast_to(a, (T,) + a.shape), cam_f))[0])
+  side = np.asarray(draw(poses, batch(cam_side, T))[0])
+  k = max(1, 128 // size)
+  enc = getattr(method, "encoder", None)
+  scene = getattr(enc, "scene", None)
+  frames = []
+  goal = (np.clip(out["goal_image"][trial], 0, 1) * 255).astype(np.uint8)
+  if scene is not None:
+    from kpnerf_jax.train.dynamics import condition
+    K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
+    c2w = camera_to_world(jax.tree.map(lambda a: a[0], cam_side))
+    chunk = make_chunk_renderer(scene)
+    zs = np.asarray(out["traj"]["z"][trial])
+  for t in range(T):
+    obs = _upscale(fixed[t], k)
+    if scene is not None:
+      z = zs[min(t, len(zs) - 1)]  # the encoding of observation t (the last one: of t - 1)
+      img = render_image(chunk, enc.params, condition(scene, jnp.asarray(z)), K_m, c2w, size, 4096)
+      view = _upscale((np.clip(img, 0, 1) * 255).astype(np.uint8), k)
+      if scene.cfg.model in KEYPOINT_MODELS:
+        uv, _ = project(jnp.asarray(z.reshape(-1, 3)), K_m, c2w)
+        view = _mark(view, np.asarray(uv), k)
+    else:
+      view = _upscale(side[t], k)
+    gap = np.full((obs.shape[0], 4, 3), 255, np.uint8)
+    frames.append(np.concatenate([obs, gap, view, gap, _upscale(goal, k)], axis=1))
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.gif")
+  imageio.mimsave(tmp, frames, duration=0.15, loop=0)
+  tmp.replace(path)
+  return path
+
+
+def success_bars(results: dict[str, dict[str, dict]], out: str | os.PathLike = "figure7.png",
+                 paper: dict[str, dict[str, float]] | None = None) -> pathlib.Path:
+  """Figure-7-style bar chart: success rate per method per task with 95% intervals (and the
+  paper's bars, hatched, where it reports the method). `results[task][method]` holds
+  success_rate and success_ci95."""
+  tasks = list(results)
+  methods = sorted({m for t in tasks for m in results[t]},
+                   key=lambda m: ("kpnerf", "nerf", "vae", "oracle", "random").index(m) if m in
+                   ("kpnerf", "nerf", "vae", "oracle", "random") else 99)
+  fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
+  for ax, task in zip(axes[0], tasks):
+    x = np.arange(len(methods))
+    rates = [results[task].get(m, {}).get("success_rate", np.nan) for m in methods]
+    ci = np.array([results[task].get(m, {}).get("success_ci95", (np.nan, np.nan)) for m in methods])
+    err = np.stack([np.array(rates) - ci[:, 0], ci[:, 1] - np.array(rates)])
+    ax.bar(x - 0.18 if paper else x, rates, 0.36 if paper else 0.6, yerr=err, capsize=3, label="kpnerf-jax",
+           color=[plt.cm.tab10(i) for i in range(len(methods))])
+    if paper:
+      pr = [paper.get(task, {}).get(m, np.nan) for m in methods]
+      ax.bar(x + 0.18, pr, 0.36, color="white", edgecolor="grey", hatch="//", label="paper")
+      ax.legend(fontsize=7)
+    ax.set_xticks(x, methods, fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("success rate")
+    ax.set_title(task)
+    ax.grid(axis="y", alpha=0.3)
   return save_figure(fig, out)

@@ -16,6 +16,7 @@ training-set normaliser inside them), metrics.jsonl and the encoding it was trai
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -73,39 +74,68 @@ def make_encode_fn(model: SceneModel) -> Callable:
 
 def check_compatible(run: str | os.PathLike, ds: store.Dataset) -> None:
   """The dataset must show the task, image size and fixed camera the run was trained on (checked
-  when the run's training data is still where it was)."""
-  saved = ckpt.read_json(pathlib.Path(run) / ckpt.CONFIG, "train-render run")
+  against the run's training data when it is still where it was)."""
+  saved = ckpt.read_json(pathlib.Path(run) / ckpt.CONFIG, "run")
   src = pathlib.Path(saved.get("data", ""))
   if not (src / store.META).exists():
     return
   trained = store.load(src, verify=False).meta
   for what, a, b in (("task", trained["config"]["env"], ds.meta["config"]["env"]),
-                     ("image size", trained["image_size"], ds.meta["image_size"]),
-                     ("fixed camera", trained["cameras"]["fixed"], ds.meta["cameras"]["fixed"])):
+                     ("image size", trained["image_size"], ds.meta["image_size"])):
     if a != b:
-      raise KpnerfError(f"{ds.path} does not match the run's training data: {what} "
-                        f"{b if what != 'fixed camera' else '(differs)'} vs {a if what != 'fixed camera' else ''}".rstrip())
+      raise KpnerfError(f"{ds.path} does not match the run's training data: {what} {b} vs {a}")
+  if trained["cameras"]["fixed"] != ds.meta["cameras"]["fixed"]:
+    raise KpnerfError(f"{ds.path} does not match the run's training data: the fixed camera differs")
+
+
+@dataclasses.dataclass(frozen=True)
+class Encoder:
+  """A run's image -> z map: `encode(params, image (S, S, 3) in [0, 1]) -> z (D,)`, pure."""
+
+  kind: str  # kpnerf | kpnerf_nolocal | nerf | nerf_lowdim | vae
+  encode: Callable
+  params: Any
+  step: int
+  size: int
+  scene: SceneModel | None = None  # the render model (None for the VAE)
+  vae: Any = None
+
+
+def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
+  """The encoder of a train-render or train-vae run, for images like those of `ds`."""
+  saved = ckpt.read_json(pathlib.Path(run) / ckpt.CONFIG, "train-render or train-vae run")
+  check_compatible(run, ds)
+  size = int(ds.meta["image_size"])
+  if saved.get("kind") == "train-vae":
+    from kpnerf_jax.train.vae import load_vae
+
+    _, vae, params, step, _ = load_vae(run)
+    return Encoder("vae", lambda p, im: vae.apply(p, im, method=type(vae).encode)[0], params, step, size, vae=vae)
+  from kpnerf_jax.train.render import load_run
+
+  cfg, model, params, step = load_run(run, ds)
+  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  kind = cfg.field.model
+
+  def encode(p, image):
+    return representation(kind, model.apply(p, image, K, c2w, method=SceneModel.encode))
+
+  return Encoder(kind, encode, params, step, size, scene=model)
 
 
 def encode_dataset(run: str | os.PathLike, data_dir: str | os.PathLike, batch: int = 64,
                    progress: bool = True) -> dict[str, Any]:
-  """z of every fixed-camera frame of `data_dir` under the encoder of train-render `run`.
-
-  Returns {'z' (N, D), 'action', 'episode', 'step', 'moved', truth arrays..., 'meta'}.
-  """
-  from kpnerf_jax.train.render import load_run
-
+  """z of every fixed-camera frame of `data_dir` under the encoder of `run` (train-render or
+  train-vae). Returns {'z' (N, D), 'action', 'episode', 'step', 'moved', truth arrays..., 'meta'}."""
   ds = store.load(data_dir)
-  check_compatible(run, ds)
-  cfg, model, params, step = load_run(run, ds)
-  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
-  fn = make_encode_fn(model)
+  enc_ = load_encoder(run, ds)
+  fn = jax.jit(jax.vmap(enc_.encode, in_axes=(None, 0)))
   images = ds["fixed_rgb"]
   z = None
-  bar = tqdm(total=len(images), desc=f"encode {cfg.field.model}", unit="frame", disable=not progress,
+  bar = tqdm(total=len(images), desc=f"encode {enc_.kind}", unit="frame", disable=not progress,
              file=sys.stderr, dynamic_ncols=True)
   for start, count, idx in padded_chunks(len(images), batch):
-    out = np.asarray(fn(params, jnp.asarray(images[idx], jnp.float32) / 255.0, K, c2w))[:count]
+    out = np.asarray(fn(enc_.params, jnp.asarray(images[idx], jnp.float32) / 255.0))[:count]
     if z is None:
       z = np.empty((len(images), out.shape[-1]), np.float32)
     z[start:start + count] = out
@@ -114,7 +144,7 @@ def encode_dataset(run: str | os.PathLike, data_dir: str | os.PathLike, batch: i
   enc = {"z": z, "action": np.asarray(ds["action"]), "episode": np.asarray(ds["episode"]),
          "step": np.asarray(ds["step"]), "moved": np.asarray(ds["moved"])}
   enc.update({k: np.asarray(ds[k]) for k in TRUTH_KEYS if k in ds.arrays})
-  enc["meta"] = {"run": str(pathlib.Path(run).resolve()), "run_step": step, "model": cfg.field.model,
+  enc["meta"] = {"run": str(pathlib.Path(run).resolve()), "run_step": enc_.step, "model": enc_.kind,
                  "data": str(pathlib.Path(data_dir).resolve()), "env": ds.meta["config"]["env"],
                  "dim": int(z.shape[-1]), "splits": ds.meta["splits"],
                  "episode_steps": int(ds.meta["config"]["steps"]),

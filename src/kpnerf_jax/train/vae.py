@@ -1,0 +1,164 @@
+"""`kpnerf train-vae`: the 2-D VAE baseline (Section III-C) on a dataset's fixed-camera frames.
+
+One jitted step samples a batch of train-split frames on the device (keys from (seed, step), so
+a resumed run repeats the uninterrupted one), takes the negative ELBO of `models.vae` and an
+Adam step. The run folder is like train-render's: config.json, orbax checkpoints, metrics.jsonl.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import sys
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from tqdm.auto import tqdm
+
+from kpnerf_jax import config as config_lib
+from kpnerf_jax.config import VAEConfig
+from kpnerf_jax.data import store
+from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.models.vae import VAE, kl_divergence
+from kpnerf_jax.train import checkpoint as ckpt
+
+
+@struct.dataclass
+class VAEState:
+  step: jax.Array
+  params: Any
+  opt_state: Any
+
+
+def build_vae(cfg: VAEConfig, size: int) -> VAE:
+  if size % 8:
+    raise KpnerfError(f"the VAE needs an image size that is a multiple of 8, got {size}")
+  return VAE(size=size, latent=cfg.latent)
+
+
+def make_optimizer(cfg: VAEConfig) -> optax.GradientTransformation:
+  sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
+                                             end_value=cfg.lr * cfg.final_lr_fraction)
+  tx = optax.adam(sched)
+  return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
+
+
+def initial_state(model: VAE, cfg: VAEConfig, tx: optax.GradientTransformation) -> VAEState:
+  img = jnp.zeros((model.size, model.size, 3))
+  params = model.init(jax.random.PRNGKey(cfg.seed), img, jax.random.PRNGKey(0))
+  return VAEState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+
+
+def elbo_loss(model: VAE, cfg: VAEConfig, params: Any, images: jax.Array, key: jax.Array):
+  out = model.apply(params, images, key)
+  rec = jnp.sum((out["recon"] - images) ** 2, axis=(-1, -2, -3)) / (2 * cfg.sigma ** 2)
+  kl = kl_divergence(out["mu"], out["logvar"])
+  mse = jnp.mean((out["recon"] - images) ** 2)
+  return jnp.mean(rec + cfg.beta * kl), {"train/recon_mse": mse, "train/kl": jnp.mean(kl)}
+
+
+def make_train_step(model: VAE, cfg: VAEConfig, tx: optax.GradientTransformation) -> Callable:
+  base_key = jax.random.PRNGKey(cfg.seed + 1)
+
+  def step(state: VAEState, images_u8: jax.Array):
+    k_pick, k_z = jax.random.split(jax.random.fold_in(base_key, state.step))
+    pick = jax.random.randint(k_pick, (cfg.batch,), 0, images_u8.shape[0])
+    images = images_u8[pick].astype(jnp.float32) / 255.0
+    (loss, stats), grads = jax.value_and_grad(lambda p: elbo_loss(model, cfg, p, images, k_z), has_aux=True)(
+        state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    stats.update({"train/loss": loss, "train/grad_norm": optax.global_norm(grads)})
+    return state.replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
+                         opt_state=opt_state), stats
+
+  return jax.jit(step, donate_argnums=0)
+
+
+def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
+              progress: bool = True, stop_after: int | None = None) -> dict[str, Any]:
+  """Trains (or resumes) a VAE run in folder `out`; returns the last metrics row."""
+  out = pathlib.Path(out)
+  ds = store.load(data_dir)
+  resolved = json.loads(json.dumps({"kind": "train-vae", "config": config_lib.to_dict(cfg),
+                                    "data": str(pathlib.Path(data_dir).resolve()),
+                                    "image_size": ds.meta["image_size"], "env": ds.meta["config"]["env"],
+                                    "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}))
+  has_run = (out / ckpt.CONFIG).exists()
+  if resume:
+    if not has_run:
+      raise KpnerfError(f"--resume: {out} holds no run to resume")
+    saved = ckpt.read_json(out / ckpt.CONFIG, "train-vae run")
+    if saved != resolved:
+      changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
+      raise KpnerfError(f"--resume: the config differs from the run's ({', '.join(changed)})")
+  elif out.exists() and any(out.iterdir()):
+    raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
+  model = build_vae(cfg, ds.meta["image_size"])
+  tx = make_optimizer(cfg)
+  state = initial_state(model, cfg, tx)
+  images = jnp.asarray(ds["fixed_rgb"][ds.split("train")])
+  out.mkdir(parents=True, exist_ok=True)
+  ckpt.write_json(out / ckpt.CONFIG, resolved)
+  mgr = ckpt.manager(out)
+  start = 0
+  if resume and mgr.latest_step() is not None:
+    state, start = ckpt.restore(mgr, state)
+  ckpt.truncate_metrics(out, start)
+  step_fn = make_train_step(model, cfg, tx)
+  end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
+  bar = tqdm(total=cfg.steps, initial=start, desc="train-vae", unit="step", disable=not progress,
+             file=sys.stderr, dynamic_ncols=True)
+  row, pending, last_good, step = {}, [], start, start
+  t_last, s_last = time.perf_counter(), start
+  try:
+    while step < end:
+      state, stats = step_fn(state, images)
+      step += 1
+      pending.append(stats)
+      if step % cfg.log_every == 0 or step == end:
+        host = jax.device_get(pending)
+        pending = []
+        finite = np.array([np.isfinite(s["train/loss"]) and np.isfinite(s["train/grad_norm"]) for s in host])
+        if not np.all(finite):
+          bad = step - len(host) + int(np.argmin(finite))
+          raise KpnerfError(f"non-finite loss or gradient at step {bad + 1}; training stopped, the last "
+                            f"good checkpoint (step {last_good}) is intact in {out / 'checkpoints'}")
+        now = time.perf_counter()
+        rate = (step - s_last) / max(now - t_last, 1e-9)
+        t_last, s_last = now, step
+        row = {k: float(np.mean([s[k] for s in host])) for k in host[-1]}
+        row.update({"step": step, "perf/steps_per_s": rate, "perf/images_per_s": rate * cfg.batch})
+        ckpt.append_metrics(out, row)
+        bar.set_postfix(loss=f"{row['train/loss']:.1f}", mse=f"{row['train/recon_mse']:.4f}",
+                        img_s=f"{row['perf/images_per_s']:,.0f}")
+        bar.update(step - bar.n)
+        if step % cfg.ckpt_every == 0 or step == end:
+          ckpt.save(mgr, step, state)
+          last_good = step
+  finally:
+    bar.close()
+    mgr.close()
+  return row
+
+
+def load_vae(run: str | os.PathLike, step: int | None = None):
+  """(cfg, model, params, step, saved config dict) of a train-vae run folder."""
+  run = pathlib.Path(run)
+  saved = ckpt.read_json(run / ckpt.CONFIG, "train-vae run")
+  if saved.get("kind") != "train-vae":
+    raise KpnerfError(f"{run} is not a train-vae run")
+  cfg = config_lib.from_dict(VAEConfig, saved["config"])
+  model = build_vae(cfg, saved["image_size"])
+  state = initial_state(model, cfg, make_optimizer(cfg))
+  mgr = ckpt.manager(run)
+  try:
+    state, got = ckpt.restore(mgr, state, step)
+  finally:
+    mgr.close()
+  return cfg, model, state.params, got, saved

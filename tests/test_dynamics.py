@@ -1,0 +1,466 @@
+"""F_dyn (eq. 8), train-dyn and eval-video: a known linear system, the loss and rollout against
+hand-written loops, representation shapes, resume, NaN guard, one trace, window boundaries, and
+the encode -> train-dyn -> eval-video CLI chain on the tiny dataset."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kpnerf_jax import KpnerfError
+from kpnerf_jax.cli import main
+from kpnerf_jax.config import dyn_config, render_config
+from kpnerf_jax.data.store import load
+from kpnerf_jax.models.dynamics import Dynamics, Normaliser, multistep_loss, predict, rollout
+from kpnerf_jax.models.scene import SceneModel
+from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train import dynamics as dyn_lib
+from kpnerf_jax.train import render as render_lib
+
+# A render model small enough for a CPU test (as in test_train_render.py).
+SMALL = dict(frames_per_step=2, rays_per_frame=32, log_every=10, ckpt_every=10, warmup=10,
+             field_width=32, field_depth=2, field_pos_freqs=3, field_kp_freqs=2, field_view_freqs=1,
+             field_encoder_features=(8, 8), field_encoder_strides=(1, 2), field_n_samples=12)
+MODELS = ("kpnerf", "kpnerf_nolocal", "nerf", "nerf_lowdim")
+D, A = 6, 3
+
+
+def small(model="kpnerf", **over):
+  return render_config(model, "tiny", **{**SMALL, **over})
+
+
+# --------------------------------------------------------------------------- a known system
+
+def linear_system(seed=0):
+  """A stable z_{t+1} = A z_t + B a_t: a rotation (Cayley transform of a skew matrix) times 0.95."""
+  rng = np.random.default_rng(seed)
+  S = rng.normal(size=(D, D)) * 0.3
+  S = S - S.T
+  Amat = 0.95 * np.linalg.solve(np.eye(D) - S, np.eye(D) + S)
+  Bmat = rng.normal(size=(D, A)) * 0.3
+  assert np.max(np.abs(np.linalg.eigvals(Amat))) < 0.96
+  return Amat, Bmat
+
+
+def encoding_of(z, action, order=None, splits=None):
+  """An encoding dict as `encode_dataset` writes it, of z (E, T, D) and actions (E, T, A);
+  `order` gives the episode id of each stored block (default 0..E-1)."""
+  E, T = z.shape[:2]
+  ids = np.arange(E) if order is None else np.asarray(order)
+  if splits is None:
+    n_test = n_val = max(1, E // 10)
+    splits = {"train": sorted(ids[:E - n_val - n_test].tolist()),
+              "val": sorted(ids[E - n_val - n_test:E - n_test].tolist()), "test": sorted(ids[E - n_test:].tolist())}
+  return {"z": z.reshape(E * T, -1).astype(np.float32), "action": action.reshape(E * T, -1).astype(np.float32),
+          "episode": np.repeat(ids, T).astype(np.int32), "step": np.tile(np.arange(T), E).astype(np.int32),
+          "moved": np.ones(E * T, bool),
+          "meta": {"splits": splits, "episode_steps": T, "model": "kpnerf", "run": "synthetic-run",
+                   "data": "synthetic-data", "env": "block", "dim": z.shape[-1], "run_step": 0,
+                   "data_sha": {"z": "0" * 64}}}
+
+
+def linear_encoding(episodes=200, T=20, seed=0):
+  Amat, Bmat = linear_system(seed)
+  rng = np.random.default_rng(seed + 1)
+  a = rng.uniform(-1, 1, (episodes, T, A))
+  z = np.zeros((episodes, T, D))
+  z[:, 0] = rng.normal(size=(episodes, D))
+  for t in range(T - 1):
+    z[:, t + 1] = z[:, t] @ Amat.T + a[:, t] @ Bmat.T
+  return encoding_of(z, a)
+
+
+@pytest.fixture(scope="module")
+def linear_npz(tmp_path_factory):
+  enc = linear_encoding()
+  path = tmp_path_factory.mktemp("enc") / "linear.npz"
+  dyn_lib.save_encoding(path, enc)
+  return path, enc
+
+
+def test_encoding_round_trips(linear_npz, tmp_path):
+  path, enc = linear_npz
+  back = dyn_lib.load_encoding(path)
+  assert back["meta"] == enc["meta"]
+  for k in ("z", "action", "episode", "step", "moved"):
+    np.testing.assert_array_equal(back[k], enc[k])
+  (tmp_path / "junk.npz").write_bytes(b"not a zip")
+  for bad, msg in ((tmp_path / "none.npz", "is not an encoding file"), (tmp_path / "junk.npz", "not a readable .npz")):
+    with pytest.raises(KpnerfError, match=msg):
+      dyn_lib.load_encoding(bad)
+
+
+def test_learns_a_known_linear_system(linear_npz, tmp_path):
+  path, enc = linear_npz
+  cfg = dyn_config("tiny", steps=4000, width=64, depth=2, lr=3e-3, log_every=500, ckpt_every=4000)
+  out = tmp_path / "lin"
+  # With encoding= the run and data arguments are only recorded (from the encoding's meta).
+  row = dyn_lib.train_dyn(cfg, "ignored-run", "ignored-data", out, progress=False, encoding=path)
+  assert row["step"] == 4000
+  rows = ckpt.read_metrics(out)
+  assert [r["step"] for r in rows] == list(range(500, 4001, 500))
+  assert rows[-1]["val/loss"] < 0.05 * rows[0]["val/loss"]
+  saved = json.loads((out / "config.json").read_text())
+  assert saved["run"] == "synthetic-run" and saved["data"] == "synthetic-data" and saved["dim"] == D
+  np.testing.assert_array_equal(dyn_lib.load_encoding(out / dyn_lib.ENCODING)["z"], enc["z"])
+
+  _, model, params, norm, _ = dyn_lib.load_dyn(out)
+  # The normaliser in the checkpoint is the train split's.
+  ref = Normaliser.fit(*dyn_lib.transitions(enc, "train"))
+  for k in ("z_mean", "z_std", "a_mean", "a_std", "dz_mean", "dz_std"):
+    np.testing.assert_allclose(np.asarray(getattr(norm, k)), np.asarray(getattr(ref, k)), rtol=1e-6)
+
+  H = cfg.horizon
+  held = enc["meta"]["splits"]["test"]
+  starts = dyn_lib.window_starts(enc, "test", H)
+  assert len(starts) == len(held) * (20 - H) and not set(held) & set(enc["meta"]["splits"]["train"])
+  z0, actions, targets = (np.asarray(x) for x in dyn_lib.gather_windows(
+      jnp.asarray(enc["z"]), jnp.asarray(enc["action"]), jnp.asarray(starts), H))
+  pred = np.asarray(jax.vmap(lambda z, a: rollout(model, params, norm, z, a))(z0, actions))
+  err = np.linalg.norm(pred - targets, axis=-1).mean(0)  # (H,)
+  naive = np.linalg.norm(targets - z0[:, None], axis=-1).mean(0)  # no change predicted
+  assert np.all(naive > 1.0), naive
+  ratio = err / naive
+  assert ratio[0] < 0.05 and ratio[-1] < 0.05, ratio
+  # One step from every held-out state (not only window starts).
+  t = dyn_lib.window_starts(enc, "test", 1)
+  one = np.asarray(jax.vmap(lambda z, a: predict(model, params, norm, z, a))(enc["z"][t], enc["action"][t]))
+  e1 = np.linalg.norm(one - enc["z"][t + 1], axis=-1).mean()
+  n1 = np.linalg.norm(enc["z"][t] - enc["z"][t + 1], axis=-1).mean()
+  assert e1 < 0.05 * n1, (e1, n1)
+
+
+# --------------------------------------------------------------------------- eq. (8) and rollout
+
+def random_model(seed=0, dim=D, width=16, depth=2):
+  """A Dynamics with every parameter random (the zero-initialised last layer too), a random
+  normaliser, and a random window."""
+  model = Dynamics(dim=dim, width=width, depth=depth)
+  params = model.init(jax.random.PRNGKey(seed), jnp.zeros(dim), jnp.zeros(A))
+  leaves, tree = jax.tree_util.tree_flatten(params)
+  keys = jax.random.split(jax.random.PRNGKey(seed + 1), len(leaves))
+  params = jax.tree_util.tree_unflatten(tree, [0.4 * jax.random.normal(k, l.shape) for k, l in zip(keys, leaves)])
+  rng = np.random.default_rng(seed)
+  f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
+  u = lambda *s: jnp.asarray(rng.uniform(0.2, 3.0, size=s), jnp.float32)
+  norm = Normaliser(z_mean=f(dim), z_std=u(dim), a_mean=f(A), a_std=u(A), dz_mean=0.1 * f(dim), dz_std=u(dim))
+  return model, params, norm
+
+
+def numpy_predict(params, norm, z, a, depth):
+  """predict re-derived in numpy (float64): whiten, ReLU MLP, unwhiten the change."""
+  p = {k: {n: np.asarray(v, np.float64) for n, v in layer.items()} for k, layer in params["params"].items()}
+  n = {k: np.asarray(getattr(norm, k), np.float64) for k in ("z_mean", "z_std", "a_mean", "a_std", "dz_mean", "dz_std")}
+  h = np.concatenate([(z - n["z_mean"]) / n["z_std"], (a - n["a_mean"]) / n["a_std"]])
+  for i in range(depth):
+    h = np.maximum(h @ p[f"hidden_{i}"]["kernel"] + p[f"hidden_{i}"]["bias"], 0.0)
+  out = h @ p["out"]["kernel"] + p["out"]["bias"]
+  return z + out * n["dz_std"] + n["dz_mean"]
+
+
+def test_multistep_loss_is_the_sum_of_whitened_squared_errors():
+  H, depth = 4, 2
+  model, params, norm = random_model(depth=depth)
+  rng = np.random.default_rng(5)
+  z0, actions, targets = rng.normal(size=D), rng.normal(size=(H, A)), rng.normal(size=(H, D))
+  loss, per_step = multistep_loss(model, params, norm, jnp.asarray(z0, jnp.float32),
+                                  jnp.asarray(actions, jnp.float32), jnp.asarray(targets, jnp.float32))
+  z, ref, ref_jax = z0, [], []
+  zj = jnp.asarray(z0, jnp.float32)
+  for h in range(H):
+    z = numpy_predict(params, norm, z, actions[h], depth)
+    zj = predict(model, params, norm, zj, jnp.asarray(actions[h], jnp.float32))
+    np.testing.assert_allclose(np.asarray(zj), z, rtol=1e-4, atol=1e-4)  # predict itself
+    ref.append(np.sum(((z - targets[h]) / np.asarray(norm.z_std, np.float64)) ** 2))
+    ref_jax.append(float(jnp.sum(jnp.square((zj - targets[h]) / norm.z_std))))
+  assert per_step.shape == (H,) and min(ref) > 0.1  # a non-trivial window
+  np.testing.assert_allclose(np.asarray(per_step), ref, rtol=1e-4)
+  np.testing.assert_allclose(np.asarray(per_step), ref_jax, rtol=1e-5)
+  np.testing.assert_allclose(float(loss), sum(ref), rtol=1e-4)
+  # Perturbing one target changes its step's term only.
+  bumped = targets.copy()
+  bumped[2, 1] += 1.0
+  _, per_bumped = multistep_loss(model, params, norm, jnp.asarray(z0, jnp.float32),
+                                 jnp.asarray(actions, jnp.float32), jnp.asarray(bumped, jnp.float32))
+  np.testing.assert_allclose(np.delete(np.asarray(per_bumped), 2), np.delete(np.asarray(per_step), 2), rtol=1e-6)
+  assert not np.isclose(float(per_bumped[2]), float(per_step[2]))
+
+
+def test_batch_loss_is_the_mean_over_windows():
+  model, params, norm = random_model(seed=3)
+  rng = np.random.default_rng(1)
+  z0, acts, tg = (jnp.asarray(rng.normal(size=s), jnp.float32) for s in ((5, D), (5, 3, A), (5, 3, D)))
+  loss, per_step = dyn_lib.batch_loss(model, params, norm, z0, acts, tg)
+  each = [multistep_loss(model, params, norm, z0[i], acts[i], tg[i]) for i in range(5)]
+  np.testing.assert_allclose(float(loss), np.mean([float(l) for l, _ in each]), rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(per_step), np.mean([np.asarray(p) for _, p in each], 0), rtol=1e-5)
+
+
+@pytest.mark.parametrize("H", [1, 7])
+def test_rollout_matches_a_loop_of_predict(H):
+  model, params, norm = random_model(seed=H)
+  rng = np.random.default_rng(H)
+  z0, actions = jnp.asarray(rng.normal(size=D), jnp.float32), jnp.asarray(rng.normal(size=(H, A)), jnp.float32)
+  z, loop = z0, []
+  for h in range(H):
+    z = predict(model, params, norm, z, actions[h])
+    loop.append(np.asarray(z))
+  for fn in (rollout, jax.jit(rollout, static_argnums=0)):
+    out = np.asarray(fn(model, params, norm, z0, actions))
+    assert out.shape == (H, D)
+    np.testing.assert_allclose(out, np.stack(loop), rtol=1e-5, atol=1e-5)
+  assert not np.allclose(loop[0], np.asarray(z0), atol=1e-3)  # the model moves z
+
+
+def test_a_fresh_model_predicts_the_mean_change():
+  model = Dynamics(dim=D, width=8, depth=2)
+  params = model.init(jax.random.PRNGKey(0), jnp.zeros(D), jnp.zeros(A))
+  _, _, norm = random_model()
+  z = jnp.arange(D, dtype=jnp.float32)
+  np.testing.assert_allclose(np.asarray(predict(model, params, norm, z, jnp.ones(A))),
+                             np.asarray(z + norm.dz_mean), rtol=1e-6)
+
+
+def test_normaliser_fit():
+  rng = np.random.default_rng(0)
+  z, a, dz = rng.normal(3.0, 2.0, (500, D)), rng.normal(size=(500, A)), rng.normal(0, 0.1, (500, D))
+  a[:, 1] = 0.5  # a constant action coordinate: std floored at eps, not 0
+  n = Normaliser.fit(z, a, dz)
+  np.testing.assert_allclose(np.asarray(n.z_mean), z.mean(0), rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(n.dz_std), dz.std(0), rtol=1e-5)
+  assert float(n.a_std[1]) == pytest.approx(1e-6) and float(n.a_mean[1]) == pytest.approx(0.5)
+  assert all(getattr(n, k).dtype == jnp.float32 for k in ("z_mean", "z_std", "a_std"))
+
+
+# --------------------------------------------------------------------------- windows
+
+def test_window_starts_stay_inside_one_episode_of_the_split():
+  E, T = 7, 6
+  rng = np.random.default_rng(0)
+  order = [4, 0, 6, 2, 5, 1, 3]  # episodes stored in blocks, not in id order
+  splits = {"train": [0, 2, 4, 6], "val": [1, 5], "test": [3]}
+  enc = encoding_of(rng.normal(size=(E, T, 2)), rng.normal(size=(E, T, A)), order=order, splits=splits)
+  ep, st = enc["episode"], enc["step"]
+  for split, episodes in splits.items():
+    for H in range(1, T):
+      t = dyn_lib.window_starts(enc, split, H)
+      assert t.dtype == np.int32 and len(t) == len(episodes) * (T - H), (split, H)
+      assert np.all(np.diff(t) > 0)
+      assert set(ep[t]) == set(episodes)
+      for h in range(1, H + 1):  # every frame of the window: same episode, consecutive steps
+        assert np.all(ep[t + h] == ep[t]) and np.all(st[t + h] == st[t] + h), (split, H, h)
+      # and every start that qualifies is there
+      want = [i for i in range(E * T) if ep[i] in episodes and st[i] + H <= T - 1]
+      assert t.tolist() == want
+  z0, acts, tg = dyn_lib.transitions(enc, "val")
+  t = dyn_lib.window_starts(enc, "val", 1)
+  np.testing.assert_array_equal(tg, enc["z"][t + 1] - enc["z"][t])
+  np.testing.assert_array_equal(acts, enc["action"][t])
+  H = 3
+  t = dyn_lib.window_starts(enc, "train", H)
+  g0, ga, gt = (np.asarray(x) for x in dyn_lib.gather_windows(jnp.asarray(enc["z"]), jnp.asarray(enc["action"]),
+                                                               jnp.asarray(t), H))
+  assert g0.shape == (len(t), 2) and ga.shape == (len(t), H, A) and gt.shape == (len(t), H, 2)
+  for i, s in enumerate(t):
+    np.testing.assert_array_equal(ga[i], enc["action"][s:s + H])
+    np.testing.assert_array_equal(gt[i], enc["z"][s + 1:s + H + 1])
+  with pytest.raises(KpnerfError, match="horizon 6 needs episodes of at least 7 frames"):
+    dyn_lib.window_starts(enc, "train", T)
+  with pytest.raises(KpnerfError, match="unknown split 'dev'"):
+    dyn_lib.window_starts(enc, "dev", 1)
+
+
+# --------------------------------------------------------------------------- training mechanics
+
+def quick(**over):
+  return dyn_config("tiny", **{**dict(steps=40, width=32, depth=2, batch=16, log_every=10, ckpt_every=20), **over})
+
+
+def test_resume_reproduces_the_uninterrupted_run(linear_npz, tmp_path):
+  path, _ = linear_npz
+  cfg = quick()
+  dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "straight", progress=False, encoding=path)
+  dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "killed", progress=False, encoding=path, stop_after=20)
+  assert [r["step"] for r in ckpt.read_metrics(tmp_path / "killed")] == [10, 20]
+  # A kill after step 20's checkpoint: a row of lost work and a torn line.
+  ckpt.append_metrics(tmp_path / "killed", {"step": 30, "train/loss": 123.0})
+  with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:
+    f.write('{"step": 31, "train/lo')
+  # Resumed without --encoding: the run's own encoded.npz is used.
+  dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "killed", resume=True, progress=False)
+  a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
+  assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
+  for key in ("train/loss", "val/loss", "train/grad_norm", "val/first_step_error", "val/last_step_error"):
+    np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-6, err_msg=key)
+  pa, pb = dyn_lib.load_dyn(tmp_path / "straight")[2], dyn_lib.load_dyn(tmp_path / "killed")[2]
+  jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6), pa, pb)
+  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config\)"):
+    dyn_lib.train_dyn(quick(lr=1e-2), "r", "d", tmp_path / "killed", resume=True, progress=False)
+  with pytest.raises(KpnerfError, match="exists; pass --resume"):
+    dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "killed", progress=False, encoding=path)
+  with pytest.raises(KpnerfError, match="holds no run to resume"):
+    dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "nothing", resume=True, progress=False, encoding=path)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_npz, tmp_path, monkeypatch):
+  path, _ = linear_npz
+  cfg = quick(ckpt_every=10)
+  run = tmp_path / "nan"
+  dyn_lib.train_dyn(cfg, "r", "d", run, progress=False, encoding=path, stop_after=10)
+  real = dyn_lib.multistep_loss
+
+  def poisoned(*a):
+    loss, per_step = real(*a)
+    return loss * jnp.nan, per_step
+
+  monkeypatch.setattr(dyn_lib, "multistep_loss", poisoned)
+  with pytest.raises(KpnerfError, match=r"non-finite loss or gradient at step 11.*last good checkpoint \(step 10\)"):
+    dyn_lib.train_dyn(cfg, "r", "d", run, resume=True, progress=False)
+  mgr = ckpt.manager(run)
+  assert mgr.all_steps() == [10]
+  mgr.close()
+  assert [r["step"] for r in ckpt.read_metrics(run)] == [10]
+
+
+def test_train_step_traces_once(linear_npz, tmp_path, monkeypatch):
+  path, _ = linear_npz
+  traced = []
+  real = dyn_lib.gather_windows
+
+  def counting(z, action, starts, horizon):
+    if isinstance(starts, jax.core.Tracer):  # inside the jitted step; _dyn_data's call is eager
+      traced.append(starts.shape)
+    return real(z, action, starts, horizon)
+
+  monkeypatch.setattr(dyn_lib, "gather_windows", counting)
+  row = dyn_lib.train_dyn(quick(steps=35), "r", "d", tmp_path / "once", progress=False, encoding=path)
+  assert row["step"] == 35
+  assert traced == [(16,)]
+
+
+# --------------------------------------------------------------------------- representations
+
+@pytest.mark.parametrize("kind", MODELS)
+def test_representation_and_condition_shapes(kind, tiny_dataset):
+  path, _ = tiny_dataset
+  ds = load(path)
+  cfg = small(kind)
+  model = render_lib.build_model(cfg, ds.meta)
+  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  params = render_lib.initial_state(model, cfg, render_lib.make_optimizer(cfg), ds.meta["image_size"], K, c2w).params
+  images = jnp.asarray(ds["fixed_rgb"][:3], jnp.float32) / 255.0
+  enc = jax.vmap(lambda im: model.apply(params, im, K, c2w, method=SceneModel.encode))(images)
+  expect = {"kpnerf": 18, "kpnerf_nolocal": 18, "nerf": cfg.field.embed_dim, "nerf_lowdim": cfg.field.lowdim_embed}
+  assert expect["nerf"] == 128 and expect["nerf_lowdim"] == 18  # FieldConfig defaults
+  z = dyn_lib.representation(kind, enc)
+  assert z.shape == (3, expect[kind])
+  np.testing.assert_allclose(np.asarray(dyn_lib.make_encode_fn(model)(params, images, K, c2w)), np.asarray(z),
+                             rtol=1e-5, atol=1e-6)
+  for i in range(3):
+    cond = dyn_lib.condition(model, z[i])
+    assert cond.shape == enc["cond"][i].shape
+    np.testing.assert_allclose(np.asarray(cond), np.asarray(enc["cond"][i]), rtol=1e-5, atol=1e-6)
+    if kind in ("kpnerf", "kpnerf_nolocal"):
+      assert cond.shape == (6, 3)
+      np.testing.assert_allclose(np.asarray(cond), np.asarray(model.normalise(enc["keypoints"][i])), rtol=1e-5, atol=1e-6)
+      np.testing.assert_allclose(np.asarray(z[i]).reshape(6, 3), np.asarray(enc["keypoints"][i]))
+    else:
+      np.testing.assert_array_equal(np.asarray(cond), np.asarray(enc["embedding"][i]))
+
+
+# --------------------------------------------------------------------------- end to end on the tiny dataset
+
+@pytest.fixture(scope="module")
+def render_run(tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  run = tmp_path_factory.mktemp("runs") / "kp"
+  render_lib.train_render(small(steps=20), path, run, progress=False)
+  return run
+
+
+@pytest.fixture(scope="module")
+def dyn_run(render_run, tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  out = tmp_path_factory.mktemp("dyn") / "kp_dyn"
+  rc = main(["train-dyn", "--run", str(render_run), "--data", str(path), "--out", str(out), "--steps", "30",
+             "--horizon", "3", "--batch", "8", "--width", "32", "--quiet"])
+  assert rc == 0
+  return out
+
+
+def test_encode_train_dyn_eval_video(render_run, dyn_run, tiny_dataset, tmp_path, capsys):
+  path, meta = tiny_dataset
+  saved = json.loads((dyn_run / "config.json").read_text())
+  assert saved["kind"] == "train-dyn" and saved["model"] == "kpnerf" and saved["dim"] == 18
+  assert saved["config"]["horizon"] == 3 and saved["config"]["steps"] == 30
+  assert [r["step"] for r in ckpt.read_metrics(dyn_run)] == [30]
+  enc = dyn_lib.load_encoding(dyn_run / dyn_lib.ENCODING)
+  N = meta["counts"]["frames"]
+  assert enc["z"].shape == (N, 18) and np.all(np.isfinite(enc["z"]))
+  # `kpnerf encode` writes the same z as train-dyn computed.
+  npz = tmp_path / "enc.npz"
+  assert main(["encode", "--run", str(render_run), "--data", str(path), "--out", str(npz), "--quiet"]) == 0
+  assert "dim 18" in capsys.readouterr().out
+  standalone = dyn_lib.load_encoding(npz)
+  np.testing.assert_allclose(standalone["z"], enc["z"], rtol=1e-5, atol=1e-6)
+  assert standalone["meta"]["splits"] == meta["splits"] and standalone["meta"]["episode_steps"] == 6
+
+  out = tmp_path / "video.json"
+  H = 3
+  assert main(["eval-video", "--run", str(render_run), "--dyn", str(dyn_run), "--data", str(path),
+               "--horizon", str(H), "--out", str(out), "--quiet"]) == 0
+  assert "predicted PSNR" in capsys.readouterr().out
+  res = json.loads(out.read_text())
+  assert res["horizon"] == H and res["episodes"] == len(meta["splits"]["test"]) and res["model"] == "kpnerf"
+  ps = res["per_step"]
+  assert set(ps) == {f"{k}{v}_psnr" for k in ("pred", "encoded", "hold") for v in ("", "_fixed", "_moving")}
+  for key, curve in ps.items():
+    assert len(curve) == H + 1 and np.all(np.isfinite(curve)) and min(curve) > 5, (key, curve)
+  # Step 0 is the encoded first frame for all three.
+  assert ps["pred_psnr"][0] == pytest.approx(ps["encoded_psnr"][0]) == pytest.approx(ps["hold_psnr"][0])
+  assert ps["pred_fixed_psnr"][0] == pytest.approx(ps["hold_fixed_psnr"][0])
+  assert len(res["representation_error"]) == H + 1 and res["representation_error"][0] == 0
+  assert len(res["keypoint_error_cm"]) == H + 1 and res["keypoint_error_cm"][0] == 0
+  for key in ("mean_pred_psnr", "mean_hold_psnr", "mean_encoded_psnr"):
+    assert np.isfinite(res[key])
+  assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG" and res["strip"] == str(out.with_suffix(".png"))
+
+
+def test_dynamics_cli_bad_input(render_run, dyn_run, tiny_dataset, tmp_path, capsys):
+  path, _ = tiny_dataset
+  (tmp_path / "not_data").mkdir()
+  (tmp_path / "not_data" / "x.txt").write_text("hello")
+  exists = tmp_path / "exists.npz"
+  exists.write_bytes(b"")
+  common = ["--run", str(render_run), "--data", str(path)]
+  cases = [
+      (["eval-video", *common, "--dyn", str(dyn_run), "--horizon", "6", "--out", str(tmp_path / "v.json")],
+       "--horizon must be in [1, 5] for episodes of 6 frames"),
+      (["eval-video", *common, "--dyn", str(dyn_run), "--horizon", "0", "--out", str(tmp_path / "v.json")],
+       "--horizon must be in [1, 5]"),
+      (["eval-video", *common, "--dyn", str(render_run), "--horizon", "2", "--out", str(tmp_path / "v.json")],
+       "is not a train-dyn run"),
+      (["train-dyn", *common, "--out", str(dyn_run)], "exists; pass --resume"),
+      (["train-dyn", *common, "--out", str(dyn_run), "--resume", "--steps", "40"], "config differs"),
+      (["train-dyn", *common, "--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
+      (["train-dyn", *common, "--out", str(tmp_path / "long"), "--horizon", "6"], "horizon 6 needs episodes"),
+      (["train-dyn", *common, "--out", str(tmp_path / "zero"), "--steps", "0"], "--steps must be positive"),
+      (["encode", "--run", str(render_run), "--data", str(tmp_path / "not_data"), "--out", str(tmp_path / "e.npz")],
+       "is not a kpnerf dataset"),
+      (["encode", "--run", str(render_run), "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "e.npz")],
+       "is not a folder"),
+      (["encode", *common, "--out", str(exists)], "exists; pass --overwrite"),
+      (["encode", *common, "--out", str(tmp_path / "e.npz"), "--batch", "0"], "--batch must be positive"),
+  ]
+  for args, message in cases:
+    assert main([*args, "--quiet"]) == 2, args
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err, (args, err)
+    assert err.startswith(f"kpnerf {args[0]}: error: "), err
+  for name in ("v.json", "v.png", "none", "long", "zero", "e.npz"):
+    assert not (tmp_path / name).exists(), name
+  assert exists.read_bytes() == b""
+  # The refused calls left the existing run as it was.
+  assert [r["step"] for r in ckpt.read_metrics(dyn_run)] == [30]
