@@ -17,37 +17,14 @@ import shutil
 import sys
 import time
 
-from kpnerf_jax import config, generate, load_dataset
+from kpnerf_jax import config, generate, load_dataset, reproduce
 from kpnerf_jax._util import provenance
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.eval.render_eval import evaluate_render
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train.render import train_render
 
-MODELS = ("nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf")
-LABELS = {"nerf_lowdim": "NeRF low dim", "nerf": "NeRF", "kpnerf_nolocal": "KP-NeRF w/o local encoding",
-          "kpnerf": "KP-NeRF (ours)"}
-PAPER = {  # Table I of the paper: (PSNR, MSE) for block, door
-    "nerf_lowdim": ((18.30, 0.0154), (23.00, 0.0050)), "nerf": ((20.42, 0.0095), (23.19, 0.0050)),
-    "kpnerf_nolocal": ((12.86, 0.0524), (12.99, 0.0512)), "kpnerf": ((22.85, 0.0054), (23.65, 0.0045))}
-
-
-def markdown(rows: dict, tasks) -> str:
-  head = "| | " + " | ".join(f"{t} PSNR | {t} MSE | {t} object PSNR | paper {t} PSNR | paper {t} MSE" for t in tasks) + " |"
-  sep = "|---" * (1 + 5 * len(tasks)) + "|"
-  lines = [head, sep]
-  for m in MODELS:
-    cells = [LABELS[m]]
-    for i, t in enumerate(tasks):
-      r = rows.get(t, {}).get(m)
-      p = PAPER[m][("block", "door").index(t)]
-      cells += ([f"{r['psnr']:.2f}", f"{r['mse']:.4f}", f"{r['object_psnr']:.2f}"] if r else ["-"] * 3)
-      cells += [f"{p[0]:.2f}", f"{p[1]:.4f}"]
-    lines.append("| " + " | ".join(cells) + " |")
-  floors = [f"{t}: {next(iter(rows[t].values()))['static_floor_psnr']:.2f} dB" for t in tasks if rows.get(t)]
-  lines.append("")
-  lines.append("Static-scene floor (a render of the scene with every moving body removed): " + ", ".join(floors))
-  return "\n".join(lines) + "\n"
+MODELS, PAPER = reproduce.MODELS, reproduce.PAPER_TABLE1
 
 
 def main(argv=None) -> int:
@@ -109,7 +86,7 @@ def main(argv=None) -> int:
           shutil.make_archive(str(out / f"run_{task}_{model}"), "gztar", root_dir=run.parent, base_dir=run.name)
         ckpt.write_json(out / "table1.json", {"preset": args.preset, "overrides": over, "results": rows,
                                                "runs": meta, "paper": PAPER})  # after each model
-    (out / "table1.md").write_text(markdown(rows, [t for t in ("block", "door") if t in rows]))
+    (out / "table1.md").write_text(reproduce.table1_markdown(rows))
     print((out / "table1.md").read_text())
   except KpnerfError as e:
     print(f"table1: error: {e}", file=sys.stderr)

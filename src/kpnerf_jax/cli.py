@@ -200,6 +200,27 @@ def cmd_eval_mpc(args) -> int:
   return 0
 
 
+def cmd_reproduce(args) -> int:
+  from kpnerf_jax.reproduce import Reproduction
+
+  pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
+  render = pick(steps=args.render_steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction)
+  if args.bf16:
+    render["field_bf16"] = True
+  rep = Reproduction(args.out, args.preset, tasks=args.tasks, budget_s=args.budget_s, render_over=render,
+                     dyn_over=pick(steps=args.dyn_steps), vae_over=pick(steps=args.vae_steps),
+                     mpc_over=pick(trials=args.trials, steps=args.mpc_steps, cem_population=args.population),
+                     data_over=pick(episodes=args.episodes), single_over=pick(episodes=args.single_episodes),
+                     max_eval_frames=args.max_eval_frames, video_episodes=args.video_episodes,
+                     horizon=args.horizon, models=args.models, methods=args.methods, progress=not args.quiet)
+  status = rep.run(args.stages)
+  if status["complete"]:
+    print(f"reproduce: all stages done in {status['seconds']:.0f} s; results in {rep.results}")
+  else:
+    print(f"reproduce: stopped before {status['stopped_before']} (budget); run the same command to go on")
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = _Parser(prog="kpnerf", description="Keypoint-conditioned NeRF, dynamics and MPC in JAX.")
   sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
@@ -344,6 +365,36 @@ def build_parser() -> argparse.ArgumentParser:
   m.add_argument("--out", required=True, help="JSON path; the GIF goes beside it")
   m.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
   m.set_defaults(fn=cmd_eval_mpc)
+
+  r = sub.add_parser("reproduce", help="the paper's experiments in resumable stages (Table I, Figs. 4 and 7)",
+                     description="Stages data, table1, figure4, figure7 into OUT (data/, runs/, results/). "
+                     "Finished pieces are skipped and half-trained runs resume, so the same command "
+                     "continues an interrupted reproduction; --budget-s stops before new work.")
+  r.add_argument("--preset", default="paper", help="paper (GPU) or tiny (CPU, minutes)")
+  r.add_argument("--out", default="runs/reproduce", help="output folder (default runs/reproduce)")
+  r.add_argument("--stages", nargs="+", default=["data", "table1", "figure4", "figure7"], help="stages to run")
+  r.add_argument("--tasks", nargs="+", default=["block", "door"], help="tasks")
+  r.add_argument("--models", nargs="+", default=["nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf"],
+                 help="table1: the fields to train and evaluate")
+  r.add_argument("--methods", nargs="+", default=["kpnerf", "nerf", "vae", "oracle", "random"],
+                 help="figure7: the MPC methods, in this order")
+  r.add_argument("--budget-s", type=float, help="start no new piece of work after this many seconds")
+  r.add_argument("--episodes", type=int, help="multi-view episodes per task (default: the preset's)")
+  r.add_argument("--single-episodes", type=int, help="single-view episodes per task (default: the preset's)")
+  r.add_argument("--render-steps", type=int, help="train-render steps per field (default: the preset's)")
+  r.add_argument("--warmup", type=int, help="train-render warm-up steps")
+  r.add_argument("--change-ray-fraction", type=float, help="train-render change-ray share (every model alike)")
+  r.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the fields")
+  r.add_argument("--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)")
+  r.add_argument("--dyn-steps", type=int, help="train-dyn steps")
+  r.add_argument("--horizon", type=int, default=20, help="eval-video horizon (default 20)")
+  r.add_argument("--video-episodes", type=int, help="eval-video test episodes (default all)")
+  r.add_argument("--vae-steps", type=int, help="train-vae steps")
+  r.add_argument("--trials", type=int, help="MPC trials per method and task")
+  r.add_argument("--mpc-steps", type=int, help="MPC control steps per trial")
+  r.add_argument("--population", type=int, help="CEM population of the learned methods")
+  r.add_argument("--quiet", action="store_true", help="no progress bars")
+  r.set_defaults(fn=cmd_reproduce)
 
   b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
                      description="sim: batched env-steps/s and rendered frames/s; render: train-render "

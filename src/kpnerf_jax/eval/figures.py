@@ -166,7 +166,7 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
 
   from kpnerf_jax.config import CameraConfig, from_dict
   from kpnerf_jax.data.rollout import fixed_camera, make_frame_renderer, moving_cameras
-  from kpnerf_jax.envs.camera import camera_to_world, project
+  from kpnerf_jax.envs.camera import camera_to_world, intrinsics, project
   from kpnerf_jax.envs.raycast import GeomPoses, raycaster
   from kpnerf_jax.eval.render_eval import geom_poses_from_qpos, make_chunk_renderer, render_image
   from kpnerf_jax.models.scene import KEYPOINT_MODELS
@@ -188,7 +188,7 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
   goal = (np.clip(out["goal_image"][trial], 0, 1) * 255).astype(np.uint8)
   if scene is not None:
     from kpnerf_jax.train.dynamics import condition
-    K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
+    K_m = jnp.asarray(intrinsics(float(ds.meta["config"]["camera"]["fovy_deg"]), size, size, np), jnp.float32)
     c2w = camera_to_world(jax.tree.map(lambda a: a[0], cam_side))
     chunk = make_chunk_renderer(scene)
     zs = np.asarray(out["traj"]["z"][trial])

@@ -281,6 +281,7 @@ def _resolved(cfg: DynConfig, enc: dict[str, Any]) -> dict[str, Any]:
   m = enc["meta"]
   return json.loads(json.dumps({"kind": "train-dyn", "config": config_lib.to_dict(cfg), "run": m["run"],
                                 "run_step": m["run_step"], "model": m["model"], "env": m["env"], "dim": m["dim"],
+                                "action_dim": int(enc["action"].shape[-1]),
                                 "data": m["data"], "data_sha": m["data_sha"]}))
 
 
@@ -366,8 +367,9 @@ def load_dyn(dyn: str | os.PathLike, step: int | None = None):
     raise KpnerfError(f"{dyn} is not a train-dyn run")
   cfg = config_lib.from_dict(DynConfig, saved["config"])
   model = build_dynamics(cfg, saved["dim"])
-  zero = Normaliser(*(jnp.zeros((n,)) for n in (saved["dim"], saved["dim"], 3, 3, saved["dim"], saved["dim"])))
-  state = initial_state(model, cfg, make_optimizer(cfg), zero)
+  D, A = saved["dim"], saved.get("action_dim", 3)
+  zero = Normaliser(*(jnp.zeros((n,)) for n in (D, D, A, A, D, D)))
+  state = initial_state(model, cfg, make_optimizer(cfg), zero, A)
   mgr = ckpt.manager(dyn)
   try:
     state, _ = ckpt.restore(mgr, state, step)
