@@ -13,7 +13,17 @@ export MUJOCO_GL ?= egl
 MODEL ?= kpnerf
 RUN ?= runs/$(ENV)_$(MODEL)_$(PRESET)
 
-.PHONY: install demo test data bench bench-render train-render eval-render table1 clean help
+REP ?= kpnerf
+METHOD ?= kpnerf
+DATA_SINGLE := data/$(ENV)_$(PRESET)_single
+DYN ?= runs/$(ENV)_$(REP)_$(PRESET)_dyn
+RENDER_RUN = $(if $(filter vae,$(1)),runs/$(ENV)_vae_$(PRESET),runs/$(ENV)_$(1)_$(PRESET))
+MPC_OUT ?= runs/mpc_$(ENV)_$(METHOD)_$(PRESET).json
+PY_WHEELS ?= 3.12
+WHEELHOUSE ?= wheelhouse
+
+.PHONY: install demo test data bench bench-render train-render eval-render table1 train-dyn eval-video \
+        figure4 train-vae eval-mpc figure7 reproduce wheelhouse clean help
 
 help:
 	@echo "make demo            tiny datasets of both tasks and their contact sheets (CPU, ~2 min)"
@@ -22,6 +32,13 @@ help:
 	@echo "make train-render ENV=block MODEL=kpnerf|kpnerf_nolocal|nerf|nerf_lowdim PRESET=tiny|paper"
 	@echo "make eval-render ENV=block MODEL=kpnerf PRESET=tiny"
 	@echo "make table1 PRESET=tiny|paper   all four fields on both tasks -> experiments/results/table1.*"
+	@echo "make train-dyn ENV=block REP=kpnerf|nerf|vae PRESET=tiny|paper   F_dyn on the single-view data"
+	@echo "make eval-video ENV=block REP=kpnerf PRESET=tiny   video-prediction PSNR per step (Fig. 4-5)"
+	@echo "make train-vae ENV=block PRESET=tiny   the 2-D VAE baseline"
+	@echo "make eval-mpc ENV=block METHOD=kpnerf|nerf|vae|oracle|random PRESET=tiny   image-goal MPC (Fig. 7)"
+	@echo "make figure4 / make figure7 PRESET=tiny|paper   -> experiments/results/figure4.*, figure7.*"
+	@echo "make reproduce       every stage of the paper on one GPU (resumable) -> runs/reproduce"
+	@echo "make wheelhouse PY_WHEELS=3.12   wheels an offline GPU host needs beyond its jax stack"
 	@echo "make bench           env-steps/s and rendered frames/s on the default JAX device"
 	@echo "make bench-render    train-render rays/s and fraction of the matmul rate"
 
@@ -41,6 +58,13 @@ demo: install
 	rm -rf runs/demo/block_kpnerf
 	$(BIN)/kpnerf train-render --data runs/demo/block --model kpnerf --steps 300 --out runs/demo/block_kpnerf
 	$(BIN)/kpnerf eval-render --run runs/demo/block_kpnerf --data runs/demo/block
+	$(BIN)/kpnerf data --env block --preset tiny --views single --out runs/demo/block_single --overwrite
+	rm -rf runs/demo/block_kpnerf_dyn
+	$(BIN)/kpnerf train-dyn --run runs/demo/block_kpnerf --data runs/demo/block_single --out runs/demo/block_kpnerf_dyn
+	$(BIN)/kpnerf eval-video --run runs/demo/block_kpnerf --dyn runs/demo/block_kpnerf_dyn --data runs/demo/block --horizon 8
+	$(BIN)/kpnerf eval-mpc --env block --method kpnerf --run runs/demo/block_kpnerf --dyn runs/demo/block_kpnerf_dyn \
+	  --data runs/demo/block_single --trials 4 --steps 10 --out runs/demo/mpc_block_kpnerf.json
+	@echo "demo done: pictures and JSON under runs/demo"
 
 test: install
 	$(BIN)/python -m pytest -q
@@ -68,6 +92,49 @@ eval-render: install
 
 table1: install
 	$(BIN)/python experiments/table1.py --preset $(PRESET)
+
+$(DATA_SINGLE)/meta.json:
+	$(MAKE) data ENV=$(ENV) PRESET=$(PRESET) VIEWS=single
+
+train-dyn: install $(DATA_SINGLE)/meta.json
+	$(BIN)/kpnerf train-dyn --run $(call RENDER_RUN,$(REP)) --data $(DATA_SINGLE) --preset $(PRESET) --out $(DYN) \
+	  $(if $(wildcard $(DYN)/config.json),--resume)
+
+eval-video: install
+	$(BIN)/kpnerf eval-video --run $(call RENDER_RUN,$(REP)) --dyn $(DYN) --data $(DATA_MULTI) \
+	  --horizon $(if $(filter tiny,$(PRESET)),8,20)
+
+train-vae: install $(DATA_SINGLE)/meta.json
+	$(BIN)/kpnerf train-vae --data $(DATA_SINGLE) --preset $(PRESET) --out runs/$(ENV)_vae_$(PRESET) \
+	  $(if $(wildcard runs/$(ENV)_vae_$(PRESET)/config.json),--resume)
+
+eval-mpc: install $(DATA_SINGLE)/meta.json
+	$(BIN)/kpnerf eval-mpc --env $(ENV) --method $(METHOD) --preset $(PRESET) --data $(DATA_SINGLE) \
+	  $(if $(filter kpnerf nerf vae,$(METHOD)),--run $(call RENDER_RUN,$(METHOD)) --dyn runs/$(ENV)_$(METHOD)_$(PRESET)_dyn) \
+	  --out $(MPC_OUT)
+
+# The paper's experiments through `kpnerf reproduce` (each stage resumes what the last left).
+REPRO_OUT ?= runs/reproduce
+figure4: STAGES = data table1 figure4
+figure7: STAGES = data table1 figure4 figure7
+figure4 figure7: install
+	$(BIN)/kpnerf reproduce --preset $(PRESET) --out $(REPRO_OUT)_$(PRESET) --stages $(STAGES) $(REPRO_ARGS)
+	$(if $(filter paper,$(PRESET)),mkdir -p experiments/results && cp $(REPRO_OUT)_$(PRESET)/results/$@.json \
+	  $(REPRO_OUT)_$(PRESET)/results/$@.png experiments/results/,@echo "results in $(REPRO_OUT)_$(PRESET)/results")
+
+reproduce: install
+	$(BIN)/kpnerf reproduce --preset paper --out $(REPRO_OUT) $(REPRO_ARGS)
+
+# Wheels for an offline GPU host (Python $(PY_WHEELS), x86-64) beyond its preinstalled jax, flax,
+# optax, orbax and chex: install there with
+#   pip install --no-index --no-deps --target /tmp/site wheelhouse/*.whl; export PYTHONPATH=/tmp/site:$$PWD/src
+wheelhouse:
+	rm -rf $(WHEELHOUSE) && mkdir -p $(WHEELHOUSE)
+	$(PY) -m pip download -q --no-deps --only-binary=:all: --python-version $(PY_WHEELS) --implementation cp \
+	  --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
+	  --platform manylinux2014_x86_64 -d $(WHEELHOUSE) \
+	  "mujoco>=4.0,<4.1" "mujoco-core>=4.0,<4.1" "mujoco-mjx>=3.17" "trimesh>=4" "tqdm>=4.60" "imageio>=2.30"
+	@ls $(WHEELHOUSE)
 
 clean:
 	rm -rf runs .cache .pytest_cache

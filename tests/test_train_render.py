@@ -91,19 +91,21 @@ print(json.dumps({"devices": jax.device_count(), "loss": [r["train/loss"] for r 
 """
 
 
-def test_two_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path):
+def test_two_and_four_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path):
   path, _ = tiny_dataset
-  over = {**SMALL, "steps": 20, "field_encoder_features": [8, 8], "field_encoder_strides": [1, 2]}
+  over = {**SMALL, "steps": 20, "frames_per_step": 4, "field_encoder_features": [8, 8],
+          "field_encoder_strides": [1, 2]}
   env = dict(os.environ)
   out = {}
-  for n in (1, 2):
+  for n in (1, 2, 4):
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
     res = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(path), str(tmp_path / f"d{n}"), json.dumps(over)],
                          capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     out[n] = json.loads(res.stdout.strip().splitlines()[-1])
-  assert out[1]["devices"] == 1 and out[2]["devices"] == 2
+  assert [out[n]["devices"] for n in (1, 2, 4)] == [1, 2, 4]
   np.testing.assert_allclose(out[2]["loss"], out[1]["loss"], rtol=1e-4)
+  np.testing.assert_allclose(out[4]["loss"], out[1]["loss"], rtol=1e-4)
 
 
 def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_path, capsys):

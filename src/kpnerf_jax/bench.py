@@ -86,6 +86,76 @@ def matmul_rate(dtype: str, n: int | None = None, repeats: int = 5) -> float:
   return 2 * n ** 3 / _time(lambda: f(a, b), repeats)
 
 
+def _synthetic_render_data(size: int, n: int = 64):
+  """RenderData of `n` random frames with real camera geometry (the step's cost does not depend
+  on the pixels)."""
+  from kpnerf_jax.envs.camera import Camera, camera_to_world, intrinsics, look_at
+  from kpnerf_jax.train import render as tr
+
+  cam_pos = jnp.array([0.0, -0.55, 0.5])
+  fixed = Camera(pos=cam_pos, xmat=look_at(cam_pos, jnp.array([0.0, 0.0, 0.05])), fovy=jnp.asarray(45.0))
+  moving = moving_cameras(CameraConfig(), jax.random.PRNGKey(3), n)
+  K = intrinsics(45.0, size, size)
+  imgs = jax.random.randint(jax.random.PRNGKey(4), (2, n, size, size, 3), 0, 256).astype(jnp.uint8)
+  return tr.RenderData(fixed_rgb=imgs[0], fixed_change=jnp.zeros(imgs.shape[1:4], bool), moving_rgb=imgs[1],
+                       moving_c2w=jax.vmap(camera_to_world)(moving), K_fixed=K, c2w_fixed=camera_to_world(fixed),
+                       K_moving=K)
+
+
+def bench_scaling(preset: str = "paper", model: str = "kpnerf", device_counts=(1, 2, 4, 8), steps: int = 20,
+                  repeats: int = 3, bf16: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
+  """Data-parallel train-render rays/s on the first n local devices for each n: weak scaling
+  (frames per step = the preset's x n, the per-device batch fixed) and strong scaling (the
+  preset's batch split n ways), with the efficiency against one device."""
+  from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+  from kpnerf_jax.config import render_config
+  from kpnerf_jax.models.scene import SceneModel
+  from kpnerf_jax.train import render as tr
+
+  have = jax.device_count()
+  counts = [n for n in device_counts if n <= have]
+  size = 128 if preset == "paper" else 32
+  data = _synthetic_render_data(size)
+  base = render_config(model, preset)
+  results: dict[str, Any] = {"device": device_info(), "devices_available": have, "preset": preset,
+                             "model": model, "bf16": bf16, "image_size": size, "rows": [],
+                             "skipped_device_counts": [n for n in device_counts if n > have]}
+  for mode in ("weak", "strong"):
+    one = None
+    for n in counts:
+      frames = base.frames_per_step * n if mode == "weak" else base.frames_per_step
+      if frames % n:
+        continue
+      cfg = render_config(model, preset, steps=10 ** 6, frames_per_step=frames, field_bf16=bf16)
+      mesh = Mesh(np.array(jax.devices()[:n]), ("data",))
+      sm = SceneModel(cfg.field)
+      tx = tr.make_optimizer(cfg)
+      state = jax.device_put(tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed),
+                             NamedSharding(mesh, P()))
+      dev_data = jax.device_put(data, NamedSharding(mesh, P()))
+      step_fn = tr.make_train_step(sm, cfg, tx, mesh)
+      held = [state]
+
+      def run():
+        for _ in range(steps):
+          held[0], stats = step_fn(held[0], dev_data)
+        return stats["train/loss"]
+
+      jax.block_until_ready(run())
+      sec = _time(run, repeats) / steps
+      rays_s = frames * cfg.rays_per_frame / sec
+      one = rays_s if n == counts[0] else one
+      eff = rays_s / (one * n / counts[0])  # against perfect linear scaling from the first count
+      row = {"mode": mode, "devices": n, "frames_per_step": frames, "rays_per_step": frames * cfg.rays_per_frame,
+             "step_seconds": sec, "rays_per_s": rays_s, "speedup": rays_s / one * counts[0],
+             "efficiency": eff}
+      results["rows"].append(row)
+      log(f"{mode:6s} {n} device(s): {rays_s:14,.0f} rays/s, speed-up {row['speedup']:.2f}, "
+          f"efficiency {100 * eff:5.1f}%")
+  return results
+
+
 def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 20, repeats: int = 3,
                  dtypes=("float32", "bfloat16"), size: int | None = None,
                  log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -95,19 +165,11 @@ def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 2
 
   from kpnerf_jax.config import render_config
   from kpnerf_jax.models.fields import Field
-  from kpnerf_jax.envs.camera import Camera, camera_to_world, intrinsics, look_at
   from kpnerf_jax.models.scene import SceneModel
   from kpnerf_jax.train import render as tr
 
   size = size or (128 if preset == "paper" else 32)
-  n = 64
-  cam_pos = jnp.array([0.0, -0.55, 0.5])
-  fixed = Camera(pos=cam_pos, xmat=look_at(cam_pos, jnp.array([0.0, 0.0, 0.05])), fovy=jnp.asarray(45.0))
-  moving = moving_cameras(CameraConfig(), jax.random.PRNGKey(3), n)
-  K = intrinsics(45.0, size, size)
-  imgs = jax.random.randint(jax.random.PRNGKey(4), (2, n, size, size, 3), 0, 256).astype(jnp.uint8)
-  data = tr.RenderData(fixed_rgb=imgs[0], fixed_change=jnp.zeros(imgs.shape[1:4], bool), moving_rgb=imgs[1], moving_c2w=jax.vmap(camera_to_world)(moving),
-                       K_fixed=K, c2w_fixed=camera_to_world(fixed), K_moving=K)
+  data = _synthetic_render_data(size)
   mesh = Mesh(np.array(jax.devices()), ("data",))
   results: dict[str, Any] = {"device": device_info(), "preset": preset, "image_size": size, "rows": []}
   for dtype in dtypes:

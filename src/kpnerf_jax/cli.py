@@ -63,7 +63,14 @@ def cmd_bench(args) -> int:
   for name in ("batch", "render_batch", "sizes"):
     if any(v <= 0 for v in getattr(args, name)):
       raise KpnerfError(f"--{name.replace('_', '-')} values must be positive")
-  if args.what == "sim":
+  if args.what == "scaling":
+    config.render_config(args.models[0], args.preset)
+    if any(n <= 0 for n in args.devices):
+      raise KpnerfError("--devices values must be positive")
+    from kpnerf_jax.bench import bench_scaling
+    results = bench_scaling(args.preset, args.models[0], tuple(args.devices), steps=args.steps,
+                            repeats=args.repeats, bf16=args.bf16)
+  elif args.what == "sim":
     results = bench_sim(batches=tuple(args.batch), render_batches=tuple(args.render_batch),
                         sizes=tuple(args.sizes), steps=args.steps, repeats=args.repeats)
   else:
@@ -86,6 +93,10 @@ def cmd_train_render(args) -> int:
               keypoint_separation=args.keypoint_separation)
   if args.bf16:
     over["field_bf16"] = True
+  if args.distributed:  # several hosts: coordinator and process ids from the environment
+    import jax
+
+    jax.distributed.initialize()
   cfg = config.render_config(args.model, args.preset, **over)
   ds = load(args.data)
   if args.env and ds.meta["config"]["env"] != args.env:
@@ -267,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--seed", type=int, help="random seed")
   t.add_argument("--out", help="run folder (default runs/<env>_<model>_<preset>)")
   t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+  t.add_argument("--distributed", action="store_true",
+                 help="multi-host: call jax.distributed.initialize() first (every host runs the same "
+                 "command on the same dataset; the batch is sharded over all hosts' devices)")
   t.add_argument("--quiet", action="store_true", help="no progress bar")
   t.set_defaults(fn=cmd_train_render)
 
@@ -399,8 +413,12 @@ def build_parser() -> argparse.ArgumentParser:
   b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
                      description="sim: batched env-steps/s and rendered frames/s; render: train-render "
                      "rays/s, field evaluations/s and the fraction of the measured matmul rate "
-                     "(float32 and bfloat16), on the default JAX device.")
-  b.add_argument("what", choices=["sim", "render"], help="what to measure")
+                     "(float32 and bfloat16), on the default JAX device; scaling: data-parallel "
+                     "train-render rays/s on the first n local devices, weak and strong scaling.")
+  b.add_argument("what", choices=["sim", "render", "scaling"],
+                 help="what to measure (scaling: train-render rays/s on 1, 2, 4, 8 local devices)")
+  b.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts")
+  b.add_argument("--bf16", action="store_true", help="scaling: bfloat16 matmuls in the field")
   b.add_argument("--preset", default="tiny", help="render: the train-render preset to time")
   b.add_argument("--models", nargs="+", default=["kpnerf", "nerf"], help="render: fields to time")
   b.add_argument("--batch", type=int, nargs="+", default=[1, 16, 64], help="scenes stepped at once")

@@ -272,7 +272,8 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
         t_last, s_last = now, step
         row = {k: float(np.mean([s[k] for s in host])) for k in host[-1]}
         row.update(step=step, **{"perf/steps_per_s": rate, "perf/rays_per_s": rate * rays_per_step})
-        ckpt.append_metrics(out, row)
+        if jax.process_index() == 0:  # one writer when several hosts train together
+          ckpt.append_metrics(out, row)
         bar.set_postfix(loss=f"{row['train/loss']:.4f}", psnr=f"{row['train/psnr']:.1f}",
                         rays_s=f"{row['perf/rays_per_s']:,.0f}")
         bar.update(step - bar.n)
