@@ -156,7 +156,8 @@ def _mark(img: np.ndarray, uv: np.ndarray, k: int) -> np.ndarray:
 
 
 def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str | os.PathLike,
-                    title: str = "", trial: int = 0, side_seed: int = 7) -> pathlib.Path:
+                    title: str = "", trial: int = 0,
+                    side_offset: tuple[float, float, float] = (0.5, -0.4, 0.45)) -> pathlib.Path:
   """Figure-6-style rollout of one trial as a GIF: the fixed-camera observation at each step,
   beside a view from another camera (the field's render with the keypoints projected for
   KP-NeRF and NeRF, the simulator's picture otherwise), and the goal image at the end."""
@@ -165,8 +166,8 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
   import jax.numpy as jnp
 
   from kpnerf_jax.config import CameraConfig, from_dict
-  from kpnerf_jax.data.rollout import fixed_camera, make_frame_renderer, moving_cameras
-  from kpnerf_jax.envs.camera import camera_to_world, intrinsics, project
+  from kpnerf_jax.data.rollout import fixed_camera, make_frame_renderer
+  from kpnerf_jax.envs.camera import Camera, camera_to_world, intrinsics, look_at, project
   from kpnerf_jax.envs.raycast import GeomPoses, raycaster
   from kpnerf_jax.eval.render_eval import geom_poses_from_qpos, make_chunk_renderer, render_image
   from kpnerf_jax.models.scene import KEYPOINT_MODELS
@@ -175,7 +176,11 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
   xpos, xmat = geom_poses_from_qpos(env, qpos)
   draw = make_frame_renderer(raycaster(env, render_cfg), size)
   cam_f = fixed_camera(env)
-  cam_side = moving_cameras(from_dict(CameraConfig, ds.meta["config"]["camera"]), jax.random.PRNGKey(side_seed), 1)
+  cam_cfg = from_dict(CameraConfig, ds.meta["config"]["camera"])
+  centre = np.asarray(cam_cfg.center, np.float32)
+  side_pos = jnp.asarray(centre + np.asarray(side_offset, np.float32))[None]  # front right, above
+  cam_side = Camera(pos=side_pos, xmat=look_at(side_pos[0], jnp.asarray(centre))[None],
+                    fovy=jnp.full((1,), cam_cfg.fovy_deg, jnp.float32))
   batch = lambda cam, n: jax.tree.map(lambda a: jnp.broadcast_to(a[0], (n,) + a.shape[1:]), cam)
   T = len(qpos)
   poses = GeomPoses(xpos=jnp.asarray(xpos), xmat=jnp.asarray(xmat))
