@@ -20,6 +20,14 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
   tmp.replace(path)
 
 
+def tree_norm(tree: Any) -> Any:
+  """The global L2 norm of a pytree (optax.tree.norm where it exists, else optax.global_norm)."""
+  import optax
+
+  fn = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
+  return fn(tree)
+
+
 def padded_chunks(n: int, chunk: int) -> Iterator[tuple[int, int, np.ndarray]]:
   """(start, count, indices) over range(n) in chunks of exactly `chunk` indices, the last one
   padded by repeating index n - 1, so one jitted function of a fixed shape serves every chunk.

@@ -191,8 +191,12 @@ def cmd_eval_mpc(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.control.mpc import evaluate_mpc
 
+  oracle = args.method == "oracle"  # the oracle has its own (smaller) sample budget
   cfg = config.mpc_config(args.preset, trials=args.trials, steps=args.steps, seed=args.seed,
-                          cem_population=args.population, cem_iterations=args.iterations,
+                          cem_population=None if oracle else args.population,
+                          cem_iterations=None if oracle else args.iterations,
+                          oracle_population=args.population if oracle else None,
+                          oracle_iterations=args.iterations if oracle else None,
                           cem_horizon=args.horizon, cem_cost=args.cost)
   out = pathlib.Path(args.out)
   res = evaluate_mpc(args.env, args.method, cfg, args.data, run=args.run, dyn=args.dyn,
@@ -372,8 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
   m.add_argument("--trials", type=int, help="trials, all batched (default: the preset's)")
   m.add_argument("--steps", type=int, help="control steps per trial")
   m.add_argument("--seed", type=int, help="random seed; same seed, same result")
-  m.add_argument("--population", type=int, help="CEM population")
-  m.add_argument("--iterations", type=int, help="CEM iterations")
+  m.add_argument("--population", type=int, help="CEM population (for the oracle: its own, default 16/64)")
+  m.add_argument("--iterations", type=int, help="CEM iterations (for the oracle: its own)")
   m.add_argument("--horizon", type=int, help="CEM planning horizon")
   m.add_argument("--cost", help="eq. (9) summed over the horizon (sum) or at its end (final)")
   m.add_argument("--out", required=True, help="JSON path; the GIF goes beside it")

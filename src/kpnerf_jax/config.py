@@ -395,8 +395,8 @@ def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
     if v <= 0:
       raise KpnerfError(f"--{name} must be positive, got {v}")
   if c.elites > c.population or c.elites > cfg.oracle_population:
-    raise KpnerfError(f"--elites ({c.elites}) must not exceed the population ({c.population}, oracle "
-                      f"{cfg.oracle_population})")
+    raise KpnerfError(f"the CEM's {c.elites} elites must not exceed the population ({c.population}; "
+                      f"oracle {cfg.oracle_population})")
   if c.cost not in ("sum", "final"):
     raise KpnerfError(f"unknown CEM cost {c.cost!r}; choose sum or final")
   if not c.low < c.high:

@@ -52,7 +52,7 @@ def cem(cost: Callable[[jax.Array], jax.Array], key: jax.Array, mean: jax.Array,
     best_cost = jnp.where(better, c[idx[0]], best_cost)
     return (mean, std, best, best_cost), c[idx[0]]
 
-  init = (mean, std0, mean, jnp.asarray(jnp.inf, mean.dtype))
+  init = (mean, std0, jnp.clip(mean, cfg.low, cfg.high), jnp.asarray(jnp.inf, mean.dtype))
   (mean, _, best, best_cost), costs = jax.lax.scan(body, init, jax.random.split(key, n_iter))
   return Plan(mean=mean, best=best, best_cost=best_cost, costs=costs)
 

@@ -59,7 +59,7 @@ def load_method(name: str, run: str | None, dyn: str | None, ds: store.Dataset) 
     raise KpnerfError(f"unknown method {name!r}; choose one of kpnerf, nerf, vae, oracle, random")
   if not run or not dyn:
     raise KpnerfError(f"method {name} needs --run and --dyn")
-  from kpnerf_jax.train.dynamics import load_dyn, load_encoder
+  from kpnerf_jax.train.dynamics import check_dyn_matches, load_dyn, load_encoder
 
   enc = load_encoder(run, ds)
   kind_ok = enc.kind == name or (name == "kpnerf" and enc.kind == "kpnerf_nolocal") or (
@@ -67,8 +67,7 @@ def load_method(name: str, run: str | None, dyn: str | None, ds: store.Dataset) 
   if not kind_ok:
     raise KpnerfError(f"method {name} but --run {run} is a {enc.kind} run")
   _, dmodel, dparams, norm, saved = load_dyn(dyn)
-  if saved["model"] != enc.kind:
-    raise KpnerfError(f"--dyn {dyn} was trained on {saved['model']} representations, not {enc.kind}")
+  check_dyn_matches(saved, enc, run, ds.meta["config"]["env"])
   params = {"enc": enc.params, "dyn": dparams, "norm": norm}
   return Method(name, params=params, encode=lambda p, im: enc.encode(p["enc"], im),
                 predict=lambda p, z, a: rollout(dmodel, p["dyn"], p["norm"], z, a), encoder=enc,

@@ -26,7 +26,7 @@ from kpnerf_jax.eval import metrics
 from kpnerf_jax.eval.render_eval import make_chunk_renderer, render_image
 from kpnerf_jax.models.dynamics import rollout
 from kpnerf_jax.models.scene import KEYPOINT_MODELS
-from kpnerf_jax.train.dynamics import condition, load_dyn, make_encode_fn
+from kpnerf_jax.train.dynamics import check_dyn_matches, condition, load_dyn, load_encoder, make_encode_fn
 from kpnerf_jax.train.render import load_run
 
 
@@ -50,6 +50,7 @@ def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: s
     raise KpnerfError(f"--max-episodes must be positive, got {max_episodes}")
   cfg, model, params, step = load_run(run, ds)
   dcfg, dmodel, dparams, norm, saved = load_dyn(dyn)
+  check_dyn_matches(saved, load_encoder(run, ds), run, ds.meta["config"]["env"])
   episodes = np.asarray(ds.meta["splits"].get(split, []))
   if episodes.size == 0:
     raise KpnerfError(f"split {split!r} of {ds.path} has no episodes")

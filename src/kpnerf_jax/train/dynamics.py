@@ -32,7 +32,7 @@ from flax import struct
 from tqdm.auto import tqdm
 
 from kpnerf_jax import config as config_lib
-from kpnerf_jax._util import padded_chunks
+from kpnerf_jax._util import padded_chunks, tree_norm
 from kpnerf_jax.config import DynConfig
 from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
@@ -257,7 +257,7 @@ def make_train_step(model: Dynamics, cfg: DynConfig, tx: optax.GradientTransform
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     val_loss, val_per_step = batch_loss(model, params, state.norm, *data.val)
-    stats = {"train/loss": loss, "train/grad_norm": optax.global_norm(grads), "val/loss": val_loss,
+    stats = {"train/loss": loss, "train/grad_norm": tree_norm(grads), "val/loss": val_loss,
              "val/last_step_error": val_per_step[-1], "val/first_step_error": val_per_step[0]}
     return state.replace(step=state.step + 1, params=params, opt_state=opt_state), stats
 
@@ -357,6 +357,27 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike, data_dir: str | os.PathLik
     bar.close()
     mgr.close()
   return row
+
+
+def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.PathLike, env: str) -> None:
+  """A train-dyn model must have been trained on this run's representation: the same kind and
+  size, the same task, and (when the run it recorded is still where it was) the same run at the
+  same checkpoint step."""
+  dim = int(jax.eval_shape(lambda im: enc.encode(enc.params, im),
+                           jax.ShapeDtypeStruct((enc.size, enc.size, 3), jnp.float32)).shape[-1])
+  if dyn_saved["model"] != enc.kind:
+    raise KpnerfError(f"the dynamics model was trained on {dyn_saved['model']} representations, not {enc.kind}")
+  if dyn_saved["dim"] != dim:
+    raise KpnerfError(f"the dynamics model predicts {dyn_saved['dim']}-number representations but {run} gives {dim}")
+  if dyn_saved.get("env", env) != env:
+    raise KpnerfError(f"the dynamics model was trained on the {dyn_saved['env']} task, not {env}")
+  trained_on = pathlib.Path(dyn_saved.get("run", ""))
+  here = pathlib.Path(run).resolve()
+  if (trained_on / ckpt.CONFIG).exists() and trained_on != here:
+    raise KpnerfError(f"the dynamics model was trained on the representation of {trained_on}, not {here}")
+  if dyn_saved.get("run_step", enc.step) != enc.step:
+    raise KpnerfError(f"the dynamics model was trained on {trained_on.name} at step {dyn_saved['run_step']}, "
+                      f"but {run} is at step {enc.step}")
 
 
 def load_dyn(dyn: str | os.PathLike, step: int | None = None):

@@ -26,6 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm.auto import tqdm
 
 from kpnerf_jax import config as config_lib
+from kpnerf_jax._util import tree_norm
 from kpnerf_jax.config import RenderTrainConfig
 from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
@@ -198,7 +199,7 @@ def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.Gradien
   return jax.jit(step, donate_argnums=0)
 
 
-_tree_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
+_tree_norm = tree_norm
 
 
 def _check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any]) -> None:

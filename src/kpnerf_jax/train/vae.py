@@ -22,6 +22,7 @@ from flax import struct
 from tqdm.auto import tqdm
 
 from kpnerf_jax import config as config_lib
+from kpnerf_jax._util import tree_norm
 from kpnerf_jax.config import VAEConfig
 from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
@@ -73,7 +74,7 @@ def make_train_step(model: VAE, cfg: VAEConfig, tx: optax.GradientTransformation
     (loss, stats), grads = jax.value_and_grad(lambda p: elbo_loss(model, cfg, p, images, k_z), has_aux=True)(
         state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    stats.update({"train/loss": loss, "train/grad_norm": optax.global_norm(grads)})
+    stats.update({"train/loss": loss, "train/grad_norm": tree_norm(grads)})
     return state.replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
                          opt_state=opt_state), stats
 

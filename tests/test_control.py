@@ -1,0 +1,593 @@
+"""CEM (Section II-C), closed-loop image-goal MPC (Section III-C, eq. 9), the VAE baseline and
+the train-vae / eval-mpc verbs: a known quadratic, bounds, Wilson intervals, the oracle planner
+against random actions on easy trials of both tasks, batch == one by one, same seed same result,
+VAE training and resume, and the train-vae -> train-dyn -> eval-mpc CLI chain on the tiny dataset.
+
+Compiles are shared: the learned-method tests all use one MPC program (3 trials x 2 steps, the
+tiny CEM), so the persistent compilation cache serves every call after the first. A program's
+lowered text depends on what the process traced before (private function numbering), so each
+MPC program is lowered after `jax.clear_caches()` (`fresh`): the same program, the same cache key."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kpnerf_jax import KpnerfError
+from kpnerf_jax.cli import main
+from kpnerf_jax.config import CEMConfig, RenderConfig, from_dict, mpc_config, render_config, vae_config
+from kpnerf_jax.control.cem import cem, warm_start
+from kpnerf_jax.control import mpc as mpc_lib
+from kpnerf_jax.control.mpc import Method, load_method, make_observe, run_trials, trial_keys, wilson_interval
+from kpnerf_jax.data.store import load
+from kpnerf_jax.envs import make_env
+from kpnerf_jax.models.vae import VAE, kl_divergence
+from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train import render as render_lib
+from kpnerf_jax.train import vae as vae_lib
+
+H, A = 5, 3
+TIMING = ("compile_s", "run_s", "s_per_control_step")
+
+
+def fresh():
+  """Before lowering an MPC program: clear JAX's tracing caches, so its text (hence its persistent
+  cache key) does not depend on what this process traced before."""
+  jax.clear_caches()
+
+
+# --------------------------------------------------------------------------- CEM on a known quadratic
+
+def quadratic(seed=0, lo=-0.6, hi=0.6):
+  rng = np.random.default_rng(seed)
+  W = jnp.asarray(rng.uniform(0.5, 2.0, (H, A)), jnp.float32)
+  a_star = jnp.asarray(rng.uniform(lo, hi, (H, A)), jnp.float32)
+  return W, a_star, lambda a: jnp.sum(W * (a - a_star) ** 2)
+
+
+def cem_cfg(**over):
+  return CEMConfig(**{**dict(population=128, elites=10, iterations=15, horizon=H), **over})
+
+
+def run_cem(cost, cfg, key=0, mean=None, **kw):
+  mean = jnp.zeros((H, A)) if mean is None else mean
+  return jax.jit(lambda k, m: cem(cost, k, m, cfg, **kw))(jax.random.PRNGKey(key), mean)
+
+
+def test_cem_finds_the_minimum_of_a_quadratic():
+  W, a_star, cost = quadratic()
+  cfg = cem_cfg()
+  plan = run_cem(cost, cfg)
+  assert plan.mean.shape == plan.best.shape == (H, A) and plan.costs.shape == (cfg.iterations,)
+  assert float(cost(jnp.zeros((H, A)))) > 1.0  # the start is far from the optimum
+  np.testing.assert_allclose(np.asarray(plan.mean), np.asarray(a_star), atol=0.05)
+  np.testing.assert_allclose(np.asarray(plan.best), np.asarray(a_star), atol=0.1)
+  assert float(plan.best_cost) < 0.02
+  # best_cost is the cost of best, and the lowest of the per-iteration bests.
+  np.testing.assert_allclose(float(cost(plan.best)), float(plan.best_cost), rtol=1e-5)
+  costs = np.asarray(plan.costs)
+  assert float(plan.best_cost) == pytest.approx(costs.min(), rel=1e-6)
+  assert costs[-1] < 0.01 * costs[0], costs
+  # 15 iterations end better than 3, and than a population of 12.
+  short = run_cem(cost, cfg, iterations=3)
+  assert short.costs.shape == (3,) and float(plan.best_cost) < float(short.best_cost)
+  small = run_cem(cost, cfg, population=12, iterations=2)
+  assert small.costs.shape == (2,) and float(small.best_cost) > float(plan.best_cost)
+
+
+def test_cem_keeps_the_best_sample_seen():
+  """best/best_cost are the lowest over all iterations (the running minimum, which never
+  increases), not the last iteration's: a noisy CEM (high min_std) whose last iteration is worse."""
+  _, _, cost = quadratic(seed=0)
+  plan = run_cem(cost, cem_cfg(population=16, elites=4, iterations=8, min_std=0.3), key=2)
+  costs = np.asarray(plan.costs)
+  assert costs[-1] > costs.min() * 1.05, costs  # a non-monotone run
+  running = np.minimum.accumulate(costs)
+  assert float(plan.best_cost) == pytest.approx(running[-1], rel=1e-6)
+  np.testing.assert_allclose(float(cost(plan.best)), float(plan.best_cost), rtol=1e-5)
+  assert running[-1] < 0.5 * costs[0]
+  # The final mean is not the best sample: the MPC acts on plan.mean, so both are kept.
+  assert not np.allclose(np.asarray(plan.mean), np.asarray(plan.best))
+
+
+def test_cem_respects_the_bounds():
+  """a* outside [low, high] on some coordinates: the plan sits at the bound there, at a* elsewhere."""
+  W, a_star, _ = quadratic(seed=1)
+  lo, hi = -0.5, 0.8
+  outside = np.zeros((H, A), bool)
+  outside[:, 0] = True
+  target = np.asarray(a_star).copy()
+  target[:, 0] = np.where(np.arange(H) % 2 == 0, 1.7, -1.4)  # beyond high / beyond low
+  target[:, 1] = np.clip(target[:, 1], lo + 0.1, hi - 0.1)
+  target[:, 2] = np.clip(target[:, 2], lo + 0.1, hi - 0.1)
+  t = jnp.asarray(target)
+  cost = lambda a: jnp.sum(W * (a - t) ** 2)
+  plan = run_cem(cost, cem_cfg(low=lo, high=hi))
+  mean, best = np.asarray(plan.mean), np.asarray(plan.best)
+  for arr in (mean, best):
+    assert arr.min() >= lo - 1e-6 and arr.max() <= hi + 1e-6
+  bound = np.clip(target, lo, hi)
+  np.testing.assert_allclose(best[outside], bound[outside], atol=2e-3)
+  np.testing.assert_allclose(mean[outside], bound[outside], atol=0.01)
+  np.testing.assert_allclose(mean[~outside], target[~outside], atol=0.1)
+  # The best cost is close to the constrained optimum's (a* clipped to the box).
+  optimum = float(cost(jnp.asarray(bound)))
+  assert optimum > 1.0 and optimum <= float(plan.best_cost) < optimum + 0.05, (optimum, float(plan.best_cost))
+  # A mean that starts outside the bounds competes clipped.
+  far = run_cem(cost, cem_cfg(low=lo, high=hi, iterations=1), mean=jnp.full((H, A), 5.0))
+  assert np.asarray(far.best).max() <= hi + 1e-6
+
+
+def test_cem_ignores_non_finite_costs():
+  _, a_star, cost = quadratic(seed=2)
+  # NaN wherever the first action's x exceeds 0.1 (a* has it elsewhere): never chosen.
+  masked = lambda a: jnp.where(a[0, 0] > 0.1, jnp.nan, cost(a))
+  plan = run_cem(masked, cem_cfg())
+  assert np.isfinite(float(plan.best_cost)) and float(plan.best[0, 0]) <= 0.1
+  assert np.all(np.isfinite(np.asarray(plan.costs)))
+
+
+def test_cem_is_deterministic_for_a_key():
+  _, _, cost = quadratic(seed=4)
+  cfg = cem_cfg(iterations=3)
+  a, b, c = run_cem(cost, cfg, key=7), run_cem(cost, cfg, key=7), run_cem(cost, cfg, key=8)
+  for x, y in ((a.mean, b.mean), (a.best, b.best), (a.costs, b.costs)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  assert not np.allclose(np.asarray(a.mean), np.asarray(c.mean))
+
+
+def test_warm_start_shifts_and_appends_zeros():
+  plan = jnp.arange(H * A, dtype=jnp.float32).reshape(H, A) + 1.0
+  out = np.asarray(warm_start(plan))
+  assert out.shape == (H, A)
+  np.testing.assert_array_equal(out[:-1], np.asarray(plan)[1:])
+  np.testing.assert_array_equal(out[-1], np.zeros(A))
+  np.testing.assert_array_equal(np.asarray(warm_start(plan[:1])), np.zeros((1, A)))
+
+
+# --------------------------------------------------------------------------- Wilson intervals
+
+def wilson_roots(k, n, z=1.96):
+  """The Wilson interval as the roots p of (p - k/n)^2 = z^2 p (1 - p) / n."""
+  ph, c = k / n, z * z / n
+  roots = np.sort(np.roots([1 + c, -(2 * ph + c), ph * ph]).real)
+  return float(np.clip(roots[0], 0, 1)), float(np.clip(roots[1], 0, 1))
+
+
+def test_wilson_interval():
+  lo, hi = wilson_interval(50, 100)
+  assert lo == pytest.approx(0.4038, abs=5e-4) and hi == pytest.approx(0.5962, abs=5e-4)
+  assert (lo + hi) / 2 == pytest.approx(0.5)  # symmetric at p = 1/2
+  # Published values: 8/10 -> (0.490, 0.943); 0/10 -> (0, 0.278); 10/10 -> (0.722, 1).
+  np.testing.assert_allclose(wilson_interval(8, 10), (0.4902, 0.9433), atol=5e-4)
+  assert wilson_interval(0, 10)[0] == 0.0
+  assert wilson_interval(0, 10)[1] == pytest.approx(0.3842 / 1.3842, abs=1e-4)
+  assert wilson_interval(10, 10)[1] == 1.0
+  assert wilson_interval(10, 10)[0] == pytest.approx(1 - 0.3842 / 1.3842, abs=1e-4)
+  assert wilson_interval(0, 0) == (0.0, 0.0)
+  for k, n in ((1, 4), (3, 7), (17, 40), (99, 100), (1, 1)):
+    np.testing.assert_allclose(wilson_interval(k, n), wilson_roots(k, n), atol=1e-9)
+    lo, hi = wilson_interval(k, n)
+    assert 0 <= lo < k / n <= hi <= 1 or (k == n and hi == 1.0)
+  # A smaller z gives a narrower interval; more trials at the same rate too.
+  assert np.diff(wilson_interval(5, 10, z=1.0)) < np.diff(wilson_interval(5, 10))
+  assert np.diff(wilson_interval(50, 100)) < np.diff(wilson_interval(5, 10))
+  assert all(type(x) is float for x in wilson_interval(3, 7))
+
+
+def test_trial_keys_fold_in_the_trial_index():
+  keys = trial_keys(3, 5)
+  base = jax.random.PRNGKey(3)
+  for i in range(5):
+    np.testing.assert_array_equal(np.asarray(keys[i]), np.asarray(jax.random.fold_in(base, i)))
+  np.testing.assert_array_equal(np.asarray(trial_keys(3, 2)), np.asarray(keys[:2]))  # more trials: a prefix
+  assert not np.array_equal(np.asarray(trial_keys(4, 2)), np.asarray(keys[:2]))
+
+
+# --------------------------------------------------------------------------- observations
+
+def test_observation_is_the_datasets_fixed_image(tiny_dataset):
+  """The MPC's rendered observation of a recorded configuration is the dataset's fixed-camera
+  frame: the encoder sees in closed loop what it was trained on. Exactly at episode starts (both
+  from mjx.forward); elsewhere the recorded poses lag qpos by one physics substep (mjx.step
+  computes positions before it integrates), so a few edge pixels may differ."""
+  path, meta = tiny_dataset
+  ds = load(path)
+  env = make_env("block")
+  size = int(meta["image_size"])
+  observe = make_observe(env, size, from_dict(RenderConfig, meta["config"]["render"]))
+  fn = jax.jit(jax.vmap(lambda q: observe(env.set_configuration(env.reset(jax.random.PRNGKey(0)), q))))
+  imgs = np.asarray(fn(jnp.asarray(ds["qpos"])))
+  assert imgs.shape == (len(ds), size, size, 3) and imgs.dtype == np.float32
+  assert imgs.min() >= 0 and imgs.max() <= 1
+  u8 = np.round(imgs * 255).astype(int)
+  np.testing.assert_allclose(imgs * 255, u8, atol=1e-3)  # quantised like the datasets
+  start = ds["step"] == 0
+  assert start.sum() == meta["counts"]["episodes"]
+  np.testing.assert_array_equal(u8[start], ds["fixed_rgb"][start])
+  assert np.mean(u8 != ds["fixed_rgb"]) < 0.05
+  # ...while another frame of the dataset is clearly another picture.
+  other = np.roll(np.arange(len(ds)), 6)
+  assert np.mean(u8 != ds["fixed_rgb"][other]) > 0.1
+
+
+# --------------------------------------------------------------------------- the oracle on easy trials
+
+N_EASY = 4
+ORACLE = mpc_config("tiny", steps=12, oracle_population=16, oracle_iterations=2)
+
+
+def easiness(env, key):
+  """(distance of the hand from where it must be to act, initial error) of the trial of `key`,
+  mirroring make_trial's key use: block, the pre-push point behind the target block; door, the
+  reach point on the panel's front face (inf when the hand starts behind the panel)."""
+  k_reset, k_goal, _ = jax.random.split(key, 3)
+  s0 = env.reset(k_reset)
+  goal = env.sample_goal(k_goal, s0)
+  hand, err = s0.truth["hand_pos"], env.success(s0, goal)["error"]
+  if env.name == "block":
+    block = s0.truth["block_pos"][0]
+    u = (goal - block) / jnp.linalg.norm(goal - block)
+    pre = block - 0.05 * u
+    return jnp.linalg.norm(hand[:2] - pre[:2]) + jnp.abs(hand[2] - 0.03), err
+  normal = s0.data.xmat[env.door_body] @ jnp.array([0.0, -1.0, 0.0])  # out of the front face
+  off = hand - env.reach_point(s0)
+  return jnp.where(off @ normal > 0.0, jnp.linalg.norm(off), jnp.inf), err
+
+
+@pytest.fixture(scope="module", params=["block", "door"])
+def closed_loop(request):
+  """Oracle and random on the same easiest N_EASY of 100 trials of a task (16 px, default renderer)."""
+  env = make_env(request.param)
+  keys = trial_keys(0, 100)
+  d, e = (np.asarray(x) for x in jax.jit(jax.vmap(lambda k: easiness(env, k)))(keys))
+  pick = np.argsort(d + e)[:N_EASY]
+  assert np.all(np.isfinite(d[pick]))
+  keys = keys[pick]
+  out = {}
+  for m in ("oracle", "random"):
+    fresh()
+    out[m] = run_trials(env, Method(m), ORACLE, 16, RenderConfig(), keys=keys)
+  return env, keys, out
+
+
+def test_oracle_beats_random_on_easy_trials(closed_loop):
+  env, keys, out = closed_loop
+  (orc, timing), (rnd, _) = out["oracle"], out["random"]
+  unit = 0.03 if env.name == "block" else 0.05  # metres / radians
+  for res in (orc, rnd):
+    assert res["final"]["error"].shape == (N_EASY,)
+    assert res["traj"]["action"].shape == (N_EASY, ORACLE.steps, 3)
+    assert np.abs(res["traj"]["action"]).max() <= 1.0
+    assert not res["initial_success"].any()  # goals are sampled beyond the success tolerance
+    np.testing.assert_array_equal(res["initial_error"], orc["initial_error"])  # the same trials
+    np.testing.assert_array_equal(res["traj"]["error"][:, -1], res["final"]["error"])
+    np.testing.assert_array_equal(res["final"]["success"], res["final"]["error"] < (
+        env.cfg.success_radius if env.name == "block" else env.cfg.door_tolerance))
+  n_orc, n_rnd = int(orc["final"]["success"].sum()), int(rnd["final"]["success"].sum())
+  assert n_orc >= (2 if env.name == "block" else 3), orc["final"]["error"]
+  assert n_rnd < n_orc
+  assert orc["final"]["error"].mean() < rnd["final"]["error"].mean() - unit, (orc["final"]["error"],
+                                                                               rnd["final"]["error"])
+  # The oracle closes most of its gap in most trials; its plans have finite costs.
+  assert np.median(orc["initial_error"] - orc["final"]["error"]) > unit
+  assert np.all(np.isfinite(orc["traj"]["plan_cost"]))
+  assert timing["compile_s"] > 0 and timing["run_s"] > 0
+
+
+# --------------------------------------------------------------------------- the VAE
+
+def test_kl_divergence_matches_the_closed_form():
+  rng = np.random.default_rng(0)
+  mu, logvar = rng.normal(size=(4, 7)), rng.normal(scale=0.8, size=(4, 7))
+  got = np.asarray(kl_divergence(jnp.asarray(mu, jnp.float32), jnp.asarray(logvar, jnp.float32)))
+  assert got.shape == (4,)
+  for i in range(4):  # KL(N(mu, S) || N(0, I)) = (tr S + mu'mu - k - log det S) / 2, S = diag(exp(logvar))
+    S = np.diag(np.exp(logvar[i]))
+    ref = 0.5 * (np.trace(S) + mu[i] @ mu[i] - 7 - np.log(np.linalg.det(S)))
+    assert got[i] == pytest.approx(ref, rel=1e-5)
+  assert float(kl_divergence(jnp.zeros(5), jnp.zeros(5))) == 0.0
+  assert np.all(got > 0)
+
+
+def test_vae_shapes(tiny_dataset):
+  path, meta = tiny_dataset
+  size = meta["image_size"]
+  cfg = vae_config("tiny", latent=5)
+  model = vae_lib.build_vae(cfg, size)
+  params = vae_lib.initial_state(model, cfg, vae_lib.make_optimizer(cfg)).params
+  images = jnp.asarray(load(path)["fixed_rgb"][:3], jnp.float32) / 255.0
+  out = model.apply(params, images, jax.random.PRNGKey(0))
+  assert out["mu"].shape == out["logvar"].shape == (3, 5) and out["recon"].shape == images.shape
+  assert float(out["recon"].min()) >= 0 and float(out["recon"].max()) <= 1
+  mu, _ = model.apply(params, images[0], method=VAE.encode)
+  np.testing.assert_allclose(np.asarray(mu), np.asarray(out["mu"][0]), rtol=1e-5, atol=1e-6)
+  with pytest.raises(KpnerfError, match="multiple of 8"):
+    vae_lib.build_vae(cfg, 20)
+
+
+def vae_quick(**over):
+  return vae_config("tiny", **{**dict(steps=40, batch=8, warmup=5, log_every=10, ckpt_every=20), **over})
+
+
+def test_vae_training_lowers_the_reconstruction_error(tiny_dataset, tmp_path):
+  path, _ = tiny_dataset
+  cfg = vae_quick(steps=150, batch=16, log_every=10, ckpt_every=50)
+  row = vae_lib.train_vae(cfg, path, tmp_path / "vae", progress=False)
+  rows = ckpt.read_metrics(tmp_path / "vae")
+  assert [r["step"] for r in rows] == list(range(10, 151, 10)) and row["step"] == 150
+  first, last = rows[0]["train/recon_mse"], rows[-1]["train/recon_mse"]
+  assert last < 0.5 * first, (first, last)
+  assert rows[-1]["train/loss"] < rows[0]["train/loss"]
+  assert all(np.isfinite(r["train/kl"]) and r["train/kl"] >= 0 for r in rows)
+  saved = json.loads((tmp_path / "vae" / "config.json").read_text())
+  assert saved["kind"] == "train-vae" and saved["config"]["steps"] == 150 and saved["env"] == "block"
+  # load_vae gives back the trained parameters: their reconstructions are as good as the log says.
+  _, model, params, step, _ = vae_lib.load_vae(tmp_path / "vae")
+  assert step == 150
+  images = jnp.asarray(load(path)["fixed_rgb"], jnp.float32) / 255.0
+  mu, _ = model.apply(params, images, method=VAE.encode)
+  mse = float(jnp.mean((model.apply(params, mu, method=VAE.decode) - images) ** 2))
+  assert mse < 0.5 * first, (mse, first)
+
+
+def test_vae_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
+  path, _ = tiny_dataset
+  cfg = vae_quick()
+  vae_lib.train_vae(cfg, path, tmp_path / "straight", progress=False)
+  vae_lib.train_vae(cfg, path, tmp_path / "killed", progress=False, stop_after=20)
+  assert [r["step"] for r in ckpt.read_metrics(tmp_path / "killed")] == [10, 20]
+  ckpt.append_metrics(tmp_path / "killed", {"step": 30, "train/loss": 123.0})  # lost work after the checkpoint
+  with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:
+    f.write('{"step": 31, "train/lo')  # a torn line
+  vae_lib.train_vae(cfg, path, tmp_path / "killed", resume=True, progress=False)
+  a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
+  assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
+  for key in ("train/loss", "train/recon_mse", "train/kl", "train/grad_norm"):
+    np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-5, err_msg=key)
+  pa, pb = vae_lib.load_vae(tmp_path / "straight")[2], vae_lib.load_vae(tmp_path / "killed")[2]
+  jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5,
+                                                                 atol=1e-7), pa, pb)
+  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config\)"):
+    vae_lib.train_vae(vae_quick(lr=1e-2), path, tmp_path / "killed", resume=True, progress=False)
+  with pytest.raises(KpnerfError, match="exists; pass --resume"):
+    vae_lib.train_vae(cfg, path, tmp_path / "killed", progress=False)
+  with pytest.raises(KpnerfError, match="holds no run to resume"):
+    vae_lib.train_vae(cfg, path, tmp_path / "nothing", resume=True, progress=False)
+
+
+# --------------------------------------------------------------------------- train-vae -> train-dyn -> eval-mpc
+
+MPC_ARGS = ["--trials", "3", "--steps", "2"]  # the tiny CEM (32 x 2 iterations, horizon 4)
+
+
+@pytest.fixture(scope="module")
+def vae_run(tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  out = tmp_path_factory.mktemp("vae") / "vae_run"
+  assert main(["train-vae", "--data", str(path), "--out", str(out), "--steps", "60", "--batch", "8",
+               "--quiet"]) == 0
+  return out
+
+
+@pytest.fixture(scope="module")
+def vae_dyn(vae_run, tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  out = tmp_path_factory.mktemp("vae_dyn") / "dyn"
+  assert main(["train-dyn", "--run", str(vae_run), "--data", str(path), "--out", str(out), "--steps", "30",
+               "--horizon", "3", "--batch", "8", "--width", "32", "--quiet"]) == 0
+  return out
+
+
+def eval_mpc(*args):
+  fresh()
+  return main(["eval-mpc", *args])
+
+
+@pytest.fixture(scope="module")
+def vae_mpc(vae_run, vae_dyn, tiny_dataset, tmp_path_factory):
+  """eval-mpc --method vae, 3 trials x 2 steps, seed 11, with the GIF: (JSON path, JSON, the raw
+  batched outcomes of its run_trials call)."""
+  path, _ = tiny_dataset
+  out = tmp_path_factory.mktemp("mpc") / "vae.json"
+  seen = []
+  real = mpc_lib.run_trials
+  with pytest.MonkeyPatch.context() as mp:
+    mp.setattr(mpc_lib, "run_trials", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
+    assert eval_mpc("--method", "vae", "--run", str(vae_run), "--dyn", str(vae_dyn), "--data", str(path),
+                    *MPC_ARGS, "--seed", "11", "--out", str(out)) == 0
+  assert len(seen) == 1
+  return out, json.loads(out.read_text()), seen[0][0]
+
+
+@pytest.fixture(scope="module")
+def kp_run(tiny_dataset, tmp_path_factory):
+  """A tiny kpnerf train-render run (for representation mismatches)."""
+  path, _ = tiny_dataset
+  run = tmp_path_factory.mktemp("kp") / "kp"
+  cfg = render_config("kpnerf", "tiny", steps=10, frames_per_step=2, rays_per_frame=16, log_every=10,
+                      ckpt_every=10, warmup=5, field_width=16, field_depth=1, field_pos_freqs=2, field_kp_freqs=1,
+                      field_view_freqs=1, field_encoder_features=(8, 8), field_encoder_strides=(1, 2),
+                      field_n_samples=8)
+  render_lib.train_render(cfg, path, run, progress=False)
+  return run
+
+
+def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
+  path, meta = tiny_dataset
+  saved = json.loads((vae_run / "config.json").read_text())
+  assert saved["kind"] == "train-vae" and saved["config"]["steps"] == 60 and saved["config"]["latent"] == 18
+  assert [r["step"] for r in ckpt.read_metrics(vae_run)][-1] == 60
+  dyn_saved = json.loads((vae_dyn / "config.json").read_text())
+  assert dyn_saved["model"] == "vae" and dyn_saved["dim"] == 18
+  out, res, raw = vae_mpc
+  assert res["task"] == "block" and res["method"] == "vae" and res["trials"] == 3 and res["steps"] == 2
+  assert res["run"] == str(vae_run) and res["dyn"] == str(vae_dyn)
+  assert res["config"]["trials"] == 3 and res["config"]["seed"] == 11 and res["config"]["cem"]["population"] == 32
+  # The summary is of the batch's outcomes.
+  succ = res["per_trial"]["success"]
+  np.testing.assert_allclose(res["per_trial"]["final_error"], raw["final"]["error"], rtol=1e-6)
+  np.testing.assert_allclose(res["per_trial"]["initial_error"], raw["initial_error"], rtol=1e-6)
+  assert succ == raw["final"]["success"].tolist() and len(succ) == 3
+  assert len(res["error_per_step"]) == 2
+  np.testing.assert_allclose(res["error_per_step"], raw["traj"]["error"].mean(0), rtol=1e-5)
+  assert res["success_rate"] == pytest.approx(np.mean(succ))
+  assert tuple(res["success_ci95"]) == pytest.approx(wilson_interval(sum(succ), 3))
+  assert res["final_error_mean"] == pytest.approx(np.mean(res["per_trial"]["final_error"]), rel=1e-6)
+  assert res["final_error_median"] == pytest.approx(np.median(res["per_trial"]["final_error"]), rel=1e-6)
+  assert res["initial_error_mean"] == pytest.approx(np.mean(res["per_trial"]["initial_error"]), rel=1e-6)
+  assert res["success_any_step_rate"] == pytest.approx(raw["traj"]["success"].any(axis=1).mean())
+  assert res["initial_success_rate"] == 0.0
+  assert min(res["per_trial"]["initial_error"]) >= 0.1  # block goals beyond the success radius
+  # Two 2 cm steps cannot move a block more than a few cm.
+  assert np.all(np.abs(np.subtract(res["per_trial"]["final_error"], res["per_trial"]["initial_error"])) < 0.06)
+  assert "success_rate_strict" in res and res["error_unit"].startswith("m")
+  assert all(res[k] > 0 for k in TIMING)
+  # The representation is the VAE's 18-number mean latent, of the observation before each step.
+  assert raw["traj"]["z"].shape == (3, 2, 18) and raw["z_goal"].shape == (3, 18)
+  assert raw["goal_image"].shape == (3, 16, 16, 3)
+  np.testing.assert_allclose(raw["traj"]["latent_error"], ((raw["traj"]["z"] - raw["z_goal"][:, None]) ** 2).sum(-1),
+                             rtol=1e-4)
+  ds = load(path, verify=False)
+  enc = load_method("vae", str(vae_run), str(vae_dyn), ds)
+  np.testing.assert_allclose(np.asarray(jax.vmap(lambda im: enc.encode(enc.params, im))(jnp.asarray(raw["goal_image"]))),
+                             raw["z_goal"], rtol=1e-4, atol=1e-5)
+  assert np.all(np.isfinite(raw["traj"]["plan_cost"])) and np.abs(raw["traj"]["action"]).max() <= 1.0
+  gif = out.with_suffix(".gif")
+  assert res["gif"] == str(gif) and gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+  import imageio.v2 as imageio
+  frames = imageio.mimread(gif)
+  assert len(frames) >= 3  # the start, 2 steps (and the goal)
+
+
+def test_batch_equals_trials_one_by_one(vae_run, vae_dyn, vae_mpc, tiny_dataset):
+  """eval-mpc's 3 trials under one vmap give what run_trials gives for each trial's key alone
+  (render -> VAE encoder -> CEM on the learned dynamics -> MJX, every step)."""
+  path, meta = tiny_dataset
+  _, _, batch = vae_mpc
+  ds = load(path, verify=False)
+  env = make_env("block")
+  method = load_method("vae", str(vae_run), str(vae_dyn), ds)
+  cfg = mpc_config("tiny", trials=3, steps=2, seed=11)
+  rc = from_dict(RenderConfig, meta["config"]["render"])
+  keys = trial_keys(11, 3)
+  singles = []
+  for i in range(3):
+    fresh()
+    singles.append(run_trials(env, method, cfg, 16, rc, keys=keys[i:i + 1])[0])
+  for i, one in enumerate(singles):
+    for name, a, b in (("final error", batch["final"]["error"][i], one["final"]["error"][0]),
+                       ("initial error", batch["initial_error"][i], one["initial_error"][0]),
+                       ("goal", batch["goal"][i], one["goal"][0]),
+                       ("actions", batch["traj"]["action"][i], one["traj"]["action"][0]),
+                       ("plan costs", batch["traj"]["plan_cost"][i], one["traj"]["plan_cost"][0]),
+                       ("errors", batch["traj"]["error"][i], one["traj"]["error"][0]),
+                       ("z", batch["traj"]["z"][i], one["traj"]["z"][0]),
+                       ("z_goal", batch["z_goal"][i], one["z_goal"][0]),
+                       ("qpos", batch["traj"]["qpos"][i], one["traj"]["qpos"][0])):
+      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, err_msg=f"trial {i}: {name}")
+    np.testing.assert_array_equal(batch["traj"]["success"][i], one["traj"]["success"][0])
+    assert batch["final"]["success"][i] == one["final"]["success"][0]
+  # The trials differ from each other, and CEM moved the hand.
+  assert len(set(np.round(batch["initial_error"], 6))) == 3
+  assert np.abs(batch["traj"]["action"]).max() > 0.05
+
+
+def test_eval_mpc_same_seed_same_result(vae_run, vae_dyn, vae_mpc, tiny_dataset, tmp_path):
+  path, _ = tiny_dataset
+  _, first, _ = vae_mpc
+  base = ["--method", "vae", "--run", str(vae_run), "--dyn", str(vae_dyn), "--data", str(path), *MPC_ARGS, "--no-gif"]
+  assert eval_mpc(*base, "--seed", "11", "--out", str(tmp_path / "again.json")) == 0
+  assert eval_mpc(*base, "--seed", "12", "--out", str(tmp_path / "other.json")) == 0
+  assert not (tmp_path / "again.gif").exists() and not (tmp_path / "other.gif").exists()
+  again, other = (json.loads((tmp_path / n).read_text()) for n in ("again.json", "other.json"))
+  strip = lambda r: {k: v for k, v in r.items() if k not in TIMING + ("gif",)}
+  assert "gif" not in again and "gif" in first
+  assert strip(again) == strip(first)
+  assert other["config"]["seed"] == 12
+  assert other["per_trial"]["initial_error"] != first["per_trial"]["initial_error"]
+  assert other["per_trial"]["final_error"] != first["per_trial"]["final_error"]
+
+
+def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, capsys):
+  path, _ = tiny_dataset
+  out = tmp_path / "bad.json"
+  data = ["--data", str(path), "--out", str(out), *MPC_ARGS]
+  cases = [
+      (["--method", "bogus"], "unknown method 'bogus'"),
+      (["--method", "kpnerf"], "method kpnerf needs --run and --dyn"),
+      (["--method", "vae", "--run", str(vae_run)], "method vae needs --run and --dyn"),
+      (["--method", "nerf", "--dyn", str(vae_dyn)], "method nerf needs --run and --dyn"),
+      (["--method", "oracle", "--env", "door"], "--env door but"),
+      (["--method", "random", "--env", "door"], "holds the block task"),
+      (["--method", "kpnerf", "--run", str(kp_run), "--dyn", str(vae_dyn)],
+       "was trained on vae representations, not kpnerf"),
+      (["--method", "vae", "--run", str(kp_run), "--dyn", str(vae_dyn)], "is a kpnerf run"),
+      (["--method", "kpnerf", "--run", str(vae_run), "--dyn", str(vae_dyn)], "is a vae run"),
+      (["--method", "vae", "--run", str(vae_run), "--dyn", str(vae_run)], "is not a train-dyn run"),
+      (["--method", "random", "--population", "0"], "--population must be positive"),
+      (["--method", "random", "--cost", "mean"], "unknown CEM cost 'mean'"),
+      (["--method", "random", "--trials", "0"], "--trials must be positive"),
+      (["--method", "random", "--population", "2"], "must not exceed the population (2"),
+  ]
+  for args, message in cases:
+    assert main(["eval-mpc", *data, *args]) == 2, args
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err, (args, err)
+    assert err.startswith("kpnerf eval-mpc: error: "), err
+    assert not out.exists() and not out.with_suffix(".gif").exists(), args
+  assert main(["eval-mpc", "--method", "random", "--data", str(tmp_path / "missing"), "--out", str(out)]) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and err.startswith("kpnerf eval-mpc: error: ") and "Traceback" not in err
+  assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def other_vae_runs(tiny_dataset, tmp_path_factory):
+  """Two more VAE runs on the same data: latent 18 (another seed) and latent 8."""
+  path, _ = tiny_dataset
+  root = tmp_path_factory.mktemp("other_vae")
+  for name, latent in (("same_dim", 18), ("latent8", 8)):
+    vae_lib.train_vae(vae_quick(steps=10, latent=latent, seed=1), path, root / name, progress=False)
+  return root / "same_dim", root / "latent8"
+
+
+def test_eval_mpc_refuses_a_dyn_of_another_latent_size(vae_dyn, other_vae_runs, tiny_dataset, tmp_path, capsys):
+  path, _ = tiny_dataset
+  _, latent8 = other_vae_runs
+  out = tmp_path / "dim.json"
+  assert main(["eval-mpc", "--method", "vae", "--run", str(latent8), "--dyn", str(vae_dyn), "--data", str(path),
+               "--trials", "1", "--steps", "1", "--no-gif", "--out", str(out)]) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and err.startswith("kpnerf eval-mpc: error: ") and "18" in err and "8" in err
+  assert not out.exists()
+
+
+def test_load_method_refuses_a_dyn_of_another_run(vae_dyn, other_vae_runs, tiny_dataset):
+  path, _ = tiny_dataset
+  same_dim, _ = other_vae_runs
+  assert json.loads((vae_dyn / "config.json").read_text())["run"] != str(same_dim.resolve())
+  with pytest.raises(KpnerfError, match="trained on"):
+    load_method("vae", str(same_dim), str(vae_dyn), load(path, verify=False))
+
+
+def test_train_vae_bad_input(vae_run, tiny_dataset, tmp_path, capsys):
+  path, _ = tiny_dataset
+  cases = [
+      (["--out", str(vae_run)], "exists; pass --resume"),
+      (["--out", str(vae_run), "--resume", "--steps", "80"], "config differs"),
+      (["--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
+      (["--out", str(tmp_path / "zero"), "--steps", "0"], "--steps must be positive"),
+      (["--out", str(tmp_path / "lat"), "--latent", "0"], "--latent must be positive"),
+      (["--out", str(tmp_path / "pre"), "--preset", "huge"], "unknown preset 'huge'"),
+  ]
+  for args, message in cases:
+    assert main(["train-vae", "--data", str(path), *args, "--quiet"]) == 2, args
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err, (args, err)
+    assert err.startswith("kpnerf train-vae: error: "), err
+  for name in ("none", "zero", "lat", "pre"):
+    assert not (tmp_path / name).exists(), name
+  assert [r["step"] for r in ckpt.read_metrics(vae_run)][-1] == 60  # the refused calls left the run alone
