@@ -19,6 +19,7 @@ DATA_SINGLE := data/$(ENV)_$(PRESET)_single
 DYN ?= runs/$(ENV)_$(REP)_$(PRESET)_dyn
 RENDER_RUN = $(if $(filter vae,$(1)),runs/$(ENV)_vae_$(PRESET),runs/$(ENV)_$(1)_$(PRESET))
 MPC_OUT ?= runs/mpc_$(ENV)_$(METHOD)_$(PRESET).json
+MPC_DYN ?= runs/$(ENV)_$(METHOD)_$(PRESET)_dyn
 PY_WHEELS ?= 3.12
 WHEELHOUSE ?= wheelhouse
 
@@ -110,17 +111,18 @@ train-vae: install $(DATA_SINGLE)/meta.json
 
 eval-mpc: install $(DATA_SINGLE)/meta.json
 	$(BIN)/kpnerf eval-mpc --env $(ENV) --method $(METHOD) --preset $(PRESET) --data $(DATA_SINGLE) \
-	  $(if $(filter kpnerf nerf vae,$(METHOD)),--run $(call RENDER_RUN,$(METHOD)) --dyn runs/$(ENV)_$(METHOD)_$(PRESET)_dyn) \
+	  $(if $(filter kpnerf nerf vae,$(METHOD)),--run $(call RENDER_RUN,$(METHOD)) --dyn $(MPC_DYN)) \
 	  --out $(MPC_OUT)
 
 # The paper's experiments through `kpnerf reproduce` (each stage resumes what the last left).
 REPRO_OUT ?= runs/reproduce
+REPRO_DIR = $(if $(filter paper,$(PRESET)),$(REPRO_OUT),$(REPRO_OUT)_$(PRESET))
 figure4: STAGES = data table1 figure4
 figure7: STAGES = data table1 figure4 figure7
 figure4 figure7: install
-	$(BIN)/kpnerf reproduce --preset $(PRESET) --out $(REPRO_OUT)_$(PRESET) --stages $(STAGES) $(REPRO_ARGS)
-	$(if $(filter paper,$(PRESET)),mkdir -p experiments/results && cp $(REPRO_OUT)_$(PRESET)/results/$@.json \
-	  $(REPRO_OUT)_$(PRESET)/results/$@.png experiments/results/,@echo "results in $(REPRO_OUT)_$(PRESET)/results")
+	$(BIN)/kpnerf reproduce --preset $(PRESET) --out $(REPRO_DIR) --stages $(STAGES) $(REPRO_ARGS)
+	$(if $(filter paper,$(PRESET)),mkdir -p experiments/results && cp $(REPRO_DIR)/results/$@.json \
+	  $(REPRO_DIR)/results/$@.png experiments/results/,@echo "results in $(REPRO_DIR)/results")
 
 reproduce: install
 	$(BIN)/kpnerf reproduce --preset paper --out $(REPRO_OUT) $(REPRO_ARGS)

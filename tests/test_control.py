@@ -503,7 +503,7 @@ def test_eval_mpc_same_seed_same_result(vae_run, vae_dyn, vae_mpc, tiny_dataset,
   assert eval_mpc(*base, "--seed", "12", "--out", str(tmp_path / "other.json")) == 0
   assert not (tmp_path / "again.gif").exists() and not (tmp_path / "other.gif").exists()
   again, other = (json.loads((tmp_path / n).read_text()) for n in ("again.json", "other.json"))
-  strip = lambda r: {k: v for k, v in r.items() if k not in TIMING + ("gif",)}
+  strip = lambda r: {k: v for k, v in r.items() if k not in TIMING + ("gif", "provenance")}
   assert "gif" not in again and "gif" in first
   assert strip(again) == strip(first)
   assert other["config"]["seed"] == 12

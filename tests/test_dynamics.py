@@ -96,8 +96,8 @@ def test_learns_a_known_linear_system(linear_npz, tmp_path):
   path, enc = linear_npz
   cfg = dyn_config("tiny", steps=4000, width=64, depth=2, lr=3e-3, log_every=500, ckpt_every=4000)
   out = tmp_path / "lin"
-  # With encoding= the run and data arguments are only recorded (from the encoding's meta).
-  row = dyn_lib.train_dyn(cfg, "ignored-run", "ignored-data", out, progress=False, encoding=path)
+  # With encoding= the run and data come from the encoding's meta.
+  row = dyn_lib.train_dyn(cfg, None, None, out, progress=False, encoding=path)
   assert row["step"] == 4000
   rows = ckpt.read_metrics(out)
   assert [r["step"] for r in rows] == list(range(500, 4001, 500))
@@ -226,11 +226,14 @@ def test_a_fresh_model_predicts_the_mean_change():
 def test_normaliser_fit():
   rng = np.random.default_rng(0)
   z, a, dz = rng.normal(3.0, 2.0, (500, D)), rng.normal(size=(500, A)), rng.normal(0, 0.1, (500, D))
-  a[:, 1] = 0.5  # a constant action coordinate: std floored at eps, not 0
+  a[:, 1] = 0.5  # a constant action coordinate: std floored at 1% of the mean spread, not 0
   n = Normaliser.fit(z, a, dz)
   np.testing.assert_allclose(np.asarray(n.z_mean), z.mean(0), rtol=1e-5)
   np.testing.assert_allclose(np.asarray(n.dz_std), dz.std(0), rtol=1e-5)
-  assert float(n.a_std[1]) == pytest.approx(1e-6) and float(n.a_mean[1]) == pytest.approx(0.5)
+  assert float(n.a_std[1]) == pytest.approx(1e-2 * a.std(0).mean(), rel=1e-5)
+  assert float(n.a_mean[1]) == pytest.approx(0.5)
+  still = Normaliser.fit(np.stack([z[:, 0], 1e-7 * z[:, 1]], -1), a, dz[:, :2])  # a keypoint that barely moves
+  assert float(still.z_std[1]) == pytest.approx(1e-2 * np.mean([z[:, 0].std(), 1e-7 * z[:, 1].std()]), rel=1e-4)
   assert all(getattr(n, k).dtype == jnp.float32 for k in ("z_mean", "z_std", "a_std"))
 
 
@@ -281,15 +284,15 @@ def quick(**over):
 def test_resume_reproduces_the_uninterrupted_run(linear_npz, tmp_path):
   path, _ = linear_npz
   cfg = quick()
-  dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "straight", progress=False, encoding=path)
-  dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "killed", progress=False, encoding=path, stop_after=20)
+  dyn_lib.train_dyn(cfg, None, None, tmp_path / "straight", progress=False, encoding=path)
+  dyn_lib.train_dyn(cfg, None, None, tmp_path / "killed", progress=False, encoding=path, stop_after=20)
   assert [r["step"] for r in ckpt.read_metrics(tmp_path / "killed")] == [10, 20]
   # A kill after step 20's checkpoint: a row of lost work and a torn line.
   ckpt.append_metrics(tmp_path / "killed", {"step": 30, "train/loss": 123.0})
   with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:
     f.write('{"step": 31, "train/lo')
   # Resumed without --encoding: the run's own encoded.npz is used.
-  dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "killed", resume=True, progress=False)
+  dyn_lib.train_dyn(cfg, None, None, tmp_path / "killed", resume=True, progress=False)
   a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
   assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
   for key in ("train/loss", "val/loss", "train/grad_norm", "val/first_step_error", "val/last_step_error"):
@@ -297,18 +300,18 @@ def test_resume_reproduces_the_uninterrupted_run(linear_npz, tmp_path):
   pa, pb = dyn_lib.load_dyn(tmp_path / "straight")[2], dyn_lib.load_dyn(tmp_path / "killed")[2]
   jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6), pa, pb)
   with pytest.raises(KpnerfError, match=r"config differs from the run's \(config\)"):
-    dyn_lib.train_dyn(quick(lr=1e-2), "r", "d", tmp_path / "killed", resume=True, progress=False)
+    dyn_lib.train_dyn(quick(lr=1e-2), None, None, tmp_path / "killed", resume=True, progress=False)
   with pytest.raises(KpnerfError, match="exists; pass --resume"):
-    dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "killed", progress=False, encoding=path)
+    dyn_lib.train_dyn(cfg, None, None, tmp_path / "killed", progress=False, encoding=path)
   with pytest.raises(KpnerfError, match="holds no run to resume"):
-    dyn_lib.train_dyn(cfg, "r", "d", tmp_path / "nothing", resume=True, progress=False, encoding=path)
+    dyn_lib.train_dyn(cfg, None, None, tmp_path / "nothing", resume=True, progress=False, encoding=path)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_npz, tmp_path, monkeypatch):
   path, _ = linear_npz
   cfg = quick(ckpt_every=10)
   run = tmp_path / "nan"
-  dyn_lib.train_dyn(cfg, "r", "d", run, progress=False, encoding=path, stop_after=10)
+  dyn_lib.train_dyn(cfg, None, None, run, progress=False, encoding=path, stop_after=10)
   real = dyn_lib.multistep_loss
 
   def poisoned(*a):
@@ -317,7 +320,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_npz, tm
 
   monkeypatch.setattr(dyn_lib, "multistep_loss", poisoned)
   with pytest.raises(KpnerfError, match=r"non-finite loss or gradient at step 11.*last good checkpoint \(step 10\)"):
-    dyn_lib.train_dyn(cfg, "r", "d", run, resume=True, progress=False)
+    dyn_lib.train_dyn(cfg, None, None, run, resume=True, progress=False)
   mgr = ckpt.manager(run)
   assert mgr.all_steps() == [10]
   mgr.close()
@@ -335,7 +338,7 @@ def test_train_step_traces_once(linear_npz, tmp_path, monkeypatch):
     return real(z, action, starts, horizon)
 
   monkeypatch.setattr(dyn_lib, "gather_windows", counting)
-  row = dyn_lib.train_dyn(quick(steps=35), "r", "d", tmp_path / "once", progress=False, encoding=path)
+  row = dyn_lib.train_dyn(quick(steps=35), None, None, tmp_path / "once", progress=False, encoding=path)
   assert row["step"] == 35
   assert traced == [(16,)]
 

@@ -37,6 +37,15 @@ def padded_chunks(n: int, chunk: int) -> Iterator[tuple[int, int, np.ndarray]]:
     yield start, min(chunk, n - start), np.minimum(np.arange(start, start + chunk), n - 1)
 
 
+def write_text(path: str | os.PathLike, text: str) -> None:
+  """A text file through a temporary file and a rename."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+  tmp.write_text(text)
+  tmp.replace(path)
+
+
 def provenance() -> dict[str, Any]:
   """Where a result came from: git commit, device, versions and time (for results JSON)."""
   import datetime

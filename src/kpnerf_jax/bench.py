@@ -102,11 +102,12 @@ def _synthetic_render_data(size: int, n: int = 64):
                        K_moving=K)
 
 
-def bench_scaling(preset: str = "paper", model: str = "kpnerf", device_counts=(1, 2, 4, 8), steps: int = 20,
+def bench_scaling(preset: str = "paper", models=("kpnerf",), device_counts=(1, 2, 4, 8), steps: int = 20,
                   repeats: int = 3, bf16: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
   """Data-parallel train-render rays/s on the first n local devices for each n: weak scaling
   (frames per step = the preset's x n, the per-device batch fixed) and strong scaling (the
-  preset's batch split n ways), with the efficiency against one device."""
+  preset's batch split n ways). Speed-up and efficiency are against the smallest device count
+  measured (one device when 1 is among the counts), scaled to perfect linear scaling."""
   from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
   from kpnerf_jax.config import render_config
@@ -117,12 +118,12 @@ def bench_scaling(preset: str = "paper", model: str = "kpnerf", device_counts=(1
   counts = [n for n in device_counts if n <= have]
   size = 128 if preset == "paper" else 32
   data = _synthetic_render_data(size)
-  base = render_config(model, preset)
   results: dict[str, Any] = {"device": device_info(), "devices_available": have, "preset": preset,
-                             "model": model, "bf16": bf16, "image_size": size, "rows": [],
+                             "models": list(models), "bf16": bf16, "image_size": size, "rows": [],
                              "skipped_device_counts": [n for n in device_counts if n > have]}
-  for mode in ("weak", "strong"):
-    one = None
+  for model, mode in [(m, mode) for m in models for mode in ("weak", "strong")]:
+    base = render_config(model, preset)
+    one = first = None
     for n in counts:
       frames = base.frames_per_step * n if mode == "weak" else base.frames_per_step
       if frames % n:
@@ -145,13 +146,14 @@ def bench_scaling(preset: str = "paper", model: str = "kpnerf", device_counts=(1
       jax.block_until_ready(run())
       sec = _time(run, repeats) / steps
       rays_s = frames * cfg.rays_per_frame / sec
-      one = rays_s if n == counts[0] else one
-      eff = rays_s / (one * n / counts[0])  # against perfect linear scaling from the first count
-      row = {"mode": mode, "devices": n, "frames_per_step": frames, "rays_per_step": frames * cfg.rays_per_frame,
-             "step_seconds": sec, "rays_per_s": rays_s, "speedup": rays_s / one * counts[0],
+      if one is None:
+        one, first = rays_s, n
+      eff = rays_s / (one * n / first)  # against perfect linear scaling from the first count measured
+      row = {"model": model, "mode": mode, "devices": n, "frames_per_step": frames, "rays_per_step": frames * cfg.rays_per_frame,
+             "step_seconds": sec, "rays_per_s": rays_s, "speedup": rays_s / one * first,
              "efficiency": eff}
       results["rows"].append(row)
-      log(f"{mode:6s} {n} device(s): {rays_s:14,.0f} rays/s, speed-up {row['speedup']:.2f}, "
+      log(f"{model} {mode:6s} {n} device(s): {rays_s:14,.0f} rays/s, speed-up {row['speedup']:.2f}, "
           f"efficiency {100 * eff:5.1f}%")
   return results
 

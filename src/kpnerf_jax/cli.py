@@ -64,11 +64,12 @@ def cmd_bench(args) -> int:
     if any(v <= 0 for v in getattr(args, name)):
       raise KpnerfError(f"--{name.replace('_', '-')} values must be positive")
   if args.what == "scaling":
-    config.render_config(args.models[0], args.preset)
+    for m in args.models:
+      config.render_config(m, args.preset)
     if any(n <= 0 for n in args.devices):
       raise KpnerfError("--devices values must be positive")
     from kpnerf_jax.bench import bench_scaling
-    results = bench_scaling(args.preset, args.models[0], tuple(args.devices), steps=args.steps,
+    results = bench_scaling(args.preset, tuple(args.models), tuple(args.devices), steps=args.steps,
                             repeats=args.repeats, bf16=args.bf16)
   elif args.what == "sim":
     results = bench_sim(batches=tuple(args.batch), render_batches=tuple(args.render_batch),
@@ -316,11 +317,11 @@ def build_parser() -> argparse.ArgumentParser:
                      description="Encode DATA with RUN's encoder (kept in OUT/encoded.npz), then fit "
                      "F_dyn(z_t, a_t) -> z_{t+1} with the H-step loss of eq. (8). Checkpoints, "
                      "metrics.jsonl and config.json in OUT; --resume continues exactly.")
-  y.add_argument("--run", required=True, help="train-render run folder (its encoder defines z)")
-  y.add_argument("--data", required=True, help="dataset to learn from (the single-view one, paper Sec. III-B)")
+  y.add_argument("--run", help="train-render or train-vae run folder (its encoder defines z)")
+  y.add_argument("--data", help="dataset to learn from (the single-view one, paper Sec. III-B)")
   y.add_argument("--preset", default="tiny", help="tiny (CPU) or paper (4x512 MLP, H=10, 20,000 steps)")
   y.add_argument("--out", required=True, help="run folder")
-  y.add_argument("--encoding", help="use this kpnerf encode .npz instead of encoding DATA")
+  y.add_argument("--encoding", help="use this kpnerf encode .npz instead of encoding DATA with RUN")
   y.add_argument("--steps", type=int, help="training steps (default: the preset's)")
   y.add_argument("--horizon", type=int, help="H of eq. (8) (default: the preset's)")
   y.add_argument("--batch", type=int, help="windows per step")
@@ -405,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the fields")
   r.add_argument("--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)")
   r.add_argument("--dyn-steps", type=int, help="train-dyn steps")
-  r.add_argument("--horizon", type=int, default=20, help="eval-video horizon (default 20)")
+  r.add_argument("--horizon", type=int, help="eval-video horizon (default 20, or what the episodes hold)")
   r.add_argument("--video-episodes", type=int, help="eval-video test episodes (default all)")
   r.add_argument("--vae-steps", type=int, help="train-vae steps")
   r.add_argument("--trials", type=int, help="MPC trials per method and task")

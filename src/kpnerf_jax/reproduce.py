@@ -21,7 +21,7 @@ import time
 from typing import Any
 
 from kpnerf_jax import config
-from kpnerf_jax._util import provenance, write_json
+from kpnerf_jax._util import provenance, write_json, write_text
 from kpnerf_jax.errors import KpnerfError
 
 STAGES = ("data", "table1", "figure4", "figure7")
@@ -77,7 +77,7 @@ class Reproduction:
                budget_s: float | None = None, render_over: dict | None = None, dyn_over: dict | None = None,
                vae_over: dict | None = None, mpc_over: dict | None = None, data_over: dict | None = None,
                single_over: dict | None = None, max_eval_frames: int | None = 200, video_episodes: int | None = None,
-               horizon: int = 20, models=MODELS, methods=MPC_METHODS, progress: bool = True):
+               horizon: int | None = None, models=MODELS, methods=MPC_METHODS, progress: bool = True):
     self.out = pathlib.Path(out)
     self.preset, self.tasks, self.budget_s = preset, tuple(tasks), budget_s
     self.render_over, self.dyn_over, self.vae_over = render_over or {}, dyn_over or {}, vae_over or {}
@@ -92,6 +92,17 @@ class Reproduction:
     self.results = self.out / "results"
     self.stages_path = self.results / "stages.json"
     self.stages = json.loads(self.stages_path.read_text()) if self.stages_path.exists() else {}
+    # Finished pieces are reused by name, so one OUT holds one set of settings.
+    settings = json.loads(json.dumps({"preset": preset, "render": self.render_over, "dyn": self.dyn_over,
+                                      "vae": self.vae_over, "mpc": self.mpc_over, "data": self.data_over,
+                                      "single": self.single_over, "max_eval_frames": max_eval_frames,
+                                      "video_episodes": video_episodes, "horizon": horizon}))
+    old = self.stages.get("settings")
+    if old is not None and old != settings:
+      changed = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+      raise KpnerfError(f"{self.out} holds a reproduction with other settings ({', '.join(changed)}); "
+                        f"repeat its command or choose another --out")
+    self.stages["settings"] = settings
     for t in self.tasks:
       config.check_task(t)
 
@@ -159,7 +170,7 @@ class Reproduction:
                                                      "eval_s": round(time.time() - t1, 1), "last_metrics": last}
         table.update(self._meta(), paper=PAPER_TABLE1)
         write_json(path, table)
-        (self.results / "table1.md").write_text(table1_markdown(table["results"]))
+        write_text(self.results / "table1.md", table1_markdown(table["results"]))
 
   def stage_figure4(self) -> None:
     from kpnerf_jax.eval.figures import video_curves
@@ -182,7 +193,9 @@ class Reproduction:
         last = train_dyn(dcfg, run, self.data_dir(task, "single"), dyn, resume=(dyn / ckpt.CONFIG).exists(),
                          progress=self.progress)
         t1 = time.time()
-        res = evaluate_video(run, dyn, self.data_dir(task, "multi"), horizon=self.horizon,
+        T = int(config.data_config(task, self.preset, "multi", **self.data_over).steps)
+        horizon = self.horizon or min(20, T - 1)  # the paper's 20 steps, or what tiny episodes hold
+        res = evaluate_video(run, dyn, self.data_dir(task, "multi"), horizon=horizon,
                              max_episodes=self.video_episodes, strip=self.results / f"figure5_{task}_{rep}.png",
                              progress=self.progress)
         res.update(train_dyn_s=round(t1 - t0, 1), eval_s=round(time.time() - t1, 1), last_metrics=last,

@@ -27,6 +27,7 @@ class Plan:
   best: jax.Array  # (H, A) the lowest-cost sample seen
   best_cost: jax.Array  # ()
   costs: jax.Array  # (iterations,) the best cost of each iteration
+  mean_cost: jax.Array  # () the cost of the final mean (the plan MPC executes)
 
 
 def cem(cost: Callable[[jax.Array], jax.Array], key: jax.Array, mean: jax.Array, cfg: CEMConfig,
@@ -54,7 +55,8 @@ def cem(cost: Callable[[jax.Array], jax.Array], key: jax.Array, mean: jax.Array,
 
   init = (mean, std0, jnp.clip(mean, cfg.low, cfg.high), jnp.asarray(jnp.inf, mean.dtype))
   (mean, _, best, best_cost), costs = jax.lax.scan(body, init, jax.random.split(key, n_iter))
-  return Plan(mean=mean, best=best, best_cost=best_cost, costs=costs)
+  mean = jnp.clip(mean, cfg.low, cfg.high)
+  return Plan(mean=mean, best=best, best_cost=best_cost, costs=costs, mean_cost=cost(mean))
 
 
 def warm_start(plan: jax.Array) -> jax.Array:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kpnerf_jax._util import provenance
 from kpnerf_jax.config import MPCConfig, RenderConfig, from_dict
 from kpnerf_jax.control.cem import cem, warm_start
 from kpnerf_jax.data import store
@@ -119,14 +120,14 @@ def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> C
         action, plan_cost, mean_next = jax.random.uniform(k, (3,), minval=c.low, maxval=c.high), jnp.zeros(()), mean
       elif method.name == "oracle":
         plan = cem(lambda a: oracle_cost(state, goal, a), k, mean, c, cfg.oracle_population, cfg.oracle_iterations)
-        action, plan_cost, mean_next = plan.mean[0], plan.best_cost, warm_start(plan.mean)
+        action, plan_cost, mean_next = plan.mean[0], plan.mean_cost, warm_start(plan.mean)
       else:
         def cost(a):
           pred = method.predict(params, z, a)
           return _horizon_cost(jnp.sum((pred - z_goal) ** 2, axis=-1), c.cost)  # eq. (9)
 
         plan = cem(cost, k, mean, c)
-        action, plan_cost, mean_next = plan.mean[0], plan.best_cost, warm_start(plan.mean)
+        action, plan_cost, mean_next = plan.mean[0], plan.mean_cost, warm_start(plan.mean)
       action = jnp.clip(action, c.low, c.high)
       state = env.step(state, action)
       s = env.success(state, goal)
@@ -192,7 +193,7 @@ def evaluate_mpc(env_name: str, method_name: str, cfg: MPCConfig, data_dir: str 
   succ = np.asarray(final["success"], bool)
   n = len(succ)
   res: dict[str, Any] = {
-      "task": env_name, "method": method_name, "run": run, "dyn": dyn, "trials": n, "steps": cfg.steps,
+      "provenance": provenance(), "task": env_name, "method": method_name, "run": run, "dyn": dyn, "trials": n, "steps": cfg.steps,
       "success_rate": float(succ.mean()), "success_ci95": wilson_interval(int(succ.sum()), n),
       "initial_success_rate": float(np.asarray(out["initial_success"]).mean()),
       "success_any_step_rate": float(np.asarray(out["traj"]["success"]).any(axis=1).mean()),

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpnerf_jax._mjx import mujoco
-from kpnerf_jax._util import padded_chunks
+from kpnerf_jax._util import padded_chunks, provenance
 from kpnerf_jax.config import RenderConfig, from_dict
 from kpnerf_jax.data import store
 from kpnerf_jax.envs.base import make_env
@@ -139,6 +139,7 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   obj_err = float(np.sum(np.mean((preds - truth) ** 2, -1) * obj_mask) / n_obj)
   floor_obj = float(np.sum(np.mean((static - truth) ** 2, -1) * obj_mask) / n_obj)
   result: dict[str, Any] = {
+      "provenance": provenance(),
       "run": str(run), "data": str(data_dir), "split": split, "step": step, "model": cfg.field.model,
       "task": task, "frames": int(idx.size), "image_size": S,
       "psnr": float(np.mean(metrics.psnr(err))), "mse": float(np.mean(err)),

@@ -51,9 +51,16 @@ class Normaliser:
   dz_std: jax.Array
 
   @classmethod
-  def fit(cls, z: np.ndarray, a: np.ndarray, dz: np.ndarray, eps: float = 1e-6) -> "Normaliser":
-    """From arrays of states (N, D), actions (N, A) and changes (N, D)."""
-    f = lambda x: (jnp.asarray(x.mean(0), jnp.float32), jnp.asarray(np.maximum(x.std(0), eps), jnp.float32))
+  def fit(cls, z: np.ndarray, a: np.ndarray, dz: np.ndarray, eps: float = 1e-6,
+          rel: float = 1e-2) -> "Normaliser":
+    """From arrays of states (N, D), actions (N, A) and changes (N, D). Each spread is floored at
+    `rel` x the mean spread of its array (and `eps`), so a coordinate that barely moves (a
+    keypoint that stands still, a dead latent) is not blown up by its jitter."""
+    def f(x):
+      std = x.std(0)
+      floor = max(eps, rel * float(std.mean())) if std.size else eps
+      return jnp.asarray(x.mean(0), jnp.float32), jnp.asarray(np.maximum(std, floor), jnp.float32)
+
     (zm, zs), (am, as_), (dm, ds) = f(z), f(a), f(dz)
     return cls(z_mean=zm, z_std=zs, a_mean=am, a_std=as_, dz_mean=dm, dz_std=ds)
 

@@ -171,9 +171,17 @@ def load_encoding(path: str | os.PathLike) -> dict[str, Any]:
       enc = {k: f[k] for k in f.files}
   except (OSError, ValueError) as e:
     raise KpnerfError(f"{path} is not a readable .npz ({e})") from None
-  if "meta" not in enc or "z" not in enc:
-    raise KpnerfError(f"{path} is not an encoding file: no z/meta")
-  enc["meta"] = json.loads(str(enc["meta"]))
+  missing = sorted({"meta", "z", "action", "episode", "step"} - set(enc))
+  if missing:
+    raise KpnerfError(f"{path} is not an encoding file: no {', '.join(missing)}")
+  try:
+    enc["meta"] = json.loads(str(enc["meta"]))
+  except json.JSONDecodeError:
+    raise KpnerfError(f"{path} is not an encoding file: its meta is not JSON") from None
+  need = {"run", "run_step", "model", "data", "env", "dim", "splits", "episode_steps", "data_sha"}
+  if not isinstance(enc["meta"], dict) or need - set(enc["meta"]):
+    raise KpnerfError(f"{path} is not an encoding file: its meta lacks "
+                      f"{', '.join(sorted(need - set(enc['meta'] if isinstance(enc['meta'], dict) else ())))}")
   return enc
 
 
@@ -256,12 +264,20 @@ def make_train_step(model: Dynamics, cfg: DynConfig, tx: optax.GradientTransform
         lambda p: batch_loss(model, p, state.norm, z0, actions, targets), has_aux=True)(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    val_loss, val_per_step = batch_loss(model, params, state.norm, *data.val)
-    stats = {"train/loss": loss, "train/grad_norm": tree_norm(grads), "val/loss": val_loss,
-             "val/last_step_error": val_per_step[-1], "val/first_step_error": val_per_step[0]}
+    stats = {"train/loss": loss, "train/grad_norm": tree_norm(grads)}
     return state.replace(step=state.step + 1, params=params, opt_state=opt_state), stats
 
   return jax.jit(step, donate_argnums=0)
+
+
+def make_val_fn(model: Dynamics) -> Callable:
+  """The eq.-(8) loss on the fixed validation windows (run at logging steps only)."""
+
+  def val(state: DynState, data: DynData):
+    loss, per_step = batch_loss(model, state.params, state.norm, *data.val)
+    return {"val/loss": loss, "val/first_step_error": per_step[0], "val/last_step_error": per_step[-1]}
+
+  return jax.jit(val)
 
 
 def _dyn_data(enc: dict[str, Any], cfg: DynConfig, max_val: int = 512) -> DynData:
@@ -285,7 +301,8 @@ def _resolved(cfg: DynConfig, enc: dict[str, Any]) -> dict[str, Any]:
                                 "data": m["data"], "data_sha": m["data_sha"]}))
 
 
-def train_dyn(cfg: DynConfig, run: str | os.PathLike, data_dir: str | os.PathLike, out: str | os.PathLike,
+def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.PathLike | None,
+              out: str | os.PathLike,
               resume: bool = False, progress: bool = True, stop_after: int | None = None,
               encoding: str | os.PathLike | None = None) -> dict[str, Any]:
   """Trains (or resumes) F_dyn in folder `out` on the representation of train-render `run` over
@@ -299,8 +316,13 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike, data_dir: str | os.PathLik
     raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
   if encoding is not None:
     enc = load_encoding(encoding)
+    for what, given, recorded in (("run", run, enc["meta"]["run"]), ("data", data_dir, enc["meta"]["data"])):
+      if given is not None and str(pathlib.Path(given).resolve()) != recorded:
+        raise KpnerfError(f"--encoding {encoding} was made from {what} {recorded}, not {given}")
   elif resume and (out / ENCODING).exists():
     enc = load_encoding(out / ENCODING)
+  elif run is None or data_dir is None:
+    raise KpnerfError("train-dyn needs --run and --data (or --encoding)")
   else:
     enc = encode_dataset(run, data_dir, cfg.encode_batch, progress)
   resolved = _resolved(cfg, enc)
@@ -315,15 +337,16 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike, data_dir: str | os.PathLik
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, norm, enc["action"].shape[-1])
   out.mkdir(parents=True, exist_ok=True)
+  ckpt.write_json(out / ckpt.CONFIG, resolved)  # first: a kill after it leaves a resumable folder
   if not (out / ENCODING).exists():
     save_encoding(out / ENCODING, enc)
-  ckpt.write_json(out / ckpt.CONFIG, resolved)
   mgr = ckpt.manager(out)
   start = 0
   if resume and mgr.latest_step() is not None:
     state, start = ckpt.restore(mgr, state)
   ckpt.truncate_metrics(out, start)
   step_fn = make_train_step(model, cfg, tx)
+  val_fn = make_val_fn(model)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
   bar = tqdm(total=cfg.steps, initial=start, desc=f"train-dyn {enc['meta']['model']}", unit="step",
              disable=not progress, file=sys.stderr, dynamic_ncols=True)
@@ -346,6 +369,7 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike, data_dir: str | os.PathLik
         rate = (step - s_last) / max(now - t_last, 1e-9)
         t_last, s_last = now, step
         row = {k: float(np.mean([s[k] for s in host])) for k in host[-1]}
+        row.update({k: float(v) for k, v in jax.device_get(val_fn(state, data)).items()})
         row.update({"step": step, "perf/steps_per_s": rate, "perf/windows_per_s": rate * cfg.batch})
         ckpt.append_metrics(out, row)
         bar.set_postfix(loss=f"{row['train/loss']:.4f}", val=f"{row['val/loss']:.4f}", steps_s=f"{rate:,.0f}")

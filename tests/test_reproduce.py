@@ -1,0 +1,53 @@
+"""kpnerf reproduce at toy scale: every stage end to end, the budget stop, resume, settings guard."""
+
+import json
+
+import pytest
+
+from kpnerf_jax.cli import main
+
+ARGS = ["--preset", "tiny", "--tasks", "block", "--models", "kpnerf", "nerf", "--methods", "random", "kpnerf",
+        "--episodes", "4", "--single-episodes", "4", "--render-steps", "20", "--dyn-steps", "20",
+        "--max-eval-frames", "4", "--video-episodes", "1", "--trials", "2", "--mpc-steps", "2", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def repro(tmp_path_factory):
+  out = tmp_path_factory.mktemp("repro") / "r"
+  # A zero budget stops before the first piece of work and leaves a resumable folder.
+  assert main(["reproduce", "--out", str(out), "--budget-s", "0", *ARGS]) == 0
+  assert not (out / "data").exists()
+  assert main(["reproduce", "--out", str(out), *ARGS]) == 0
+  return out
+
+
+def test_every_stage_writes_its_results(repro):
+  res = repro / "results"
+  stages = json.loads((res / "stages.json").read_text())
+  assert all(stages[s]["done"] for s in ("data", "table1", "figure4", "figure7"))
+  assert stages["data"]["calls"] == 2  # the budget-stopped call and the full one
+  t1 = json.loads((res / "table1.json").read_text())
+  assert set(t1["results"]["block"]) == {"kpnerf", "nerf"}
+  assert "| KP-NeRF (ours) |" in (res / "table1.md").read_text()
+  f4 = json.loads((res / "figure4.json").read_text())["results"]["block"]
+  assert set(f4) == {"kpnerf", "nerf"}
+  assert f4["kpnerf"]["horizon"] == 11  # tiny episodes have 12 frames: the horizon fits them
+  assert len(f4["kpnerf"]["per_step"]["pred_psnr"]) == 12
+  f7 = json.loads((res / "figure7.json").read_text())["results"]["block"]
+  assert set(f7) == {"random", "kpnerf"} and f7["kpnerf"]["trials"] == 2
+  assert f7["kpnerf"]["provenance"]["git_commit"]
+  for name in ("figure4.png", "figure7.png", "figure5_block_kpnerf.png", "figure6_block_kpnerf.gif",
+               "table1_block_nerf.png"):
+    assert (res / name).stat().st_size > 0, name
+
+
+def test_a_repeat_skips_finished_work_and_other_settings_are_refused(repro, capsys):
+  before = json.loads((repro / "results" / "figure7.json").read_text())
+  assert main(["reproduce", "--out", str(repro), *ARGS]) == 0
+  after = json.loads((repro / "results" / "figure7.json").read_text())
+  assert after["results"] == before["results"]  # nothing re-run
+  capsys.readouterr()
+  changed = [a if a != "20" else "30" for a in ARGS]  # other step counts
+  assert main(["reproduce", "--out", str(repro), *changed]) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "other settings" in err and "Traceback" not in err
