@@ -115,6 +115,15 @@ def check_task(task: str) -> None:
     raise KpnerfError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
 
 
+def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
+  """The named fields and the logging/checkpoint periods positive; checkpoints on logged steps."""
+  for name in positive + ("log_every", "ckpt_every"):
+    if getattr(cfg, name) <= 0:
+      raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+  if cfg.ckpt_every % cfg.log_every:
+    raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+
+
 def replace(cfg: T, **overrides: Any) -> T:
   """`dataclasses.replace` that skips `None` values and names unknown fields in one line."""
   fields = {f.name for f in dataclasses.fields(cfg)}  # type: ignore[arg-type]
@@ -236,11 +245,7 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   field_over = {k[len("field_"):]: overrides.pop(k) for k in list(overrides) if k.startswith("field_")}
   cfg = replace(base, **overrides)
   cfg = dataclasses.replace(cfg, field=replace(cfg.field, model=model, **field_over))
-  for name in ("steps", "frames_per_step", "rays_per_frame", "log_every", "ckpt_every", "eval_chunk"):
-    if getattr(cfg, name) <= 0:
-      raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
-  if cfg.ckpt_every % cfg.log_every:
-    raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+  _check_training(cfg, ("steps", "frames_per_step", "rays_per_frame", "eval_chunk"))
   for name in ("fixed_ray_fraction", "change_ray_fraction"):
     if not 0.0 <= getattr(cfg, name) <= 1.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
@@ -300,11 +305,7 @@ def dyn_config(preset: str = "tiny", **overrides: Any) -> DynConfig:
   """The train-dyn config of `preset` with overrides; validated."""
   _check_preset(preset)
   cfg = replace(DynConfig(**DYN_PRESETS[preset]), **overrides)
-  for name in ("width", "depth", "horizon", "batch", "steps", "log_every", "ckpt_every", "encode_batch"):
-    if getattr(cfg, name) <= 0:
-      raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
-  if cfg.ckpt_every % cfg.log_every:
-    raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+  _check_training(cfg, ("width", "depth", "horizon", "batch", "steps", "encode_batch"))
   return cfg
 
 
@@ -335,11 +336,7 @@ VAE_PRESETS: dict[str, dict[str, Any]] = {
 def vae_config(preset: str = "tiny", **overrides: Any) -> VAEConfig:
   _check_preset(preset)
   cfg = replace(VAEConfig(**VAE_PRESETS[preset]), **overrides)
-  for name in ("latent", "batch", "steps", "log_every", "ckpt_every"):
-    if getattr(cfg, name) <= 0:
-      raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
-  if cfg.ckpt_every % cfg.log_every:
-    raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+  _check_training(cfg, ("latent", "batch", "steps"))
   return cfg
 
 

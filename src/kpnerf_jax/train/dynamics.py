@@ -21,7 +21,6 @@ import json
 import os
 import pathlib
 import sys
-import time
 from typing import Any, Callable
 
 import jax
@@ -39,6 +38,7 @@ from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.models.dynamics import Dynamics, Normaliser, multistep_loss
 from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel
 from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train.loop import check_run_folder, run_steps
 
 ENCODING = "encoded.npz"
 TRUTH_KEYS = ("hand_pos", "block_pos", "block_quat", "door_angle")
@@ -309,8 +309,7 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   `data_dir`; returns the last metrics row. The encoding is computed once and kept in
   `out/encoded.npz` (or read from `encoding`)."""
   out = pathlib.Path(out)
-  has_run = (out / ckpt.CONFIG).exists()
-  if resume and not has_run:
+  if resume and not (out / ckpt.CONFIG).exists():
     raise KpnerfError(f"--resume: {out} holds no run to resume")
   if not resume and out.exists() and any(out.iterdir()):
     raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
@@ -326,11 +325,7 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   else:
     enc = encode_dataset(run, data_dir, cfg.encode_batch, progress)
   resolved = _resolved(cfg, enc)
-  if resume:
-    saved = ckpt.read_json(out / ckpt.CONFIG, "train-dyn run")
-    if saved != resolved:
-      changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
-      raise KpnerfError(f"--resume: the config differs from the run's ({', '.join(changed)})")
+  check_run_folder(out, resume, resolved)
   data = _dyn_data(enc, cfg)
   norm = Normaliser.fit(*transitions(enc, "train"))
   model = build_dynamics(cfg, enc["meta"]["dim"])
@@ -348,40 +343,11 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   step_fn = make_train_step(model, cfg, tx)
   val_fn = make_val_fn(model)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  bar = tqdm(total=cfg.steps, initial=start, desc=f"train-dyn {enc['meta']['model']}", unit="step",
-             disable=not progress, file=sys.stderr, dynamic_ncols=True)
-  row, pending, last_good, step = {}, [], start, start
-  t_last, s_last = time.perf_counter(), start
-  try:
-    while step < end:
-      state, stats = step_fn(state, data)
-      step += 1
-      pending.append(stats)
-      if step % cfg.log_every == 0 or step == end:
-        host = jax.device_get(pending)
-        pending = []
-        finite = np.array([np.isfinite(s["train/loss"]) and np.isfinite(s["train/grad_norm"]) for s in host])
-        if not np.all(finite):
-          bad = step - len(host) + int(np.argmin(finite))
-          raise KpnerfError(f"non-finite loss or gradient at step {bad + 1}; training stopped, the last "
-                            f"good checkpoint (step {last_good}) is intact in {out / 'checkpoints'}")
-        now = time.perf_counter()
-        rate = (step - s_last) / max(now - t_last, 1e-9)
-        t_last, s_last = now, step
-        row = {k: float(np.mean([s[k] for s in host])) for k in host[-1]}
-        row.update({k: float(v) for k, v in jax.device_get(val_fn(state, data)).items()})
-        row.update({"step": step, "perf/steps_per_s": rate, "perf/windows_per_s": rate * cfg.batch})
-        ckpt.append_metrics(out, row)
-        bar.set_postfix(loss=f"{row['train/loss']:.4f}", val=f"{row['val/loss']:.4f}", steps_s=f"{rate:,.0f}")
-        bar.update(step - bar.n)
-        if step % cfg.ckpt_every == 0 or step == end:
-          ckpt.save(mgr, step, state)
-          last_good = step
-  finally:
-    bar.close()
-    mgr.close()
-  return row
-
+  return run_steps(step_fn, state, data, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
+                   log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc=f"train-dyn {enc['meta']['model']}",
+                   progress=progress, per_step={"windows": cfg.batch}, extra=lambda st: val_fn(st, data),
+                   postfix=lambda r: dict(loss=f"{r['train/loss']:.4f}", val=f"{r['val/loss']:.4f}",
+                                          steps_s=f"{r['perf/steps_per_s']:,.0f}"))
 
 def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.PathLike, env: str) -> None:
   """A train-dyn model must have been trained on this run's representation: the same kind and

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import sys
-import time
 from typing import Any, Callable
 
 import jax
@@ -23,7 +21,6 @@ import numpy as np
 import optax
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from tqdm.auto import tqdm
 
 from kpnerf_jax import config as config_lib
 from kpnerf_jax._util import tree_norm
@@ -34,6 +31,7 @@ from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel, final
 from kpnerf_jax.render.rays import Rays, make_rays
 from kpnerf_jax.render.volume import photometric_loss
 from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train.loop import check_run_folder, run_steps
 
 
 @struct.dataclass
@@ -202,17 +200,7 @@ def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.Gradien
 _tree_norm = tree_norm
 
 
-def _check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any]) -> None:
-  has_run = (out / ckpt.CONFIG).exists()
-  if resume:
-    if not has_run:
-      raise KpnerfError(f"--resume: {out} holds no run to resume")
-    saved = ckpt.read_json(out / ckpt.CONFIG, "run folder")
-    if saved != resolved:
-      changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
-      raise KpnerfError(f"--resume: the config differs from the run's ({', '.join(changed)})")
-  elif out.exists() and any(out.iterdir()):
-    raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
+_check_run_folder = check_run_folder
 
 
 def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str | pathlib.Path,
@@ -248,44 +236,11 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   step_fn = make_train_step(model, cfg, tx, mesh)
   rays_per_step = cfg.frames_per_step * cfg.rays_per_frame
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.field.model}", unit="step",
-             disable=not progress, file=sys.stderr, dynamic_ncols=True)
-  last_good, row, pending = start, {}, []
-  t_last, s_last = time.perf_counter(), start
-  step = start
-  try:
-    while step < end:
-      state, stats = step_fn(state, data)
-      step += 1
-      pending.append(stats)
-      if step % cfg.log_every == 0 or step == end:
-        host = jax.device_get(pending)
-        pending = []
-        # The loss is computed before each update, the gradient norm from the same step: both
-        # finite means the update that followed was finite too.
-        finite = np.array([np.isfinite(s["train/loss"]) and np.isfinite(s["train/grad_norm"]) for s in host])
-        if not np.all(finite):
-          bad = step - len(host) + int(np.argmin(finite))
-          raise KpnerfError(f"non-finite loss or gradient at step {bad + 1}; training stopped, the last "
-                            f"good checkpoint (step {last_good}) is intact in {out / 'checkpoints'}")
-        now = time.perf_counter()
-        rate = (step - s_last) / max(now - t_last, 1e-9)
-        t_last, s_last = now, step
-        row = {k: float(np.mean([s[k] for s in host])) for k in host[-1]}
-        row.update(step=step, **{"perf/steps_per_s": rate, "perf/rays_per_s": rate * rays_per_step})
-        if jax.process_index() == 0:  # one writer when several hosts train together
-          ckpt.append_metrics(out, row)
-        bar.set_postfix(loss=f"{row['train/loss']:.4f}", psnr=f"{row['train/psnr']:.1f}",
-                        rays_s=f"{row['perf/rays_per_s']:,.0f}")
-        bar.update(step - bar.n)
-        if step % cfg.ckpt_every == 0 or step == end:
-          ckpt.save(mgr, step, state)
-          last_good = step
-  finally:
-    bar.close()
-    mgr.close()
-  return row
-
+  return run_steps(step_fn, state, data, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
+                   log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc=f"train {cfg.field.model}",
+                   progress=progress, per_step={"rays": rays_per_step},
+                   postfix=lambda r: dict(loss=f"{r['train/loss']:.4f}", psnr=f"{r['train/psnr']:.1f}",
+                                          rays_s=f"{r['perf/rays_per_s']:,.0f}"))
 
 def load_run(run: str | pathlib.Path, ds: store.Dataset | None = None, step: int | None = None):
   """(cfg, model, params, step) of a train-render run folder (the latest checkpoint by default)."""

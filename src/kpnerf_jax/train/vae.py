@@ -10,16 +10,12 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import sys
-import time
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
-from tqdm.auto import tqdm
 
 from kpnerf_jax import config as config_lib
 from kpnerf_jax._util import tree_norm
@@ -28,6 +24,7 @@ from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.models.vae import VAE, kl_divergence
 from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train.loop import check_run_folder, run_steps
 
 
 @struct.dataclass
@@ -90,16 +87,7 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
                                     "data": str(pathlib.Path(data_dir).resolve()),
                                     "image_size": ds.meta["image_size"], "env": ds.meta["config"]["env"],
                                     "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}))
-  has_run = (out / ckpt.CONFIG).exists()
-  if resume:
-    if not has_run:
-      raise KpnerfError(f"--resume: {out} holds no run to resume")
-    saved = ckpt.read_json(out / ckpt.CONFIG, "train-vae run")
-    if saved != resolved:
-      changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
-      raise KpnerfError(f"--resume: the config differs from the run's ({', '.join(changed)})")
-  elif out.exists() and any(out.iterdir()):
-    raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
+  check_run_folder(out, resume, resolved)
   model = build_vae(cfg, ds.meta["image_size"])
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx)
@@ -113,40 +101,11 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
   ckpt.truncate_metrics(out, start)
   step_fn = make_train_step(model, cfg, tx)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  bar = tqdm(total=cfg.steps, initial=start, desc="train-vae", unit="step", disable=not progress,
-             file=sys.stderr, dynamic_ncols=True)
-  row, pending, last_good, step = {}, [], start, start
-  t_last, s_last = time.perf_counter(), start
-  try:
-    while step < end:
-      state, stats = step_fn(state, images)
-      step += 1
-      pending.append(stats)
-      if step % cfg.log_every == 0 or step == end:
-        host = jax.device_get(pending)
-        pending = []
-        finite = np.array([np.isfinite(s["train/loss"]) and np.isfinite(s["train/grad_norm"]) for s in host])
-        if not np.all(finite):
-          bad = step - len(host) + int(np.argmin(finite))
-          raise KpnerfError(f"non-finite loss or gradient at step {bad + 1}; training stopped, the last "
-                            f"good checkpoint (step {last_good}) is intact in {out / 'checkpoints'}")
-        now = time.perf_counter()
-        rate = (step - s_last) / max(now - t_last, 1e-9)
-        t_last, s_last = now, step
-        row = {k: float(np.mean([s[k] for s in host])) for k in host[-1]}
-        row.update({"step": step, "perf/steps_per_s": rate, "perf/images_per_s": rate * cfg.batch})
-        ckpt.append_metrics(out, row)
-        bar.set_postfix(loss=f"{row['train/loss']:.1f}", mse=f"{row['train/recon_mse']:.4f}",
-                        img_s=f"{row['perf/images_per_s']:,.0f}")
-        bar.update(step - bar.n)
-        if step % cfg.ckpt_every == 0 or step == end:
-          ckpt.save(mgr, step, state)
-          last_good = step
-  finally:
-    bar.close()
-    mgr.close()
-  return row
-
+  return run_steps(step_fn, state, images, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
+                   log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc="train-vae", progress=progress,
+                   per_step={"images": cfg.batch},
+                   postfix=lambda r: dict(loss=f"{r['train/loss']:.1f}", mse=f"{r['train/recon_mse']:.4f}",
+                                          img_s=f"{r['perf/images_per_s']:,.0f}"))
 
 def load_vae(run: str | os.PathLike, step: int | None = None):
   """(cfg, model, params, step, saved config dict) of a train-vae run folder."""
