@@ -18,11 +18,9 @@ import sys
 import time
 
 from kpnerf_jax import config, generate, load_dataset, reproduce
-from kpnerf_jax._util import provenance
+from kpnerf_jax._util import provenance, write_text
 from kpnerf_jax.errors import KpnerfError
-from kpnerf_jax.eval.render_eval import evaluate_render
 from kpnerf_jax.train import checkpoint as ckpt
-from kpnerf_jax.train.render import train_render
 
 MODELS, PAPER = reproduce.MODELS, reproduce.PAPER_TABLE1
 
@@ -69,24 +67,20 @@ def main(argv=None) -> int:
       for model in args.models:
         run = pathlib.Path(args.runs) / args.preset / f"{task}_{model}"
         cfg = config.render_config(model, args.preset, **over)
-        t0 = time.time()
-        last = train_render(cfg, data, run, resume=(run / ckpt.CONFIG).exists(), progress=not args.quiet)
-        t1 = time.time()
-        res = evaluate_render(run, data, "test", max_frames=args.max_frames, grid=run / "eval_test.png",
-                              progress=not args.quiet)
+        res, info = reproduce.train_and_evaluate(cfg, data, run, run / "eval_test.png", args.max_frames,
+                                                 progress=not args.quiet)
         ckpt.write_json(run / "eval_test.json", res)
         rows[task][model] = res
-        meta[task]["models"][model] = {"config": config.to_dict(cfg), "train_s": round(t1 - t0, 1),
-                                       "eval_s": round(time.time() - t1, 1), "last_metrics": last}
+        meta[task]["models"][model] = info
         print(f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB, "
-              f"train {t1 - t0:.0f} s", flush=True)
+              f"train {info['train_s']:.0f} s", flush=True)
         out.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(run / "eval_test.png", out / f"table1_{task}_{model}.png")
         if model in args.export:
           shutil.make_archive(str(out / f"run_{task}_{model}"), "gztar", root_dir=run.parent, base_dir=run.name)
         ckpt.write_json(out / "table1.json", {"preset": args.preset, "overrides": over, "results": rows,
                                                "runs": meta, "paper": PAPER})  # after each model
-    (out / "table1.md").write_text(reproduce.table1_markdown(rows))
+    write_text(out / "table1.md", reproduce.table1_markdown(rows))
     print((out / "table1.md").read_text())
   except KpnerfError as e:
     print(f"table1: error: {e}", file=sys.stderr)

@@ -102,6 +102,20 @@ def _synthetic_render_data(size: int, n: int = 64):
                        K_moving=K)
 
 
+def _seconds_per_step(step_fn: Callable, state: Any, data: Any, steps: int, repeats: int) -> float:
+  """Best-of-`repeats` seconds per call of a train step that donates its state (carried from
+  call to call), after one warm-up batch of `steps` calls."""
+  held = [state]
+
+  def run():
+    for _ in range(steps):
+      held[0], stats = step_fn(held[0], data)
+    return stats["train/loss"]
+
+  jax.block_until_ready(run())
+  return _time(run, repeats) / steps
+
+
 def bench_scaling(preset: str = "paper", models=("kpnerf",), device_counts=(1, 2, 4, 8), steps: int = 20,
                   repeats: int = 3, bf16: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
   """Data-parallel train-render rays/s on the first n local devices for each n: weak scaling
@@ -135,16 +149,7 @@ def bench_scaling(preset: str = "paper", models=("kpnerf",), device_counts=(1, 2
       state = jax.device_put(tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed),
                              NamedSharding(mesh, P()))
       dev_data = jax.device_put(data, NamedSharding(mesh, P()))
-      step_fn = tr.make_train_step(sm, cfg, tx, mesh)
-      held = [state]
-
-      def run():
-        for _ in range(steps):
-          held[0], stats = step_fn(held[0], dev_data)
-        return stats["train/loss"]
-
-      jax.block_until_ready(run())
-      sec = _time(run, repeats) / steps
+      sec = _seconds_per_step(tr.make_train_step(sm, cfg, tx, mesh), state, dev_data, steps, repeats)
       rays_s = frames * cfg.rays_per_frame / sec
       if one is None:
         one, first = rays_s, n
@@ -183,17 +188,7 @@ def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 2
       model = SceneModel(cfg.field)
       tx = tr.make_optimizer(cfg)
       state = tr.initial_state(model, cfg, tx, size, data.K_fixed, data.c2w_fixed)
-      step_fn = tr.make_train_step(model, cfg, tx, mesh)
-
-      held = [state]  # the step donates its state: carry it from call to call
-
-      def run():
-        for _ in range(steps):
-          held[0], stats = step_fn(held[0], data)
-        return stats["train/loss"]
-
-      jax.block_until_ready(run())
-      sec = _time(run, repeats) / steps
+      sec = _seconds_per_step(tr.make_train_step(model, cfg, tx, mesh), state, data, steps, repeats)
       rays = cfg.frames_per_step * cfg.rays_per_frame
       f = cfg.field
       points = rays * (f.n_samples + (f.n_samples + f.n_fine if f.n_fine else 0))

@@ -72,6 +72,28 @@ def _finished(run: pathlib.Path, cfg: Any, steps: int) -> bool:
   return bool(rows) and rows[-1]["step"] >= steps and (run / "checkpoints" / str(steps)).exists()
 
 
+def train_and_evaluate(cfg: Any, data: pathlib.Path, run: pathlib.Path, grid: pathlib.Path,
+                       max_frames: int | None, progress: bool = True,
+                       reuse_finished: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
+  """Trains (or resumes) a train-render run and evaluates it on the test split: (eval-render
+  result, {config, train_s, eval_s, last_metrics}). `reuse_finished` evaluates a run that already
+  holds the last checkpoint of this config without the resume checks (a run trained elsewhere,
+  on a copy of the data)."""
+  from kpnerf_jax.eval.render_eval import evaluate_render
+  from kpnerf_jax.train import checkpoint as ckpt
+  from kpnerf_jax.train.render import train_render
+
+  t0 = time.time()
+  if reuse_finished and _finished(run, cfg, cfg.steps):
+    last = ckpt.read_metrics(run)[-1]
+  else:
+    last = train_render(cfg, data, run, resume=(run / ckpt.CONFIG).exists(), progress=progress)
+  t1 = time.time()
+  res = evaluate_render(run, data, "test", max_frames=max_frames, grid=grid, progress=progress)
+  return res, {"config": config.to_dict(cfg), "train_s": round(t1 - t0, 1), "eval_s": round(time.time() - t1, 1),
+               "last_metrics": last}
+
+
 class Reproduction:
   def __init__(self, out: str | pathlib.Path, preset: str = "paper", tasks=("block", "door"),
                budget_s: float | None = None, render_over: dict | None = None, dyn_over: dict | None = None,
@@ -143,10 +165,6 @@ class Reproduction:
         generate(config.data_config(task, self.preset, views, **over), d, progress=self.progress)
 
   def stage_table1(self) -> None:
-    from kpnerf_jax.eval.render_eval import evaluate_render
-    from kpnerf_jax.train import checkpoint as ckpt
-    from kpnerf_jax.train.render import train_render
-
     path = self.results / "table1.json"
     table = json.loads(path.read_text()) if path.exists() else {"results": {}, "runs": {}}
     for task in self.tasks:
@@ -156,18 +174,11 @@ class Reproduction:
         self._check_budget(f"table1 {task} {model}")
         run = self.render_run(task, model)
         cfg = config.render_config(model, self.preset, **self.render_over)
-        t0 = time.time()
-        if _finished(run, cfg, cfg.steps):  # e.g. a run trained elsewhere, on a copy of the data
-          last = ckpt.read_metrics(run)[-1]
-        else:
-          last = train_render(cfg, self.data_dir(task, "multi"), run, resume=(run / ckpt.CONFIG).exists(),
-                              progress=self.progress)
-        t1 = time.time()
-        res = evaluate_render(run, self.data_dir(task, "multi"), "test", max_frames=self.max_eval_frames,
-                              grid=self.results / f"table1_{task}_{model}.png", progress=self.progress)
+        res, info = train_and_evaluate(cfg, self.data_dir(task, "multi"), run,
+                                       self.results / f"table1_{task}_{model}.png", self.max_eval_frames,
+                                       self.progress, reuse_finished=True)
         table["results"].setdefault(task, {})[model] = res
-        table["runs"].setdefault(task, {})[model] = {"config": config.to_dict(cfg), "train_s": round(t1 - t0, 1),
-                                                     "eval_s": round(time.time() - t1, 1), "last_metrics": last}
+        table["runs"].setdefault(task, {})[model] = info
         table.update(self._meta(), paper=PAPER_TABLE1)
         write_json(path, table)
         write_text(self.results / "table1.md", table1_markdown(table["results"]))

@@ -27,15 +27,7 @@ from kpnerf_jax.eval import metrics
 from kpnerf_jax.eval.render_eval import make_chunk_renderer, render_image
 from kpnerf_jax.models.dynamics import rollout
 from kpnerf_jax.models.scene import KEYPOINT_MODELS
-from kpnerf_jax.train.dynamics import check_dyn_matches, condition, load_dyn, load_encoder, make_encode_fn
-from kpnerf_jax.train.render import load_run
-
-
-def check_pair(run_cfg, dyn_saved: dict[str, Any], dim: int) -> None:
-  """A dynamics run must have been trained on this render run's kind of representation."""
-  if dyn_saved["model"] != run_cfg.field.model or dyn_saved["dim"] != dim:
-    raise KpnerfError(f"the dynamics model was trained on {dyn_saved['model']} (dim {dyn_saved['dim']}), "
-                      f"not on this run's {run_cfg.field.model} (dim {dim})")
+from kpnerf_jax.train.dynamics import check_dyn_matches, condition, load_dyn, load_encoder
 
 
 def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: str | pathlib.Path,
@@ -49,9 +41,12 @@ def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: s
     raise KpnerfError(f"--horizon must be in [1, {T - 1}] for episodes of {T} frames, got {horizon}")
   if max_episodes is not None and max_episodes < 1:
     raise KpnerfError(f"--max-episodes must be positive, got {max_episodes}")
-  cfg, model, params, step = load_run(run, ds)
+  enc = load_encoder(run, ds)
+  if enc.scene is None:
+    raise KpnerfError(f"{run} is a {enc.kind} run; eval-video renders, so it needs a train-render run")
+  cfg, model, params, step = enc.cfg, enc.scene, enc.params, enc.step
   dcfg, dmodel, dparams, norm, saved = load_dyn(dyn)
-  check_dyn_matches(saved, load_encoder(run, ds), run, ds.meta["config"]["env"])
+  check_dyn_matches(saved, enc, run, ds.meta["config"]["env"])
   episodes = np.asarray(ds.meta["splits"].get(split, []))
   if episodes.size == 0:
     raise KpnerfError(f"split {split!r} of {ds.path} has no episodes")
@@ -63,12 +58,11 @@ def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: s
   K_f, c2w_f = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
 
-  encode = make_encode_fn(model)
+  encode = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0)))
   flat = frames.reshape(-1)
-  z_true = np.concatenate([np.asarray(encode(params, jnp.asarray(ds["fixed_rgb"][flat[i:i + 64]], jnp.float32) / 255.0,
-                                             K_f, c2w_f)) for i in range(0, len(flat), 64)])
+  z_true = np.concatenate([np.asarray(encode(params, jnp.asarray(ds["fixed_rgb"][flat[i:i + 64]], jnp.float32) / 255.0))
+                           for i in range(0, len(flat), 64)])
   z_true = z_true.reshape(len(episodes), horizon + 1, -1)
-  check_pair(cfg, saved, z_true.shape[-1])
   actions = jnp.asarray(ds["action"][frames[:, :-1]])
   roll = jax.jit(jax.vmap(lambda z0, a: rollout(dmodel, dparams, norm, z0, a)))
   z_pred = np.concatenate([z_true[:, :1], np.asarray(roll(jnp.asarray(z_true[:, 0]), actions))], axis=1)

@@ -13,7 +13,7 @@ from typing import Any
 
 import orbax.checkpoint as ocp
 
-from kpnerf_jax._util import write_json  # noqa: F401  (re-exported)
+from kpnerf_jax._util import write_json
 from kpnerf_jax.errors import KpnerfError
 
 CONFIG = "config.json"
@@ -44,6 +44,36 @@ def restore(mgr: ocp.CheckpointManager, abstract_state: Any, step: int | None = 
   if step is None:
     raise KpnerfError(f"{mgr.directory} holds no checkpoint")
   return mgr.restore(step, args=ocp.args.StandardRestore(abstract_state)), int(step)
+
+
+def read_run_config(run: pathlib.Path, kind: str) -> dict[str, Any]:
+  """config.json of a run folder that must be of `kind` (train-render, train-dyn, train-vae)."""
+  saved = read_json(run / CONFIG, f"{kind} run")
+  if saved.get("kind") != kind:
+    raise KpnerfError(f"{run} is not a {kind} run")
+  return saved
+
+
+def restore_run(run: pathlib.Path, abstract_state: Any, step: int | None = None) -> tuple[Any, int]:
+  """The state at `step` (default the latest) of a run folder's checkpoints."""
+  mgr = manager(run)
+  try:
+    return restore(mgr, abstract_state, step)
+  finally:
+    mgr.close()
+
+
+def open_run(out: pathlib.Path, resolved: dict[str, Any], state: Any, resume: bool):
+  """(manager, state, start step) of a run folder about to train: its resolved config written,
+  the latest checkpoint restored when resuming, metric lines past that checkpoint dropped."""
+  out.mkdir(parents=True, exist_ok=True)
+  write_json(out / CONFIG, resolved)
+  mgr = manager(out)
+  start = 0
+  if resume and mgr.latest_step() is not None:
+    state, start = restore(mgr, state)
+  truncate_metrics(out, start)
+  return mgr, state, start
 
 
 def truncate_metrics(run: pathlib.Path, last_step: int) -> None:

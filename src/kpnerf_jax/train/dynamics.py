@@ -62,14 +62,16 @@ def condition(model: SceneModel, z: jax.Array) -> jax.Array:
   return z
 
 
+def encode_fn(model: SceneModel) -> Callable:
+  """(params, image (S, S, 3) float, K, c2w) -> z (D,), unbatched."""
+  kind = model.cfg.model
+  return lambda params, image, K, c2w: representation(
+      kind, model.apply(params, image, K, c2w, method=SceneModel.encode))
+
+
 def make_encode_fn(model: SceneModel) -> Callable:
   """jit(vmap) of image batch (B, S, S, 3) float -> z (B, D)."""
-  kind = model.cfg.model
-
-  def one(params, image, K, c2w):
-    return representation(kind, model.apply(params, image, K, c2w, method=SceneModel.encode))
-
-  return jax.jit(jax.vmap(one, in_axes=(None, 0, None, None)))
+  return jax.jit(jax.vmap(encode_fn(model), in_axes=(None, 0, None, None)))
 
 
 def check_compatible(run: str | os.PathLike, ds: store.Dataset) -> None:
@@ -99,6 +101,7 @@ class Encoder:
   size: int
   scene: SceneModel | None = None  # the render model (None for the VAE)
   vae: Any = None
+  cfg: Any = None  # the run's RenderTrainConfig or VAEConfig
 
 
 def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
@@ -109,18 +112,15 @@ def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
   if saved.get("kind") == "train-vae":
     from kpnerf_jax.train.vae import load_vae
 
-    _, vae, params, step, _ = load_vae(run)
-    return Encoder("vae", lambda p, im: vae.apply(p, im, method=type(vae).encode)[0], params, step, size, vae=vae)
+    vcfg, vae, params, step, _ = load_vae(run)
+    return Encoder("vae", lambda p, im: vae.apply(p, im, method=type(vae).encode)[0], params, step, size, vae=vae,
+                   cfg=vcfg)
   from kpnerf_jax.train.render import load_run
 
   cfg, model, params, step = load_run(run, ds)
   K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
-  kind = cfg.field.model
-
-  def encode(p, image):
-    return representation(kind, model.apply(p, image, K, c2w, method=SceneModel.encode))
-
-  return Encoder(kind, encode, params, step, size, scene=model)
+  one = encode_fn(model)
+  return Encoder(cfg.field.model, lambda p, image: one(p, image, K, c2w), params, step, size, scene=model, cfg=cfg)
 
 
 def encode_dataset(run: str | os.PathLike, data_dir: str | os.PathLike, batch: int = 64,
@@ -309,10 +309,7 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   `data_dir`; returns the last metrics row. The encoding is computed once and kept in
   `out/encoded.npz` (or read from `encoding`)."""
   out = pathlib.Path(out)
-  if resume and not (out / ckpt.CONFIG).exists():
-    raise KpnerfError(f"--resume: {out} holds no run to resume")
-  if not resume and out.exists() and any(out.iterdir()):
-    raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
+  check_run_folder(out, resume)  # before the encoding, which can take long; the config after it
   if encoding is not None:
     enc = load_encoding(encoding)
     for what, given, recorded in (("run", run, enc["meta"]["run"]), ("data", data_dir, enc["meta"]["data"])):
@@ -332,14 +329,9 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, norm, enc["action"].shape[-1])
   out.mkdir(parents=True, exist_ok=True)
-  ckpt.write_json(out / ckpt.CONFIG, resolved)  # first: a kill after it leaves a resumable folder
-  if not (out / ENCODING).exists():
+  mgr, state, start = ckpt.open_run(out, resolved, state, resume)  # config first: a kill after it
+  if not (out / ENCODING).exists():                                  # leaves a resumable folder
     save_encoding(out / ENCODING, enc)
-  mgr = ckpt.manager(out)
-  start = 0
-  if resume and mgr.latest_step() is not None:
-    state, start = ckpt.restore(mgr, state)
-  ckpt.truncate_metrics(out, start)
   step_fn = make_train_step(model, cfg, tx)
   val_fn = make_val_fn(model)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
@@ -373,17 +365,10 @@ def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.P
 def load_dyn(dyn: str | os.PathLike, step: int | None = None):
   """(cfg, model, params, norm, saved config dict) of a train-dyn run folder."""
   dyn = pathlib.Path(dyn)
-  saved = ckpt.read_json(dyn / ckpt.CONFIG, "train-dyn run")
-  if saved.get("kind") != "train-dyn":
-    raise KpnerfError(f"{dyn} is not a train-dyn run")
+  saved = ckpt.read_run_config(dyn, "train-dyn")
   cfg = config_lib.from_dict(DynConfig, saved["config"])
   model = build_dynamics(cfg, saved["dim"])
   D, A = saved["dim"], saved.get("action_dim", 3)
   zero = Normaliser(*(jnp.zeros((n,)) for n in (D, D, A, A, D, D)))
-  state = initial_state(model, cfg, make_optimizer(cfg), zero, A)
-  mgr = ckpt.manager(dyn)
-  try:
-    state, _ = ckpt.restore(mgr, state, step)
-  finally:
-    mgr.close()
+  state, _ = ckpt.restore_run(dyn, initial_state(model, cfg, make_optimizer(cfg), zero, A), step)
   return cfg, model, state.params, state.norm, saved

@@ -22,12 +22,15 @@ from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train import checkpoint as ckpt
 
 
-def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any]) -> None:
-  """A fresh run needs an empty folder; a resumed one a folder holding this very config."""
+def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any] | None = None) -> None:
+  """A fresh run needs an empty folder; a resumed one a folder holding a run (of this very config,
+  when `resolved` is given)."""
   has_run = (out / ckpt.CONFIG).exists()
   if resume:
     if not has_run:
       raise KpnerfError(f"--resume: {out} holds no run to resume")
+    if resolved is None:
+      return
     saved = ckpt.read_json(out / ckpt.CONFIG, "run folder")
     if saved != resolved:
       changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))

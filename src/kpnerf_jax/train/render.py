@@ -200,9 +200,6 @@ def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.Gradien
 _tree_norm = tree_norm
 
 
-_check_run_folder = check_run_folder
-
-
 def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str | pathlib.Path,
                  resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict[str, Any]:
   """Trains (or resumes) a run in folder `out`; returns the last metrics row.
@@ -214,7 +211,7 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   resolved = json.loads(json.dumps({  # as it reads back from config.json
       "kind": "train-render", "config": config_lib.to_dict(cfg), "data": str(pathlib.Path(data_dir).resolve()),
       "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}))
-  _check_run_folder(out, resume, resolved)
+  check_run_folder(out, resume, resolved)
   n_dev = jax.device_count()
   if cfg.frames_per_step % n_dev:
     raise KpnerfError(f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices")
@@ -222,13 +219,7 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   model = build_model(cfg, ds.meta)
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, data.fixed_rgb.shape[1], data.K_fixed, data.c2w_fixed)
-  out.mkdir(parents=True, exist_ok=True)
-  ckpt.write_json(out / ckpt.CONFIG, resolved)
-  mgr = ckpt.manager(out)
-  start = 0
-  if resume and mgr.latest_step() is not None:
-    state, start = ckpt.restore(mgr, state)
-  ckpt.truncate_metrics(out, start)
+  mgr, state, start = ckpt.open_run(out, resolved, state, resume)
 
   mesh = Mesh(np.array(jax.devices()), ("data",))
   data = jax.device_put(data, NamedSharding(mesh, P()))
@@ -245,17 +236,11 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
 def load_run(run: str | pathlib.Path, ds: store.Dataset | None = None, step: int | None = None):
   """(cfg, model, params, step) of a train-render run folder (the latest checkpoint by default)."""
   run = pathlib.Path(run)
-  saved = ckpt.read_json(run / ckpt.CONFIG, "train-render run")
-  if saved.get("kind") != "train-render":
-    raise KpnerfError(f"{run} is not a train-render run")
+  saved = ckpt.read_run_config(run, "train-render")
   cfg = config_lib.from_dict(RenderTrainConfig, saved["config"])
   ds = ds or store.load(saved["data"])
   model = build_model(cfg, ds.meta)
   K_fixed, c2w_fixed = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   state = initial_state(model, cfg, make_optimizer(cfg), ds.meta["image_size"], K_fixed, c2w_fixed)
-  mgr = ckpt.manager(run)
-  try:
-    state, got = ckpt.restore(mgr, state, step)
-  finally:
-    mgr.close()
+  state, got = ckpt.restore_run(run, state, step)
   return cfg, model, state.params, got

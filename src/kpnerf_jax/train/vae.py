@@ -92,13 +92,7 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx)
   images = jnp.asarray(ds["fixed_rgb"][ds.split("train")])
-  out.mkdir(parents=True, exist_ok=True)
-  ckpt.write_json(out / ckpt.CONFIG, resolved)
-  mgr = ckpt.manager(out)
-  start = 0
-  if resume and mgr.latest_step() is not None:
-    state, start = ckpt.restore(mgr, state)
-  ckpt.truncate_metrics(out, start)
+  mgr, state, start = ckpt.open_run(out, resolved, state, resume)
   step_fn = make_train_step(model, cfg, tx)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
   return run_steps(step_fn, state, images, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
@@ -110,15 +104,8 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
 def load_vae(run: str | os.PathLike, step: int | None = None):
   """(cfg, model, params, step, saved config dict) of a train-vae run folder."""
   run = pathlib.Path(run)
-  saved = ckpt.read_json(run / ckpt.CONFIG, "train-vae run")
-  if saved.get("kind") != "train-vae":
-    raise KpnerfError(f"{run} is not a train-vae run")
+  saved = ckpt.read_run_config(run, "train-vae")
   cfg = config_lib.from_dict(VAEConfig, saved["config"])
   model = build_vae(cfg, saved["image_size"])
-  state = initial_state(model, cfg, make_optimizer(cfg))
-  mgr = ckpt.manager(run)
-  try:
-    state, got = ckpt.restore(mgr, state, step)
-  finally:
-    mgr.close()
+  state, got = ckpt.restore_run(run, initial_state(model, cfg, make_optimizer(cfg)), step)
   return cfg, model, state.params, got, saved
