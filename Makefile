@@ -49,21 +49,37 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $@
 
+# WHEELS=DIR: an offline host whose $(PY) already has jax, flax, optax, orbax and chex (a GPU
+# image). The wheels of `make wheelhouse` go to $(SITE) and the package runs from src/, no venv.
+ifneq ($(strip $(WHEELS)),)
+SITE := .cache/site
+PYRUN := PYTHONPATH=$(CURDIR)/$(SITE):$(CURDIR)/src $(PY)
+KPNERF := $(PYRUN) -m kpnerf_jax
+install: $(SITE)/.stamp
+$(SITE)/.stamp: $(wildcard $(WHEELS)/*.whl)
+	@ls $(WHEELS)/*.whl >/dev/null 2>&1 || { echo "no wheels in $(WHEELS): run make wheelhouse on a networked machine"; exit 1; }
+	rm -rf $(SITE) && $(PY) -m pip install -q --no-index --no-deps --no-compile --target $(SITE) $(WHEELS)/*.whl
+	$(PYRUN) -c "import jax, flax, optax, orbax.checkpoint, chex, mujoco.mjx, trimesh, tqdm, imageio, matplotlib"
+	touch $@
+else
+PYRUN := $(BIN)/python
+KPNERF := $(BIN)/kpnerf
 install: $(STAMP)
+endif
 
 demo: install
-	$(BIN)/kpnerf data --env block --preset tiny --out runs/demo/block --overwrite
-	$(BIN)/kpnerf show-data runs/demo/block --out runs/demo/block_contact_sheet.png
-	$(BIN)/kpnerf data --env door --preset tiny --out runs/demo/door --overwrite
-	$(BIN)/kpnerf show-data runs/demo/door --out runs/demo/door_contact_sheet.png
+	$(KPNERF) data --env block --preset tiny --out runs/demo/block --overwrite
+	$(KPNERF) show-data runs/demo/block --out runs/demo/block_contact_sheet.png
+	$(KPNERF) data --env door --preset tiny --out runs/demo/door --overwrite
+	$(KPNERF) show-data runs/demo/door --out runs/demo/door_contact_sheet.png
 	rm -rf runs/demo/block_kpnerf
-	$(BIN)/kpnerf train-render --data runs/demo/block --model kpnerf --steps 300 --out runs/demo/block_kpnerf
-	$(BIN)/kpnerf eval-render --run runs/demo/block_kpnerf --data runs/demo/block
-	$(BIN)/kpnerf data --env block --preset tiny --views single --out runs/demo/block_single --overwrite
+	$(KPNERF) train-render --data runs/demo/block --model kpnerf --steps 300 --out runs/demo/block_kpnerf
+	$(KPNERF) eval-render --run runs/demo/block_kpnerf --data runs/demo/block
+	$(KPNERF) data --env block --preset tiny --views single --out runs/demo/block_single --overwrite
 	rm -rf runs/demo/block_kpnerf_dyn
-	$(BIN)/kpnerf train-dyn --run runs/demo/block_kpnerf --data runs/demo/block_single --out runs/demo/block_kpnerf_dyn
-	$(BIN)/kpnerf eval-video --run runs/demo/block_kpnerf --dyn runs/demo/block_kpnerf_dyn --data runs/demo/block --horizon 8
-	$(BIN)/kpnerf eval-mpc --env block --method kpnerf --run runs/demo/block_kpnerf --dyn runs/demo/block_kpnerf_dyn \
+	$(KPNERF) train-dyn --run runs/demo/block_kpnerf --data runs/demo/block_single --out runs/demo/block_kpnerf_dyn
+	$(KPNERF) eval-video --run runs/demo/block_kpnerf --dyn runs/demo/block_kpnerf_dyn --data runs/demo/block --horizon 8
+	$(KPNERF) eval-mpc --env block --method kpnerf --run runs/demo/block_kpnerf --dyn runs/demo/block_kpnerf_dyn \
 	  --data runs/demo/block_single --trials 4 --steps 10 --out runs/demo/mpc_block_kpnerf.json
 	@echo "demo done: pictures and JSON under runs/demo"
 
@@ -71,14 +87,14 @@ test: install
 	$(BIN)/python -m pytest -q
 
 data: install
-	$(BIN)/kpnerf data --env $(ENV) --preset $(PRESET) --views $(VIEWS) --out $(DATA) $(if $(OVERWRITE),--overwrite)
-	$(BIN)/kpnerf show-data $(DATA)
+	$(KPNERF) data --env $(ENV) --preset $(PRESET) --views $(VIEWS) --out $(DATA) $(if $(OVERWRITE),--overwrite)
+	$(KPNERF) show-data $(DATA)
 
 bench: install
-	$(BIN)/kpnerf bench sim --out runs/bench_sim.json
+	$(KPNERF) bench sim --out runs/bench_sim.json
 
 bench-render: install
-	$(BIN)/kpnerf bench render --preset $(PRESET) --out runs/bench_render_$(PRESET).json
+	$(KPNERF) bench render --preset $(PRESET) --out runs/bench_render_$(PRESET).json
 
 DATA_MULTI := data/$(ENV)_$(PRESET)_multi
 
@@ -86,31 +102,31 @@ $(DATA_MULTI)/meta.json:
 	$(MAKE) data ENV=$(ENV) PRESET=$(PRESET) VIEWS=multi
 
 train-render: install $(DATA_MULTI)/meta.json
-	$(BIN)/kpnerf train-render --env $(ENV) --data $(DATA_MULTI) --model $(MODEL) --preset $(PRESET) --out $(RUN) $(if $(wildcard $(RUN)/config.json),--resume)
+	$(KPNERF) train-render --env $(ENV) --data $(DATA_MULTI) --model $(MODEL) --preset $(PRESET) --out $(RUN) $(if $(wildcard $(RUN)/config.json),--resume)
 
 eval-render: install
-	$(BIN)/kpnerf eval-render --run $(RUN) --data $(DATA_MULTI)
+	$(KPNERF) eval-render --run $(RUN) --data $(DATA_MULTI)
 
 table1: install
-	$(BIN)/python experiments/table1.py --preset $(PRESET)
+	$(PYRUN) experiments/table1.py --preset $(PRESET)
 
 $(DATA_SINGLE)/meta.json:
 	$(MAKE) data ENV=$(ENV) PRESET=$(PRESET) VIEWS=single
 
 train-dyn: install $(DATA_SINGLE)/meta.json
-	$(BIN)/kpnerf train-dyn --run $(call RENDER_RUN,$(REP)) --data $(DATA_SINGLE) --preset $(PRESET) --out $(DYN) \
+	$(KPNERF) train-dyn --run $(call RENDER_RUN,$(REP)) --data $(DATA_SINGLE) --preset $(PRESET) --out $(DYN) \
 	  $(if $(wildcard $(DYN)/config.json),--resume)
 
 eval-video: install
-	$(BIN)/kpnerf eval-video --run $(call RENDER_RUN,$(REP)) --dyn $(DYN) --data $(DATA_MULTI) \
+	$(KPNERF) eval-video --run $(call RENDER_RUN,$(REP)) --dyn $(DYN) --data $(DATA_MULTI) \
 	  --horizon $(if $(filter tiny,$(PRESET)),8,20)
 
 train-vae: install $(DATA_SINGLE)/meta.json
-	$(BIN)/kpnerf train-vae --data $(DATA_SINGLE) --preset $(PRESET) --out runs/$(ENV)_vae_$(PRESET) \
+	$(KPNERF) train-vae --data $(DATA_SINGLE) --preset $(PRESET) --out runs/$(ENV)_vae_$(PRESET) \
 	  $(if $(wildcard runs/$(ENV)_vae_$(PRESET)/config.json),--resume)
 
 eval-mpc: install $(DATA_SINGLE)/meta.json
-	$(BIN)/kpnerf eval-mpc --env $(ENV) --method $(METHOD) --preset $(PRESET) --data $(DATA_SINGLE) \
+	$(KPNERF) eval-mpc --env $(ENV) --method $(METHOD) --preset $(PRESET) --data $(DATA_SINGLE) \
 	  $(if $(filter kpnerf nerf vae,$(METHOD)),--run $(call RENDER_RUN,$(METHOD)) --dyn $(MPC_DYN)) \
 	  --out $(MPC_OUT)
 
@@ -120,12 +136,12 @@ REPRO_DIR = $(if $(filter paper,$(PRESET)),$(REPRO_OUT),$(REPRO_OUT)_$(PRESET))
 figure4: STAGES = data table1 figure4
 figure7: STAGES = data table1 figure4 figure7
 figure4 figure7: install
-	$(BIN)/kpnerf reproduce --preset $(PRESET) --out $(REPRO_DIR) --stages $(STAGES) $(REPRO_ARGS)
+	$(KPNERF) reproduce --preset $(PRESET) --out $(REPRO_DIR) --stages $(STAGES) $(REPRO_ARGS)
 	$(if $(filter paper,$(PRESET)),mkdir -p experiments/results && cp $(REPRO_DIR)/results/$@.json \
 	  $(REPRO_DIR)/results/$@.png experiments/results/,@echo "results in $(REPRO_DIR)/results")
 
 reproduce: install
-	$(BIN)/kpnerf reproduce --preset paper --out $(REPRO_OUT) $(REPRO_ARGS)
+	$(KPNERF) reproduce --preset paper --out $(REPRO_OUT) $(REPRO_ARGS)
 
 # Wheels for an offline GPU host (Python $(PY_WHEELS), x86-64) beyond its preinstalled jax, flax,
 # optax, orbax and chex: install there with
