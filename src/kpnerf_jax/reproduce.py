@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import sys
 import time
 from typing import Any
 
@@ -130,8 +131,11 @@ class Reproduction:
 
   # -- bookkeeping ------------------------------------------------------------------------
   def _check_budget(self, what: str) -> None:
-    if self.budget_s is not None and time.time() - self.t0 > self.budget_s:
+    """Stops before `what` once the budget is spent; else logs its start (one line, stderr)."""
+    elapsed = time.time() - self.t0
+    if self.budget_s is not None and elapsed > self.budget_s:
       raise OutOfBudget(what)
+    print(f"reproduce [{elapsed:5.0f} s] {what}", file=sys.stderr, flush=True)
 
   def _record(self, stage: str, **info: Any) -> None:
     entry = self.stages.setdefault(stage, {"seconds": 0.0, "calls": 0})
