@@ -297,14 +297,48 @@ def test_resume_reproduces_the_uninterrupted_run(linear_npz, tmp_path):
   assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
   for key in ("train/loss", "val/loss", "train/grad_norm", "val/first_step_error", "val/last_step_error"):
     np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-6, err_msg=key)
-  pa, pb = dyn_lib.load_dyn(tmp_path / "straight")[2], dyn_lib.load_dyn(tmp_path / "killed")[2]
-  jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6), pa, pb)
+  la, lb = dyn_lib.load_dyn(tmp_path / "straight"), dyn_lib.load_dyn(tmp_path / "killed")
+  assert la[4]["selected_step"] == lb[4]["selected_step"]  # the same best-validation step
+  jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6),
+                         la[2], lb[2])
   with pytest.raises(KpnerfError, match=r"config differs from the run's \(config\)"):
     dyn_lib.train_dyn(quick(lr=1e-2), None, None, tmp_path / "killed", resume=True, progress=False)
   with pytest.raises(KpnerfError, match="exists; pass --resume"):
     dyn_lib.train_dyn(cfg, None, None, tmp_path / "killed", progress=False, encoding=path)
   with pytest.raises(KpnerfError, match="holds no run to resume"):
     dyn_lib.train_dyn(cfg, None, None, tmp_path / "nothing", resume=True, progress=False, encoding=path)
+
+
+def test_selects_the_parameters_of_the_lowest_validation_loss(tmp_path):
+  """Unpredictable increments and few training episodes: the model can only memorise, so the
+  validation loss rises after its first rows. load_dyn must give the parameters of the lowest
+  row (their validation loss recomputed equals that row's), and select='last' the last step."""
+  rng = np.random.default_rng(3)
+  E, T = 10, 20
+  z = np.cumsum(rng.normal(size=(E, T, D)), axis=1)
+  enc = encoding_of(z, rng.uniform(-1, 1, (E, T, A)),
+                    splits={"train": [0, 1, 2], "val": [3, 4, 5, 6], "test": [7, 8, 9]})
+  path = tmp_path / "noise.npz"
+  dyn_lib.save_encoding(path, enc)
+  cfg = quick(steps=300, width=128, lr=3e-3, warmup=1, log_every=20, ckpt_every=100)
+  dyn_lib.train_dyn(cfg, None, None, tmp_path / "best", progress=False, encoding=path)
+  rows = ckpt.read_metrics(tmp_path / "best")
+  best = min(rows, key=lambda r: r["val/loss"])
+  assert best["step"] < 300 and rows[-1]["val/loss"] > 1.2 * best["val/loss"], [r["val/loss"] for r in rows]
+  _, model, params, norm, saved = dyn_lib.load_dyn(tmp_path / "best")
+  assert saved["selected_step"] == best["step"] and saved["selected_by"] == "lowest validation loss"
+  val = dyn_lib._dyn_data(enc, cfg).val
+  np.testing.assert_allclose(float(dyn_lib.batch_loss(model, params, norm, *val)[0]), best["val/loss"], rtol=1e-5)
+  # The last step on request, and for a run trained with select="last" (which keeps no best).
+  assert dyn_lib.load_dyn(tmp_path / "best", step=300)[4]["selected_step"] == 300
+  dyn_lib.train_dyn(quick(steps=300, width=128, lr=3e-3, warmup=1, log_every=20, ckpt_every=100, select="last"),
+                    None, None, tmp_path / "last", progress=False, encoding=path)
+  assert not (tmp_path / "last" / dyn_lib.BEST).exists()
+  _, _, p_last, _, s_last = dyn_lib.load_dyn(tmp_path / "last")
+  assert s_last["selected_step"] == 300 and s_last["selected_by"] == "last step"
+  np.testing.assert_allclose(float(dyn_lib.batch_loss(model, p_last, norm, *val)[0]), rows[-1]["val/loss"], rtol=1e-5)
+  with pytest.raises(KpnerfError, match="unknown --select 'first'"):
+    dyn_config("tiny", select="first")
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_npz, tmp_path, monkeypatch):

@@ -51,3 +51,23 @@ def test_a_repeat_skips_finished_work_and_other_settings_are_refused(repro, caps
   assert main(["reproduce", "--out", str(repro), *changed]) == 2
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and "other settings" in err and "Traceback" not in err
+
+
+def test_offline_make_runs_the_package_from_src(tmp_path):
+  """`make reproduce WHEELS=DIR` (an offline GPU host) installs DIR's wheels without an index and
+  runs `python -m kpnerf_jax`, which is the `kpnerf` command."""
+  import pathlib
+  import subprocess
+  import sys
+
+  root = pathlib.Path(__file__).resolve().parents[1]
+  (tmp_path / "mujoco-0-py3-none-any.whl").write_bytes(b"")
+  plan = subprocess.run(["make", "-n", "-C", str(root), "reproduce", f"WHEELS={tmp_path}", f"PY={sys.executable}"],
+                        capture_output=True, text=True, check=True).stdout
+  assert "--no-index --no-deps" in plan and f"{tmp_path}/*.whl" in plan
+  assert f"{root}/src {sys.executable} -m kpnerf_jax reproduce --preset paper" in plan
+  assert "-m venv" not in plan and "install -q -e" not in plan  # no venv, no index
+  env = {**__import__("os").environ, "PYTHONPATH": str(root / "src")}
+  out = subprocess.run([sys.executable, "-m", "kpnerf_jax", "reproduce", "--help"], capture_output=True,
+                       text=True, env=env)
+  assert out.returncode == 0 and "--budget-s" in out.stdout

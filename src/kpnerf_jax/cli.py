@@ -150,12 +150,19 @@ def cmd_train_dyn(args) -> int:
   from kpnerf_jax.train.dynamics import train_dyn
 
   cfg = config.dyn_config(args.preset, steps=args.steps, horizon=args.horizon, batch=args.batch,
-                          width=args.width, depth=args.depth, lr=args.lr, seed=args.seed)
+                          width=args.width, depth=args.depth, lr=args.lr, seed=args.seed, select=args.select)
   row = train_dyn(cfg, args.run, args.data, args.out, resume=args.resume, progress=not args.quiet,
                   encoding=args.encoding)
   print(f"trained {args.out}: step {row.get('step')}, eq. (8) loss {row.get('train/loss', float('nan')):.4f} "
         f"(val {row.get('val/loss', float('nan')):.4f}, H={cfg.horizon}), "
         f"{row.get('perf/windows_per_s', 0):,.0f} windows/s")
+  if cfg.select == "best_val":
+    from kpnerf_jax.train import checkpoint as ckpt
+
+    rows = [r for r in ckpt.read_metrics(args.out) if "val/loss" in r]
+    if rows:
+      best = min(rows, key=lambda r: r["val/loss"])
+      print(f"  used from here on: step {best['step']} (lowest val {best['val/loss']:.4f}; --select last for the end)")
   return 0
 
 
@@ -329,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
   y.add_argument("--depth", type=int, help="hidden layers")
   y.add_argument("--lr", type=float, help="peak learning rate")
   y.add_argument("--seed", type=int, help="random seed")
+  y.add_argument("--select", choices=["best_val", "last"],
+                 help="parameters that eval-video and eval-mpc use: lowest validation loss (default) or last")
   y.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
   y.add_argument("--quiet", action="store_true", help="no progress bar")
   y.set_defaults(fn=cmd_train_dyn)

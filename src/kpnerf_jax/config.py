@@ -290,6 +290,10 @@ class DynConfig:
   log_every: int = 50
   ckpt_every: int = 500
   encode_batch: int = 64  # frames per jitted encoder call
+  # Which parameters a trained model is used with: "best_val", those of the lowest validation
+  # loss (kept in DYN/best; early stopping: the 4x512 MLP overfits its windows within a few
+  # thousand steps), or "last", the final step.
+  select: str = "best_val"
 
 
 DYN_PRESETS: dict[str, dict[str, Any]] = {
@@ -306,6 +310,8 @@ def dyn_config(preset: str = "tiny", **overrides: Any) -> DynConfig:
   _check_preset(preset)
   cfg = replace(DynConfig(**DYN_PRESETS[preset]), **overrides)
   _check_training(cfg, ("width", "depth", "horizon", "batch", "steps", "encode_batch"))
+  if cfg.select not in ("best_val", "last"):
+    raise KpnerfError(f"unknown --select {cfg.select!r}; choose best_val or last")
   return cfg
 
 

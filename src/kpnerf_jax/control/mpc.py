@@ -50,6 +50,7 @@ class Method:
   predict: Callable | None = None  # (params, z (D,), actions (H, A)) -> (H, D)
   encoder: Any = None  # the train.dynamics.Encoder (for pictures)
   dim: int = 0
+  dyn_step: int | None = None  # the train-dyn step whose parameters plan (load_dyn's choice)
 
 
 def load_method(name: str, run: str | None, dyn: str | None, ds: store.Dataset) -> Method:
@@ -72,7 +73,7 @@ def load_method(name: str, run: str | None, dyn: str | None, ds: store.Dataset) 
   params = {"enc": enc.params, "dyn": dparams, "norm": norm}
   return Method(name, params=params, encode=lambda p, im: enc.encode(p["enc"], im),
                 predict=lambda p, z, a: rollout(dmodel, p["dyn"], p["norm"], z, a), encoder=enc,
-                dim=int(saved["dim"]))
+                dim=int(saved["dim"]), dyn_step=int(saved["selected_step"]))
 
 
 def make_observe(env: Env, size: int, render_cfg: RenderConfig) -> Callable:
@@ -193,7 +194,8 @@ def evaluate_mpc(env_name: str, method_name: str, cfg: MPCConfig, data_dir: str 
   succ = np.asarray(final["success"], bool)
   n = len(succ)
   res: dict[str, Any] = {
-      "provenance": provenance(), "task": env_name, "method": method_name, "run": run, "dyn": dyn, "trials": n, "steps": cfg.steps,
+      "provenance": provenance(), "task": env_name, "method": method_name, "run": run, "dyn": dyn,
+      "dyn_step": method.dyn_step, "trials": n, "steps": cfg.steps,
       "success_rate": float(succ.mean()), "success_ci95": wilson_interval(int(succ.sum()), n),
       "initial_success_rate": float(np.asarray(out["initial_success"]).mean()),
       "success_any_step_rate": float(np.asarray(out["traj"]["success"]).any(axis=1).mean()),

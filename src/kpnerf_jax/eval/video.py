@@ -106,7 +106,8 @@ def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: s
     per_step[f"{kind}_psnr"] = [float(x) for x in np.asarray(metrics.psnr(jnp.asarray(both)))]
   zerr = np.linalg.norm(z_pred - z_true, axis=-1).mean(0)  # (H+1,)
   result: dict[str, Any] = {
-      "provenance": provenance(), "run": str(run), "dyn": str(dyn), "data": str(data_dir), "split": split, "model": cfg.field.model,
+      "provenance": provenance(), "run": str(run), "dyn": str(dyn), "dyn_step": int(saved["selected_step"]),
+      "dyn_selected_by": saved["selected_by"], "data": str(data_dir), "split": split, "model": cfg.field.model,
       "task": ds.meta["config"]["env"], "render_step": step, "horizon": horizon, "episodes": int(len(episodes)),
       "image_size": S, "per_step": per_step,
       "representation_error": [float(x) for x in zerr],

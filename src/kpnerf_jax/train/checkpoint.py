@@ -29,9 +29,9 @@ def read_json(path: pathlib.Path, what: str) -> Any:
     raise KpnerfError(f"{path} is not valid JSON ({e})") from None
 
 
-def manager(run: pathlib.Path, max_to_keep: int = 2) -> ocp.CheckpointManager:
+def manager(run: pathlib.Path, max_to_keep: int = 2, folder: str = "checkpoints") -> ocp.CheckpointManager:
   opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
-  return ocp.CheckpointManager((run / "checkpoints").absolute(), options=opts)
+  return ocp.CheckpointManager((run / folder).absolute(), options=opts)
 
 
 def save(mgr: ocp.CheckpointManager, step: int, state: Any) -> None:

@@ -41,6 +41,7 @@ from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train.loop import check_run_folder, run_steps
 
 ENCODING = "encoded.npz"
+BEST = "best"  # orbax step of the lowest validation loss so far: {params, norm} (select="best_val")
 TRUTH_KEYS = ("hand_pos", "block_pos", "block_quat", "door_angle")
 
 
@@ -301,6 +302,31 @@ def _resolved(cfg: DynConfig, enc: dict[str, Any]) -> dict[str, Any]:
                                 "data": m["data"], "data_sha": m["data_sha"]}))
 
 
+class BestKeeper:
+  """Keeps the parameters of the lowest validation loss in DYN/best (one orbax step).
+
+  On resume, best steps past the checkpoint resumed from are dropped (the run recomputes them)
+  and the best loss so far is read from the metric rows that remain, so a resumed run keeps what
+  the uninterrupted one would."""
+
+  def __init__(self, out: pathlib.Path, start: int):
+    self.mgr = ckpt.manager(out, max_to_keep=1, folder=BEST)
+    for s in self.mgr.all_steps():
+      if s > start:
+        self.mgr.delete(s)
+    rows = [r for r in ckpt.read_metrics(out) if r["step"] <= start and "val/loss" in r]
+    self.best = min((r["val/loss"] for r in rows), default=float("inf"))
+
+  def __call__(self, step: int, state: "DynState", row: dict[str, float]) -> None:
+    loss = row.get("val/loss", float("nan"))
+    if np.isfinite(loss) and loss < self.best:
+      self.best = loss
+      ckpt.save(self.mgr, step, {"params": state.params, "norm": state.norm})
+
+  def close(self) -> None:
+    self.mgr.close()
+
+
 def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.PathLike | None,
               out: str | os.PathLike,
               resume: bool = False, progress: bool = True, stop_after: int | None = None,
@@ -335,11 +361,16 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   step_fn = make_train_step(model, cfg, tx)
   val_fn = make_val_fn(model)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  return run_steps(step_fn, state, data, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
-                   log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc=f"train-dyn {enc['meta']['model']}",
-                   progress=progress, per_step={"windows": cfg.batch}, extra=lambda st: val_fn(st, data),
-                   postfix=lambda r: dict(loss=f"{r['train/loss']:.4f}", val=f"{r['val/loss']:.4f}",
-                                          steps_s=f"{r['perf/steps_per_s']:,.0f}"))
+  keeper = BestKeeper(out, start) if cfg.select == "best_val" else None
+  try:
+    return run_steps(step_fn, state, data, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
+                     log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc=f"train-dyn {enc['meta']['model']}",
+                     progress=progress, per_step={"windows": cfg.batch}, extra=lambda st: val_fn(st, data),
+                     on_log=keeper, postfix=lambda r: dict(loss=f"{r['train/loss']:.4f}", val=f"{r['val/loss']:.4f}",
+                                                          steps_s=f"{r['perf/steps_per_s']:,.0f}"))
+  finally:
+    if keeper is not None:
+      keeper.close()
 
 def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.PathLike, env: str) -> None:
   """A train-dyn model must have been trained on this run's representation: the same kind and
@@ -363,12 +394,27 @@ def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.P
 
 
 def load_dyn(dyn: str | os.PathLike, step: int | None = None):
-  """(cfg, model, params, norm, saved config dict) of a train-dyn run folder."""
+  """(cfg, model, params, norm, saved config dict) of a train-dyn run folder.
+
+  With no `step`, a run trained with select="best_val" gives the parameters of its lowest
+  validation loss (DYN/best), others their last checkpoint. The dict adds `selected_step` and
+  `selected_by`, for the results that use the model."""
   dyn = pathlib.Path(dyn)
   saved = ckpt.read_run_config(dyn, "train-dyn")
   cfg = config_lib.from_dict(DynConfig, saved["config"])
   model = build_dynamics(cfg, saved["dim"])
   D, A = saved["dim"], saved.get("action_dim", 3)
   zero = Normaliser(*(jnp.zeros((n,)) for n in (D, D, A, A, D, D)))
-  state, _ = ckpt.restore_run(dyn, initial_state(model, cfg, make_optimizer(cfg), zero, A), step)
-  return cfg, model, state.params, state.norm, saved
+  abstract = initial_state(model, cfg, make_optimizer(cfg), zero, A)
+  if step is None and cfg.select == "best_val" and (dyn / BEST).is_dir():
+    mgr = ckpt.manager(dyn, max_to_keep=1, folder=BEST)
+    try:
+      if mgr.latest_step() is not None:
+        tree, best = ckpt.restore(mgr, {"params": abstract.params, "norm": abstract.norm})
+        return cfg, model, tree["params"], tree["norm"], {**saved, "selected_step": best,
+                                                          "selected_by": "lowest validation loss"}
+    finally:
+      mgr.close()
+  state, got = ckpt.restore_run(dyn, abstract, step)
+  return cfg, model, state.params, state.norm, {**saved, "selected_step": got,
+                                                 "selected_by": "last step" if step is None else "requested step"}

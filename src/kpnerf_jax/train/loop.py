@@ -42,11 +42,13 @@ def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any] |
 def run_steps(step_fn: Callable, state: Any, data: Any, *, out: pathlib.Path, mgr: Any, start: int, end: int,
               total: int, log_every: int, ckpt_every: int, desc: str, progress: bool = True,
               per_step: dict[str, float] | None = None, postfix: Callable[[dict], dict] | None = None,
-              extra: Callable[[Any], dict] | None = None) -> dict[str, Any]:
+              extra: Callable[[Any], dict] | None = None,
+              on_log: Callable[[int, Any, dict], None] | None = None) -> dict[str, Any]:
   """Runs steps start+1..end of `state, stats = step_fn(state, data)`; returns the last row.
 
   `per_step` {name: count}: logs `perf/<name>_per_s` = steps/s x count. `extra(state)` adds
-  host values at logging steps (a validation loss, say); `postfix(row)` the bar's fields. Closes
+  host values at logging steps (a validation loss, say); `on_log(step, state, row)` runs after
+  each metrics row (keeping the best parameters, say); `postfix(row)` the bar's fields. Closes
   `mgr` at the end.
   """
   bar = tqdm(total=total, initial=start, desc=desc, unit="step", disable=not progress, file=sys.stderr,
@@ -78,6 +80,8 @@ def run_steps(step_fn: Callable, state: Any, data: Any, *, out: pathlib.Path, mg
                     **{f"perf/{k}_per_s": rate * n for k, n in (per_step or {}).items()}})
         if jax.process_index() == 0:  # one writer when several hosts train together
           ckpt.append_metrics(out, row)
+        if on_log is not None:
+          on_log(step, state, row)
         if postfix is not None:
           bar.set_postfix(**postfix(row))
         bar.update(step - bar.n)
