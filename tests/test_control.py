@@ -17,7 +17,7 @@ import pytest
 
 from kpnerf_jax import KpnerfError
 from kpnerf_jax.cli import main
-from kpnerf_jax.config import CEMConfig, RenderConfig, from_dict, mpc_config, render_config, vae_config
+from kpnerf_jax.config import CEMConfig, RenderConfig, env_config, from_dict, mpc_config, render_config, vae_config
 from kpnerf_jax.control.cem import cem, warm_start
 from kpnerf_jax.control import mpc as mpc_lib
 from kpnerf_jax.control.mpc import Method, load_method, make_observe, run_trials, trial_keys, wilson_interval
@@ -455,6 +455,19 @@ def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
   np.testing.assert_allclose(np.asarray(jax.vmap(lambda im: enc.encode(enc.params, im))(jnp.asarray(raw["goal_image"]))),
                              raw["z_goal"], rtol=1e-4, atol=1e-5)
   assert np.all(np.isfinite(raw["traj"]["plan_cost"])) and np.abs(raw["traj"]["action"]).max() <= 1.0
+  # Diagnostics, re-derived from the raw trajectory: the hand's path and its distance to the
+  # goal image's pose, the representation cost relative to the first step.
+  diag = res["diagnostics"]
+  model = make_env("block").mj_model
+  qadr = [model.joint(n).qposadr[0] for n in ("hand_x", "hand_y", "hand_z")]
+  hand = np.concatenate([raw["qpos0"][:, None], raw["traj"]["qpos"]], 1)[..., qadr]
+  np.testing.assert_allclose(diag["hand_path_m_mean"], np.linalg.norm(np.diff(hand, axis=1), axis=-1).sum(1).mean(),
+                             rtol=1e-5)
+  home = np.asarray(env_config("block").home)
+  np.testing.assert_allclose(diag["hand_to_goal_image_pose_m"], np.linalg.norm(hand - home, axis=-1).mean(0), rtol=1e-5)
+  lat = raw["traj"]["latent_error"]
+  np.testing.assert_allclose(diag["representation_cost_relative"], (lat / lat[:, :1]).mean(0), rtol=1e-5)
+  assert diag["representation_cost_relative"][0] == pytest.approx(1.0)
   gif = out.with_suffix(".gif")
   assert res["gif"] == str(gif) and gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
   import imageio.v2 as imageio

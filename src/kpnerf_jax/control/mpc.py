@@ -175,6 +175,24 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
   return float(max(0.0, mid - half)), float(min(1.0, mid + half))
 
 
+def _diagnostics(env: Env, out: dict[str, Any]) -> dict[str, Any]:
+  """Where a failure comes from: did the planner lower its representation cost (eq. 9 at the
+  observed state, relative to the start), where did the hand go (its path length, and its
+  distance to the pose it has in the goal image and to the object it must move)?"""
+  traj = out["traj"]
+  qpos = np.concatenate([np.asarray(out["qpos0"])[:, None], np.asarray(traj["qpos"])], axis=1)  # (N, T+1, nq)
+  hand = qpos[..., env.hand_qadr]
+  lat = np.asarray(traj["latent_error"])  # (N, T)
+  first = np.maximum(lat[:, :1], 1e-12)
+  home = np.asarray(env.cfg.home)
+  d = {"hand_path_m_mean": float(np.linalg.norm(np.diff(hand, axis=1), axis=-1).sum(1).mean()),
+       "hand_to_goal_image_pose_m": [float(x) for x in np.linalg.norm(hand - home, axis=-1).mean(0)],
+       "action_abs_mean": float(np.abs(np.asarray(traj["action"])).mean())}
+  if np.any(lat):  # learned methods: the cost they plan with, at the states they reached
+    d["representation_cost_relative"] = [float(x) for x in (lat / first).mean(0)]
+  return d
+
+
 def evaluate_mpc(env_name: str, method_name: str, cfg: MPCConfig, data_dir: str | pathlib.Path,
                  run: str | None = None, dyn: str | None = None,
                  gif: str | pathlib.Path | None = None) -> dict[str, Any]:
@@ -204,7 +222,7 @@ def evaluate_mpc(env_name: str, method_name: str, cfg: MPCConfig, data_dir: str 
       "error_per_step": [float(x) for x in np.mean(out["traj"]["error"], axis=0)],
       "per_trial": {"success": succ.tolist(), "final_error": [float(x) for x in final["error"]],
                     "initial_error": [float(x) for x in out["initial_error"]]},
-      **timing}
+      "diagnostics": _diagnostics(env, out), **timing}
   if "success_strict" in final:
     s2 = np.asarray(final["success_strict"], bool)
     res["success_rate_strict"] = float(s2.mean())

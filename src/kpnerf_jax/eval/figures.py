@@ -239,8 +239,15 @@ def success_bars(results: dict[str, dict[str, dict]], out: str | os.PathLike = "
       pr = [paper.get(task, {}).get(m, np.nan) for m in methods]
       ax.bar(x + 0.18, pr, 0.36, color="white", edgecolor="grey", hatch="//", label="paper")
       ax.legend(fontsize=7)
+    for i, m in enumerate(methods):  # a method evaluated on another task only: say so, not 0
+      if m not in results[task]:
+        ax.text(x[i], 0.02, "not run", ha="center", va="bottom", fontsize=7, color="grey", rotation=90)
+      else:
+        ax.text(x[i], rates[i] + 0.02 + (err[1, i] if np.isfinite(err[1, i]) else 0), f"{rates[i]:.2f}",
+                ha="center", va="bottom", fontsize=7)
     ax.set_xticks(x, methods, fontsize=8)
-    ax.set_ylim(0, 1)
+    ax.set_xlim(-0.6, len(methods) - 0.4)
+    ax.set_ylim(0, 1.08)
     ax.set_ylabel("success rate")
     ax.set_title(task)
     ax.grid(axis="y", alpha=0.3)
