@@ -53,6 +53,29 @@ def test_a_repeat_skips_finished_work_and_other_settings_are_refused(repro, caps
   assert len(err.splitlines()) == 1 and "other settings" in err and "Traceback" not in err
 
 
+def test_fewer_models_limit_the_later_stages(repro, tmp_path, capsys):
+  """With --models kpnerf, figure4 predicts with kpnerf only and figure7 skips nerf (no render
+  run) with a line saying so, instead of stopping on the missing run."""
+  import shutil
+
+  out = tmp_path / "r"
+  shutil.copytree(repro, out)
+  for name in ("figure4.json", "figure7.json"):
+    (out / "results" / name).unlink()
+  for dyn in ("block_kpnerf_dyn", "block_nerf_dyn"):  # they name the original runs: retrain on the copies
+    shutil.rmtree(out / "runs" / dyn)
+  args = [a for a in ARGS]
+  i = args.index("--models")
+  args[i + 1:i + 3] = ["kpnerf"]
+  j = args.index("--methods")
+  args[j + 1:j + 3] = ["random", "nerf", "kpnerf"]
+  assert main(["reproduce", "--out", str(out), "--stages", "figure4", "figure7", *args]) == 0
+  assert "figure7 block nerf skipped (nerf is not among --models" in capsys.readouterr().err
+  res = out / "results"
+  assert set(json.loads((res / "figure4.json").read_text())["results"]["block"]) == {"kpnerf"}
+  assert set(json.loads((res / "figure7.json").read_text())["results"]["block"]) == {"random", "kpnerf"}
+
+
 def test_offline_make_runs_the_package_from_src(tmp_path):
   """`make reproduce WHEELS=DIR` (an offline GPU host) installs DIR's wheels without an index and
   runs `python -m kpnerf_jax`, which is the `kpnerf` command."""

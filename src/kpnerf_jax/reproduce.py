@@ -197,7 +197,7 @@ class Reproduction:
     fig = json.loads(path.read_text()) if path.exists() else {"results": {}}
     dcfg = config.dyn_config(self.preset, **self.dyn_over)
     for task in self.tasks:
-      for rep in VIDEO_REPS:
+      for rep in [r for r in VIDEO_REPS if r in self.models]:  # the fields table1 trains
         if rep in fig["results"].get(task, {}):
           continue
         self._check_budget(f"figure4 {task} {rep}")
@@ -238,6 +238,10 @@ class Reproduction:
       single = self.data_dir(task, "single")
       for method in self.methods:
         if method in fig["results"].get(task, {}):
+          continue
+        if method in VIDEO_REPS and method not in self.models:
+          print(f"reproduce: figure7 {task} {method} skipped ({method} is not among --models, so it has no "
+                f"render run)", file=sys.stderr, flush=True)
           continue
         self._check_budget(f"figure7 {task} {method}")
         run = dyn = None
