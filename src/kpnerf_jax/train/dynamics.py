@@ -372,6 +372,7 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
     if keeper is not None:
       keeper.close()
 
+
 def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.PathLike, env: str) -> None:
   """A train-dyn model must have been trained on this run's representation: the same kind and
   size, the same task, and (when the run it recorded is still where it was) the same run at the
