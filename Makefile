@@ -84,7 +84,7 @@ demo: install
 	@echo "demo done: pictures and JSON under runs/demo"
 
 test: install
-	$(BIN)/python -m pytest -q
+	$(PYRUN) -m pytest -q
 
 data: install
 	$(KPNERF) data --env $(ENV) --preset $(PRESET) --views $(VIEWS) --out $(DATA) $(if $(OVERWRITE),--overwrite)
