@@ -147,7 +147,7 @@ def cmd_encode(args) -> int:
 
 def cmd_train_dyn(args) -> int:
   from kpnerf_jax import config
-  from kpnerf_jax.train.dynamics import train_dyn
+  from kpnerf_jax.train.dynamics import best_step, train_dyn
 
   cfg = config.dyn_config(args.preset, steps=args.steps, horizon=args.horizon, batch=args.batch,
                           width=args.width, depth=args.depth, lr=args.lr, seed=args.seed, select=args.select)
@@ -156,13 +156,12 @@ def cmd_train_dyn(args) -> int:
   print(f"trained {args.out}: step {row.get('step')}, eq. (8) loss {row.get('train/loss', float('nan')):.4f} "
         f"(val {row.get('val/loss', float('nan')):.4f}, H={cfg.horizon}), "
         f"{row.get('perf/windows_per_s', 0):,.0f} windows/s")
-  if cfg.select == "best_val":
+  best = best_step(args.out) if cfg.select == "best_val" else None
+  if best is not None:
     from kpnerf_jax.train import checkpoint as ckpt
 
-    rows = [r for r in ckpt.read_metrics(args.out) if "val/loss" in r]
-    if rows:
-      best = min(rows, key=lambda r: r["val/loss"])
-      print(f"  used from here on: step {best['step']} (lowest val {best['val/loss']:.4f}; --select last for the end)")
+    val = next(r["val/loss"] for r in ckpt.read_metrics(args.out) if r["step"] == best)
+    print(f"  used from here on: step {best} (lowest val {val:.4f}; --select last for the end)")
   return 0
 
 

@@ -27,7 +27,7 @@ from kpnerf_jax.eval import metrics
 from kpnerf_jax.eval.render_eval import make_chunk_renderer, render_image
 from kpnerf_jax.models.dynamics import rollout
 from kpnerf_jax.models.scene import KEYPOINT_MODELS
-from kpnerf_jax.train.dynamics import check_dyn_matches, condition, load_dyn, load_encoder
+from kpnerf_jax.train.dynamics import check_dyn_matches, condition, encode_images, load_dyn, load_encoder
 
 
 def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: str | pathlib.Path,
@@ -58,11 +58,7 @@ def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: s
   K_f, c2w_f = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
 
-  encode = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0)))
-  flat = frames.reshape(-1)
-  z_true = np.concatenate([np.asarray(encode(params, jnp.asarray(ds["fixed_rgb"][flat[i:i + 64]], jnp.float32) / 255.0))
-                           for i in range(0, len(flat), 64)])
-  z_true = z_true.reshape(len(episodes), horizon + 1, -1)
+  z_true = encode_images(enc, ds["fixed_rgb"][frames.reshape(-1)]).reshape(len(episodes), horizon + 1, -1)
   actions = jnp.asarray(ds["action"][frames[:, :-1]])
   roll = jax.jit(jax.vmap(lambda z0, a: rollout(dmodel, dparams, norm, z0, a)))
   z_pred = np.concatenate([z_true[:, :1], np.asarray(roll(jnp.asarray(z_true[:, 0]), actions))], axis=1)

@@ -124,24 +124,30 @@ def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
   return Encoder(cfg.field.model, lambda p, image: one(p, image, K, c2w), params, step, size, scene=model, cfg=cfg)
 
 
+def encode_images(enc: Encoder, images: Any, batch: int = 64, progress: bool = False) -> np.ndarray:
+  """z (N, D) of uint8 fixed-camera images (N, S, S, 3) under `enc`: one jitted, vmapped call
+  per chunk of `batch` images (the last one padded, so any N compiles once)."""
+  fn = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0)))
+  z = None
+  bar = tqdm(total=len(images), desc=f"encode {enc.kind}", unit="frame", disable=not progress,
+             file=sys.stderr, dynamic_ncols=True)
+  for start, count, idx in padded_chunks(len(images), batch):
+    out = np.asarray(fn(enc.params, jnp.asarray(images[idx], jnp.float32) / 255.0))[:count]
+    if z is None:
+      z = np.empty((len(images), out.shape[-1]), np.float32)
+    z[start:start + count] = out
+    bar.update(count)
+  bar.close()
+  return z
+
+
 def encode_dataset(run: str | os.PathLike, data_dir: str | os.PathLike, batch: int = 64,
                    progress: bool = True) -> dict[str, Any]:
   """z of every fixed-camera frame of `data_dir` under the encoder of `run` (train-render or
   train-vae). Returns {'z' (N, D), 'action', 'episode', 'step', 'moved', truth arrays..., 'meta'}."""
   ds = store.load(data_dir)
   enc_ = load_encoder(run, ds)
-  fn = jax.jit(jax.vmap(enc_.encode, in_axes=(None, 0)))
-  images = ds["fixed_rgb"]
-  z = None
-  bar = tqdm(total=len(images), desc=f"encode {enc_.kind}", unit="frame", disable=not progress,
-             file=sys.stderr, dynamic_ncols=True)
-  for start, count, idx in padded_chunks(len(images), batch):
-    out = np.asarray(fn(enc_.params, jnp.asarray(images[idx], jnp.float32) / 255.0))[:count]
-    if z is None:
-      z = np.empty((len(images), out.shape[-1]), np.float32)
-    z[start:start + count] = out
-    bar.update(count)
-  bar.close()
+  z = encode_images(enc_, ds["fixed_rgb"], batch, progress)
   enc = {"z": z, "action": np.asarray(ds["action"]), "episode": np.asarray(ds["episode"]),
          "step": np.asarray(ds["step"]), "moved": np.asarray(ds["moved"])}
   enc.update({k: np.asarray(ds[k]) for k in TRUTH_KEYS if k in ds.arrays})
@@ -392,6 +398,18 @@ def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.P
   if dyn_saved.get("run_step", enc.step) != enc.step:
     raise KpnerfError(f"the dynamics model was trained on {trained_on.name} at step {dyn_saved['run_step']}, "
                       f"but {run} is at step {enc.step}")
+
+
+def best_step(dyn: str | os.PathLike) -> int | None:
+  """The step whose parameters DYN/best holds (what load_dyn gives under select="best_val")."""
+  dyn = pathlib.Path(dyn)
+  if not (dyn / BEST).is_dir():
+    return None
+  mgr = ckpt.manager(dyn, max_to_keep=1, folder=BEST)
+  try:
+    return mgr.latest_step()
+  finally:
+    mgr.close()
 
 
 def load_dyn(dyn: str | os.PathLike, step: int | None = None):
