@@ -542,6 +542,7 @@ def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, ca
       (["--method", "vae", "--run", str(vae_run), "--dyn", str(vae_run)], "is not a train-dyn run"),
       (["--method", "random", "--population", "0"], "--population must be positive"),
       (["--method", "random", "--cost", "mean"], "unknown CEM cost 'mean'"),
+      (["--method", "random", "--goal-hand", "side"], "unknown goal hand 'side'"),
       (["--method", "random", "--trials", "0"], "--trials must be positive"),
       (["--method", "random", "--population", "2"], "must not exceed the population (2"),
   ]

@@ -158,6 +158,38 @@ def test_door_goals_are_more_closed_and_goal_state_succeeds(sims):
   assert bool(env.success(g, jnp.asarray(goals[0]))["success"])
 
 
+def test_push_end_goal_hands(sims):
+  """goal_hand='push_end': behind the goal block on the line of the push (a numpy re-derivation),
+  and in front of the goal-angle door panel at its reach point; the goal stays a success."""
+  block = sims["block"]
+  states = jax.vmap(block.reset)(jax.random.split(jax.random.PRNGKey(4), 8))
+  env = block.env
+  goals = jax.vmap(env.sample_goal)(jax.random.split(jax.random.PRNGKey(5), 8), states)
+  hands = np.asarray(jax.vmap(env.push_end_hand)(states, goals))
+  g, p = np.asarray(goals)[:, :2], np.asarray(states.truth["block_pos"])[:, 0, :2]
+  d = (g - p) / np.linalg.norm(g - p, axis=-1, keepdims=True)
+  want = np.concatenate([g - 0.07 * d, np.full((8, 1), 0.02)], -1)
+  want = np.clip(want, env.cfg.hand_low, env.cfg.hand_high)
+  np.testing.assert_allclose(hands, want, atol=1e-5)
+  one, goal, hand = jax.tree.map(lambda a: a[0], (states, goals, jnp.asarray(hands)))
+  s = env.goal_state(one, goal, hand)
+  np.testing.assert_allclose(np.asarray(s.truth["hand_pos"]), hands[0], atol=1e-5)
+  assert bool(env.success(s, goal)["success_strict"])
+
+  door = sims["door"]
+  env = door.env
+  one = jax.tree.map(lambda a: a[0], jax.vmap(door.reset)(jax.random.split(jax.random.PRNGKey(6), 2)))
+  goal = env.sample_goal(jax.random.PRNGKey(7), one)
+  hand = np.asarray(env.push_end_hand(one, goal))
+  s = env.goal_state(one, goal, jnp.asarray(hand))
+  np.testing.assert_allclose(np.asarray(s.truth["hand_pos"]), hand, atol=1e-5)
+  assert bool(env.success(s, goal)["success"])
+  rot, origin = np.asarray(s.data.xmat[env.door_body]), np.asarray(s.data.xpos[env.door_body])
+  local = rot.T @ (hand - origin)  # panel frame: x along the panel from the hinge, -y its front
+  assert 0 < local[0] < 0.3 and local[1] < -0.012, local
+  assert np.all(hand >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(hand <= np.asarray(env.cfg.hand_high) + 1e-6)
+
+
 def test_block_starts_are_apart(sims):
   sim = sims["block"]
   states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(3), 64))

@@ -204,7 +204,7 @@ def cmd_eval_mpc(args) -> int:
                           cem_iterations=None if oracle else args.iterations,
                           oracle_population=args.population if oracle else None,
                           oracle_iterations=args.iterations if oracle else None,
-                          cem_horizon=args.horizon, cem_cost=args.cost)
+                          cem_horizon=args.horizon, cem_cost=args.cost, goal_hand=args.goal_hand)
   out = pathlib.Path(args.out)
   res = evaluate_mpc(args.env, args.method, cfg, args.data, run=args.run, dyn=args.dyn,
                      gif=None if args.no_gif else out.with_suffix(".gif"))
@@ -231,7 +231,8 @@ def cmd_reproduce(args) -> int:
     render["field_bf16"] = True
   rep = Reproduction(args.out, args.preset, tasks=args.tasks, budget_s=args.budget_s, render_over=render,
                      dyn_over=pick(steps=args.dyn_steps), vae_over=pick(steps=args.vae_steps),
-                     mpc_over=pick(trials=args.trials, steps=args.mpc_steps, cem_population=args.population),
+                     mpc_over=pick(trials=args.trials, steps=args.mpc_steps, cem_population=args.population,
+                                   goal_hand=args.goal_hand),
                      data_over=pick(episodes=args.episodes), single_over=pick(episodes=args.single_episodes),
                      max_eval_frames=args.max_eval_frames, video_episodes=args.video_episodes,
                      horizon=args.horizon, models=args.models, methods=args.methods, progress=not args.quiet)
@@ -389,6 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
   m.add_argument("--iterations", type=int, help="CEM iterations (for the oracle: its own)")
   m.add_argument("--horizon", type=int, help="CEM planning horizon")
   m.add_argument("--cost", help="eq. (9) summed over the horizon (sum) or at its end (final)")
+  m.add_argument("--goal-hand", help="the hand in the goal image: home (default) or push_end (where a "
+                 "successful push leaves it)")
   m.add_argument("--out", required=True, help="JSON path; the GIF goes beside it")
   m.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
   m.set_defaults(fn=cmd_eval_mpc)
@@ -420,6 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--trials", type=int, help="MPC trials per method and task")
   r.add_argument("--mpc-steps", type=int, help="MPC control steps per trial")
   r.add_argument("--population", type=int, help="CEM population of the learned methods")
+  r.add_argument("--goal-hand", help="figure7: the hand in the goal images, home (default) or push_end")
   r.add_argument("--quiet", action="store_true", help="no progress bars")
   r.set_defaults(fn=cmd_reproduce)
 

@@ -374,6 +374,9 @@ class MPCConfig:
   oracle_population: int = 16
   oracle_iterations: int = 2
   oracle_reach_weight: float = 0.1  # its cost adds this x (hand to object distance)^2
+  # The hand in the goal image: at "home" (out of the way), or "push_end", where it stands once
+  # it has moved the object to the goal (behind the goal block; against the closed panel).
+  goal_hand: str = "home"
 
 
 MPC_PRESETS: dict[str, dict[str, Any]] = {
@@ -383,6 +386,7 @@ MPC_PRESETS: dict[str, dict[str, Any]] = {
                   cem=CEMConfig(population=256, elites=25, iterations=4, horizon=10)),
 }
 MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")
+GOAL_HANDS = ("home", "push_end")
 
 
 def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
@@ -402,6 +406,8 @@ def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
                       f"oracle {cfg.oracle_population})")
   if c.cost not in ("sum", "final"):
     raise KpnerfError(f"unknown CEM cost {c.cost!r}; choose sum or final")
+  if cfg.goal_hand not in GOAL_HANDS:
+    raise KpnerfError(f"unknown goal hand {cfg.goal_hand!r}; choose {' or '.join(GOAL_HANDS)}")
   if not c.low < c.high:
     raise KpnerfError(f"action bounds must satisfy low < high, got [{c.low}, {c.high}]")
   return cfg

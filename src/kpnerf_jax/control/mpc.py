@@ -1,7 +1,8 @@
 """`kpnerf eval-mpc`: image-goal MPC in closed loop (paper Section III-C, Figs. 6-7).
 
 One trial, unbatched and pure (`make_trial`): a random start and a goal from `sample_goal`; the
-goal image from the fixed camera (the goal configuration with the hand at home) and its
+goal image from the fixed camera (the goal configuration with the hand at home, or where the
+push ends: `MPCConfig.goal_hand`) and its
 representation z_g; then `steps` times: render the fixed camera (the JAX raycaster, quantised
 to uint8 like the datasets), encode, plan with CEM against the cost of eq. (9)
 ||z_g - zhat||^2 (summed over the horizon or at its end) under the learned dynamics, apply the
@@ -111,7 +112,8 @@ def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> C
     k_reset, k_goal, k_loop = jax.random.split(key, 3)
     state0 = env.reset(k_reset)
     goal = env.sample_goal(k_goal, state0)
-    goal_image = observe(env.goal_state(state0, goal))
+    goal_hand = env.push_end_hand(state0, goal) if cfg.goal_hand == "push_end" else jnp.asarray(env.cfg.home)
+    goal_image = observe(env.goal_state(state0, goal, goal_hand))
     z_goal = method.encode(params, goal_image) if method.encode else jnp.zeros((1,))
 
     def body(carry, k):
@@ -140,7 +142,8 @@ def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> C
     final = env.success(state, goal)
     start = env.success(state0, goal)
     return {"goal": goal, "initial_error": start["error"], "initial_success": start["success"], "final": final,
-            "traj": traj, "qpos0": state0.data.qpos, "z_goal": z_goal, "goal_image": goal_image}
+            "traj": traj, "qpos0": state0.data.qpos, "z_goal": z_goal, "goal_image": goal_image,
+            "goal_hand": goal_hand}
 
   return trial
 
@@ -184,9 +187,9 @@ def _diagnostics(env: Env, out: dict[str, Any]) -> dict[str, Any]:
   hand = qpos[..., env.hand_qadr]
   lat = np.asarray(traj["latent_error"])  # (N, T)
   first = np.maximum(lat[:, :1], 1e-12)
-  home = np.asarray(env.cfg.home)
+  pose = np.asarray(out["goal_hand"])[:, None]  # (N, 1, 3): the hand in each goal image
   d = {"hand_path_m_mean": float(np.linalg.norm(np.diff(hand, axis=1), axis=-1).sum(1).mean()),
-       "hand_to_goal_image_pose_m": [float(x) for x in np.linalg.norm(hand - home, axis=-1).mean(0)],
+       "hand_to_goal_image_pose_m": [float(x) for x in np.linalg.norm(hand - pose, axis=-1).mean(0)],
        "action_abs_mean": float(np.abs(np.asarray(traj["action"])).mean())}
   if np.any(lat):  # learned methods: the cost they plan with, at the states they reached
     d["representation_cost_relative"] = [float(x) for x in (lat / first).mean(0)]

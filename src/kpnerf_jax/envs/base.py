@@ -101,8 +101,17 @@ class Env(abc.ABC):
     """A reachable goal configuration from `state`."""
 
   @abc.abstractmethod
-  def goal_state(self, state: State, goal: jax.Array) -> State:
-    """`state` placed in the goal configuration (the hand at `home`), to render a goal image."""
+  def goal_state(self, state: State, goal: jax.Array, hand: jax.Array | None = None) -> State:
+    """`state` placed in the goal configuration, to render a goal image; the hand at `hand`
+    (a position), or at `home` when None."""
+
+  @abc.abstractmethod
+  def push_end_hand(self, state: State, goal: jax.Array) -> jax.Array:
+    """Where the hand stands once it has moved the object from `state` to `goal`: the hand pose
+    of a goal image that shows the end of a successful push (`MPCConfig.goal_hand='push_end'`)."""
+
+  def _clip_hand(self, pos: jax.Array) -> jax.Array:
+    return jnp.clip(pos, jnp.asarray(self.cfg.hand_low), jnp.asarray(self.cfg.hand_high))
 
   @abc.abstractmethod
   def success(self, state: State, goal: jax.Array) -> dict[str, jax.Array]:

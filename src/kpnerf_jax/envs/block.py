@@ -11,6 +11,7 @@ import numpy as np
 from kpnerf_jax.envs.base import Env, State, register
 
 HALF = 0.025  # block half-size, metres
+PUSH_BACK, PUSH_Z = 0.07, 0.02  # a push starts this far behind a block's centre, at this height
 BLOCKS = ("block_target", "block_other")
 
 
@@ -65,11 +66,18 @@ class BlockEnv(Env):
     score = 2 * (clear & far) + clear  # clear and far, else clear, else the first
     return jnp.concatenate([cand[jnp.argmax(score)], jnp.array([HALF])])
 
-  def goal_state(self, state: State, goal: jax.Array) -> State:
+  def goal_state(self, state: State, goal: jax.Array, hand: jax.Array | None = None) -> State:
     adr = int(self.block_qadr[0])
     qpos = state.data.qpos.at[adr:adr + 3].set(goal)
-    qpos = qpos.at[self.hand_qadr].set(jnp.asarray(self.cfg.home))
+    qpos = qpos.at[self.hand_qadr].set(jnp.asarray(self.cfg.home) if hand is None else hand)
     return self.set_configuration(state, qpos)
+
+  def push_end_hand(self, state: State, goal: jax.Array) -> jax.Array:
+    """Behind the target block at its goal, on the line of the push from where it stands, at the
+    height the exploration pushes from (`exploration_aims`)."""
+    push = goal[:2] - state.truth["block_pos"][0, :2]
+    d = push / jnp.maximum(jnp.linalg.norm(push), 1e-6)
+    return self._clip_hand(jnp.concatenate([goal[:2] - PUSH_BACK * d, jnp.array([PUSH_Z])]))
 
   def success(self, state: State, goal: jax.Array) -> dict[str, jax.Array]:
     error = jnp.linalg.norm(state.truth["block_pos"][0] - goal)
@@ -85,8 +93,8 @@ class BlockEnv(Env):
     ang = jax.random.uniform(k_dir, (), minval=-jnp.pi, maxval=jnp.pi)
     d = jnp.stack([jnp.cos(ang), jnp.sin(ang), 0.0])
     low = jnp.array([1.0, 1.0, 0.0])
-    z = jnp.array([0.0, 0.0, 0.02])
-    return pos * low - 0.07 * d + z, pos * low + 0.10 * d + z
+    z = jnp.array([0.0, 0.0, PUSH_Z])
+    return pos * low - PUSH_BACK * d + z, pos * low + 0.10 * d + z
 
   def moved(self, before, after) -> jax.Array:
     return jnp.any(jnp.linalg.norm(after["block_pos"] - before["block_pos"], axis=-1) > 1e-3)

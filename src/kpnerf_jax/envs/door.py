@@ -11,6 +11,7 @@ from kpnerf_jax.envs.base import Env, State, register
 
 WIDTH = 0.3  # door width from the hinge, metres
 FRONT = 0.012  # half thickness of the panel
+HAND_GAP = 0.03  # a push-end hand stands this far in front of the panel's face
 
 
 @register
@@ -36,10 +37,17 @@ class DoorEnv(Env):
     hi = jnp.maximum(state.truth["door_angle"] - self.cfg.door_goal_margin, 0.0)
     return jax.random.uniform(key, (), minval=0.0, maxval=1.0) * hi
 
-  def goal_state(self, state: State, goal: jax.Array) -> State:
+  def goal_state(self, state: State, goal: jax.Array, hand: jax.Array | None = None) -> State:
     qpos = state.data.qpos.at[self.hinge_qadr].set(goal)
-    qpos = qpos.at[self.hand_qadr].set(jnp.asarray(self.cfg.home))
+    qpos = qpos.at[self.hand_qadr].set(jnp.asarray(self.cfg.home) if hand is None else hand)
     return self.set_configuration(state, qpos)
+
+  def push_end_hand(self, state: State, goal: jax.Array) -> jax.Array:
+    """Against the front face of the panel at its goal angle, where the oracle pushes it
+    (`reach_point`), stepped out of the panel by the hand's reach margin."""
+    s = self.goal_state(state, goal)
+    rot = s.data.xmat[self.door_body]
+    return self._clip_hand(self.reach_point(s) + rot @ jnp.array([0.0, -HAND_GAP, 0.0]))
 
   def success(self, state: State, goal: jax.Array) -> dict[str, jax.Array]:
     error = jnp.abs(state.truth["door_angle"] - goal)
