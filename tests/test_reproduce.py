@@ -94,3 +94,14 @@ def test_offline_make_runs_the_package_from_src(tmp_path):
   out = subprocess.run([sys.executable, "-m", "kpnerf_jax", "reproduce", "--help"], capture_output=True,
                        text=True, env=env)
   assert out.returncode == 0 and "--budget-s" in out.stdout
+
+
+def test_figure4_curves_draw_each_representation_and_one_floor():
+  from kpnerf_jax.reproduce import figure4_curves
+
+  step = lambda a: {"pred_psnr": [a, a - 1], "encoded_psnr": [a + 1, a + 1], "hold_psnr": [a, a - 3]}
+  curves = figure4_curves({"block": {"kpnerf": {"per_step": step(20.0)}, "nerf": {"per_step": step(21.0)}}})
+  assert sorted(curves["block"]) == ["first frame (hold)", "kpnerf (encoded)", "kpnerf (predicted)",
+                                     "nerf (encoded)", "nerf (predicted)"]
+  assert curves["block"]["nerf (predicted)"] == [21.0, 20.0]
+  assert curves["block"]["first frame (hold)"] == [20.0, 17.0]

@@ -60,6 +60,20 @@ def table1_markdown(rows: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
+def figure4_curves(results: dict) -> dict:
+  """figure4.json's results -> video_curves' lines: per task, each representation's predicted
+  and encoded PSNR per step, and the first one's hold-the-first-frame floor."""
+  curves = {}
+  for task, reps in results.items():
+    c = curves[task] = {}
+    for r, v in reps.items():
+      c[f"{r} (predicted)"], c[f"{r} (encoded)"] = v["per_step"]["pred_psnr"], v["per_step"]["encoded_psnr"]
+    first = next(iter(reps.values()), None)
+    if first is not None:
+      c["first frame (hold)"] = first["per_step"]["hold_psnr"]
+  return curves
+
+
 def _finished(run: pathlib.Path, cfg: Any, steps: int) -> bool:
   """Whether `run` already holds a checkpoint at `steps` of this very config."""
   from kpnerf_jax.train import checkpoint as ckpt
@@ -218,10 +232,7 @@ class Reproduction:
         fig["results"].setdefault(task, {})[rep] = res
         fig.update(self._meta())
         write_json(path, fig)
-        curves = {t: {f"{r} (predicted)": v["per_step"]["pred_psnr"] for r, v in reps.items()} |
-                  {f"{r} (encoded)": v["per_step"]["encoded_psnr"] for r, v in reps.items()}
-                  for t, reps in fig["results"].items()}
-        video_curves(curves, self.results / "figure4.png")
+        video_curves(figure4_curves(fig["results"]), self.results / "figure4.png")
 
   def stage_figure7(self) -> None:
     from kpnerf_jax.control.mpc import evaluate_mpc

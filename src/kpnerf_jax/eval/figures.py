@@ -119,8 +119,9 @@ def video_strip(frames: dict, columns: list[int], title: str = "",
 def video_curves(curves: dict[str, dict[str, list[float]]], out: str | os.PathLike = "figure4.png",
                  title: str = "Action-conditioned video prediction") -> pathlib.Path:
   """Figure-4-style plot: PSNR against prediction step, one panel per task and one solid line
-  per representation (dashed: the same model's `encoded` ceiling). `curves[task][label]` is a
-  list of PSNRs; labels ending in ' (encoded)' draw dashed."""
+  per representation (dashed: the same model's `encoded` ceiling; dotted: a `hold` floor).
+  `curves[task][label]` is a list of PSNRs; labels ending in ' (encoded)' draw dashed, in
+  ' (hold)' dotted."""
   tasks = list(curves)
   fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
   for ax, task in zip(axes[0], tasks):
