@@ -253,6 +253,32 @@ def closed_loop(request):
   return env, keys, out
 
 
+def test_push_end_goal_images_move_only_the_hand(closed_loop):
+  """goal_hand='push_end' through the jitted, vmapped trial: each goal image shows the hand at
+  env.push_end_hand of that trial's start and goal, the rest of the scene as with the hand at
+  home, and the diagnostics measure the hand against that pose."""
+  env, keys, out = closed_loop
+  keys = keys[:2]
+  cfg = mpc_config("tiny", steps=2, trials=2, goal_hand="push_end")
+  fresh()
+  res, _ = run_trials(env, Method("random"), cfg, 16, RenderConfig(), keys=keys)
+  home = out["random"][0]
+
+  def want(k):
+    k_reset, k_goal, _ = jax.random.split(k, 3)
+    s0 = env.reset(k_reset)
+    return env.push_end_hand(s0, env.sample_goal(k_goal, s0))
+
+  np.testing.assert_allclose(res["goal_hand"], np.asarray(jax.vmap(want)(keys)), atol=1e-6)
+  np.testing.assert_array_equal(res["goal"], home["goal"][:2])
+  np.testing.assert_array_equal(res["initial_error"], home["initial_error"][:2])
+  for i in range(2):
+    assert not np.array_equal(res["goal_image"][i], home["goal_image"][i])  # the hand moved
+  hand = res["traj"]["qpos"][:, :, env.hand_qadr]
+  d = mpc_lib._diagnostics(env, res)["hand_to_goal_image_pose_m"]
+  np.testing.assert_allclose(d[1:], np.linalg.norm(hand - res["goal_hand"][:, None], axis=-1).mean(0), rtol=1e-5)
+
+
 def test_oracle_beats_random_on_easy_trials(closed_loop):
   env, keys, out = closed_loop
   (orc, timing), (rnd, _) = out["oracle"], out["random"]

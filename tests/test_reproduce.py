@@ -96,12 +96,20 @@ def test_offline_make_runs_the_package_from_src(tmp_path):
   assert out.returncode == 0 and "--budget-s" in out.stdout
 
 
-def test_figure4_curves_draw_each_representation_and_one_floor():
+def test_figure4_curves_draw_each_representations_lines():
   from kpnerf_jax.reproduce import figure4_curves
 
   step = lambda a: {"pred_psnr": [a, a - 1], "encoded_psnr": [a + 1, a + 1], "hold_psnr": [a, a - 3]}
   curves = figure4_curves({"block": {"kpnerf": {"per_step": step(20.0)}, "nerf": {"per_step": step(21.0)}}})
-  assert sorted(curves["block"]) == ["first frame (hold)", "kpnerf (encoded)", "kpnerf (predicted)",
-                                     "nerf (encoded)", "nerf (predicted)"]
+  assert sorted(curves["block"]) == ["kpnerf (encoded)", "kpnerf (hold)", "kpnerf (predicted)",
+                                     "nerf (encoded)", "nerf (hold)", "nerf (predicted)"]
   assert curves["block"]["nerf (predicted)"] == [21.0, 20.0]
-  assert curves["block"]["first frame (hold)"] == [20.0, 17.0]
+  assert curves["block"]["kpnerf (hold)"] == [20.0, 17.0] and curves["block"]["nerf (hold)"] == [21.0, 18.0]
+
+
+def test_bad_late_stage_settings_fail_before_any_work(tmp_path, capsys):
+  out = tmp_path / "r"
+  assert main(["reproduce", "--preset", "tiny", "--out", str(out), "--goal-hand", "side"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "unknown goal hand 'side'" in err and "Traceback" not in err
+  assert not (out / "data").exists() and not (out / "results").exists()

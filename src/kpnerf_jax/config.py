@@ -30,7 +30,7 @@ class EnvConfig:
   # Initial fingertip position range.
   hand_init_low: tuple[float, float, float] = (-0.2, -0.2, 0.08)
   hand_init_high: tuple[float, float, float] = (0.2, 0.2, 0.2)
-  home: tuple[float, float, float] = (0.0, -0.2, 0.2)  # hand pose in goal images
+  home: tuple[float, float, float] = (0.0, -0.2, 0.2)  # hand pose in goal images (goal_hand='home')
   # block: initial block centres in this square (x, y), at least `block_gap` apart.
   block_range: float = 0.15
   block_gap: float = 0.09

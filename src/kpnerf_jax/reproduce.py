@@ -61,17 +61,12 @@ def table1_markdown(rows: dict) -> str:
 
 
 def figure4_curves(results: dict) -> dict:
-  """figure4.json's results -> video_curves' lines: per task, each representation's predicted
-  and encoded PSNR per step, and the first one's hold-the-first-frame floor."""
-  curves = {}
-  for task, reps in results.items():
-    c = curves[task] = {}
-    for r, v in reps.items():
-      c[f"{r} (predicted)"], c[f"{r} (encoded)"] = v["per_step"]["pred_psnr"], v["per_step"]["encoded_psnr"]
-    first = next(iter(reps.values()), None)
-    if first is not None:
-      c["first frame (hold)"] = first["per_step"]["hold_psnr"]
-  return curves
+  """figure4.json's results -> video_curves' lines: per task and representation, the predicted,
+  encoded (ceiling) and hold (its own field rendering the first frame's z: the floor) PSNR per
+  step."""
+  return {task: {f"{r} ({name})": v["per_step"][f"{key}_psnr"] for r, v in reps.items()
+                 for name, key in (("predicted", "pred"), ("encoded", "encoded"), ("hold", "hold"))}
+          for task, reps in results.items()}
 
 
 def _finished(run: pathlib.Path, cfg: Any, steps: int) -> bool:
@@ -125,6 +120,12 @@ class Reproduction:
     bad = sorted(set(self.models) - set(MODELS)) + sorted(set(self.methods) - set(MPC_METHODS))
     if bad:
       raise KpnerfError(f"unknown model(s) or method(s): {', '.join(bad)}")
+    # Bad settings of a late stage fail here, not after the early stages have run.
+    for m in self.models:
+      config.render_config(m, preset, **self.render_over)
+    config.dyn_config(preset, **self.dyn_over)
+    config.vae_config(preset, **self.vae_over)
+    config.mpc_config(preset, **self.mpc_over)
     self.t0 = time.time()
     self.results = self.out / "results"
     self.stages_path = self.results / "stages.json"

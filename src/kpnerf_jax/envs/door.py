@@ -43,8 +43,8 @@ class DoorEnv(Env):
     return self.set_configuration(state, qpos)
 
   def push_end_hand(self, state: State, goal: jax.Array) -> jax.Array:
-    """Against the front face of the panel at its goal angle, where the oracle pushes it
-    (`reach_point`), stepped out of the panel by the hand's reach margin."""
+    """In front of the panel at its goal angle: the oracle's push point (`reach_point`), moved
+    HAND_GAP out from the front face."""
     s = self.goal_state(state, goal)
     rot = s.data.xmat[self.door_body]
     return self._clip_hand(self.reach_point(s) + rot @ jnp.array([0.0, -HAND_GAP, 0.0]))

@@ -1,0 +1,114 @@
+"""Which training levers make KP-NeRF's keypoints follow the blocks? One model per setting.
+
+Trains `kpnerf` once per lever setting on one multi-view dataset (same seed, same steps, the
+other settings at the preset's values plus `--change-ray-fraction`), evaluates each on the test
+split and reports PSNR, object-pixel PSNR and the keypoint-binding measure (which body each
+keypoint follows, the best displacement correlation per body, the linear probe's R^2). Issue 3
+names the levers to test against that measure; the spatial-softmax temperature and a separate
+encoder learning rate are the ones the earlier CPU trials (`cpu_trial_block_tiny.json`,
+`cpu_levers_block_tiny.json`) left out.
+
+  kpnerf data --env block --preset tiny --episodes 24 --steps 20 --out data/levers
+  python experiments/levers.py --data data/levers --out experiments/results/cpu_levers_encoder.json \
+      --set baseline= --set field_softmax_temperature=0.25 --set encoder_lr=3e-3
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+import time
+from typing import Any
+
+from kpnerf_jax import config
+from kpnerf_jax._util import provenance, write_json
+from kpnerf_jax.errors import KpnerfError
+
+
+RESERVED = {"steps": "--steps", "change_ray_fraction": "--change-ray-fraction", "field_model": "kpnerf only"}
+
+
+def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
+  """'name=value' -> (label, {name: value}) with value of the config field's type (`field_*`
+  names a FieldConfig field); 'baseline=' -> ('baseline', {})."""
+  name, sep, value = text.partition("=")
+  if not sep or not name:
+    raise KpnerfError(f"--set wants NAME=VALUE (or baseline=), got {text!r}")
+  if name == "baseline":
+    if value:
+      raise KpnerfError(f"--set baseline= takes no value, got {value!r}")
+    return "baseline", {}
+  if name in RESERVED:
+    raise KpnerfError(f"--set {name}: the same for every setting ({RESERVED[name]})")
+  cls, key = (config.FieldConfig, name[len("field_"):]) if name.startswith("field_") else (config.RenderTrainConfig, name)
+  fields = {f.name: f for f in dataclasses.fields(cls)}
+  if key not in fields:
+    raise KpnerfError(f"--set {name}: {cls.__name__} has no field {key!r}")
+  kind = type(getattr(cls(), key))
+  try:
+    if kind is bool:
+      if value.lower() not in ("true", "false", "1", "0"):
+        raise ValueError
+      v: Any = value.lower() in ("true", "1")
+    elif kind in (int, float):
+      v = kind(value)
+    else:
+      raise KpnerfError(f"--set {name}: a {kind.__name__} field is not settable here")
+  except ValueError:
+    raise KpnerfError(f"--set {name}: {value!r} is not a {kind.__name__}") from None
+  return f"{name}={value}", {name: v}
+
+
+def summary(res: dict) -> dict:
+  kb = res.get("keypoint_binding", {})
+  return {"psnr": res["psnr"], "object_psnr": res["object_psnr"], "static_floor_psnr": res["static_floor_psnr"],
+          "bodies_followed": kb.get("bodies_followed"), "collapsed": kb.get("collapsed"),
+          "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": res.get("linear_probe_r2")}
+
+
+def main(argv=None) -> int:
+  from kpnerf_jax.eval.render_eval import evaluate_render
+  from kpnerf_jax.train.render import train_render
+
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--data", required=True, help="multi-view dataset folder")
+  p.add_argument("--preset", default="tiny", help="train-render preset")
+  p.add_argument("--steps", type=int, default=1500, help="training steps per setting")
+  p.add_argument("--change-ray-fraction", type=float, default=0.5, help="for every setting alike")
+  p.add_argument("--set", dest="settings", action="append", required=True,
+                 help="NAME=VALUE, a render_config override (field_* for the field), or baseline=")
+  p.add_argument("--runs", default="runs/levers", help="folder for the run folders")
+  p.add_argument("--out", required=True, help="results JSON")
+  args = p.parse_args(argv)
+  try:
+    settings = [parse_setting(s) for s in args.settings]
+    labels = [label for label, _ in settings]
+    if len(set(labels)) < len(labels):
+      raise KpnerfError(f"--set repeats a setting: {', '.join(sorted({l for l in labels if labels.count(l) > 1}))}")
+    cfgs = {label: config.render_config("kpnerf", args.preset, steps=args.steps,
+                                        change_ray_fraction=args.change_ray_fraction, **over)
+            for label, over in settings}  # all validated before any training
+    results = {}
+    for label, cfg in cfgs.items():
+      run = pathlib.Path(args.runs) / label.replace("=", "_")
+      t0 = time.time()
+      train_render(cfg, args.data, run, resume=(run / "config.json").exists(), progress=False)
+      res = evaluate_render(run, args.data, "test", progress=False)
+      results[label] = summary(res) | {"seconds": round(time.time() - t0, 1), "override": dict(settings)[label]}
+      print(f"{label}: PSNR {res['psnr']:.2f} dB, object {res['object_psnr']:.2f} dB, best correlation "
+            f"{ {k: round(v, 2) for k, v in results[label]['best_corr_per_body'].items()} }, probe R^2 "
+            f"{ {k: round(v, 2) for k, v in results[label]['linear_probe_r2'].items()} }", flush=True)
+      write_json(args.out, {"what": __doc__.split("\n")[0], "data": args.data, "preset": args.preset,
+                            "steps": args.steps, "change_ray_fraction": args.change_ray_fraction,
+                            "command": " ".join(["python", "experiments/levers.py", *(argv or sys.argv[1:])]),
+                            "provenance": provenance(), "results": results})
+  except KpnerfError as e:
+    print(f"levers: error: {e}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
