@@ -22,7 +22,7 @@ from kpnerf_jax import config
 from kpnerf_jax._util import provenance, write_json
 from kpnerf_jax.data.rollout import batched_rollout
 from kpnerf_jax.envs import make_env
-from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.errors import exit_status
 
 
 def bodies(truth: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -52,7 +52,7 @@ def motion(track: np.ndarray, step_eps: float, episode_eps: float, unit: str) ->
           "over_all_frames_std": float(np.linalg.norm(track.reshape(-1, track.shape[-1]).std(0)))}
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> None:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--preset", default="tiny", help="dataset preset (tiny or paper)")
   p.add_argument("--views", default="multi", help="multi or single (their seeds differ)")
@@ -60,27 +60,26 @@ def main(argv=None) -> int:
   p.add_argument("--episodes", type=int, help="episodes to replay (default: the preset's)")
   p.add_argument("--out", required=True, help="JSON path")
   args = p.parse_args(argv)
-  try:
-    result = {"preset": args.preset, "views": args.views, "provenance": provenance(), "tasks": {}}
-    for task in args.tasks:
-      over = {} if args.episodes is None else {"episodes": args.episodes}
-      cfg = config.data_config(task, args.preset, args.views, **over)
-      t0 = time.time()
-      frames = batched_rollout(make_env(task), cfg.explore, jax.random.PRNGKey(cfg.seed), cfg.episodes, cfg.steps)
-      frames = jax.tree.map(np.asarray, frames)
-      # 1 mm a step, 2 cm an episode for positions; 0.01 and 0.1 rad for the door's hinge.
-      rows = {name: motion(track, *((0.01, 0.1, "rad") if name == "door_angle" else (1e-3, 0.02, "m")))
-              for name, track in bodies(frames.truth).items()}
-      result["tasks"][task] = {"episodes": cfg.episodes, "steps": cfg.steps, "seed": cfg.seed,
-                               "frames_with_motion": float(frames.moved.mean()), "bodies": rows,
-                               "seconds": round(time.time() - t0, 1)}
-      print(task, {n: round(r["episode_net_change_mean"], 3) for n, r in rows.items()},
-            f"moving frames {frames.moved.mean():.2f}")
-    write_json(args.out, result)
-  except KpnerfError as e:
-    print(f"data_motion: error: {e}", file=sys.stderr)
-    return 2
-  return 0
+  result = {"preset": args.preset, "views": args.views, "provenance": provenance(), "tasks": {}}
+  for task in args.tasks:
+    over = {} if args.episodes is None else {"episodes": args.episodes}
+    cfg = config.data_config(task, args.preset, args.views, **over)
+    t0 = time.time()
+    frames = batched_rollout(make_env(task), cfg.explore, jax.random.PRNGKey(cfg.seed), cfg.episodes, cfg.steps)
+    frames = jax.tree.map(np.asarray, frames)
+    # 1 mm a step, 2 cm an episode for positions; 0.01 and 0.1 rad for the door's hinge.
+    rows = {name: motion(track, *((0.01, 0.1, "rad") if name == "door_angle" else (1e-3, 0.02, "m")))
+            for name, track in bodies(frames.truth).items()}
+    result["tasks"][task] = {"episodes": cfg.episodes, "steps": cfg.steps, "seed": cfg.seed,
+                             "frames_with_motion": float(frames.moved.mean()), "bodies": rows,
+                             "seconds": round(time.time() - t0, 1)}
+    print(task, {n: round(r["episode_net_change_mean"], 3) for n, r in rows.items()},
+          f"moving frames {frames.moved.mean():.2f}")
+  write_json(args.out, result)
+
+
+def main(argv=None) -> int:
+  return exit_status("data_motion", _main, argv)
 
 
 if __name__ == "__main__":

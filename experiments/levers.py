@@ -24,7 +24,7 @@ from typing import Any
 
 from kpnerf_jax import config
 from kpnerf_jax._util import provenance, write_json
-from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.errors import KpnerfError, exit_status
 
 
 RESERVED = {"steps": "--steps", "change_ray_fraction": "--change-ray-fraction", "field_model": "kpnerf only"}
@@ -68,7 +68,7 @@ def summary(res: dict) -> dict:
           "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": res.get("linear_probe_r2")}
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> None:
   from kpnerf_jax.eval.render_eval import evaluate_render
   from kpnerf_jax.train.render import train_render
 
@@ -82,32 +82,31 @@ def main(argv=None) -> int:
   p.add_argument("--runs", default="runs/levers", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON")
   args = p.parse_args(argv)
-  try:
-    settings = [parse_setting(s) for s in args.settings]
-    labels = [label for label, _ in settings]
-    if len(set(labels)) < len(labels):
-      raise KpnerfError(f"--set repeats a setting: {', '.join(sorted({l for l in labels if labels.count(l) > 1}))}")
-    cfgs = {label: config.render_config("kpnerf", args.preset, steps=args.steps,
-                                        change_ray_fraction=args.change_ray_fraction, **over)
-            for label, over in settings}  # all validated before any training
-    results = {}
-    for label, cfg in cfgs.items():
-      run = pathlib.Path(args.runs) / label.replace("=", "_")
-      t0 = time.time()
-      train_render(cfg, args.data, run, resume=(run / "config.json").exists(), progress=False)
-      res = evaluate_render(run, args.data, "test", progress=False)
-      results[label] = summary(res) | {"seconds": round(time.time() - t0, 1), "override": dict(settings)[label]}
-      print(f"{label}: PSNR {res['psnr']:.2f} dB, object {res['object_psnr']:.2f} dB, best correlation "
-            f"{ {k: round(v, 2) for k, v in results[label]['best_corr_per_body'].items()} }, probe R^2 "
-            f"{ {k: round(v, 2) for k, v in results[label]['linear_probe_r2'].items()} }", flush=True)
-      write_json(args.out, {"what": __doc__.split("\n")[0], "data": args.data, "preset": args.preset,
-                            "steps": args.steps, "change_ray_fraction": args.change_ray_fraction,
-                            "command": " ".join(["python", "experiments/levers.py", *(argv or sys.argv[1:])]),
-                            "provenance": provenance(), "results": results})
-  except KpnerfError as e:
-    print(f"levers: error: {e}", file=sys.stderr)
-    return 2
-  return 0
+  settings = [parse_setting(s) for s in args.settings]
+  labels = [label for label, _ in settings]
+  if len(set(labels)) < len(labels):
+    raise KpnerfError(f"--set repeats a setting: {', '.join(sorted({l for l in labels if labels.count(l) > 1}))}")
+  cfgs = {label: config.render_config("kpnerf", args.preset, steps=args.steps,
+                                      change_ray_fraction=args.change_ray_fraction, **over)
+          for label, over in settings}  # all validated before any training
+  results = {}
+  for label, cfg in cfgs.items():
+    run = pathlib.Path(args.runs) / label.replace("=", "_")
+    t0 = time.time()
+    train_render(cfg, args.data, run, resume=(run / "config.json").exists(), progress=False)
+    res = evaluate_render(run, args.data, "test", progress=False)
+    results[label] = summary(res) | {"seconds": round(time.time() - t0, 1), "override": dict(settings)[label]}
+    print(f"{label}: PSNR {res['psnr']:.2f} dB, object {res['object_psnr']:.2f} dB, best correlation "
+          f"{ {k: round(v, 2) for k, v in results[label]['best_corr_per_body'].items()} }, probe R^2 "
+          f"{ {k: round(v, 2) for k, v in results[label]['linear_probe_r2'].items()} }", flush=True)
+    write_json(args.out, {"what": __doc__.split("\n")[0], "data": args.data, "preset": args.preset,
+                          "steps": args.steps, "change_ray_fraction": args.change_ray_fraction,
+                          "command": " ".join(["python", "experiments/levers.py", *(argv or sys.argv[1:])]),
+                          "provenance": provenance(), "results": results})
+
+
+def main(argv=None) -> int:
+  return exit_status("levers", _main, argv)
 
 
 if __name__ == "__main__":

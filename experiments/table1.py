@@ -19,13 +19,13 @@ import time
 
 from kpnerf_jax import config, generate, load_dataset, reproduce
 from kpnerf_jax._util import provenance, write_text
-from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
 
 MODELS, PAPER = reproduce.MODELS, reproduce.PAPER_TABLE1
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> None:
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--preset", default="tiny")
   p.add_argument("--steps", type=int, help="training steps per model (default: the preset's)")
@@ -45,47 +45,46 @@ def main(argv=None) -> int:
                                 change_ray_fraction=args.change_ray_fraction).items() if v is not None}
   if args.bf16:
     over["field_bf16"] = True
-  try:
-    rows: dict = {}
-    meta: dict = {}
-    for f in args.include:
-      old = json.loads(pathlib.Path(f).read_text())
-      if "results" not in old:
-        raise KpnerfError(f"{f} is not a table1.json (no 'results')")
-      for t, r in old["results"].items():
-        rows[t] = r
-        meta[t] = old.get("runs", {}).get(t, {})
-    out = pathlib.Path(args.out)
-    for task in args.tasks:
-      data = pathlib.Path(f"data/{task}_{args.preset}_multi")
-      t0 = time.time()
-      if not data.exists():
-        generate(config.data_config(task, args.preset), data)
-      load_dataset(data)
-      rows[task] = {}
-      meta[task] = {"provenance": provenance(), "data_s": round(time.time() - t0, 1), "models": {}}
-      for model in args.models:
-        run = pathlib.Path(args.runs) / args.preset / f"{task}_{model}"
-        cfg = config.render_config(model, args.preset, **over)
-        res, info = reproduce.train_and_evaluate(cfg, data, run, run / "eval_test.png", args.max_frames,
-                                                 progress=not args.quiet)
-        ckpt.write_json(run / "eval_test.json", res)
-        rows[task][model] = res
-        meta[task]["models"][model] = info
-        print(f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB, "
-              f"train {info['train_s']:.0f} s", flush=True)
-        out.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(run / "eval_test.png", out / f"table1_{task}_{model}.png")
-        if model in args.export:
-          shutil.make_archive(str(out / f"run_{task}_{model}"), "gztar", root_dir=run.parent, base_dir=run.name)
-        ckpt.write_json(out / "table1.json", {"preset": args.preset, "overrides": over, "results": rows,
-                                               "runs": meta, "paper": PAPER})  # after each model
-    write_text(out / "table1.md", reproduce.table1_markdown(rows))
-    print((out / "table1.md").read_text())
-  except KpnerfError as e:
-    print(f"table1: error: {e}", file=sys.stderr)
-    return 2
-  return 0
+  rows: dict = {}
+  meta: dict = {}
+  for f in args.include:
+    old = json.loads(pathlib.Path(f).read_text())
+    if "results" not in old:
+      raise KpnerfError(f"{f} is not a table1.json (no 'results')")
+    for t, r in old["results"].items():
+      rows[t] = r
+      meta[t] = old.get("runs", {}).get(t, {})
+  out = pathlib.Path(args.out)
+  for task in args.tasks:
+    data = pathlib.Path(f"data/{task}_{args.preset}_multi")
+    t0 = time.time()
+    if not data.exists():
+      generate(config.data_config(task, args.preset), data)
+    load_dataset(data)
+    rows[task] = {}
+    meta[task] = {"provenance": provenance(), "data_s": round(time.time() - t0, 1), "models": {}}
+    for model in args.models:
+      run = pathlib.Path(args.runs) / args.preset / f"{task}_{model}"
+      cfg = config.render_config(model, args.preset, **over)
+      res, info = reproduce.train_and_evaluate(cfg, data, run, run / "eval_test.png", args.max_frames,
+                                               progress=not args.quiet)
+      ckpt.write_json(run / "eval_test.json", res)
+      rows[task][model] = res
+      meta[task]["models"][model] = info
+      print(f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB, "
+            f"train {info['train_s']:.0f} s", flush=True)
+      out.mkdir(parents=True, exist_ok=True)
+      shutil.copyfile(run / "eval_test.png", out / f"table1_{task}_{model}.png")
+      if model in args.export:
+        shutil.make_archive(str(out / f"run_{task}_{model}"), "gztar", root_dir=run.parent, base_dir=run.name)
+      ckpt.write_json(out / "table1.json", {"preset": args.preset, "overrides": over, "results": rows,
+                                             "runs": meta, "paper": PAPER})  # after each model
+  write_text(out / "table1.md", reproduce.table1_markdown(rows))
+  print((out / "table1.md").read_text())
+
+
+def main(argv=None) -> int:
+  return exit_status("table1", _main, argv)
 
 
 if __name__ == "__main__":

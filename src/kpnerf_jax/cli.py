@@ -11,7 +11,7 @@ import pathlib
 import sys
 from typing import Sequence
 
-from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax._util import write_json
 
 
@@ -454,10 +454,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   prog = f"kpnerf {args.verb}"
   try:
     _enable_compilation_cache()
-    return args.fn(args)
-  except KpnerfError as e:
-    print(f"{prog}: error: {e}", file=sys.stderr)
-    return 2
+    return exit_status(prog, args.fn, args)
   except KeyboardInterrupt:
     print(f"{prog}: interrupted", file=sys.stderr)
     return 130
