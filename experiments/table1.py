@@ -11,7 +11,6 @@ paper's numbers beside ours.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import shutil
 import sys
@@ -48,7 +47,9 @@ def _main(argv=None) -> None:
   rows: dict = {}
   meta: dict = {}
   for f in args.include:
-    old = json.loads(pathlib.Path(f).read_text())
+    if not pathlib.Path(f).is_file():
+      raise KpnerfError(f"--include {f}: no such file")
+    old = ckpt.read_json(pathlib.Path(f), "table1.json")
     if "results" not in old:
       raise KpnerfError(f"{f} is not a table1.json (no 'results')")
     for t, r in old["results"].items():

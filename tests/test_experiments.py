@@ -32,3 +32,15 @@ def test_levers_bad_settings_stop_before_any_training(tmp_path, capsys):
   err = capsys.readouterr().err.strip()
   assert code == 2 and len(err.splitlines()) == 1 and "repeats a setting: baseline" in err
   assert not out.exists() and not (tmp_path / "runs").exists()
+
+
+def test_table1_include_of_a_missing_or_broken_file_is_one_line(tmp_path, capsys):
+  import table1  # noqa: E402
+
+  bad = tmp_path / "bad.json"
+  bad.write_text("{x")
+  for f, message in [(tmp_path / "missing.json", "no such file"), (bad, "is not valid JSON")]:
+    assert table1.main(["--include", str(f), "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("table1: error: ") and message in err, err
+  assert not (tmp_path / "out").exists()
