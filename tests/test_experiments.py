@@ -3,6 +3,7 @@
 import pathlib
 import sys
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
@@ -44,3 +45,43 @@ def test_table1_include_of_a_missing_or_broken_file_is_one_line(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("table1: error: ") and message in err, err
   assert not (tmp_path / "out").exists()
+
+
+def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_path, monkeypatch, capsys):
+  import json
+
+  import train_length  # noqa: E402
+  from test_train_render import SMALL
+
+  from kpnerf_jax import config
+  from kpnerf_jax.train import checkpoint as ckpt
+
+  real = config.render_config
+  monkeypatch.setattr(config, "render_config", lambda m, p, **o: real(m, p, **{**SMALL, **o}))
+  path, _ = tiny_dataset
+  runs, out = tmp_path / "runs", tmp_path / "tl.json"
+  args = ["--env", "block", "--preset", "tiny", "--data", str(path), "--models", "kpnerf", "--steps", "20",
+          "--eval-at", "10", "20", "--chunk", "5", "--max-frames", "2", "--runs", str(runs), "--out", str(out),
+          "--quiet"]
+  assert train_length.main(args + ["--budget-s", "0"]) == 0  # stops before any work, says so
+  assert "budget of 0 s spent" in capsys.readouterr().out
+  assert json.loads(out.read_text())["points"] == {"kpnerf": {}} and not runs.exists()
+
+  assert train_length.main(args) == 0
+  res = json.loads(out.read_text())
+  pts = res["points"]["kpnerf"]
+  assert sorted(pts, key=int) == ["10", "20"] and pts["10"]["train_s"] <= pts["20"]["train_s"]
+  assert all(np.isfinite(p["psnr"]) and set(p["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
+             for p in pts.values())
+  run = runs / "block_tiny" / "kpnerf"
+  assert [r["step"] for r in ckpt.read_metrics(run)] == [5, 10, 15, 20]  # one row per chunk end
+  assert out.with_suffix(".png").exists() and (tmp_path / "tl_kpnerf_20.png").exists()
+
+  assert train_length.main(args) == 0  # all done: nothing retrained
+  again = json.loads(out.read_text())
+  assert again["points"] == res["points"] and again["train_s"] == res["train_s"] and len(again["calls"]) == 3
+  capsys.readouterr()
+  longer = args[:9] + ["30"] + args[10:]  # --steps 30 over the same run folders
+  assert train_length.main(longer) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "holds a run with other settings" in err
