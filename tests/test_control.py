@@ -350,9 +350,13 @@ def test_vae_training_lowers_the_reconstruction_error(tiny_dataset, tmp_path):
   assert all(np.isfinite(r["train/kl"]) and r["train/kl"] >= 0 for r in rows)
   saved = json.loads((tmp_path / "vae" / "config.json").read_text())
   assert saved["kind"] == "train-vae" and saved["config"]["steps"] == 150 and saved["env"] == "block"
-  # load_vae gives back the trained parameters: their reconstructions are as good as the log says.
-  _, model, params, step, _ = vae_lib.load_vae(tmp_path / "vae")
-  assert step == 150
+  # Validation is logged at every row, and load_vae gives the parameters of its lowest value
+  # (RUN/best): their reconstructions are as good as the log says.
+  assert all(np.isfinite(r["val/loss"]) and np.isfinite(r["val/recon_mse"]) for r in rows)
+  _, model, params, step, saved = vae_lib.load_vae(tmp_path / "vae")
+  assert step == min(rows, key=lambda r: r["val/loss"])["step"] == vae_lib.best_step(tmp_path / "vae")
+  assert saved["selected_by"] == "lowest validation loss"
+  assert vae_lib.load_vae(tmp_path / "vae", step=150)[3] == 150
   images = jnp.asarray(load(path)["fixed_rgb"], jnp.float32) / 255.0
   mu, _ = model.apply(params, images, method=VAE.encode)
   mse = float(jnp.mean((model.apply(params, mu, method=VAE.decode) - images) ** 2))
@@ -373,6 +377,7 @@ def test_vae_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
   for key in ("train/loss", "train/recon_mse", "train/kl", "train/grad_norm"):
     np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-5, err_msg=key)
+  assert vae_lib.best_step(tmp_path / "straight") == vae_lib.best_step(tmp_path / "killed") is not None
   pa, pb = vae_lib.load_vae(tmp_path / "straight")[2], vae_lib.load_vae(tmp_path / "killed")[2]
   jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5,
                                                                  atol=1e-7), pa, pb)

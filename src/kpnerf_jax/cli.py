@@ -184,13 +184,21 @@ def cmd_eval_video(args) -> int:
 
 def cmd_train_vae(args) -> int:
   from kpnerf_jax import config
-  from kpnerf_jax.train.vae import train_vae
+  from kpnerf_jax.train.vae import best_step, train_vae
 
-  cfg = config.vae_config(args.preset, steps=args.steps, latent=args.latent, batch=args.batch, seed=args.seed)
+  cfg = config.vae_config(args.preset, steps=args.steps, latent=args.latent, batch=args.batch, seed=args.seed,
+                          select=args.select)
   row = train_vae(cfg, args.data, args.out, resume=args.resume, progress=not args.quiet)
-  print(f"trained {args.out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.1f}, "
+  print(f"trained {args.out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.1f} "
+        f"(val {row.get('val/loss', float('nan')):.1f}), "
         f"reconstruction MSE {row.get('train/recon_mse', float('nan')):.5f}, "
         f"{row.get('perf/images_per_s', 0):,.0f} images/s")
+  best = best_step(args.out) if cfg.select == "best_val" else None
+  if best is not None:
+    from kpnerf_jax.train import checkpoint as ckpt
+
+    val = next(r["val/loss"] for r in ckpt.read_metrics(args.out) if r["step"] == best)
+    print(f"  used from here on: step {best} (lowest val {val:.1f}; --select last for the end)")
   return 0
 
 
@@ -368,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
   a.add_argument("--latent", type=int, help="latent size (default 18, as many numbers as 6 keypoints)")
   a.add_argument("--batch", type=int, help="images per step")
   a.add_argument("--seed", type=int, help="random seed")
+  a.add_argument("--select", choices=["best_val", "last"],
+                 help="parameters used from here on: the lowest validation loss (default) or the last step")
   a.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
   a.add_argument("--quiet", action="store_true", help="no progress bar")
   a.set_defaults(fn=cmd_train_vae)

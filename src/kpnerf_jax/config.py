@@ -331,6 +331,7 @@ class VAEConfig:
   seed: int = 0
   log_every: int = 50
   ckpt_every: int = 300
+  select: str = "best_val"  # which parameters load_vae gives: lowest validation loss, or "last"
 
 
 VAE_PRESETS: dict[str, dict[str, Any]] = {
@@ -343,6 +344,8 @@ def vae_config(preset: str = "tiny", **overrides: Any) -> VAEConfig:
   _check_preset(preset)
   cfg = replace(VAEConfig(**VAE_PRESETS[preset]), **overrides)
   _check_training(cfg, ("latent", "batch", "steps"))
+  if cfg.select not in ("best_val", "last"):
+    raise KpnerfError(f"unknown --select {cfg.select!r}; choose best_val or last")
   return cfg
 
 

@@ -11,6 +11,7 @@ import os
 import pathlib
 from typing import Any
 
+import numpy as np
 import orbax.checkpoint as ocp
 
 from kpnerf_jax._util import write_json
@@ -109,3 +110,54 @@ def _rows(path: pathlib.Path) -> list[dict[str, Any]]:
 def read_metrics(run: str | os.PathLike) -> list[dict[str, Any]]:
   path = pathlib.Path(run) / METRICS
   return _rows(path) if path.exists() else []
+
+
+class BestKeeper:
+  """Keeps the pytree `pick(state)` of the lowest `metric` so far in RUN/`folder` (one orbax
+  step), as train-dyn's and train-vae's `on_log` callback (select="best_val").
+
+  On resume, best steps past the checkpoint resumed from are dropped (the run recomputes them)
+  and the best value so far is read from the metric rows that remain, so a resumed run keeps what
+  the uninterrupted one would."""
+
+  def __init__(self, out: pathlib.Path, start: int, pick, metric: str = "val/loss", folder: str = "best"):
+    self.pick, self.metric = pick, metric
+    self.mgr = manager(out, max_to_keep=1, folder=folder)
+    for s in self.mgr.all_steps():
+      if s > start:
+        self.mgr.delete(s)
+    rows = [r for r in read_metrics(out) if r["step"] <= start and metric in r]
+    self.best = min((r[metric] for r in rows), default=float("inf"))
+
+  def __call__(self, step: int, state: Any, row: dict[str, float]) -> None:
+    value = row.get(self.metric, float("nan"))
+    if np.isfinite(value) and value < self.best:
+      self.best = value
+      save(self.mgr, step, self.pick(state))
+
+  def close(self) -> None:
+    self.mgr.close()
+
+
+def best_step(run: str | os.PathLike, folder: str = "best") -> int | None:
+  """The step whose parameters RUN/`folder` holds (None if the run kept none)."""
+  run = pathlib.Path(run)
+  if not (run / folder).is_dir():
+    return None
+  mgr = manager(run, max_to_keep=1, folder=folder)
+  try:
+    return mgr.latest_step()
+  finally:
+    mgr.close()
+
+
+def restore_best(run: str | os.PathLike, abstract: Any, folder: str = "best") -> tuple[Any, int] | None:
+  """(tree, step) of RUN/`folder`, or None if the run kept none."""
+  run = pathlib.Path(run)
+  if not (run / folder).is_dir():
+    return None
+  mgr = manager(run, max_to_keep=1, folder=folder)
+  try:
+    return None if mgr.latest_step() is None else restore(mgr, abstract)
+  finally:
+    mgr.close()

@@ -308,31 +308,6 @@ def _resolved(cfg: DynConfig, enc: dict[str, Any]) -> dict[str, Any]:
                                 "data": m["data"], "data_sha": m["data_sha"]}))
 
 
-class BestKeeper:
-  """Keeps the parameters of the lowest validation loss in DYN/best (one orbax step).
-
-  On resume, best steps past the checkpoint resumed from are dropped (the run recomputes them)
-  and the best loss so far is read from the metric rows that remain, so a resumed run keeps what
-  the uninterrupted one would."""
-
-  def __init__(self, out: pathlib.Path, start: int):
-    self.mgr = ckpt.manager(out, max_to_keep=1, folder=BEST)
-    for s in self.mgr.all_steps():
-      if s > start:
-        self.mgr.delete(s)
-    rows = [r for r in ckpt.read_metrics(out) if r["step"] <= start and "val/loss" in r]
-    self.best = min((r["val/loss"] for r in rows), default=float("inf"))
-
-  def __call__(self, step: int, state: "DynState", row: dict[str, float]) -> None:
-    loss = row.get("val/loss", float("nan"))
-    if np.isfinite(loss) and loss < self.best:
-      self.best = loss
-      ckpt.save(self.mgr, step, {"params": state.params, "norm": state.norm})
-
-  def close(self) -> None:
-    self.mgr.close()
-
-
 def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.PathLike | None,
               out: str | os.PathLike,
               resume: bool = False, progress: bool = True, stop_after: int | None = None,
@@ -367,7 +342,8 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   step_fn = make_train_step(model, cfg, tx)
   val_fn = make_val_fn(model)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  keeper = BestKeeper(out, start) if cfg.select == "best_val" else None
+  keeper = (ckpt.BestKeeper(out, start, lambda st: {"params": st.params, "norm": st.norm}, folder=BEST)
+            if cfg.select == "best_val" else None)
   try:
     return run_steps(step_fn, state, data, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
                      log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc=f"train-dyn {enc['meta']['model']}",
@@ -402,14 +378,7 @@ def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.P
 
 def best_step(dyn: str | os.PathLike) -> int | None:
   """The step whose parameters DYN/best holds (what load_dyn gives under select="best_val")."""
-  dyn = pathlib.Path(dyn)
-  if not (dyn / BEST).is_dir():
-    return None
-  mgr = ckpt.manager(dyn, max_to_keep=1, folder=BEST)
-  try:
-    return mgr.latest_step()
-  finally:
-    mgr.close()
+  return ckpt.best_step(dyn, BEST)
 
 
 def load_dyn(dyn: str | os.PathLike, step: int | None = None):
@@ -425,15 +394,12 @@ def load_dyn(dyn: str | os.PathLike, step: int | None = None):
   D, A = saved["dim"], saved.get("action_dim", 3)
   zero = Normaliser(*(jnp.zeros((n,)) for n in (D, D, A, A, D, D)))
   abstract = initial_state(model, cfg, make_optimizer(cfg), zero, A)
-  if step is None and cfg.select == "best_val" and (dyn / BEST).is_dir():
-    mgr = ckpt.manager(dyn, max_to_keep=1, folder=BEST)
-    try:
-      if mgr.latest_step() is not None:
-        tree, best = ckpt.restore(mgr, {"params": abstract.params, "norm": abstract.norm})
-        return cfg, model, tree["params"], tree["norm"], {**saved, "selected_step": best,
-                                                          "selected_by": "lowest validation loss"}
-    finally:
-      mgr.close()
+  if step is None and cfg.select == "best_val":
+    got = ckpt.restore_best(dyn, {"params": abstract.params, "norm": abstract.norm}, BEST)
+    if got is not None:
+      tree, best = got
+      return cfg, model, tree["params"], tree["norm"], {**saved, "selected_step": best,
+                                                        "selected_by": "lowest validation loss"}
   state, got = ckpt.restore_run(dyn, abstract, step)
   return cfg, model, state.params, state.norm, {**saved, "selected_step": got,
                                                  "selected_by": "last step" if step is None else "requested step"}

@@ -3,6 +3,9 @@
 One jitted step samples a batch of train-split frames on the device (keys from (seed, step), so
 a resumed run repeats the uninterrupted one), takes the negative ELBO of `models.vae` and an
 Adam step. The run folder is like train-render's: config.json, orbax checkpoints, metrics.jsonl.
+At logging steps the same loss on up to 256 validation frames (one fixed noise draw) is logged as
+`val/loss`, and under select="best_val" the parameters of its lowest value are kept in RUN/best,
+which is what `load_vae` gives (as train-dyn does: the VAE can overfit a small dataset).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -78,6 +82,30 @@ def make_train_step(model: VAE, cfg: VAEConfig, tx: optax.GradientTransformation
   return jax.jit(step, donate_argnums=0)
 
 
+BEST = "best"  # orbax step of the lowest validation loss so far: {params} (select="best_val")
+
+
+def val_images(ds: store.Dataset, max_val: int = 256) -> np.ndarray:
+  """Up to `max_val` evenly spaced val-split fixed-camera frames (train frames if there is no
+  val split, as in tiny datasets)."""
+  idx = ds.split("val")
+  if idx.size == 0:
+    idx = ds.split("train")
+  return ds["fixed_rgb"][idx[np.linspace(0, len(idx) - 1, min(max_val, len(idx))).round().astype(int)]]
+
+
+def make_val_fn(model: VAE, cfg: VAEConfig) -> Callable:
+  """The training loss and reconstruction MSE on fixed validation frames, with one fixed noise
+  draw, so values at different steps compare."""
+  key = jax.random.PRNGKey(cfg.seed + 2)
+
+  def val(state: VAEState, images_u8: jax.Array):
+    loss, stats = elbo_loss(model, cfg, state.params, images_u8.astype(jnp.float32) / 255.0, key)
+    return {"val/loss": loss, "val/recon_mse": stats["train/recon_mse"]}
+
+  return jax.jit(val)
+
+
 def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
               progress: bool = True, stop_after: int | None = None) -> dict[str, Any]:
   """Trains (or resumes) a VAE run in folder `out`; returns the last metrics row."""
@@ -92,20 +120,43 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx)
   images = jnp.asarray(ds["fixed_rgb"][ds.split("train")])
+  val = jnp.asarray(val_images(ds))
   mgr, state, start = ckpt.open_run(out, resolved, state, resume)
   step_fn = make_train_step(model, cfg, tx)
+  val_fn = make_val_fn(model, cfg)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  return run_steps(step_fn, state, images, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
-                   log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc="train-vae", progress=progress,
-                   per_step={"images": cfg.batch},
-                   postfix=lambda r: dict(loss=f"{r['train/loss']:.1f}", mse=f"{r['train/recon_mse']:.4f}",
-                                          img_s=f"{r['perf/images_per_s']:,.0f}"))
+  keeper = ckpt.BestKeeper(out, start, lambda st: {"params": st.params}, folder=BEST) \
+      if cfg.select == "best_val" else None
+  try:
+    return run_steps(step_fn, state, images, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
+                     log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc="train-vae", progress=progress,
+                     per_step={"images": cfg.batch}, extra=lambda st: val_fn(st, val), on_log=keeper,
+                     postfix=lambda r: dict(loss=f"{r['train/loss']:.1f}", val=f"{r['val/loss']:.1f}",
+                                            mse=f"{r['train/recon_mse']:.4f}",
+                                            img_s=f"{r['perf/images_per_s']:,.0f}"))
+  finally:
+    if keeper is not None:
+      keeper.close()
+
+
+def best_step(run: str | os.PathLike) -> int | None:
+  """The step whose parameters RUN/best holds (what load_vae gives under select="best_val")."""
+  return ckpt.best_step(run, BEST)
 
 def load_vae(run: str | os.PathLike, step: int | None = None):
-  """(cfg, model, params, step, saved config dict) of a train-vae run folder."""
+  """(cfg, model, params, step, saved config dict) of a train-vae run folder.
+
+  With no `step`, a run trained with select="best_val" gives the parameters of its lowest
+  validation loss (RUN/best) and that step, others their last checkpoint. Runs from before
+  validation was logged (no `select` in their config) give their last checkpoint."""
   run = pathlib.Path(run)
   saved = ckpt.read_run_config(run, "train-vae")
-  cfg = config_lib.from_dict(VAEConfig, saved["config"])
+  cfg = config_lib.from_dict(VAEConfig, {"select": "last", **saved["config"]})
   model = build_vae(cfg, saved["image_size"])
-  state, got = ckpt.restore_run(run, initial_state(model, cfg, make_optimizer(cfg)), step)
-  return cfg, model, state.params, got, saved
+  abstract = initial_state(model, cfg, make_optimizer(cfg))
+  if step is None and cfg.select == "best_val":
+    got = ckpt.restore_best(run, {"params": abstract.params}, BEST)
+    if got is not None:
+      return cfg, model, got[0]["params"], got[1], {**saved, "selected_by": "lowest validation loss"}
+  state, got = ckpt.restore_run(run, abstract, step)
+  return cfg, model, state.params, got, {**saved, "selected_by": "last step" if step is None else "requested step"}
