@@ -87,6 +87,24 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path, tiny_dataset, tin
   assert np.any(load_dataset(other)["qpos"][:] != load_dataset(path)["qpos"][:])
 
 
+def test_hidden_geoms_leave_the_images_not_the_physics(tmp_path, tiny_dataset, capsys):
+  path, _ = tiny_dataset
+  hidden = tmp_path / "hidden"
+  assert main(["data", "--env", "block", "--episodes", "4", "--steps", "6", "--size", "16", "--hide", "arm",
+               "hand", "finger", "--out", str(hidden), "--quiet"]) == 0
+  a, b = load_dataset(path), load_dataset(hidden)
+  assert b.meta["config"]["render"]["hidden"] == ["arm", "hand", "finger"]
+  np.testing.assert_array_equal(a["qpos"][:], b["qpos"][:])  # the same rollouts
+  ids = [b.meta["geoms"].index(n) for n in ("arm", "hand", "finger")]
+  for view in ("fixed_seg", "moving_seg"):
+    assert np.isin(a[view][:], ids).any() and not np.isin(b[view][:], ids).any()
+  capsys.readouterr()
+  assert main(["data", "--hide", "hnd", "--out", str(tmp_path / "bad")]) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "cannot hide unknown geom(s) 'hnd'" in err and "finger" in err
+  assert not (tmp_path / "bad").exists()
+
+
 def test_single_view_door_dataset_moves_the_door(tmp_path):
   cfg = data_config("door", "tiny", views="single", episodes=4, steps=24, size=16)
   meta = generate(cfg, tmp_path / "door", progress=False)

@@ -14,16 +14,16 @@ from kpnerf_jax.envs import camera as cam_lib
 SIZE = 48
 
 
-def _mujoco_images(m, d, camera, size):
+def _mujoco_images(m, d, camera, size, scene_option=None):
   """(depth, geom id) from mujoco.Renderer; background id -1."""
   r = mujoco.Renderer(m, size, size)
   try:
     r.enable_depth_rendering()
-    r.update_scene(d, camera=camera)
+    r.update_scene(d, camera=camera, scene_option=scene_option)
     depth = r.render().copy()
     r.disable_depth_rendering()
     r.enable_segmentation_rendering()
-    r.update_scene(d, camera=camera)
+    r.update_scene(d, camera=camera, scene_option=scene_option)
     seg = r.render().copy()
   finally:
     r.close()
@@ -97,6 +97,36 @@ def test_shadow_ray_darkens_some_pixels(sims):
   diff = np.asarray(lit.rgb - shaded.rgb)
   assert diff.min() >= -1e-6 and (diff.max(axis=-1) > 0.05).mean() > 0.005
   np.testing.assert_array_equal(lit.seg, shaded.seg)
+
+
+def test_hidden_geoms_vanish_as_in_mujoco_with_their_group_off(sims, renderers):
+  import copy
+
+  from kpnerf_jax import KpnerfError
+  from kpnerf_jax.config import RenderConfig
+  sim = sims["block"]
+  names = ("arm", "hand", "finger")
+  m = copy.deepcopy(sim.env.mj_model)
+  ids = [m.geom(n).id for n in names]
+  state = sim.reset(jax.random.PRNGKey(2))
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(state.data.qpos)
+  mujoco.mj_forward(m, d)
+  cam = jax.tree.map(jnp.asarray, cam_lib.named_camera(m, d, "fixed"))
+  rc = raycaster(sim.env, RenderConfig(hidden=names))
+  img = jax.jit(lambda p, c: rc.render(p, c, SIZE, SIZE))(GeomPoses.of(state.data), cam)
+  full = renderers["block"][1](GeomPoses.of(state.data), cam)
+  seg, full_seg = np.asarray(img.seg), np.asarray(full.seg)
+  assert np.isin(full_seg, ids).mean() > 0.005 and not np.isin(seg, ids).any()
+  m.geom_group[ids] = 3  # a group MuJoCo's default scene option leaves out
+  _, geom = _mujoco_images(m, d, "fixed", SIZE, mujoco.MjvOption())
+  assert np.mean(seg == geom) >= 0.98, np.mean(seg == geom)
+  # Their shadows go too: where both images show the same geom, none is darker without them.
+  same = (seg == full_seg) & (seg >= 0)
+  diff = np.asarray(img.rgb - full.rgb)[same]
+  assert diff.min() >= -1e-6 and (diff.max(axis=-1) > 0.05).any()
+  with pytest.raises(KpnerfError, match="cannot hide unknown geom"):
+    raycaster(sim.env, RenderConfig(hidden=("nope",)))
 
 
 @pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])

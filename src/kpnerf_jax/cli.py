@@ -35,7 +35,7 @@ def cmd_data(args) -> int:
   from kpnerf_jax.data.generate import generate
 
   cfg = config.data_config(args.env, args.preset, args.views, episodes=args.episodes,
-                           steps=args.steps, size=args.size, seed=args.seed)
+                           steps=args.steps, size=args.size, seed=args.seed, hide=args.hide)
   out = pathlib.Path(args.out or f"data/{cfg.env}_{args.preset}_{cfg.views}")
   meta = generate(cfg, out, overwrite=args.overwrite, progress=not args.quiet)
   s = meta["run_stats"]
@@ -266,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
   d.add_argument("--steps", type=int, help="control steps per episode (default: the preset's)")
   d.add_argument("--size", type=int, help="image side in pixels, a multiple of 8 in [16, 512]")
   d.add_argument("--seed", type=int, help="random seed (default 0 multi-view, 1 single-view); same seed, same bytes")
+  d.add_argument("--hide", nargs="+", metavar="GEOM",
+                 help="geoms drawn as absent while their bodies still act (an ablation; e.g. arm hand finger)")
   d.add_argument("--out", help="output folder (default data/<env>_<preset>_<views>)")
   d.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
   d.add_argument("--quiet", action="store_true", help="no progress bar")

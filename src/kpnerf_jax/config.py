@@ -63,6 +63,9 @@ class RenderConfig:
   shadows: bool = True
   background: tuple[float, float, float] = (0.78, 0.84, 0.92)
   chunk: int = 16  # frames rendered per jitted call when writing datasets
+  # Geoms drawn as absent (no pixels, no shadows) while their bodies still act: an ablation of
+  # what the cameras see, e.g. ("arm", "hand", "finger") for blocks that seem to move by themselves.
+  hidden: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,7 +158,10 @@ def data_config(env: str, preset: str = "tiny", views: str = "multi", **override
     base["episodes"] = PAPER_SINGLE_VIEW_EPISODES
   if views == "single":
     base["seed"] = 1  # other episodes than the multi-view set's (whose test split eval-video uses)
+  hide = overrides.pop("hide", None)
   cfg = replace(DataConfig(env=env, views=views, **base), **overrides)
+  if hide is not None:
+    cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, hidden=tuple(hide)))
   for name in ("episodes", "steps"):
     if getattr(cfg, name) <= 0:
       raise KpnerfError(f"--{name} must be positive, got {getattr(cfg, name)}")

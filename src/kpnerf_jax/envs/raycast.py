@@ -23,6 +23,9 @@ from flax import struct
 from kpnerf_jax._mjx import mjx, mujoco
 from kpnerf_jax.config import RenderConfig
 from kpnerf_jax.envs.camera import Camera, pixel_rays
+from kpnerf_jax.errors import KpnerfError
+
+HIDDEN_AT = (0.0, 0.0, -100.0)  # where hidden geoms are put for every ray
 
 
 @struct.dataclass
@@ -78,10 +81,19 @@ class Raycaster:
       self.diffuse = 0.6
     self.ambient = float(np.mean(mj_model.vis.headlight.ambient))
     self.background = jnp.asarray(cfg.background, jnp.float32)
+    names = [mj_model.geom(i).name for i in range(mj_model.ngeom)]
+    unknown = [n for n in cfg.hidden if n not in names]
+    if unknown:
+      raise KpnerfError(f"cannot hide unknown geom(s) {', '.join(map(repr, unknown))}; this scene's geoms: "
+                        f"{', '.join(n for n in names if n)}")
+    self.hidden = np.array(sorted(names.index(n) for n in set(cfg.hidden)), np.int32)
 
   def cast(self, poses: GeomPoses, origin: jax.Array, direction: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(distance, geom id) of the first hit along a unit ray; (-1, -1) for none."""
-    data = self._data.replace(geom_xpos=poses.xpos, geom_xmat=poses.xmat)
+    xpos = poses.xpos
+    if self.hidden.size:  # far below the scene: no ray from above reaches them
+      xpos = xpos.at[self.hidden].set(jnp.asarray(HIDDEN_AT, xpos.dtype))
+    data = self._data.replace(geom_xpos=xpos, geom_xmat=poses.xmat)
     return mjx.ray(self.mjx_model, data, origin, direction)
 
   def normal(self, poses: GeomPoses, geom: jax.Array, point: jax.Array) -> jax.Array:
