@@ -54,6 +54,8 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
       v: Any = value.lower() in ("true", "1")
     elif kind in (int, float):
       v = kind(value)
+    elif kind is str:
+      v = value
     else:
       raise KpnerfError(f"--set {name}: a {kind.__name__} field is not settable here")
   except ValueError:

@@ -172,6 +172,17 @@ def test_change_masks_find_what_moved():
   images[3] = 100  # episode 1 has one frame: nothing differs from its median
   masks = train_lib.change_masks(images, np.array([0, 0, 0, 1]), 0.05)
   assert masks[2, 3, 5] and masks.sum() == 1
+  # Against the whole set's median (0): episode 1's frame differs everywhere, and a body that
+  # stands still through episode 0 (pixel (1, 1)) but is not where it usually is counts too.
+  images[:3, 1, 1] = 150
+  images = np.concatenate([images, np.zeros((5, 8, 8, 3), np.uint8)])
+  episode = np.array([0, 0, 0, 1, 2, 2, 2, 2, 2])
+  masks = train_lib.change_masks(images, episode, 0.05, "dataset")
+  assert masks[3].all() and masks[:3, 1, 1].all() and masks[2, 3, 5] and masks[4:].sum() == 0
+  assert masks[:3].sum() == 4
+  assert not train_lib.change_masks(images, episode, 0.05, "episode")[:3, 1, 1].any()
+  with pytest.raises(KpnerfError, match="unknown change reference"):
+    train_lib.change_masks(images, episode, 0.05, "median")
 
 
 def test_change_rays_land_on_changed_pixels(tiny_dataset):

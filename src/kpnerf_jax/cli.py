@@ -91,6 +91,7 @@ def cmd_train_render(args) -> int:
 
   over = dict(steps=args.steps, seed=args.seed, frames_per_step=args.frames, rays_per_frame=args.rays,
               fixed_ray_fraction=args.fixed_ray_fraction, change_ray_fraction=args.change_ray_fraction,
+              change_reference=args.change_reference,
               keypoint_separation=args.keypoint_separation)
   if args.bf16:
     over["field_bf16"] = True
@@ -294,7 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--rays", type=int, help="rays per frame")
   t.add_argument("--fixed-ray-fraction", type=float, help="share of rays from the fixed camera")
   t.add_argument("--change-ray-fraction", type=float,
-                 help="share of fixed-camera rays drawn where the frame differs from its episode's median")
+                 help="share of fixed-camera rays drawn where the frame differs from a median image")
+  t.add_argument("--change-reference", choices=["episode", "dataset"],
+                 help="that median: the frame's episode's (default) or the whole training split's")
   t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
   t.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the field")
   t.add_argument("--seed", type=int, help="random seed")

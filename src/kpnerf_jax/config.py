@@ -215,10 +215,12 @@ class RenderTrainConfig:
   frames_per_step: int = 8
   rays_per_frame: int = 64
   fixed_ray_fraction: float = 0.5  # rays drawn from the fixed camera too (every model alike)
-  # Of the fixed-camera rays, this share is drawn from pixels that differ from their episode's
-  # median image (where things move), the rest uniformly.
+  # Of the fixed-camera rays, this share is drawn from pixels that differ from a median image
+  # (where things move), the rest uniformly. The median is the frame's episode's ("episode") or
+  # the whole training split's ("dataset", which also marks blocks away from their usual place).
   change_ray_fraction: float = 0.0
   change_threshold: float = 0.05
+  change_reference: str = "episode"
   lr: float = 1e-3
   encoder_lr: float = 1e-3
   warmup: int = 100
@@ -255,6 +257,8 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   for name in ("fixed_ray_fraction", "change_ray_fraction"):
     if not 0.0 <= getattr(cfg, name) <= 1.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
+  if cfg.change_reference not in ("episode", "dataset"):
+    raise KpnerfError(f"unknown --change-reference {cfg.change_reference!r}; choose episode or dataset")
   return cfg
 
 

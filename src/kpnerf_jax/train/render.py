@@ -54,10 +54,25 @@ class RenderData:
   K_moving: jax.Array
 
 
-def change_masks(images: np.ndarray, episode: np.ndarray, threshold: float) -> np.ndarray:
-  """(N, S, S) bool: where a fixed-camera frame differs from its episode's median image by more
-  than `threshold` in some channel, i.e. where something moved."""
+CHANGE_REFERENCES = ("episode", "dataset")
+
+
+def change_masks(images: np.ndarray, episode: np.ndarray, threshold: float, reference: str = "episode",
+                 max_reference_frames: int = 512) -> np.ndarray:
+  """(N, S, S) bool: where a fixed-camera frame differs by more than `threshold` in some channel
+  from a median image: its episode's ("episode": what moved within the episode, mostly the hand)
+  or the whole split's, from up to `max_reference_frames` evenly spaced frames ("dataset": every
+  body away from its usual place, so also blocks that stand still within an episode)."""
+  if reference not in CHANGE_REFERENCES:
+    raise KpnerfError(f"unknown change reference {reference!r}; choose one of {', '.join(CHANGE_REFERENCES)}")
   out = np.zeros(images.shape[:3], bool)
+  if reference == "dataset":
+    pick = np.linspace(0, len(images) - 1, min(max_reference_frames, len(images))).round().astype(int)
+    median = np.median(images[pick].astype(np.float32) / 255.0, axis=0)
+    for start in range(0, len(images), 256):  # in chunks: float copies of a 10,000-frame split are large
+      frames = images[start:start + 256].astype(np.float32) / 255.0
+      out[start:start + 256] = np.abs(frames - median).max(axis=-1) > threshold
+    return out
   for e in np.unique(episode):
     sel = episode == e
     frames = images[sel].astype(np.float32) / 255.0
@@ -65,7 +80,8 @@ def change_masks(images: np.ndarray, episode: np.ndarray, threshold: float) -> n
   return out
 
 
-def render_data(ds: store.Dataset, split: str, change_threshold: float = 0.05) -> RenderData:
+def render_data(ds: store.Dataset, split: str, change_threshold: float = 0.05,
+                change_reference: str = "episode") -> RenderData:
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; train-render needs --views multi")
   idx = ds.split(split)
@@ -74,7 +90,8 @@ def render_data(ds: store.Dataset, split: str, change_threshold: float = 0.05) -
   K_f, c2w_f = ds.camera_matrices("fixed")
   fixed = np.asarray(ds["fixed_rgb"][idx])
   return RenderData(fixed_rgb=jnp.asarray(fixed),
-                    fixed_change=jnp.asarray(change_masks(fixed, np.asarray(ds["episode"][idx]), change_threshold)),
+                    fixed_change=jnp.asarray(change_masks(fixed, np.asarray(ds["episode"][idx]), change_threshold,
+                                                          change_reference)),
                     moving_rgb=jnp.asarray(ds["moving_rgb"][idx]),
                     moving_c2w=jnp.asarray(ds["moving_c2w"][idx]), K_fixed=jnp.asarray(K_f),
                     c2w_fixed=jnp.asarray(c2w_f),
@@ -215,7 +232,7 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   n_dev = jax.device_count()
   if cfg.frames_per_step % n_dev:
     raise KpnerfError(f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices")
-  data = render_data(ds, "train", cfg.change_threshold)
+  data = render_data(ds, "train", cfg.change_threshold, cfg.change_reference)
   model = build_model(cfg, ds.meta)
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, data.fixed_rgb.shape[1], data.K_fixed, data.c2w_fixed)
