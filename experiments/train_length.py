@@ -107,6 +107,7 @@ def _main(argv=None) -> None:
   p.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the fields")
   p.add_argument("--warmup", type=int, help="learning-rate warm-up steps (default: the preset's)")
   p.add_argument("--change-ray-fraction", type=float, help="as train-render's (default: the preset's)")
+  p.add_argument("--change-reference", choices=["episode", "dataset"], help="as train-render's (default episode)")
   p.add_argument("--max-frames", type=int, help="test frames per evaluation (evenly spaced)")
   p.add_argument("--runs", default="runs/train_length", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a PNG of the curves goes beside it)")
@@ -118,7 +119,8 @@ def _main(argv=None) -> None:
   if args.chunk < 1:
     raise KpnerfError(f"--chunk must be positive, got {args.chunk}")
   over: dict[str, Any] = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup,
-                                                 change_ray_fraction=args.change_ray_fraction).items() if v is not None}
+                                                 change_ray_fraction=args.change_ray_fraction,
+                                                 change_reference=args.change_reference).items() if v is not None}
   if args.bf16:
     over["field_bf16"] = True
   cfgs = {m: config.render_config(m, args.preset, **over) for m in args.models}  # validated up front
