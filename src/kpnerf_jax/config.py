@@ -127,6 +127,15 @@ def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
     raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
 
 
+CHANGE_REFERENCES = ("episode", "dataset")  # RenderTrainConfig.change_reference
+SELECTS = ("best_val", "last")  # DynConfig.select, VAEConfig.select
+
+
+def _check_select(select: str) -> None:
+  if select not in SELECTS:
+    raise KpnerfError(f"unknown --select {select!r}; choose {' or '.join(SELECTS)}")
+
+
 def replace(cfg: T, **overrides: Any) -> T:
   """`dataclasses.replace` that skips `None` values and names unknown fields in one line."""
   fields = {f.name for f in dataclasses.fields(cfg)}  # type: ignore[arg-type]
@@ -257,8 +266,9 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   for name in ("fixed_ray_fraction", "change_ray_fraction"):
     if not 0.0 <= getattr(cfg, name) <= 1.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
-  if cfg.change_reference not in ("episode", "dataset"):
-    raise KpnerfError(f"unknown --change-reference {cfg.change_reference!r}; choose episode or dataset")
+  if cfg.change_reference not in CHANGE_REFERENCES:
+    raise KpnerfError(f"unknown --change-reference {cfg.change_reference!r}; "
+                      f"choose {' or '.join(CHANGE_REFERENCES)}")
   return cfg
 
 
@@ -320,8 +330,7 @@ def dyn_config(preset: str = "tiny", **overrides: Any) -> DynConfig:
   _check_preset(preset)
   cfg = replace(DynConfig(**DYN_PRESETS[preset]), **overrides)
   _check_training(cfg, ("width", "depth", "horizon", "batch", "steps", "encode_batch"))
-  if cfg.select not in ("best_val", "last"):
-    raise KpnerfError(f"unknown --select {cfg.select!r}; choose best_val or last")
+  _check_select(cfg.select)
   return cfg
 
 
@@ -354,8 +363,7 @@ def vae_config(preset: str = "tiny", **overrides: Any) -> VAEConfig:
   _check_preset(preset)
   cfg = replace(VAEConfig(**VAE_PRESETS[preset]), **overrides)
   _check_training(cfg, ("latent", "batch", "steps"))
-  if cfg.select not in ("best_val", "last"):
-    raise KpnerfError(f"unknown --select {cfg.select!r}; choose best_val or last")
+  _check_select(cfg.select)
   return cfg
 
 

@@ -54,17 +54,15 @@ class RenderData:
   K_moving: jax.Array
 
 
-CHANGE_REFERENCES = ("episode", "dataset")
-
-
 def change_masks(images: np.ndarray, episode: np.ndarray, threshold: float, reference: str = "episode",
                  max_reference_frames: int = 512) -> np.ndarray:
   """(N, S, S) bool: where a fixed-camera frame differs by more than `threshold` in some channel
   from a median image: its episode's ("episode": what moved within the episode, mostly the hand)
   or the whole split's, from up to `max_reference_frames` evenly spaced frames ("dataset": every
   body away from its usual place, so also blocks that stand still within an episode)."""
-  if reference not in CHANGE_REFERENCES:
-    raise KpnerfError(f"unknown change reference {reference!r}; choose one of {', '.join(CHANGE_REFERENCES)}")
+  if reference not in config_lib.CHANGE_REFERENCES:
+    raise KpnerfError(f"unknown change reference {reference!r}; choose one of "
+                      f"{', '.join(config_lib.CHANGE_REFERENCES)}")
   out = np.zeros(images.shape[:3], bool)
   if reference == "dataset":
     pick = np.linspace(0, len(images) - 1, min(max_reference_frames, len(images))).round().astype(int)
