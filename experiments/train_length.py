@@ -34,13 +34,6 @@ from kpnerf_jax.train import checkpoint as ckpt
 SUMMARY = ("psnr", "object_psnr", "static_floor_psnr", "static_floor_object_psnr", "ssim", "frames")
 
 
-def last_step(run: pathlib.Path) -> int:
-  """The step of the newest finished checkpoint in a run folder (0 if none)."""
-  folder = run / "checkpoints"
-  steps = [int(d.name) for d in folder.iterdir() if d.name.isdigit()] if folder.is_dir() else []
-  return max(steps, default=0)
-
-
 def summary(res: dict[str, Any]) -> dict[str, Any]:
   row = {k: res[k] for k in SUMMARY}
   kb = res.get("keypoint_binding")
@@ -161,7 +154,7 @@ def _main(argv=None) -> None:
       if str(point) in result["points"][model]:
         continue
       run = runs / model
-      while (done := last_step(run)) < point:
+      while (done := ckpt.latest_step(run) or 0) < point:
         if spent(f"{model} steps {done}-{point}"):
           return save()
         t = time.time()

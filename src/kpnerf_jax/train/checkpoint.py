@@ -139,12 +139,13 @@ class BestKeeper:
     self.mgr.close()
 
 
-def best_step(run: str | os.PathLike, folder: str = "best") -> int | None:
-  """The step whose parameters RUN/`folder` holds (None if the run kept none)."""
+def latest_step(run: str | os.PathLike, folder: str = "checkpoints") -> int | None:
+  """The newest step in RUN/`folder` (the last checkpoint; for "best", the step whose parameters
+  it keeps), or None if there is none. Reads only: opens no folder that is not there."""
   run = pathlib.Path(run)
   if not (run / folder).is_dir():
     return None
-  mgr = manager(run, max_to_keep=1, folder=folder)
+  mgr = manager(run, folder=folder)
   try:
     return mgr.latest_step()
   finally:

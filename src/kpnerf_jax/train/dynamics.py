@@ -378,7 +378,7 @@ def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.P
 
 def best_step(dyn: str | os.PathLike) -> int | None:
   """The step whose parameters DYN/best holds (what load_dyn gives under select="best_val")."""
-  return ckpt.best_step(dyn, BEST)
+  return ckpt.latest_step(dyn, BEST)
 
 
 def load_dyn(dyn: str | os.PathLike, step: int | None = None):

@@ -141,7 +141,7 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
 
 def best_step(run: str | os.PathLike) -> int | None:
   """The step whose parameters RUN/best holds (what load_vae gives under select="best_val")."""
-  return ckpt.best_step(run, BEST)
+  return ckpt.latest_step(run, BEST)
 
 def load_vae(run: str | os.PathLike, step: int | None = None):
   """(cfg, model, params, step, saved config dict) of a train-vae run folder.
