@@ -125,8 +125,9 @@ def test_hidden_geoms_vanish_as_in_mujoco_with_their_group_off(sims, renderers):
   same = (seg == full_seg) & (seg >= 0)
   diff = np.asarray(img.rgb - full.rgb)[same]
   assert diff.min() >= -1e-6 and (diff.max(axis=-1) > 0.05).any()
-  with pytest.raises(KpnerfError, match="cannot hide unknown geom"):
-    raycaster(sim.env, RenderConfig(hidden=("nope",)))
+  for bad in ("nope", ""):  # an empty name would pick whichever geom has none
+    with pytest.raises(KpnerfError, match="cannot hide unknown geom"):
+      raycaster(sim.env, RenderConfig(hidden=(bad,)))
 
 
 @pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])

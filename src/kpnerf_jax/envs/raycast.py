@@ -82,7 +82,7 @@ class Raycaster:
     self.ambient = float(np.mean(mj_model.vis.headlight.ambient))
     self.background = jnp.asarray(cfg.background, jnp.float32)
     names = [mj_model.geom(i).name for i in range(mj_model.ngeom)]
-    unknown = [n for n in cfg.hidden if n not in names]
+    unknown = [n for n in cfg.hidden if not n or n not in names]  # '' would pick any unnamed geom
     if unknown:
       raise KpnerfError(f"cannot hide unknown geom(s) {', '.join(map(repr, unknown))}; this scene's geoms: "
                         f"{', '.join(n for n in names if n)}")

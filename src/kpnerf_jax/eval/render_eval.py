@@ -10,6 +10,7 @@ keypoint follows the nearest moving body, and a linear probe from keypoints to b
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import time
 from typing import Any
@@ -114,21 +115,21 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   render_s = time.perf_counter() - t0
   truth = ds["moving_rgb"][idx].astype(np.float32) / 255.0
 
-  # Pixels of moving bodies, and the static-scene floor (moving geoms sent far away).
+  # Pixels of moving bodies, and the static-scene floor: the dataset writer's renderer with every
+  # moving geom hidden too.
   dynamic = np.nonzero(env.mj_model.geom_bodyid != 0)[0]
   obj_mask = np.isin(ds["moving_seg"][idx], dynamic)
   geom_xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
-  xpos = geom_xpos.copy()
-  xpos[:, dynamic] = np.array([0.0, 0.0, -100.0], np.float32)
   render_cfg = from_dict(RenderConfig, ds.meta["config"]["render"])
-  draw = make_frame_renderer(raycaster(env, render_cfg), S)  # the dataset writer's renderer
+  hidden = tuple(dict.fromkeys(render_cfg.hidden + tuple(env.mj_model.geom(int(g)).name for g in dynamic)))
+  draw = make_frame_renderer(raycaster(env, dataclasses.replace(render_cfg, hidden=hidden)), S)
   c2w_m = np.asarray(ds["moving_c2w"][idx])
   fovy = np.float32(ds.meta["cameras"]["moving"]["fovy"])
   static = np.empty(truth.shape, np.float32)
   for start, count, sel in padded_chunks(len(idx), render_cfg.chunk):
     cams = Camera(pos=jnp.asarray(c2w_m[sel, :3, 3]), xmat=jnp.asarray(c2w_m[sel, :3, :3]),
                   fovy=jnp.full((len(sel),), fovy))
-    rgb, _ = draw(GeomPoses(xpos=jnp.asarray(xpos[sel]), xmat=jnp.asarray(xmat[sel])), cams)
+    rgb, _ = draw(GeomPoses(xpos=jnp.asarray(geom_xpos[sel]), xmat=jnp.asarray(xmat[sel])), cams)
     static[start:start + count] = np.asarray(rgb)[:count] / 255.0
 
   err = np.asarray(metrics.mse(jnp.asarray(preds), jnp.asarray(truth)))
