@@ -146,6 +146,16 @@ def cmd_encode(args) -> int:
   return 0
 
 
+def _print_selected(out, best: int | None, fmt: str) -> None:
+  """The step whose parameters a select="best_val" run kept, and its validation loss."""
+  if best is None:
+    return
+  from kpnerf_jax.train import checkpoint as ckpt
+
+  val = next(r["val/loss"] for r in ckpt.read_metrics(out) if r["step"] == best)
+  print(f"  used from here on: step {best} (lowest val {val:{fmt}}; --select last for the end)")
+
+
 def cmd_train_dyn(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.train.dynamics import best_step, train_dyn
@@ -157,12 +167,8 @@ def cmd_train_dyn(args) -> int:
   print(f"trained {args.out}: step {row.get('step')}, eq. (8) loss {row.get('train/loss', float('nan')):.4f} "
         f"(val {row.get('val/loss', float('nan')):.4f}, H={cfg.horizon}), "
         f"{row.get('perf/windows_per_s', 0):,.0f} windows/s")
-  best = best_step(args.out) if cfg.select == "best_val" else None
-  if best is not None:
-    from kpnerf_jax.train import checkpoint as ckpt
-
-    val = next(r["val/loss"] for r in ckpt.read_metrics(args.out) if r["step"] == best)
-    print(f"  used from here on: step {best} (lowest val {val:.4f}; --select last for the end)")
+  if cfg.select == "best_val":
+    _print_selected(args.out, best_step(args.out), ".4f")
   return 0
 
 
@@ -194,12 +200,8 @@ def cmd_train_vae(args) -> int:
         f"(val {row.get('val/loss', float('nan')):.1f}), "
         f"reconstruction MSE {row.get('train/recon_mse', float('nan')):.5f}, "
         f"{row.get('perf/images_per_s', 0):,.0f} images/s")
-  best = best_step(args.out) if cfg.select == "best_val" else None
-  if best is not None:
-    from kpnerf_jax.train import checkpoint as ckpt
-
-    val = next(r["val/loss"] for r in ckpt.read_metrics(args.out) if r["step"] == best)
-    print(f"  used from here on: step {best} (lowest val {val:.1f}; --select last for the end)")
+  if cfg.select == "best_val":
+    _print_selected(args.out, best_step(args.out), ".1f")
   return 0
 
 
