@@ -11,6 +11,8 @@ encoder learning rate are the ones the earlier CPU trials (`cpu_trial_block_tiny
   kpnerf data --env block --preset tiny --episodes 24 --steps 20 --out data/levers
   python experiments/levers.py --data data/levers --out experiments/results/cpu_levers_encoder.json \
       --set baseline= --set field_softmax_temperature=0.25 --set encoder_lr=3e-3
+
+A setting may combine overrides, trained together: `--set change_reference=dataset,field_num_keypoints=12`.
 """
 
 from __future__ import annotations
@@ -32,7 +34,16 @@ RESERVED = {"steps": "--steps", "change_ray_fraction": "--change-ray-fraction", 
 
 def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
   """'name=value' -> (label, {name: value}) with value of the config field's type (`field_*`
-  names a FieldConfig field); 'baseline=' -> ('baseline', {})."""
+  names a FieldConfig field); 'baseline=' -> ('baseline', {}); 'a=1,b=2' -> one setting with
+  both overrides (label 'a=1,b=2')."""
+  if "," in text:
+    parts = [parse_setting(part) for part in text.split(",")]
+    names = [name for _, over in parts for name in over]
+    if "baseline" in [label for label, _ in parts]:
+      raise KpnerfError(f"--set {text}: baseline= combines with nothing")
+    if len(set(names)) < len(names):
+      raise KpnerfError(f"--set {text}: names a field twice")
+    return ",".join(label for label, _ in parts), {k: v for _, over in parts for k, v in over.items()}
   name, sep, value = text.partition("=")
   if not sep or not name:
     raise KpnerfError(f"--set wants NAME=VALUE (or baseline=), got {text!r}")
@@ -80,7 +91,8 @@ def _main(argv=None) -> None:
   p.add_argument("--steps", type=int, default=1500, help="training steps per setting")
   p.add_argument("--change-ray-fraction", type=float, default=0.5, help="for every setting alike")
   p.add_argument("--set", dest="settings", action="append", required=True,
-                 help="NAME=VALUE, a render_config override (field_* for the field), or baseline=")
+                 help="NAME=VALUE[,NAME=VALUE...], render_config overrides (field_* for the field) "
+                      "trained as one setting, or baseline=")
   p.add_argument("--runs", default="runs/levers", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON")
   args = p.parse_args(argv)
@@ -93,7 +105,7 @@ def _main(argv=None) -> None:
           for label, over in settings}  # all validated before any training
   results = {}
   for label, cfg in cfgs.items():
-    run = pathlib.Path(args.runs) / label.replace("=", "_")
+    run = pathlib.Path(args.runs) / label.replace("=", "_").replace(",", "+")
     t0 = time.time()
     train_render(cfg, args.data, run, resume=(run / "config.json").exists(), progress=False)
     res = evaluate_render(run, args.data, "test", progress=False)
