@@ -6,7 +6,7 @@ static-scene floor, and for keypoint models which body each keypoint follows (be
 correlation per body, linear-probe R^2). The models advance together, at most --chunk steps at a
 time, so when --budget-s stops the script every model has reached the same evaluation point.
 The same command continues: run folders resume from their last checkpoint, evaluated points are
-kept, and a changed setting is refused. Issue 6 asks whether KP-NeRF's deficit at 2,000 steps
+kept, and a changed setting is refused; a rerun may add models and later evaluation points. Issue 6 asks whether KP-NeRF's deficit at 2,000 steps
 is the training length; this measures it at equal steps (and gives the training seconds for
 equal time).
 
@@ -51,6 +51,24 @@ def check_points(eval_at: list[int], steps: int) -> list[int]:
   if eval_at[-1] > steps:
     raise KpnerfError(f"--eval-at {eval_at[-1]} is past --steps {steps}")
   return eval_at
+
+
+def merge_settings(old: dict[str, Any], settings: dict[str, Any], out: pathlib.Path) -> dict[str, Any]:
+  """`old` results continued under `settings`: the same env, preset, data, steps and test frames,
+  and the same config for every model already there; a rerun may add models and evaluation
+  points (the stored eval_at becomes the union)."""
+  have = old.get("settings", {})
+  differ = [k for k in settings if k not in ("eval_at", "configs") and have.get(k) != settings[k]]
+  differ += [f"{m} config" for m, c in settings["configs"].items() if have.get("configs", {}).get(m, c) != c]
+  if differ or "points" not in old:
+    raise KpnerfError(f"{out} holds a run with other settings ({', '.join(differ) or 'no points'}); "
+                      "give another --out (or delete it)")
+  have["eval_at"] = sorted(set(have.get("eval_at", [])) | set(settings["eval_at"]))
+  have["configs"] = have.get("configs", {}) | settings["configs"]
+  for m in settings["configs"]:
+    old["points"].setdefault(m, {})
+    old["train_s"].setdefault(m, 0.0)
+  return old
 
 
 def plot(result: dict[str, Any], out: pathlib.Path) -> pathlib.Path:
@@ -130,10 +148,7 @@ def _main(argv=None) -> None:
   result: dict[str, Any] = {"what": __doc__.split("\n")[0], "settings": settings, "points": {m: {} for m in cfgs},
                             "train_s": {m: 0.0 for m in cfgs}, "calls": []}
   if out.exists():
-    old = ckpt.read_json(out, "train-length results")
-    if old.get("settings") != settings:
-      raise KpnerfError(f"{out} holds a run with other settings; give another --out (or delete it)")
-    result = old
+    result = merge_settings(ckpt.read_json(out, "train-length results"), settings, out)
   result["calls"].append({"command": " ".join(["python", "experiments/train_length.py", *(argv or sys.argv[1:])]),
                           "provenance": provenance()})
   runs = pathlib.Path(args.runs) / f"{args.env}_{args.preset}"

@@ -71,8 +71,13 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_p
   assert "budget of 0 s spent" in capsys.readouterr().out
   assert json.loads(out.read_text())["points"] == {"kpnerf": {}} and not runs.exists()
 
+  first = args[:12] + args[13:]  # --eval-at 10 alone; the rerun adds the point at 20
+  assert first[11] == "10" and first[12] == "--chunk"
+  assert train_length.main(first) == 0
+  assert list(json.loads(out.read_text())["points"]["kpnerf"]) == ["10"]
   assert train_length.main(args) == 0
   res = json.loads(out.read_text())
+  assert res["settings"]["eval_at"] == [10, 20]
   pts = res["points"]["kpnerf"]
   assert sorted(pts, key=int) == ["10", "20"] and pts["10"]["train_s"] <= pts["20"]["train_s"]
   assert all(np.isfinite(p["psnr"]) and set(p["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
@@ -83,9 +88,14 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_p
 
   assert train_length.main(args) == 0  # all done: nothing retrained
   again = json.loads(out.read_text())
-  assert again["points"] == res["points"] and again["train_s"] == res["train_s"] and len(again["calls"]) == 3
+  assert again["points"] == res["points"] and again["train_s"] == res["train_s"] and len(again["calls"]) == 4
+  more = args[:7] + ["kpnerf", "nerf_lowdim"] + args[8:] + ["--budget-s", "0"]  # a model joins
+  assert train_length.main(more) == 0
+  joined = json.loads(out.read_text())
+  assert joined["points"] == {**res["points"], "nerf_lowdim": {}} and set(joined["settings"]["configs"]) == {
+      "kpnerf", "nerf_lowdim"}
   capsys.readouterr()
   longer = args[:9] + ["30"] + args[10:]  # --steps 30 over the same run folders
   assert train_length.main(longer) == 2
   err = capsys.readouterr().err.strip()
-  assert len(err.splitlines()) == 1 and "holds a run with other settings" in err
+  assert len(err.splitlines()) == 1 and "holds a run with other settings (steps" in err
