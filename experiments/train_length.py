@@ -30,6 +30,7 @@ from kpnerf_jax import config, generate, load_dataset
 from kpnerf_jax._util import provenance, write_json
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train.loop import with_defaults
 
 SUMMARY = ("psnr", "object_psnr", "static_floor_psnr", "static_floor_object_psnr", "ssim", "frames")
 
@@ -39,7 +40,8 @@ def summary(res: dict[str, Any]) -> dict[str, Any]:
   kb = res.get("keypoint_binding")
   if kb is not None:
     row |= {"bodies_followed": kb.get("bodies_followed"), "collapsed": kb.get("collapsed"),
-            "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": res.get("linear_probe_r2")}
+            "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": res.get("linear_probe_r2"),
+            "heatmap_spread": res.get("heatmap_spread")}
   return row
 
 
@@ -58,13 +60,16 @@ def merge_settings(old: dict[str, Any], settings: dict[str, Any], out: pathlib.P
   and the same config for every model already there; a rerun may add models and evaluation
   points (the stored eval_at becomes the union)."""
   have = old.get("settings", {})
+  # Fields a results file's configs lack (saved before they existed) take their defaults.
+  have["configs"] = {m: with_defaults({"config": c}, config.RenderTrainConfig)["config"]
+                     for m, c in have.get("configs", {}).items()}
   differ = [k for k in settings if k not in ("eval_at", "configs") and have.get(k) != settings[k]]
-  differ += [f"{m} config" for m, c in settings["configs"].items() if have.get("configs", {}).get(m, c) != c]
+  differ += [f"{m} config" for m, c in settings["configs"].items() if have["configs"].get(m, c) != c]
   if differ or "points" not in old:
     raise KpnerfError(f"{out} holds a run with other settings ({', '.join(differ) or 'no points'}); "
                       "give another --out (or delete it)")
   have["eval_at"] = sorted(set(have.get("eval_at", [])) | set(settings["eval_at"]))
-  have["configs"] = have.get("configs", {}) | settings["configs"]
+  have["configs"] |= settings["configs"]
   for m in settings["configs"]:
     old["points"].setdefault(m, {})
     old["train_s"].setdefault(m, 0.0)
@@ -119,6 +124,7 @@ def _main(argv=None) -> None:
   p.add_argument("--warmup", type=int, help="learning-rate warm-up steps (default: the preset's)")
   p.add_argument("--change-ray-fraction", type=float, help="as train-render's (default: the preset's)")
   p.add_argument("--change-reference", choices=["episode", "dataset"], help="as train-render's (default episode)")
+  p.add_argument("--keypoint-concentration", type=float, help="as train-render's (default 0: off)")
   p.add_argument("--max-frames", type=int, help="test frames per evaluation (evenly spaced)")
   p.add_argument("--runs", default="runs/train_length", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a PNG of the curves goes beside it)")
@@ -131,7 +137,9 @@ def _main(argv=None) -> None:
     raise KpnerfError(f"--chunk must be positive, got {args.chunk}")
   over: dict[str, Any] = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup,
                                                  change_ray_fraction=args.change_ray_fraction,
-                                                 change_reference=args.change_reference).items() if v is not None}
+                                                 change_reference=args.change_reference,
+                                                 keypoint_concentration=args.keypoint_concentration).items()
+                              if v is not None}
   if args.bf16:
     over["field_bf16"] = True
   cfgs = {m: config.render_config(m, args.preset, **over) for m in args.models}  # validated up front

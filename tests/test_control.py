@@ -381,7 +381,7 @@ def test_vae_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   pa, pb = vae_lib.load_vae(tmp_path / "straight")[2], vae_lib.load_vae(tmp_path / "killed")[2]
   jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5,
                                                                  atol=1e-7), pa, pb)
-  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config\)"):
+  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config.lr\)"):
     vae_lib.train_vae(vae_quick(lr=1e-2), path, tmp_path / "killed", resume=True, progress=False)
   with pytest.raises(KpnerfError, match="exists; pass --resume"):
     vae_lib.train_vae(cfg, path, tmp_path / "killed", progress=False)

@@ -301,7 +301,7 @@ def test_resume_reproduces_the_uninterrupted_run(linear_npz, tmp_path):
   assert la[4]["selected_step"] == lb[4]["selected_step"]  # the same best-validation step
   jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6),
                          la[2], lb[2])
-  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config\)"):
+  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config.lr\)"):
     dyn_lib.train_dyn(quick(lr=1e-2), None, None, tmp_path / "killed", resume=True, progress=False)
   with pytest.raises(KpnerfError, match="exists; pass --resume"):
     dyn_lib.train_dyn(cfg, None, None, tmp_path / "killed", progress=False, encoding=path)

@@ -47,6 +47,9 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   cfg = small(steps=40)
   train_lib.train_render(cfg, path, tmp_path / "straight", progress=False)
   train_lib.train_render(cfg, path, tmp_path / "killed", progress=False, stop_after=20)
+  saved = json.loads((tmp_path / "killed" / "config.json").read_text())
+  del saved["config"]["keypoint_concentration"]  # as a run saved before the field existed
+  (tmp_path / "killed" / "config.json").write_text(json.dumps(saved))
   # A kill after step 20's checkpoint but before the end: metrics of the lost work are dropped.
   ckpt.append_metrics(tmp_path / "killed", {"step": 25, "train/loss": 123.0})
   with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:
@@ -55,6 +58,9 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
   assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
   np.testing.assert_allclose([r["train/loss"] for r in b], [r["train/loss"] for r in a], rtol=1e-6)
+  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config.field.width, config.lr\)"):
+    train_lib.train_render(small(steps=40, lr=1e-2, field_width=16), path, tmp_path / "killed", resume=True,
+                           progress=False)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_path, monkeypatch):
@@ -119,6 +125,8 @@ def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_
   kb = res["keypoint_binding"]
   assert len(kb["keypoints"]) == 6 and set(kb["best_corr_per_body"]) == {"hand", "block_target", "block_other"}
   assert set(res["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
+  spread = res["heatmap_spread"]
+  assert len(spread["per_keypoint"]) == 6 and 0.0 < spread["mean"] < 0.41
   assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
   assert "PSNR" in capsys.readouterr().out
 
@@ -131,6 +139,8 @@ def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
       (["--data", str(path), "--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
       (["--data", str(path), "--env", "door", "--out", str(tmp_path / "x")], "holds the block task"),
       (["--data", str(path), "--steps", "0", "--out", str(tmp_path / "y")], "--steps must be positive"),
+      (["--data", str(path), "--keypoint-concentration", "-0.1", "--out", str(tmp_path / "y")],
+       "--keypoint-concentration must be non-negative"),
       (["--data", str(tmp_path / "missing")], "is not a folder"),
   ]
   for args, message in cases:
@@ -140,11 +150,39 @@ def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
   assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
+def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_dataset):
+  """loss(w) = loss(0) + w * mean(spread^2) on one batch, with the spread of the encoder's heatmaps."""
+  import jax
+  import jax.numpy as jnp
+
+  from kpnerf_jax.data import store
+  from kpnerf_jax.models.scene import SceneModel
+
+  path, _ = tiny_dataset
+  ds = store.load(path)
+  cfg = small()
+  data = train_lib.render_data(ds, "train")
+  model = train_lib.build_model(cfg, ds.meta)
+  state = train_lib.initial_state(model, cfg, train_lib.make_optimizer(cfg), ds.meta["image_size"],
+                                  data.K_fixed, data.c2w_fixed)
+  images, rays, targets = train_lib.sample_batch(jax.random.PRNGKey(0), data, cfg)
+  args = (state.params, images, rays, targets, jax.random.PRNGKey(1), data.K_fixed, data.c2w_fixed)
+  base, stats = train_lib.make_loss(model, cfg)(*args)
+  w = 0.5
+  with_term, _ = train_lib.make_loss(model, small(keypoint_concentration=w))(*args)
+  spread = jax.vmap(lambda im: model.apply(state.params, im, data.K_fixed, data.c2w_fixed,
+                                           method=SceneModel.encode)["spread"])(images)
+  assert 0.0 < float(stats["train/heat_spread"]) < 0.41
+  np.testing.assert_allclose(float(with_term - base), w * float(jnp.mean(spread ** 2)), rtol=1e-5)
+
+
 def test_config_checks():
   with pytest.raises(KpnerfError, match="must be a multiple of log_every"):
     render_config("kpnerf", "tiny", log_every=50, ckpt_every=75)
   with pytest.raises(KpnerfError, match="change-ray-fraction must be in"):
     render_config("kpnerf", "tiny", change_ray_fraction=1.5)
+  with pytest.raises(KpnerfError, match="keypoint-concentration must be non-negative"):
+    render_config("kpnerf", "tiny", keypoint_concentration=-1.0)
   with pytest.raises(KpnerfError, match="unknown preset"):
     render_config("kpnerf", "huge")
 

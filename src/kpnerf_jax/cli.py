@@ -92,7 +92,8 @@ def cmd_train_render(args) -> int:
   over = dict(steps=args.steps, seed=args.seed, frames_per_step=args.frames, rays_per_frame=args.rays,
               fixed_ray_fraction=args.fixed_ray_fraction, change_ray_fraction=args.change_ray_fraction,
               change_reference=args.change_reference,
-              keypoint_separation=args.keypoint_separation)
+              keypoint_separation=args.keypoint_separation,
+              keypoint_concentration=args.keypoint_concentration)
   if args.bf16:
     over["field_bf16"] = True
   if args.distributed:  # several hosts: coordinator and process ids from the environment
@@ -302,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--change-reference", choices=["episode", "dataset"],
                  help="that median: the frame's episode's (default) or the whole training split's")
   t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
+  t.add_argument("--keypoint-concentration", type=float,
+                 help="weight of a loss on the squared heatmap spread (one place per keypoint)")
   t.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the field")
   t.add_argument("--seed", type=int, help="random seed")
   t.add_argument("--out", help="run folder (default runs/<env>_<model>_<preset>)")

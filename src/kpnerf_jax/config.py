@@ -236,6 +236,9 @@ class RenderTrainConfig:
   final_lr_fraction: float = 0.1
   grad_clip: float = 1.0
   keypoint_separation: float = 0.0  # weight of an auxiliary loss keeping keypoints apart
+  # Weight of an auxiliary loss on the squared heatmap spread (encoder.heatmap_spread): it pulls
+  # each heatmap's mass to one place, so a keypoint cannot sit between two objects it splits over.
+  keypoint_concentration: float = 0.0
   seed: int = 0
   log_every: int = 50
   ckpt_every: int = 500
@@ -266,6 +269,9 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   for name in ("fixed_ray_fraction", "change_ray_fraction"):
     if not 0.0 <= getattr(cfg, name) <= 1.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
+  for name in ("keypoint_separation", "keypoint_concentration"):
+    if not getattr(cfg, name) >= 0.0:
+      raise KpnerfError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(cfg, name)}")
   if cfg.change_reference not in CHANGE_REFERENCES:
     raise KpnerfError(f"unknown --change-reference {cfg.change_reference!r}; "
                       f"choose {' or '.join(CHANGE_REFERENCES)}")

@@ -157,6 +157,10 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
     gid = [env.mj_model.geom(n).id for n in names]
     bodies = geom_xpos[:, gid]
     result["keypoint_binding"] = metrics.keypoint_binding(enc["keypoints"], bodies, ds["episode"][idx], names)
+    # Heatmap spread (0 for a delta, 0.408 uniform): a large one means the keypoint is the mean of
+    # mass spread over several places, e.g. between the objects rather than on one.
+    spread = enc["spread"].mean(axis=0)
+    result["heatmap_spread"] = {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())}
     train_idx = ds.split("train")
     train_idx = train_idx[np.linspace(0, len(train_idx) - 1, min(2000, len(train_idx))).round().astype(int)]
     enc_train = encode_frames(model, params, ds["fixed_rgb"][train_idx], K_f, c2w_f)

@@ -329,7 +329,7 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   else:
     enc = encode_dataset(run, data_dir, cfg.encode_batch, progress)
   resolved = _resolved(cfg, enc)
-  check_run_folder(out, resume, resolved)
+  check_run_folder(out, resume, resolved, DynConfig)
   data = _dyn_data(enc, cfg)
   norm = Normaliser.fit(*transitions(enc, "train"))
   model = build_dynamics(cfg, enc["meta"]["dim"])

@@ -9,6 +9,7 @@ the end.
 
 from __future__ import annotations
 
+import json
 import pathlib
 import sys
 import time
@@ -22,9 +23,26 @@ from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train import checkpoint as ckpt
 
 
-def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any] | None = None) -> None:
+def with_defaults(resolved: dict[str, Any], config_cls: type) -> dict[str, Any]:
+  """`resolved` with its "config" rebuilt through `config_cls`: fields a run saved before they
+  existed take their defaults, so an older run folder still matches the config it was trained
+  with."""
+  from kpnerf_jax import config as config_lib
+
+  cfg = config_lib.to_dict(config_lib.from_dict(config_cls, resolved["config"]))
+  return json.loads(json.dumps({**resolved, "config": cfg}))
+
+
+def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+  if isinstance(a, dict) and isinstance(b, dict):
+    return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{prefix}{k}.")]
+  return [] if a == b else [prefix[:-1]]
+
+
+def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any] | None = None,
+                     config_cls: type | None = None) -> None:
   """A fresh run needs an empty folder; a resumed one a folder holding a run (of this very config,
-  when `resolved` is given)."""
+  when `resolved` is given; with `config_cls`, fields the saved config lacks take their defaults)."""
   has_run = (out / ckpt.CONFIG).exists()
   if resume:
     if not has_run:
@@ -32,9 +50,12 @@ def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any] |
     if resolved is None:
       return
     saved = ckpt.read_json(out / ckpt.CONFIG, "run folder")
+    if config_cls is not None and isinstance(saved.get("config"), dict):
+      saved = with_defaults(saved, config_cls)
     if saved != resolved:
-      changed = sorted(k for k in set(saved) | set(resolved) if saved.get(k) != resolved.get(k))
-      raise KpnerfError(f"--resume: the config differs from the run's ({', '.join(changed)})")
+      changed = _differences(saved, resolved)
+      shown = ", ".join(changed[:4]) + (f" and {len(changed) - 4} more" if len(changed) > 4 else "")
+      raise KpnerfError(f"--resume: the config differs from the run's ({shown})")
   elif out.exists() and any(out.iterdir()):
     raise KpnerfError(f"run folder {out} exists; pass --resume to continue it or choose another --out")
 

@@ -185,6 +185,10 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         sep = keypoint_separation(enc["cond"])
         loss = loss + cfg.keypoint_separation * sep
         stats["train/kp_separation"] = sep
+      spread = jnp.mean(enc["spread"])
+      stats["train/heat_spread"] = spread
+      if cfg.keypoint_concentration > 0:
+        loss = loss + cfg.keypoint_concentration * jnp.mean(enc["spread"] ** 2)
     stats["train/loss"] = loss
     return loss, stats
 
@@ -226,7 +230,7 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   resolved = json.loads(json.dumps({  # as it reads back from config.json
       "kind": "train-render", "config": config_lib.to_dict(cfg), "data": str(pathlib.Path(data_dir).resolve()),
       "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}))
-  check_run_folder(out, resume, resolved)
+  check_run_folder(out, resume, resolved, RenderTrainConfig)
   n_dev = jax.device_count()
   if cfg.frames_per_step % n_dev:
     raise KpnerfError(f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices")

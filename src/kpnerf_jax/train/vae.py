@@ -115,7 +115,7 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
                                     "data": str(pathlib.Path(data_dir).resolve()),
                                     "image_size": ds.meta["image_size"], "env": ds.meta["config"]["env"],
                                     "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}))
-  check_run_folder(out, resume, resolved)
+  check_run_folder(out, resume, resolved, VAEConfig)
   model = build_vae(cfg, ds.meta["image_size"])
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx)
