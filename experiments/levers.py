@@ -78,7 +78,8 @@ def summary(res: dict) -> dict:
   kb = res.get("keypoint_binding", {})
   return {"psnr": res["psnr"], "object_psnr": res["object_psnr"], "static_floor_psnr": res["static_floor_psnr"],
           "bodies_followed": kb.get("bodies_followed"), "collapsed": kb.get("collapsed"),
-          "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": res.get("linear_probe_r2")}
+          "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": res.get("linear_probe_r2"),
+          "heatmap_spread": res.get("heatmap_spread")}
 
 
 def _main(argv=None) -> None:
