@@ -113,3 +113,20 @@ def test_bad_late_stage_settings_fail_before_any_work(tmp_path, capsys):
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and "unknown goal hand 'side'" in err and "Traceback" not in err
   assert not (out / "data").exists() and not (out / "results").exists()
+
+
+def test_a_finished_run_saved_before_a_config_field_existed_still_counts(repro, tmp_path):
+  import shutil
+
+  from kpnerf_jax import config
+  from kpnerf_jax.reproduce import _finished
+
+  run = tmp_path / "run"
+  shutil.copytree(repro / "runs" / "block_kpnerf", run)
+  cfg = config.render_config("kpnerf", "tiny", steps=20)
+  assert _finished(run, cfg, 20)
+  saved = json.loads((run / "config.json").read_text())
+  del saved["config"]["keypoint_concentration"]
+  (run / "config.json").write_text(json.dumps(saved))
+  assert _finished(run, cfg, 20)  # the missing field takes its default
+  assert not _finished(run, config.render_config("kpnerf", "tiny", steps=20, keypoint_concentration=0.1), 20)

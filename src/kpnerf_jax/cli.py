@@ -239,7 +239,7 @@ def cmd_reproduce(args) -> int:
 
   pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
   render = pick(steps=args.render_steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
-                change_reference=args.change_reference)
+                change_reference=args.change_reference, keypoint_concentration=args.keypoint_concentration)
   if args.bf16:
     render["field_bf16"] = True
   rep = Reproduction(args.out, args.preset, tasks=args.tasks, budget_s=args.budget_s, render_over=render,
@@ -437,6 +437,8 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--change-ray-fraction", type=float, help="train-render change-ray share (every model alike)")
   r.add_argument("--change-reference", choices=["episode", "dataset"],
                  help="train-render: the median image that change rays are drawn against (every model alike)")
+  r.add_argument("--keypoint-concentration", type=float,
+                 help="train-render: weight of the squared-heatmap-spread loss (keypoint models)")
   r.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the fields")
   r.add_argument("--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)")
   r.add_argument("--dyn-steps", type=int, help="train-dyn steps")
