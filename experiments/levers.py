@@ -35,9 +35,9 @@ RESERVED = {"steps": "--steps", "change_ray_fraction": "--change-ray-fraction", 
 def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
   """'name=value' -> (label, {name: value}) with value of the config field's type (`field_*`
   names a FieldConfig field); 'baseline=' -> ('baseline', {}); 'a=1,b=2' -> one setting with
-  both overrides (label 'a=1,b=2')."""
+  both overrides (label 'a=1,b=2', its parts sorted, so 'b=2,a=1' is the same setting)."""
   if "," in text:
-    parts = [parse_setting(part) for part in text.split(",")]
+    parts = sorted(parse_setting(part) for part in text.split(","))
     names = [name for _, over in parts for name in over]
     if "baseline" in [label for label, _ in parts]:
       raise KpnerfError(f"--set {text}: baseline= combines with nothing")

@@ -29,6 +29,7 @@ from typing import Any
 from kpnerf_jax import config, generate, load_dataset
 from kpnerf_jax._util import provenance, write_json
 from kpnerf_jax.errors import KpnerfError, exit_status
+from kpnerf_jax.models.scene import KEYPOINT_MODELS
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train.loop import with_defaults
 
@@ -65,11 +66,20 @@ def merge_settings(old: dict[str, Any], settings: dict[str, Any], out: pathlib.P
                      for m, c in have.get("configs", {}).items()}
   differ = [k for k in settings if k not in ("eval_at", "configs") and have.get(k) != settings[k]]
   differ += [f"{m} config" for m, c in settings["configs"].items() if have["configs"].get(m, c) != c]
-  if differ or "points" not in old:
+  if differ or not isinstance(old.get("points"), dict):
     raise KpnerfError(f"{out} holds a run with other settings ({', '.join(differ) or 'no points'}); "
                       "give another --out (or delete it)")
+  for m, pts in old["points"].items():
+    done = max((int(s) for s in pts), default=0)
+    early = [p for p in settings["eval_at"] if p < done and str(p) not in pts and m in settings["configs"]]
+    if early:
+      raise KpnerfError(f"{out}: {m} is evaluated up to step {done}; a new evaluation point must come later "
+                        f"(got {', '.join(map(str, early))})")
   have["eval_at"] = sorted(set(have.get("eval_at", [])) | set(settings["eval_at"]))
   have["configs"] |= settings["configs"]
+  old["settings"] = have
+  old.setdefault("train_s", {})
+  old.setdefault("calls", [])
   for m in settings["configs"]:
     old["points"].setdefault(m, {})
     old["train_s"].setdefault(m, 0.0)
@@ -124,7 +134,8 @@ def _main(argv=None) -> None:
   p.add_argument("--warmup", type=int, help="learning-rate warm-up steps (default: the preset's)")
   p.add_argument("--change-ray-fraction", type=float, help="as train-render's (default: the preset's)")
   p.add_argument("--change-reference", choices=["episode", "dataset"], help="as train-render's (default episode)")
-  p.add_argument("--keypoint-concentration", type=float, help="as train-render's (default 0: off)")
+  p.add_argument("--keypoint-concentration", type=float,
+                 help="as train-render's, for the keypoint models (default 0: off)")
   p.add_argument("--max-frames", type=int, help="test frames per evaluation (evenly spaced)")
   p.add_argument("--runs", default="runs/train_length", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a PNG of the curves goes beside it)")
@@ -142,7 +153,10 @@ def _main(argv=None) -> None:
                               if v is not None}
   if args.bf16:
     over["field_bf16"] = True
-  cfgs = {m: config.render_config(m, args.preset, **over) for m in args.models}  # validated up front
+  # The keypoint loss only for keypoint models, so a NeRF run is the same with or without it.
+  cfgs = {m: config.render_config(m, args.preset, **{k: v for k, v in over.items()
+                                                      if m in KEYPOINT_MODELS or k != "keypoint_concentration"})
+          for m in args.models}  # validated up front
   data = pathlib.Path(args.data or f"data/{args.env}_{args.preset}_multi")
   if not data.exists():
     generate(config.data_config(args.env, args.preset), data)

@@ -19,7 +19,7 @@ def test_levers_settings_take_their_config_field_types():
   assert label == "field_num_keypoints=8" and over == {"field_num_keypoints": 8}
   assert type(over["field_num_keypoints"]) is int
   assert levers.parse_setting("field_bf16=true")[1] == {"field_bf16": True}
-  assert levers.parse_setting("change_reference=dataset,field_num_keypoints=12") == (
+  assert levers.parse_setting("field_num_keypoints=12,change_reference=dataset") == (
       "change_reference=dataset,field_num_keypoints=12", {"change_reference": "dataset", "field_num_keypoints": 12})
   for text, message in [("baseline=1", "takes no value"), ("steps=10", "the same for every setting"),
                         ("field_num_keypoints=1.5", "is not a int"), ("nope=1", "has no field 'nope'"),
@@ -64,16 +64,17 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_p
   monkeypatch.setattr(config, "render_config", lambda m, p, **o: real(m, p, **{**SMALL, **o}))
   path, _ = tiny_dataset
   runs, out = tmp_path / "runs", tmp_path / "tl.json"
-  args = ["--env", "block", "--preset", "tiny", "--data", str(path), "--models", "kpnerf", "--steps", "20",
-          "--eval-at", "10", "20", "--chunk", "5", "--max-frames", "2", "--runs", str(runs), "--out", str(out),
-          "--quiet"]
+  def cli(models=("kpnerf",), steps="20", eval_at=("10", "20")):
+    return ["--env", "block", "--preset", "tiny", "--data", str(path), "--models", *models, "--steps", steps,
+            "--eval-at", *eval_at, "--chunk", "5", "--max-frames", "2", "--runs", str(runs), "--out", str(out),
+            "--quiet"]
+
+  args = cli()
   assert train_length.main(args + ["--budget-s", "0"]) == 0  # stops before any work, says so
   assert "budget of 0 s spent" in capsys.readouterr().out
   assert json.loads(out.read_text())["points"] == {"kpnerf": {}} and not runs.exists()
 
-  first = args[:12] + args[13:]  # --eval-at 10 alone; the rerun adds the point at 20
-  assert first[11] == "10" and first[12] == "--chunk"
-  assert train_length.main(first) == 0
+  assert train_length.main(cli(eval_at=("10",))) == 0  # the rerun below adds the point at 20
   assert list(json.loads(out.read_text())["points"]["kpnerf"]) == ["10"]
   assert train_length.main(args) == 0
   res = json.loads(out.read_text())
@@ -89,13 +90,38 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_p
   assert train_length.main(args) == 0  # all done: nothing retrained
   again = json.loads(out.read_text())
   assert again["points"] == res["points"] and again["train_s"] == res["train_s"] and len(again["calls"]) == 4
-  more = args[:7] + ["kpnerf", "nerf_lowdim"] + args[8:] + ["--budget-s", "0"]  # a model joins
-  assert train_length.main(more) == 0
+  assert train_length.main(cli(models=("kpnerf", "nerf_lowdim")) + ["--budget-s", "0"]) == 0  # a model joins
   joined = json.loads(out.read_text())
   assert joined["points"] == {**res["points"], "nerf_lowdim": {}} and set(joined["settings"]["configs"]) == {
       "kpnerf", "nerf_lowdim"}
   capsys.readouterr()
-  longer = args[:9] + ["30"] + args[10:]  # --steps 30 over the same run folders
-  assert train_length.main(longer) == 2
+  assert train_length.main(cli(steps="30")) == 2  # --steps 30 over the same run folders
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and "holds a run with other settings (steps" in err
+  assert train_length.main(cli(eval_at=("15", "20"))) == 2  # before the last evaluated point
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "a new evaluation point must come later (got 15)" in err
+
+
+def test_train_length_continues_a_results_file_saved_before_a_config_field():
+  """Configs of an older results file lack newer fields: they take their defaults and match."""
+  import copy
+  import json
+
+  import train_length  # noqa: E402
+
+  from kpnerf_jax import config
+
+  cfg = json.loads(json.dumps(config.to_dict(config.render_config("kpnerf", "tiny", steps=20))))
+  settings = {"env": "block", "preset": "tiny", "data": "d", "steps": 20, "eval_at": [10], "max_frames": 2,
+              "configs": {"kpnerf": cfg}}
+  old_cfg = copy.deepcopy(cfg)
+  del old_cfg["keypoint_concentration"], old_cfg["field"]["bf16"]
+  old = {"settings": {**settings, "configs": {"kpnerf": old_cfg}}, "points": {"kpnerf": {"10": {"psnr": 20.0}}}}
+  merged = train_length.merge_settings(copy.deepcopy(old), {**settings, "eval_at": [20]}, pathlib.Path("x.json"))
+  assert merged["settings"]["eval_at"] == [10, 20] and merged["settings"]["configs"]["kpnerf"] == cfg
+  assert merged["points"]["kpnerf"] == {"10": {"psnr": 20.0}} and merged["train_s"] == {"kpnerf": 0.0}
+  changed = copy.deepcopy(settings)
+  changed["configs"]["kpnerf"]["lr"] = 0.5
+  with pytest.raises(KpnerfError, match=r"other settings \(kpnerf config\)"):
+    train_length.merge_settings(copy.deepcopy(old), changed, pathlib.Path("x.json"))

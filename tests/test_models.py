@@ -30,7 +30,8 @@ def test_spatial_softmax_of_a_delta_returns_its_location(row, col):
 
 def test_heatmap_spread_against_numpy_and_known_maps():
   """sqrt(Var u + Var v) in map units: a numpy re-derivation on random heatmaps; a delta gives 0,
-  a uniform map sqrt(1/6), two equal peaks half a map apart 0.25; the gradient is finite at a delta."""
+  a uniform 16 x 16 map sqrt((1 - 1/256) / 6), two equal peaks half a map apart 0.25; the
+  gradient is finite at a delta."""
   logits = jax.random.normal(jax.random.PRNGKey(0), (3, 12, 16, 4)) * 3
   heat, _ = spatial_softmax(logits)
   h = np.asarray(heat, np.float64)
@@ -46,7 +47,8 @@ def test_heatmap_spread_against_numpy_and_known_maps():
   known[5, 9, 0] = 1.0
   known[:, :, 1] = 1.0 / 256
   known[8, 2, 2] = known[8, 10, 2] = 0.5
-  np.testing.assert_allclose(np.asarray(heatmap_spread(jnp.asarray(known))), [0.0, np.sqrt(1 / 6), 0.25], atol=1e-3)
+  np.testing.assert_allclose(np.asarray(heatmap_spread(jnp.asarray(known))),
+                             [0.0, np.sqrt((1 - 1 / 256) / 6), 0.25], atol=2e-5)
   delta = jnp.full((16, 16, 1), -1e4).at[4, 4, 0].set(0.0)
   g = jax.grad(lambda l: jnp.sum(heatmap_spread(spatial_softmax(l)[0]) ** 2))(delta)
   assert np.all(np.isfinite(np.asarray(g)))

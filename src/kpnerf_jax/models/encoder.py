@@ -33,17 +33,26 @@ def spatial_softmax(logits: jax.Array, temperature: float | jax.Array = 1.0) -> 
   return heat, jnp.stack([eu, ev], axis=-1)
 
 
-def heatmap_spread(heat: jax.Array) -> jax.Array:
-  """How far each heatmap's mass lies from its expected position: heatmaps (..., h, w, k) ->
-  (..., k), sqrt(Var u + Var v) with u, v in units of the map's width and height. A delta gives 0,
-  a uniform map sqrt(1/6) = 0.408; a keypoint whose mass is split between two places sits
-  between them with a large spread."""
+def heatmap_variance(heat: jax.Array) -> jax.Array:
+  """Var u + Var v of each heatmap, u and v in units of the map's width and height: heatmaps
+  (..., h, w, k) -> (..., k). Centred sums, so a sharp peak gives 0, not float32 round-off."""
   h, w = heat.shape[-3], heat.shape[-2]
   u = (jnp.arange(w) + 0.5) / w
   v = (jnp.arange(h) + 0.5) / h
-  pu, pv = heat.sum(-3), heat.sum(-2)  # marginals (..., w, k) and (..., h, k)
-  var = lambda p, x: jnp.einsum("...ik,i->...k", p, x ** 2) - jnp.einsum("...ik,i->...k", p, x) ** 2
-  return jnp.sqrt(jnp.maximum(var(pu, u) + var(pv, v), 0.0) + 1e-12)
+
+  def var(p, x):  # p: a marginal (..., n, k) over coordinates x (n,)
+    mean = jnp.einsum("...ik,i->...k", p, x)
+    return jnp.sum(p * (x[:, None] - mean[..., None, :]) ** 2, axis=-2)
+
+  return var(heat.sum(-3), u) + var(heat.sum(-2), v)
+
+
+def heatmap_spread(heat: jax.Array) -> jax.Array:
+  """How far each heatmap's mass lies from its expected position: sqrt(heatmap_variance),
+  (..., h, w, k) -> (..., k). A delta gives 0, a uniform w x w map sqrt((1 - 1/w^2) / 6) (0.408
+  for large maps); a keypoint whose mass is split between two places sits between them with a
+  large spread."""
+  return jnp.sqrt(heatmap_variance(heat) + 1e-12)
 
 
 class Backbone(nn.Module):
@@ -62,7 +71,8 @@ class Backbone(nn.Module):
 
 class KeypointEncoder(nn.Module):
   """image (H, W, 3) in [0, 1] -> dict(keypoints (k, 3) world, uv (k, 2) pixels, depth (k,),
-  heatmaps (h, w, k), spread (k,): `heatmap_spread`). Batch with vmap or leading axes."""
+  heatmaps (h, w, k), variance and spread (k,): `heatmap_variance`, `heatmap_spread`). Batch with
+  vmap or leading axes."""
 
   num_keypoints: int = 6
   features: Sequence[int] = (32, 32, 64, 64)
@@ -83,7 +93,8 @@ class KeypointEncoder(nn.Module):
     uv = uv_map * jnp.array([W / w, H / h])  # map pixels -> image pixels
     depth = self.depth_center + self.depth_scale * jnp.einsum("...hwk,...hwk->...k", heat, depth_map)
     keypoints = unproject(uv, depth, K, c2w)
-    return {"keypoints": keypoints, "uv": uv, "depth": depth, "heatmaps": heat, "spread": heatmap_spread(heat)}
+    return {"keypoints": keypoints, "uv": uv, "depth": depth, "heatmaps": heat,
+            "variance": heatmap_variance(heat), "spread": heatmap_spread(heat)}
 
 
 class GlobalEncoder(nn.Module):

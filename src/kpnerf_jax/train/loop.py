@@ -23,14 +23,20 @@ from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train import checkpoint as ckpt
 
 
+def _fill(saved: Any, defaults: Any) -> Any:
+  if isinstance(saved, dict) and isinstance(defaults, dict):
+    return {**defaults, **{k: _fill(v, defaults.get(k)) for k, v in saved.items()}}
+  return saved
+
+
 def with_defaults(resolved: dict[str, Any], config_cls: type) -> dict[str, Any]:
-  """`resolved` with its "config" rebuilt through `config_cls`: fields a run saved before they
-  existed take their defaults, so an older run folder still matches the config it was trained
-  with."""
+  """`resolved` with the fields its "config" lacks (a run saved before they existed) at
+  `config_cls`'s defaults, nested configs included, so an older run folder still matches the
+  config it was trained with. Keys the class no longer has are kept, so they still differ."""
   from kpnerf_jax import config as config_lib
 
-  cfg = config_lib.to_dict(config_lib.from_dict(config_cls, resolved["config"]))
-  return json.loads(json.dumps({**resolved, "config": cfg}))
+  defaults = json.loads(json.dumps(config_lib.to_dict(config_cls())))
+  return {**resolved, "config": _fill(resolved["config"], defaults)}
 
 
 def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:

@@ -185,10 +185,9 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         sep = keypoint_separation(enc["cond"])
         loss = loss + cfg.keypoint_separation * sep
         stats["train/kp_separation"] = sep
-      spread = jnp.mean(enc["spread"])
-      stats["train/heat_spread"] = spread
-      if cfg.keypoint_concentration > 0:
-        loss = loss + cfg.keypoint_concentration * jnp.mean(enc["spread"] ** 2)
+      stats["train/heat_spread"] = jnp.mean(enc["spread"])
+      if cfg.keypoint_concentration > 0:  # the squared spread, without its square root
+        loss = loss + cfg.keypoint_concentration * jnp.mean(enc["variance"])
     stats["train/loss"] = loss
     return loss, stats
 
