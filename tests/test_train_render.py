@@ -151,8 +151,7 @@ def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
 
 
 def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_dataset):
-  """loss(w) = loss(0) + w * mean(spread^2) on one batch, with the spread of the encoder's heatmaps
-  (the loss uses the variance, so that its square root is not differentiated)."""
+  """loss(w) = loss(0) + w * mean(spread^2) on one batch, with the spread of the encoder's heatmaps."""
   import jax
   import jax.numpy as jnp
 

@@ -236,7 +236,7 @@ class RenderTrainConfig:
   final_lr_fraction: float = 0.1
   grad_clip: float = 1.0
   keypoint_separation: float = 0.0  # weight of an auxiliary loss keeping keypoints apart
-  # Weight of an auxiliary loss on the squared heatmap spread (encoder.heatmap_variance): it pulls
+  # Weight of an auxiliary loss on the squared heatmap spread (encoder.heatmap_spread): it pulls
   # each heatmap's mass to one place, so a keypoint cannot sit between two objects it splits over.
   keypoint_concentration: float = 0.0
   seed: int = 0

@@ -71,8 +71,7 @@ class Backbone(nn.Module):
 
 class KeypointEncoder(nn.Module):
   """image (H, W, 3) in [0, 1] -> dict(keypoints (k, 3) world, uv (k, 2) pixels, depth (k,),
-  heatmaps (h, w, k), variance and spread (k,): `heatmap_variance`, `heatmap_spread`). Batch with
-  vmap or leading axes."""
+  heatmaps (h, w, k), spread (k,): `heatmap_spread`). Batch with vmap or leading axes."""
 
   num_keypoints: int = 6
   features: Sequence[int] = (32, 32, 64, 64)
@@ -93,8 +92,7 @@ class KeypointEncoder(nn.Module):
     uv = uv_map * jnp.array([W / w, H / h])  # map pixels -> image pixels
     depth = self.depth_center + self.depth_scale * jnp.einsum("...hwk,...hwk->...k", heat, depth_map)
     keypoints = unproject(uv, depth, K, c2w)
-    return {"keypoints": keypoints, "uv": uv, "depth": depth, "heatmaps": heat,
-            "variance": heatmap_variance(heat), "spread": heatmap_spread(heat)}
+    return {"keypoints": keypoints, "uv": uv, "depth": depth, "heatmaps": heat, "spread": heatmap_spread(heat)}
 
 
 class GlobalEncoder(nn.Module):

@@ -186,8 +186,8 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         loss = loss + cfg.keypoint_separation * sep
         stats["train/kp_separation"] = sep
       stats["train/heat_spread"] = jnp.mean(enc["spread"])
-      if cfg.keypoint_concentration > 0:  # the squared spread, without its square root
-        loss = loss + cfg.keypoint_concentration * jnp.mean(enc["variance"])
+      if cfg.keypoint_concentration > 0:
+        loss = loss + cfg.keypoint_concentration * jnp.mean(enc["spread"] ** 2)
     stats["train/loss"] = loss
     return loss, stats
 
