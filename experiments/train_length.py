@@ -6,9 +6,9 @@ static-scene floor, and for keypoint models which body each keypoint follows (be
 correlation per body, linear-probe R^2). The models advance together, at most --chunk steps at a
 time, so when --budget-s stops the script every model has reached the same evaluation point.
 The same command continues: run folders resume from their last checkpoint, evaluated points are
-kept, and a changed setting is refused; a rerun may add models and later evaluation points. Issue 6 asks whether KP-NeRF's deficit at 2,000 steps
-is the training length; this measures it at equal steps (and gives the training seconds for
-equal time).
+kept, and a changed setting is refused; a rerun may add models and later evaluation points.
+Issue 6 asks whether KP-NeRF's deficit at 2,000 steps is the training length; this measures it
+at equal steps (and gives the training seconds for equal time).
 
   kpnerf data --env block --preset paper --out data/block_paper_multi      # or let the script
   python experiments/train_length.py --env block --preset paper --steps 16000 \\
@@ -31,7 +31,6 @@ from kpnerf_jax._util import provenance, write_json
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.models.scene import KEYPOINT_MODELS
 from kpnerf_jax.train import checkpoint as ckpt
-from kpnerf_jax.train.loop import with_defaults
 
 SUMMARY = ("psnr", "object_psnr", "static_floor_psnr", "static_floor_object_psnr", "ssim", "frames")
 
@@ -62,8 +61,7 @@ def merge_settings(old: dict[str, Any], settings: dict[str, Any], out: pathlib.P
   points (the stored eval_at becomes the union)."""
   have = old.get("settings", {})
   # Fields a results file's configs lack (saved before they existed) take their defaults.
-  have["configs"] = {m: with_defaults({"config": c}, config.RenderTrainConfig)["config"]
-                     for m, c in have.get("configs", {}).items()}
+  have["configs"] = {m: config.fill_defaults(config.RenderTrainConfig, c) for m, c in have.get("configs", {}).items()}
   differ = [k for k in settings if k not in ("eval_at", "configs") and have.get(k) != settings[k]]
   differ += [f"{m} config" for m, c in settings["configs"].items() if have["configs"].get(m, c) != c]
   if differ or not isinstance(old.get("points"), dict):

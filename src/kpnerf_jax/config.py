@@ -9,6 +9,7 @@ unknown presets and fields with a one-line `KpnerfError`.
 from __future__ import annotations
 
 import dataclasses
+import json
 from typing import Any, TypeVar
 
 from kpnerf_jax.errors import KpnerfError
@@ -187,6 +188,18 @@ def data_config(env: str, preset: str = "tiny", views: str = "multi", **override
 def to_dict(cfg: Any) -> dict[str, Any]:
   """A JSON-ready dict of a (nested) config dataclass."""
   return dataclasses.asdict(cfg)
+
+
+def fill_defaults(cls: type, saved: dict[str, Any]) -> dict[str, Any]:
+  """A saved `to_dict` output (as read back from JSON) with the fields it lacks, nested configs
+  included, at `cls`'s defaults: a config saved before those fields existed. Keys `cls` no longer
+  has are kept, so they still differ from a fresh config."""
+  def fill(s: Any, d: Any) -> Any:
+    if isinstance(s, dict) and isinstance(d, dict):
+      return {**d, **{k: fill(v, d.get(k)) for k, v in s.items()}}
+    return s
+
+  return fill(saved, json.loads(json.dumps(to_dict(cls()))))
 
 
 @dataclasses.dataclass(frozen=True)

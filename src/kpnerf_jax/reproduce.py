@@ -72,14 +72,13 @@ def figure4_curves(results: dict) -> dict:
 def _finished(run: pathlib.Path, cfg: Any, steps: int) -> bool:
   """Whether `run` already holds a checkpoint at `steps` of this very config."""
   from kpnerf_jax.train import checkpoint as ckpt
-  from kpnerf_jax.train.loop import with_defaults
 
   if not (run / ckpt.CONFIG).exists():
     return False
   saved = json.loads((run / ckpt.CONFIG).read_text())
   if not isinstance(saved.get("config"), dict):
     return False
-  if with_defaults(saved, type(cfg))["config"] != json.loads(json.dumps(config.to_dict(cfg))):
+  if config.fill_defaults(type(cfg), saved["config"]) != json.loads(json.dumps(config.to_dict(cfg))):
     return False
   rows = ckpt.read_metrics(run)
   return bool(rows) and rows[-1]["step"] >= steps and (run / "checkpoints" / str(steps)).exists()

@@ -9,7 +9,6 @@ the end.
 
 from __future__ import annotations
 
-import json
 import pathlib
 import sys
 import time
@@ -19,24 +18,9 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from kpnerf_jax.config import fill_defaults
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train import checkpoint as ckpt
-
-
-def _fill(saved: Any, defaults: Any) -> Any:
-  if isinstance(saved, dict) and isinstance(defaults, dict):
-    return {**defaults, **{k: _fill(v, defaults.get(k)) for k, v in saved.items()}}
-  return saved
-
-
-def with_defaults(resolved: dict[str, Any], config_cls: type) -> dict[str, Any]:
-  """`resolved` with the fields its "config" lacks (a run saved before they existed) at
-  `config_cls`'s defaults, nested configs included, so an older run folder still matches the
-  config it was trained with. Keys the class no longer has are kept, so they still differ."""
-  from kpnerf_jax import config as config_lib
-
-  defaults = json.loads(json.dumps(config_lib.to_dict(config_cls())))
-  return {**resolved, "config": _fill(resolved["config"], defaults)}
 
 
 def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -57,7 +41,7 @@ def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any] |
       return
     saved = ckpt.read_json(out / ckpt.CONFIG, "run folder")
     if config_cls is not None and isinstance(saved.get("config"), dict):
-      saved = with_defaults(saved, config_cls)
+      saved = {**saved, "config": fill_defaults(config_cls, saved["config"])}
     if saved != resolved:
       changed = _differences(saved, resolved)
       shown = ", ".join(changed[:4]) + (f" and {len(changed) - 4} more" if len(changed) > 4 else "")
