@@ -130,3 +130,24 @@ def test_a_finished_run_saved_before_a_config_field_existed_still_counts(repro, 
   (run / "config.json").write_text(json.dumps(saved))
   assert _finished(run, cfg, 20)  # the missing field takes its default
   assert not _finished(run, config.render_config("kpnerf", "tiny", steps=20, keypoint_concentration=0.1), 20)
+
+
+def test_wheelhouse_pins_match_the_package():
+  """`make wheelhouse` downloads with --no-deps, so its pins must be the package's own: an unpinned
+  mujoco-mjx once fetched a release that needs a newer mujoco-core than the one beside it."""
+  import pathlib
+  import re
+  import tomllib
+
+  root = pathlib.Path(__file__).resolve().parents[1]
+  deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
+  package = {re.match(r"[A-Za-z0-9_.-]+", d).group(0).lower(): d for d in deps}
+  recipe = (root / "Makefile").read_text().split("\nwheelhouse:", 1)[1].split("\n\n", 1)[0]
+  wheels = re.findall(r'"([A-Za-z0-9_.-]+)([^"]*)"', recipe)
+  assert wheels, "no quoted requirements in the Makefile's wheelhouse recipe"
+  for name, spec in wheels:
+    if name.lower() in package:
+      assert package[name.lower()] == name + spec, f"Makefile wheelhouse {name + spec} != pyproject {package[name.lower()]}"
+  mujoco = package["mujoco"][len("mujoco"):]
+  assert ("mujoco-core", mujoco) in wheels, "mujoco-core must be pinned like mujoco"
+  assert package["mujoco-mjx"].endswith(mujoco.split(",")[-1]), "mujoco-mjx needs the same upper bound as mujoco"
