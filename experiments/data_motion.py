@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from kpnerf_jax import config
-from kpnerf_jax._util import provenance, write_json
+from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
 from kpnerf_jax.data.rollout import batched_rollout
 from kpnerf_jax.envs import make_env
 from kpnerf_jax.errors import exit_status
@@ -79,6 +79,7 @@ def _main(argv=None) -> None:
 
 
 def main(argv=None) -> int:
+  enable_compilation_cache()
   return exit_status("data_motion", _main, argv)
 
 

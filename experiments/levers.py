@@ -25,7 +25,7 @@ import time
 from typing import Any
 
 from kpnerf_jax import config
-from kpnerf_jax._util import provenance, write_json
+from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
 from kpnerf_jax.errors import KpnerfError, exit_status
 
 
@@ -121,6 +121,7 @@ def _main(argv=None) -> None:
 
 
 def main(argv=None) -> int:
+  enable_compilation_cache()
   return exit_status("levers", _main, argv)
 
 

@@ -17,7 +17,7 @@ import sys
 import time
 
 from kpnerf_jax import config, generate, load_dataset, reproduce
-from kpnerf_jax._util import provenance, write_text
+from kpnerf_jax._util import enable_compilation_cache, provenance, write_text
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
 
@@ -85,6 +85,7 @@ def _main(argv=None) -> None:
 
 
 def main(argv=None) -> int:
+  enable_compilation_cache()
   return exit_status("table1", _main, argv)
 
 

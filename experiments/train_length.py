@@ -27,7 +27,7 @@ import time
 from typing import Any
 
 from kpnerf_jax import config, generate, load_dataset
-from kpnerf_jax._util import provenance, write_json
+from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.models.scene import KEYPOINT_MODELS
 from kpnerf_jax.train import checkpoint as ckpt
@@ -218,6 +218,7 @@ def _main(argv=None) -> None:
 
 
 def main(argv=None) -> int:
+  enable_compilation_cache()
   return exit_status("train_length", _main, argv)
 
 

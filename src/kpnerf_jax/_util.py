@@ -11,6 +11,19 @@ from typing import Any
 import numpy as np
 
 
+def enable_compilation_cache() -> None:
+  """JAX's persistent compilation cache for an entry point (the CLI, the experiments/ scripts):
+  MJX compiles take 10-20 s each on a CPU, and a script that trains in chunks recompiles the
+  same step each chunk. KPNERF_JAX_CACHE names the folder (default ~/.cache/kpnerf_jax/jax);
+  0 turns it off."""
+  import jax
+
+  path = os.environ.get("KPNERF_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "kpnerf_jax" / "jax"))
+  if path and path != "0":
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def write_json(path: str | os.PathLike, obj: Any) -> None:
   """JSON through a temporary file and a rename: never half-written."""
   path = pathlib.Path(path)

@@ -6,28 +6,17 @@ Bad input ends in one line, `kpnerf <verb>: error: ...`, and exit status 2.
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
 from typing import Sequence
 
 from kpnerf_jax.errors import KpnerfError, exit_status
-from kpnerf_jax._util import write_json
+from kpnerf_jax._util import enable_compilation_cache, write_json
 
 
 class _Parser(argparse.ArgumentParser):
   def error(self, message: str):  # one line instead of usage + error
     self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def _enable_compilation_cache() -> None:
-  """JAX's persistent compilation cache: MJX compiles take 10-20 s each on a CPU."""
-  import jax
-
-  path = os.environ.get("KPNERF_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "kpnerf_jax" / "jax"))
-  if path and path != "0":
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def cmd_data(args) -> int:
@@ -478,7 +467,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = parser.parse_args(argv)
   prog = f"kpnerf {args.verb}"
   try:
-    _enable_compilation_cache()
+    enable_compilation_cache()
     return exit_status(prog, args.fn, args)
   except KeyboardInterrupt:
     print(f"{prog}: interrupted", file=sys.stderr)
