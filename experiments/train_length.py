@@ -29,7 +29,6 @@ from typing import Any
 from kpnerf_jax import config, generate, load_dataset
 from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
 from kpnerf_jax.errors import KpnerfError, exit_status
-from kpnerf_jax.models.scene import KEYPOINT_MODELS
 from kpnerf_jax.train import checkpoint as ckpt
 
 SUMMARY = ("psnr", "object_psnr", "static_floor_psnr", "static_floor_object_psnr", "ssim", "frames")
@@ -152,8 +151,7 @@ def _main(argv=None) -> None:
   if args.bf16:
     over["field_bf16"] = True
   # The keypoint loss only for keypoint models, so a NeRF run is the same with or without it.
-  cfgs = {m: config.render_config(m, args.preset, **{k: v for k, v in over.items()
-                                                      if m in KEYPOINT_MODELS or k != "keypoint_concentration"})
+  cfgs = {m: config.render_config(m, args.preset, **config.model_overrides(m, over))
           for m in args.models}  # validated up front
   data = pathlib.Path(args.data or f"data/{args.env}_{args.preset}_multi")
   if not data.exists():

@@ -10,6 +10,7 @@ import pytest
 
 from kpnerf_jax import KpnerfError, data_config, generate
 from kpnerf_jax.cli import main
+from kpnerf_jax import config
 from kpnerf_jax.config import render_config
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train import render as train_lib
@@ -89,6 +90,7 @@ def test_train_step_traces_once(tiny_dataset, tmp_path, monkeypatch):
 SHARD_SCRIPT = """
 import json, sys
 import jax
+from kpnerf_jax import config
 from kpnerf_jax.config import render_config
 from kpnerf_jax.train import render as t, checkpoint as c
 cfg = render_config("kpnerf", "tiny", **json.loads(sys.argv[3]))
@@ -183,6 +185,14 @@ def test_config_checks():
     render_config("kpnerf", "tiny", change_ray_fraction=1.5)
   with pytest.raises(KpnerfError, match="keypoint-concentration must be non-negative"):
     render_config("kpnerf", "tiny", keypoint_concentration=-1.0)
+  for model in ("nerf", "nerf_lowdim"):  # a keypoint loss on a model without keypoints is refused
+    with pytest.raises(KpnerfError, match=f"keypoint-concentration acts on keypoints; model {model} has none"):
+      render_config(model, "tiny", keypoint_concentration=0.01)
+  assert render_config("kpnerf_nolocal", "tiny", keypoint_separation=0.1).keypoint_separation == 0.1
+  # Overrides meant for every model keep the keypoint losses for the keypoint models only.
+  over = {"steps": 20, "keypoint_concentration": 0.01}
+  assert config.model_overrides("nerf", over) == {"steps": 20}
+  assert config.model_overrides("kpnerf", over) == over
   with pytest.raises(KpnerfError, match="unknown preset"):
     render_config("kpnerf", "huge")
 

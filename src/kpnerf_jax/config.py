@@ -267,9 +267,22 @@ RENDER_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# Auxiliary losses on keypoints: they act on the keypoint models only.
+KEYPOINT_LOSSES = ("keypoint_separation", "keypoint_concentration")
+
+
+def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
+  """`overrides` meant for several models, less the keypoint losses where `model` has no
+  keypoints, so a NeRF run's config is the same with or without them (reproduce, train_length)."""
+  from kpnerf_jax.models.scene import KEYPOINT_MODELS
+
+  return {k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_LOSSES}
+
+
 def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderTrainConfig:
   """The train-render config of `preset` for field `model`, with overrides; validated."""
   from kpnerf_jax.models.fields import MODELS
+  from kpnerf_jax.models.scene import KEYPOINT_MODELS
 
   _check_preset(preset)
   if model not in MODELS:
@@ -282,9 +295,12 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   for name in ("fixed_ray_fraction", "change_ray_fraction"):
     if not 0.0 <= getattr(cfg, name) <= 1.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
-  for name in ("keypoint_separation", "keypoint_concentration"):
+  for name in KEYPOINT_LOSSES:
     if not getattr(cfg, name) >= 0.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(cfg, name)}")
+    if getattr(cfg, name) and model not in KEYPOINT_MODELS:
+      raise KpnerfError(f"--{name.replace('_', '-')} acts on keypoints; model {model} has none "
+                        f"(keypoint models: {', '.join(KEYPOINT_MODELS)})")
   if cfg.change_reference not in CHANGE_REFERENCES:
     raise KpnerfError(f"unknown --change-reference {cfg.change_reference!r}; "
                       f"choose {' or '.join(CHANGE_REFERENCES)}")

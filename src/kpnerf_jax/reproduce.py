@@ -124,7 +124,7 @@ class Reproduction:
       raise KpnerfError(f"unknown model(s) or method(s): {', '.join(bad)}")
     # Bad settings of a late stage fail here, not after the early stages have run.
     for m in self.models:
-      config.render_config(m, preset, **self.render_over)
+      config.render_config(m, preset, **config.model_overrides(m, self.render_over))
     config.dyn_config(preset, **self.dyn_over)
     config.vae_config(preset, **self.vae_over)
     config.mpc_config(preset, **self.mpc_over)
@@ -194,7 +194,7 @@ class Reproduction:
           continue
         self._check_budget(f"table1 {task} {model}")
         run = self.render_run(task, model)
-        cfg = config.render_config(model, self.preset, **self.render_over)
+        cfg = config.render_config(model, self.preset, **config.model_overrides(model, self.render_over))
         res, info = train_and_evaluate(cfg, self.data_dir(task, "multi"), run,
                                        self.results / f"table1_{task}_{model}.png", self.max_eval_frames,
                                        self.progress, reuse_finished=True)
