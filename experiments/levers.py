@@ -35,7 +35,8 @@ RESERVED = {"steps": "--steps", "change_ray_fraction": "--change-ray-fraction", 
 def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
   """'name=value' -> (label, {name: value}) with value of the config field's type (`field_*`
   names a FieldConfig field); 'baseline=' -> ('baseline', {}); 'a=1,b=2' -> one setting with
-  both overrides (label 'a=1,b=2', its parts sorted, so 'b=2,a=1' is the same setting)."""
+  both overrides (label 'a=1,b=2', its parts sorted, so 'b=2,a=1' is the same setting); a tuple
+  field takes colon-separated values ('field_encoder_strides=1:2:1:1')."""
   if "," in text:
     parts = sorted(parse_setting(part) for part in text.split(","))
     names = [name for _, over in parts for name in over]
@@ -67,6 +68,9 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
       v = kind(value)
     elif kind is str:
       v = value
+    elif kind is tuple:  # colon-separated, of the default's element type: field_encoder_features=32:64:64
+      elem = type(getattr(cls(), key)[0])
+      v = tuple(elem(x) for x in value.split(":"))
     else:
       raise KpnerfError(f"--set {name}: a {kind.__name__} field is not settable here")
   except ValueError:

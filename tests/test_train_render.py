@@ -193,6 +193,8 @@ def test_config_checks():
   over = {"steps": 20, "keypoint_concentration": 0.01}
   assert config.model_overrides("nerf", over) == {"steps": 20}
   assert config.model_overrides("kpnerf", over) == over
+  with pytest.raises(KpnerfError, match="one stride per conv layer"):
+    render_config("kpnerf", "tiny", field_encoder_features=(32, 32, 64, 64, 64))
   with pytest.raises(KpnerfError, match="unknown preset"):
     render_config("kpnerf", "huge")
 

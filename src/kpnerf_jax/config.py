@@ -295,6 +295,10 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   for name in ("fixed_ray_fraction", "change_ray_fraction"):
     if not 0.0 <= getattr(cfg, name) <= 1.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
+  f = cfg.field
+  if len(f.encoder_features) != len(f.encoder_strides) or not f.encoder_features:
+    raise KpnerfError(f"the encoder needs one stride per conv layer: features {f.encoder_features}, "
+                      f"strides {f.encoder_strides}")
   for name in KEYPOINT_LOSSES:
     if not getattr(cfg, name) >= 0.0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(cfg, name)}")
