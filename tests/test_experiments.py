@@ -24,7 +24,8 @@ def test_levers_settings_take_their_config_field_types():
       "change_reference=dataset,field_num_keypoints=12", {"change_reference": "dataset", "field_num_keypoints": 12})
   for text, message in [("baseline=1", "takes no value"), ("steps=10", "the same for every setting"),
                         ("field_num_keypoints=1.5", "is not a int"), ("nope=1", "has no field 'nope'"),
-                        ("encoder_lr", "wants NAME=VALUE"), ("field_bf16=maybe", "is not a bool"), ("field_encoder_features=32:x", "is not a tuple"),
+                        ("encoder_lr", "wants NAME=VALUE"), ("field_bf16=maybe", "is not a bool"),
+                        ("field_encoder_features=32:x", "is not a tuple"),
                         ("lr=1,lr=2", "names a field twice"), ("baseline=,lr=1", "combines with nothing"),
                         ("lr=1,", "wants NAME=VALUE"), ("lr=1,steps=5", "the same for every setting")]:
     with pytest.raises(KpnerfError, match=message):

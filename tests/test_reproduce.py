@@ -133,14 +133,13 @@ def test_a_finished_run_saved_before_a_config_field_existed_still_counts(repro, 
 
 
 def test_keypoint_loss_reaches_the_keypoint_models_only(tmp_path):
-  from kpnerf_jax import config
   from kpnerf_jax.reproduce import Reproduction
 
   # One --keypoint-concentration for every model: accepted, and kept out of the NeRF configs.
   rep = Reproduction(tmp_path / "r", "tiny", tasks=["block"], render_over={"keypoint_concentration": 0.01},
                      models=["kpnerf", "nerf"], methods=["random"], progress=False)
-  over = {m: config.render_config(m, "tiny", **config.model_overrides(m, rep.render_over)) for m in rep.models}
-  assert over["kpnerf"].keypoint_concentration == 0.01 and over["nerf"].keypoint_concentration == 0.0
+  assert rep.render_config("kpnerf").keypoint_concentration == 0.01
+  assert rep.render_config("nerf").keypoint_concentration == 0.0
 
 
 def test_wheelhouse_pins_match_the_package():

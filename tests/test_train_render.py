@@ -8,9 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from kpnerf_jax import KpnerfError, data_config, generate
+from kpnerf_jax import KpnerfError, config, data_config, generate
 from kpnerf_jax.cli import main
-from kpnerf_jax import config
 from kpnerf_jax.config import render_config
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train import render as train_lib
@@ -90,7 +89,6 @@ def test_train_step_traces_once(tiny_dataset, tmp_path, monkeypatch):
 SHARD_SCRIPT = """
 import json, sys
 import jax
-from kpnerf_jax import config
 from kpnerf_jax.config import render_config
 from kpnerf_jax.train import render as t, checkpoint as c
 cfg = render_config("kpnerf", "tiny", **json.loads(sys.argv[3]))

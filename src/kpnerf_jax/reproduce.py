@@ -124,7 +124,7 @@ class Reproduction:
       raise KpnerfError(f"unknown model(s) or method(s): {', '.join(bad)}")
     # Bad settings of a late stage fail here, not after the early stages have run.
     for m in self.models:
-      config.render_config(m, preset, **config.model_overrides(m, self.render_over))
+      self.render_config(m)
     config.dyn_config(preset, **self.dyn_over)
     config.vae_config(preset, **self.vae_over)
     config.mpc_config(preset, **self.mpc_over)
@@ -163,6 +163,11 @@ class Reproduction:
   def data_dir(self, task: str, views: str) -> pathlib.Path:
     return self.out / "data" / f"{task}_{views}"
 
+  def render_config(self, model: str) -> config.RenderTrainConfig:
+    """`model`'s train-render config: the preset with the render overrides, the keypoint losses
+    for the keypoint models only."""
+    return config.render_config(model, self.preset, **config.model_overrides(model, self.render_over))
+
   def render_run(self, task: str, model: str) -> pathlib.Path:
     return self.out / "runs" / f"{task}_{model}"
 
@@ -194,7 +199,7 @@ class Reproduction:
           continue
         self._check_budget(f"table1 {task} {model}")
         run = self.render_run(task, model)
-        cfg = config.render_config(model, self.preset, **config.model_overrides(model, self.render_over))
+        cfg = self.render_config(model)
         res, info = train_and_evaluate(cfg, self.data_dir(task, "multi"), run,
                                        self.results / f"table1_{task}_{model}.png", self.max_eval_frames,
                                        self.progress, reuse_finished=True)
