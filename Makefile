@@ -32,7 +32,7 @@ help:
 	@echo "make data ENV=block PRESET=tiny|paper VIEWS=multi|single [OVERWRITE=1]"
 	@echo "make train-render ENV=block MODEL=kpnerf|kpnerf_nolocal|nerf|nerf_lowdim PRESET=tiny|paper"
 	@echo "make eval-render ENV=block MODEL=kpnerf PRESET=tiny"
-	@echo "make table1 PRESET=tiny|paper   all four fields on both tasks -> experiments/results/table1.*"
+	@echo "make table1 PRESET=tiny|paper [TABLE1_ARGS=...]   all four fields on both tasks -> experiments/results/table1.*"
 	@echo "make train-dyn ENV=block REP=kpnerf|nerf|vae PRESET=tiny|paper   F_dyn on the single-view data"
 	@echo "make eval-video ENV=block REP=kpnerf PRESET=tiny   video-prediction PSNR per step (Fig. 4-5)"
 	@echo "make train-vae ENV=block PRESET=tiny   the 2-D VAE baseline"
@@ -108,7 +108,7 @@ eval-render: install
 	$(KPNERF) eval-render --run $(RUN) --data $(DATA_MULTI)
 
 table1: install
-	$(PYRUN) experiments/table1.py --preset $(PRESET)
+	$(PYRUN) experiments/table1.py --preset $(PRESET) $(TABLE1_ARGS)
 
 $(DATA_SINGLE)/meta.json:
 	$(MAKE) data ENV=$(ENV) PRESET=$(PRESET) VIEWS=single

@@ -37,13 +37,20 @@ def _main(argv=None) -> None:
   p.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in every field")
   p.add_argument("--warmup", type=int, help="learning-rate warm-up steps (default: the preset's)")
   p.add_argument("--change-ray-fraction", type=float, help="as train-render's (default: the preset's)")
+  p.add_argument("--change-reference", choices=list(config.CHANGE_REFERENCES),
+                 help="the median image that change rays are drawn against (every model alike)")
+  p.add_argument("--keypoint-concentration", type=float,
+                 help="weight of the squared-heatmap-spread loss (keypoint models only)")
   p.add_argument("--include", nargs="*", default=[], help="earlier table1.json files whose rows to keep")
   p.add_argument("--export", nargs="*", default=[], help="models whose run folders to pack as .tar.gz into --out")
   args = p.parse_args(argv)
-  over = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup,
-                                change_ray_fraction=args.change_ray_fraction).items() if v is not None}
+  over = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
+                                change_reference=args.change_reference,
+                                keypoint_concentration=args.keypoint_concentration).items() if v is not None}
   if args.bf16:
     over["field_bf16"] = True
+  # Validated up front; a keypoint loss reaches the keypoint models only.
+  cfgs = {m: config.render_config(m, args.preset, **config.model_overrides(m, over)) for m in args.models}
   rows: dict = {}
   meta: dict = {}
   for f in args.include:
@@ -66,8 +73,7 @@ def _main(argv=None) -> None:
     meta[task] = {"provenance": provenance(), "data_s": round(time.time() - t0, 1), "models": {}}
     for model in args.models:
       run = pathlib.Path(args.runs) / args.preset / f"{task}_{model}"
-      cfg = config.render_config(model, args.preset, **over)
-      res, info = reproduce.train_and_evaluate(cfg, data, run, run / "eval_test.png", args.max_frames,
+      res, info = reproduce.train_and_evaluate(cfgs[model], data, run, run / "eval_test.png", args.max_frames,
                                                progress=not args.quiet)
       ckpt.write_json(run / "eval_test.json", res)
       rows[task][model] = res

@@ -53,6 +53,18 @@ def test_table1_include_of_a_missing_or_broken_file_is_one_line(tmp_path, capsys
   assert not (tmp_path / "out").exists()
 
 
+def test_table1_checks_every_config_before_any_data(tmp_path, monkeypatch, capsys):
+  import table1  # noqa: E402
+
+  monkeypatch.chdir(tmp_path)
+  for args, message in [(["--keypoint-concentration", "-1"], "--keypoint-concentration must be non-negative"),
+                        (["--change-ray-fraction", "2"], "--change-ray-fraction must be in [0, 1]")]:
+    assert table1.main([*args, "--tasks", "block", "--runs", "runs", "--out", "out"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("table1: error: ") and message in err, err
+  assert not any(tmp_path.iterdir())  # no data, run or result was started
+
+
 def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_path, monkeypatch, capsys):
   import json
 
