@@ -79,11 +79,9 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
 
 
 def summary(res: dict) -> dict:
-  kb = res.get("keypoint_binding", {})
-  return {"psnr": res["psnr"], "object_psnr": res["object_psnr"], "static_floor_psnr": res["static_floor_psnr"],
-          "bodies_followed": kb.get("bodies_followed"), "collapsed": kb.get("collapsed"),
-          "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": res.get("linear_probe_r2"),
-          "heatmap_spread": res.get("heatmap_spread")}
+  from kpnerf_jax.eval.render_eval import binding_summary
+
+  return {k: res[k] for k in ("psnr", "object_psnr", "static_floor_psnr")} | binding_summary(res)
 
 
 def _main(argv=None) -> None:

@@ -35,13 +35,9 @@ SUMMARY = ("psnr", "object_psnr", "static_floor_psnr", "static_floor_object_psnr
 
 
 def summary(res: dict[str, Any]) -> dict[str, Any]:
-  row = {k: res[k] for k in SUMMARY}
-  kb = res.get("keypoint_binding")
-  if kb is not None:
-    row |= {"bodies_followed": kb.get("bodies_followed"), "collapsed": kb.get("collapsed"),
-            "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": res.get("linear_probe_r2"),
-            "heatmap_spread": res.get("heatmap_spread")}
-  return row
+  from kpnerf_jax.eval.render_eval import binding_summary
+
+  return {k: res[k] for k in SUMMARY} | binding_summary(res)
 
 
 def check_points(eval_at: list[int], steps: int) -> list[int]:

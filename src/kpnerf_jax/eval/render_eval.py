@@ -86,6 +86,17 @@ def render_image(render_chunk, params, cond, K, c2w, size: int, chunk: int) -> n
   return out.reshape(size, size, 3)
 
 
+def binding_summary(result: dict) -> dict:
+  """The keypoint-binding figures of an `evaluate_render` result, flat, for results tables
+  (experiments/levers.py, train_length.py); empty for a field without keypoints."""
+  kb = result.get("keypoint_binding")
+  if kb is None:
+    return {}
+  return {"bodies_followed": kb.get("bodies_followed"), "collapsed": kb.get("collapsed"),
+          "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": result.get("linear_probe_r2"),
+          "heatmap_spread": result.get("heatmap_spread")}
+
+
 def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split: str = "test",
                     max_frames: int | None = None, grid: str | pathlib.Path | None = None,
                     progress: bool = True) -> dict[str, Any]:
