@@ -5,7 +5,8 @@
 For each task: the multi-view dataset of the preset (generated if missing, under data/), then
 train-render and eval-render of kpnerf, kpnerf_nolocal, nerf and nerf_lowdim (each resumes its
 run folder if it exists), then `table1.json` and `table1.md` in the paper's layout, with the
-paper's numbers beside ours.
+paper's numbers beside ours. A table can be built over several calls: `--models` a subset, then
+`--include` the earlier table1.json (made with the same preset and overrides) to keep its rows.
 """
 
 from __future__ import annotations
@@ -22,6 +23,26 @@ from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
 
 MODELS, PAPER = reproduce.MODELS, reproduce.PAPER_TABLE1
+
+
+def load_includes(files: list[str], preset: str, over: dict) -> tuple[dict, dict]:
+  """Rows and run records of earlier table1.json files made with the same preset and overrides:
+  (rows[task][model], runs[task]); a later file's row replaces an earlier one's."""
+  rows: dict = {}
+  meta: dict = {}
+  for f in files:
+    if not pathlib.Path(f).is_file():
+      raise KpnerfError(f"--include {f}: no such file")
+    old = ckpt.read_json(pathlib.Path(f), "table1.json")
+    if "results" not in old:
+      raise KpnerfError(f"{f} is not a table1.json (no 'results')")
+    if (old.get("preset"), old.get("overrides")) != (preset, over):
+      raise KpnerfError(f"--include {f} was made with other settings (preset {old.get('preset')}, "
+                        f"overrides {old.get('overrides')}; this call: preset {preset}, overrides {over})")
+    for t, r in old["results"].items():
+      rows.setdefault(t, {}).update(r)
+      meta.setdefault(t, {"models": {}})["models"].update(old.get("runs", {}).get(t, {}).get("models", {}))
+  return rows, meta
 
 
 def _main(argv=None) -> None:
@@ -51,17 +72,7 @@ def _main(argv=None) -> None:
     over["field_bf16"] = True
   # Validated up front; a keypoint loss reaches the keypoint models only.
   cfgs = {m: config.render_config(m, args.preset, **config.model_overrides(m, over)) for m in args.models}
-  rows: dict = {}
-  meta: dict = {}
-  for f in args.include:
-    if not pathlib.Path(f).is_file():
-      raise KpnerfError(f"--include {f}: no such file")
-    old = ckpt.read_json(pathlib.Path(f), "table1.json")
-    if "results" not in old:
-      raise KpnerfError(f"{f} is not a table1.json (no 'results')")
-    for t, r in old["results"].items():
-      rows[t] = r
-      meta[t] = old.get("runs", {}).get(t, {})
+  rows, meta = load_includes(args.include, args.preset, over)
   out = pathlib.Path(args.out)
   for task in args.tasks:
     data = pathlib.Path(f"data/{task}_{args.preset}_multi")
@@ -69,15 +80,16 @@ def _main(argv=None) -> None:
     if not data.exists():
       generate(config.data_config(task, args.preset), data)
     load_dataset(data)
-    rows[task] = {}
-    meta[task] = {"provenance": provenance(), "data_s": round(time.time() - t0, 1), "models": {}}
+    rows.setdefault(task, {})
+    meta[task] = {"provenance": provenance(), "data_s": round(time.time() - t0, 1),
+                  "models": meta.get(task, {}).get("models", {})}
     for model in args.models:
       run = pathlib.Path(args.runs) / args.preset / f"{task}_{model}"
       res, info = reproduce.train_and_evaluate(cfgs[model], data, run, run / "eval_test.png", args.max_frames,
                                                progress=not args.quiet)
       ckpt.write_json(run / "eval_test.json", res)
       rows[task][model] = res
-      meta[task]["models"][model] = info
+      meta[task]["models"][model] = info | {"provenance": provenance()}
       print(f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB, "
             f"train {info['train_s']:.0f} s", flush=True)
       out.mkdir(parents=True, exist_ok=True)

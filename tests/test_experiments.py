@@ -53,6 +53,29 @@ def test_table1_include_of_a_missing_or_broken_file_is_one_line(tmp_path, capsys
   assert not (tmp_path / "out").exists()
 
 
+def test_table1_include_keeps_other_models_of_a_task_and_refuses_other_settings(tmp_path, capsys):
+  import json
+
+  import table1  # noqa: E402
+
+  over = {"steps": 3000, "field_bf16": True}
+  a, b = tmp_path / "a.json", tmp_path / "b.json"
+  a.write_text(json.dumps({"preset": "paper", "overrides": over, "results": {"block": {"nerf": {"psnr": 21.0}}},
+                           "runs": {"block": {"models": {"nerf": {"train_s": 1.0}}}}}))
+  b.write_text(json.dumps({"preset": "paper", "overrides": over,
+                           "results": {"block": {"kpnerf": {"psnr": 22.0}, "nerf": {"psnr": 21.5}},
+                                       "door": {"nerf": {"psnr": 20.0}}}}))
+  rows, meta = table1.load_includes([str(a), str(b)], "paper", over)
+  assert rows == {"block": {"nerf": {"psnr": 21.5}, "kpnerf": {"psnr": 22.0}}, "door": {"nerf": {"psnr": 20.0}}}
+  assert meta["block"]["models"] == {"nerf": {"train_s": 1.0}} and meta["door"]["models"] == {}
+  argv = ["--preset", "paper", "--steps", "2000", "--bf16", "--include", str(a), "--runs", str(tmp_path / "runs"),
+          "--out", str(tmp_path / "out")]
+  assert table1.main(argv) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "was made with other settings" in err and "'steps': 3000" in err, err
+  assert not (tmp_path / "out").exists() and not (tmp_path / "runs").exists()
+
+
 def test_table1_checks_every_config_before_any_data(tmp_path, monkeypatch, capsys):
   import table1  # noqa: E402
 
