@@ -24,12 +24,17 @@ from kpnerf_jax import data_config, generate, make_env  # noqa: E402
 
 
 class Sim:
-  """An env with its jitted reset and step."""
+  """An env with its jitted reset, step, set_configuration and goal_state (eager MJX runs op by op:
+  a minute where a compile takes seconds)."""
 
   def __init__(self, name: str):
     self.env = make_env(name)
     self.reset = jax.jit(self.env.reset)
     self.step = jax.jit(self.env.step)
+    self.set_configuration = jax.jit(self.env.set_configuration)
+    self.goal_state = jax.jit(self.env.goal_state)
+    self.sample_goals = jax.jit(jax.vmap(self.env.sample_goal))  # (keys, states) batched
+    self.push_end_hands = jax.jit(jax.vmap(self.env.push_end_hand))
 
   def configured(self, qpos_overrides, seed: int = 0):
     """A state with qpos entries set [(index or slice, value)] (the rest qpos0), at rest."""
@@ -37,7 +42,7 @@ class Sim:
     q = np.array(self.env.mj_model.qpos0, np.float32)
     for idx, value in qpos_overrides:
       q[idx] = value
-    return self.env.set_configuration(state, jnp.asarray(q))
+    return self.set_configuration(state, jnp.asarray(q))
 
   def drive(self, state, plan):
     """Follows waypoints [(fingertip xyz, control steps)], proportional control; all states."""

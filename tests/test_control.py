@@ -217,6 +217,7 @@ def test_observation_is_the_datasets_fixed_image(tiny_dataset):
 
 N_EASY = 4
 ORACLE = mpc_config("tiny", steps=12, oracle_population=16, oracle_iterations=2)
+RANDOM_PUSH_END = mpc_config("tiny", steps=12, goal_hand="push_end")
 
 
 def easiness(env, key):
@@ -239,7 +240,9 @@ def easiness(env, key):
 
 @pytest.fixture(scope="module", params=["block", "door"])
 def closed_loop(request):
-  """Oracle and random on the same easiest N_EASY of 100 trials of a task (16 px, default renderer)."""
+  """Oracle and random on the same easiest N_EASY of 100 trials of a task (16 px, default renderer).
+  Random runs with push-end goal images: it ignores its goal image, so its trials test
+  goal_hand='push_end' against the oracle's home-hand goals without a third compile."""
   env = make_env(request.param)
   keys = trial_keys(0, 100)
   d, e = (np.asarray(x) for x in jax.jit(jax.vmap(lambda k: easiness(env, k)))(keys))
@@ -247,9 +250,9 @@ def closed_loop(request):
   assert np.all(np.isfinite(d[pick]))
   keys = keys[pick]
   out = {}
-  for m in ("oracle", "random"):
+  for m, cfg in (("oracle", ORACLE), ("random", RANDOM_PUSH_END)):
     fresh()
-    out[m] = run_trials(env, Method(m), ORACLE, 16, RenderConfig(), keys=keys)
+    out[m] = run_trials(env, Method(m), cfg, 16, RenderConfig(), keys=keys)
   return env, keys, out
 
 
@@ -258,21 +261,18 @@ def test_push_end_goal_images_move_only_the_hand(closed_loop):
   env.push_end_hand of that trial's start and goal, the rest of the scene as with the hand at
   home, and the diagnostics measure the hand against that pose."""
   env, keys, out = closed_loop
-  keys = keys[:2]
-  cfg = mpc_config("tiny", steps=2, trials=2, goal_hand="push_end")
-  fresh()
-  res, _ = run_trials(env, Method("random"), cfg, 16, RenderConfig(), keys=keys)
-  home = out["random"][0]
+  (res, _), (home, _) = out["random"], out["oracle"]
 
   def want(k):
     k_reset, k_goal, _ = jax.random.split(k, 3)
     s0 = env.reset(k_reset)
     return env.push_end_hand(s0, env.sample_goal(k_goal, s0))
 
-  np.testing.assert_allclose(res["goal_hand"], np.asarray(jax.vmap(want)(keys)), atol=1e-6)
-  np.testing.assert_array_equal(res["goal"], home["goal"][:2])
-  np.testing.assert_array_equal(res["initial_error"], home["initial_error"][:2])
-  for i in range(2):
+  np.testing.assert_allclose(res["goal_hand"], np.asarray(jax.jit(jax.vmap(want))(keys)), atol=1e-6)
+  np.testing.assert_allclose(home["goal_hand"], np.broadcast_to(env.cfg.home, home["goal_hand"].shape))
+  np.testing.assert_array_equal(res["goal"], home["goal"])
+  np.testing.assert_array_equal(res["initial_error"], home["initial_error"])
+  for i in range(len(keys)):
     assert not np.array_equal(res["goal_image"][i], home["goal_image"][i])  # the hand moved
   hand = res["traj"]["qpos"][:, :, env.hand_qadr]
   d = mpc_lib._diagnostics(env, res)["hand_to_goal_image_pose_m"]

@@ -16,8 +16,8 @@ TASKS = ("block", "door")
 def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
   sim = sims[name]
   env = sim.env
-  keys = jax.random.split(jax.random.PRNGKey(0), 4)
-  states = jax.vmap(sim.reset)(keys)
+  # One batch shape (64) for every batched reset in this file: one compile per task.
+  states = jax.tree.map(lambda a: a[:4], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64)))
   assert states.data.qpos.shape == (4, env.mj_model.nq)
   starts = np.asarray(jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(5), 64)).truth["hand_pos"])
   assert np.all(starts >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(starts <= np.asarray(env.cfg.hand_high) + 1e-6)
@@ -127,8 +127,7 @@ def test_block_goals_are_reachable_and_goal_state_succeeds(sims):
   sim = sims["block"]
   env = sim.env
   states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
-  goals = jax.vmap(env.sample_goal)(jax.random.split(jax.random.PRNGKey(2), 64), states)
-  goals = np.asarray(goals)
+  goals = np.asarray(sim.sample_goals(jax.random.split(jax.random.PRNGKey(2), 64), states))
   assert np.all(np.abs(goals[:, :2]) <= env.cfg.goal_range + 1e-6)
   np.testing.assert_allclose(goals[:, 2], 0.025)
   dist = np.linalg.norm(goals[:, :2] - np.asarray(states.truth["block_pos"][:, 0, :2]), axis=-1)
@@ -136,7 +135,7 @@ def test_block_goals_are_reachable_and_goal_state_succeeds(sims):
   other = np.linalg.norm(goals[:, :2] - np.asarray(states.truth["block_pos"][:, 1, :2]), axis=-1)
   assert np.mean(other >= env.cfg.block_gap) > 0.9
   one = jax.tree.map(lambda a: a[0], states)
-  g = env.goal_state(one, jnp.asarray(goals[0]))
+  g = sim.goal_state(one, jnp.asarray(goals[0]))
   np.testing.assert_allclose(np.asarray(g.truth["block_pos"][0]), goals[0], atol=1e-5)
   np.testing.assert_allclose(np.asarray(g.truth["hand_pos"]), env.cfg.home, atol=1e-5)
   assert bool(env.success(g, jnp.asarray(goals[0]))["success_strict"])
@@ -147,13 +146,13 @@ def test_door_goals_are_more_closed_and_goal_state_succeeds(sims):
   sim = sims["door"]
   env = sim.env
   states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
-  goals = np.asarray(jax.vmap(env.sample_goal)(jax.random.split(jax.random.PRNGKey(2), 64), states))
+  goals = np.asarray(sim.sample_goals(jax.random.split(jax.random.PRNGKey(2), 64), states))
   angle = np.asarray(states.truth["door_angle"])
   assert np.all(goals >= 0) and np.all(goals <= angle - env.cfg.door_goal_margin + 1e-6)
   lo, hi = env.cfg.door_init
   assert np.all((angle >= lo) & (angle <= hi))
   one = jax.tree.map(lambda a: a[0], states)
-  g = env.goal_state(one, jnp.asarray(goals[0]))
+  g = sim.goal_state(one, jnp.asarray(goals[0]))
   assert float(g.truth["door_angle"]) == pytest.approx(goals[0], abs=1e-5)
   assert bool(env.success(g, jnp.asarray(goals[0]))["success"])
 
@@ -162,26 +161,27 @@ def test_push_end_goal_hands(sims):
   """goal_hand='push_end': behind the goal block on the line of the push (a numpy re-derivation),
   and in front of the goal-angle door panel at its reach point; the goal stays a success."""
   block = sims["block"]
-  states = jax.vmap(block.reset)(jax.random.split(jax.random.PRNGKey(4), 8))
+  states = jax.vmap(block.reset)(jax.random.split(jax.random.PRNGKey(4), 64))
   env = block.env
-  goals = jax.vmap(env.sample_goal)(jax.random.split(jax.random.PRNGKey(5), 8), states)
-  hands = np.asarray(jax.vmap(env.push_end_hand)(states, goals))
+  goals = block.sample_goals(jax.random.split(jax.random.PRNGKey(5), 64), states)
+  hands = np.asarray(block.push_end_hands(states, goals))
   g, p = np.asarray(goals)[:, :2], np.asarray(states.truth["block_pos"])[:, 0, :2]
   d = (g - p) / np.linalg.norm(g - p, axis=-1, keepdims=True)
-  want = np.concatenate([g - 0.07 * d, np.full((8, 1), 0.02)], -1)
+  want = np.concatenate([g - 0.07 * d, np.full((64, 1), 0.02)], -1)
   want = np.clip(want, env.cfg.hand_low, env.cfg.hand_high)
   np.testing.assert_allclose(hands, want, atol=1e-5)
   one, goal, hand = jax.tree.map(lambda a: a[0], (states, goals, jnp.asarray(hands)))
-  s = env.goal_state(one, goal, hand)
+  s = block.goal_state(one, goal, hand)
   np.testing.assert_allclose(np.asarray(s.truth["hand_pos"]), hands[0], atol=1e-5)
   assert bool(env.success(s, goal)["success_strict"])
 
   door = sims["door"]
   env = door.env
-  one = jax.tree.map(lambda a: a[0], jax.vmap(door.reset)(jax.random.split(jax.random.PRNGKey(6), 2)))
-  goal = env.sample_goal(jax.random.PRNGKey(7), one)
-  hand = np.asarray(env.push_end_hand(one, goal))
-  s = env.goal_state(one, goal, jnp.asarray(hand))
+  states = jax.vmap(door.reset)(jax.random.split(jax.random.PRNGKey(6), 64))
+  goals = door.sample_goals(jax.random.split(jax.random.PRNGKey(7), 64), states)
+  one, goal, hand = jax.tree.map(lambda a: a[0], (states, goals, door.push_end_hands(states, goals)))
+  hand = np.asarray(hand)
+  s = door.goal_state(one, goal, jnp.asarray(hand))
   np.testing.assert_allclose(np.asarray(s.truth["hand_pos"]), hand, atol=1e-5)
   assert bool(env.success(s, goal)["success"])
   rot, origin = np.asarray(s.data.xmat[env.door_body]), np.asarray(s.data.xpos[env.door_body])

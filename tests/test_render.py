@@ -76,7 +76,7 @@ def test_matches_mujoco_renderer(sims, renderers, name, camera, seed):
 def test_render_vmaps_over_scenes_and_cameras(sims, renderers):
   sim = sims["block"]
   rc, _ = renderers["block"]
-  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+  states = jax.tree.map(lambda a: a[:3], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64)))  # test_envs' shape
   cams = jax.vmap(lambda k: sample_moving_pose(k, CameraConfig()))(jax.random.split(jax.random.PRNGKey(1), 2))
   fn = jax.jit(jax.vmap(jax.vmap(lambda p, c: rc.render(p, c, 16, 16), (None, 0)), (0, None)))
   img = fn(GeomPoses.of(states.data), cams)
