@@ -41,7 +41,10 @@ def load_includes(files: list[str], preset: str, over: dict) -> tuple[dict, dict
                         f"overrides {old.get('overrides')}; this call: preset {preset}, overrides {over})")
     for t, r in old["results"].items():
       rows.setdefault(t, {}).update(r)
-      meta.setdefault(t, {"models": {}})["models"].update(old.get("runs", {}).get(t, {}).get("models", {}))
+      models = meta.setdefault(t, {"models": {}})["models"]
+      for m in r:  # a replaced row takes its own file's run record, or none
+        models.pop(m, None)
+      models.update(old.get("runs", {}).get(t, {}).get("models", {}))
   return rows, meta
 
 

@@ -67,7 +67,10 @@ def test_table1_include_keeps_other_models_of_a_task_and_refuses_other_settings(
                                        "door": {"nerf": {"psnr": 20.0}}}}))
   rows, meta = table1.load_includes([str(a), str(b)], "paper", over)
   assert rows == {"block": {"nerf": {"psnr": 21.5}, "kpnerf": {"psnr": 22.0}}, "door": {"nerf": {"psnr": 20.0}}}
-  assert meta["block"]["models"] == {"nerf": {"train_s": 1.0}} and meta["door"]["models"] == {}
+  assert meta["block"]["models"] == {} and meta["door"]["models"] == {}  # b replaced a's row, without a record
+  rows, meta = table1.load_includes([str(b), str(a)], "paper", over)
+  assert rows["block"] == {"nerf": {"psnr": 21.0}, "kpnerf": {"psnr": 22.0}}
+  assert meta["block"]["models"] == {"nerf": {"train_s": 1.0}}
   argv = ["--preset", "paper", "--steps", "2000", "--bf16", "--include", str(a), "--runs", str(tmp_path / "runs"),
           "--out", str(tmp_path / "out")]
   assert table1.main(argv) == 2
