@@ -73,8 +73,8 @@ def _main(argv=None) -> None:
                                 keypoint_concentration=args.keypoint_concentration).items() if v is not None}
   if args.bf16:
     over["field_bf16"] = True
-  # Validated up front; a keypoint loss reaches the keypoint models only.
-  cfgs = {m: config.render_config(m, args.preset, **config.model_overrides(m, over)) for m in args.models}
+  # Validated up front, before any data or include is read.
+  cfgs = {m: config.shared_render_config(m, args.preset, over) for m in args.models}
   rows, meta = load_includes(args.include, args.preset, over)
   out = pathlib.Path(args.out)
   for task in args.tasks:

@@ -146,9 +146,7 @@ def _main(argv=None) -> None:
                               if v is not None}
   if args.bf16:
     over["field_bf16"] = True
-  # The keypoint loss only for keypoint models, so a NeRF run is the same with or without it.
-  cfgs = {m: config.render_config(m, args.preset, **config.model_overrides(m, over))
-          for m in args.models}  # validated up front
+  cfgs = {m: config.shared_render_config(m, args.preset, over) for m in args.models}  # validated up front
   data = pathlib.Path(args.data or f"data/{args.env}_{args.preset}_multi")
   if not data.exists():
     generate(config.data_config(args.env, args.preset), data)

@@ -273,10 +273,16 @@ KEYPOINT_LOSSES = ("keypoint_separation", "keypoint_concentration")
 
 def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
   """`overrides` meant for several models, less the keypoint losses where `model` has no
-  keypoints, so a NeRF run's config is the same with or without them (reproduce, train_length)."""
+  keypoints, so a NeRF run's config is the same with or without them."""
   from kpnerf_jax.models.scene import KEYPOINT_MODELS
 
   return {k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_LOSSES}
+
+
+def shared_render_config(model: str, preset: str, overrides: dict[str, Any]) -> RenderTrainConfig:
+  """`render_config` of `model` under `overrides` given to several models at once (reproduce,
+  table1.py, train_length.py): the keypoint losses reach the keypoint models only."""
+  return render_config(model, preset, **model_overrides(model, overrides))
 
 
 def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderTrainConfig:

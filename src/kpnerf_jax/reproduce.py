@@ -166,7 +166,7 @@ class Reproduction:
   def render_config(self, model: str) -> config.RenderTrainConfig:
     """`model`'s train-render config: the preset with the render overrides, the keypoint losses
     for the keypoint models only."""
-    return config.render_config(model, self.preset, **config.model_overrides(model, self.render_over))
+    return config.shared_render_config(model, self.preset, self.render_over)
 
   def render_run(self, task: str, model: str) -> pathlib.Path:
     return self.out / "runs" / f"{task}_{model}"
