@@ -2,8 +2,9 @@
 
   python experiments/table1.py --preset tiny [--steps N] [--out experiments/results]
 
-For each task: the multi-view dataset of the preset (generated if missing, under data/), then
-train-render and eval-render of kpnerf, kpnerf_nolocal, nerf and nerf_lowdim (each resumes its
+For each task: the multi-view dataset of the preset (generated if missing, under data/; one found
+there must have been made with the preset's settings), then train-render and eval-render of
+kpnerf, kpnerf_nolocal, nerf and nerf_lowdim (each resumes its
 run folder if it exists), then `table1.json` and `table1.md` in the paper's layout, with the
 paper's numbers beside ours. A table can be built over several calls: `--models` a subset, then
 `--include` the earlier table1.json (made with the same preset and overrides) to keep its rows.
@@ -17,7 +18,7 @@ import shutil
 import sys
 import time
 
-from kpnerf_jax import config, generate, load_dataset, reproduce
+from kpnerf_jax import config, ensure_dataset, reproduce
 from kpnerf_jax._util import enable_compilation_cache, provenance, write_text
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
@@ -41,10 +42,12 @@ def load_includes(files: list[str], preset: str, over: dict) -> tuple[dict, dict
                         f"overrides {old.get('overrides')}; this call: preset {preset}, overrides {over})")
     for t, r in old["results"].items():
       rows.setdefault(t, {}).update(r)
-      models = meta.setdefault(t, {"models": {}})["models"]
+      task_meta = meta.setdefault(t, {"models": {}})
+      record = old.get("runs", {}).get(t, {})
+      task_meta.update({k: v for k, v in record.items() if k != "models"})  # the task's data time, provenance
       for m in r:  # a replaced row takes its own file's run record, or none
-        models.pop(m, None)
-      models.update(old.get("runs", {}).get(t, {}).get("models", {}))
+        task_meta["models"].pop(m, None)
+      task_meta["models"].update(record.get("models", {}))
   return rows, meta
 
 
@@ -80,9 +83,7 @@ def _main(argv=None) -> None:
   for task in args.tasks:
     data = pathlib.Path(f"data/{task}_{args.preset}_multi")
     t0 = time.time()
-    if not data.exists():
-      generate(config.data_config(task, args.preset), data)
-    load_dataset(data)
+    ensure_dataset(config.data_config(task, args.preset), data, progress=not args.quiet)
     rows.setdefault(task, {})
     meta[task] = {"provenance": provenance(), "data_s": round(time.time() - t0, 1),
                   "models": meta.get(task, {}).get("models", {})}

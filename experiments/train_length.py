@@ -26,7 +26,7 @@ import sys
 import time
 from typing import Any
 
-from kpnerf_jax import config, generate, load_dataset
+from kpnerf_jax import config, ensure_dataset, load_dataset
 from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
@@ -148,9 +148,10 @@ def _main(argv=None) -> None:
     over["field_bf16"] = True
   cfgs = {m: config.shared_render_config(m, args.preset, over) for m in args.models}  # validated up front
   data = pathlib.Path(args.data or f"data/{args.env}_{args.preset}_multi")
-  if not data.exists():
-    generate(config.data_config(args.env, args.preset), data)
-  ds = load_dataset(data)
+  if args.data is None or not data.exists():  # the preset's data; a folder named by --data is taken as it is
+    ds = ensure_dataset(config.data_config(args.env, args.preset), data, progress=not args.quiet)
+  else:
+    ds = load_dataset(data)
   if ds.meta["config"]["env"] != args.env:
     raise KpnerfError(f"{data} holds the {ds.meta['config']['env']} task, not --env {args.env}")
   settings = {"env": args.env, "preset": args.preset, "data": str(data), "steps": args.steps, "eval_at": eval_at,

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kpnerf_jax import KpnerfError, data_config, generate, load_dataset, make_env
+from kpnerf_jax import KpnerfError, data_config, ensure_dataset, generate, load_dataset, make_env
 from kpnerf_jax._mjx import mujoco
 from kpnerf_jax.cli import main
 from kpnerf_jax.config import ExploreConfig, RenderConfig, from_dict
@@ -151,6 +151,18 @@ def test_overwrite_replaces_and_refuses_foreign_folders(tmp_path, tiny_dataset, 
   with pytest.raises(KpnerfError, match="not a kpnerf dataset folder"):
     generate(tiny_data_cfg, foreign, overwrite=True, progress=False)
   assert (foreign / "thesis.tex").read_text() == "precious"
+
+
+def test_ensure_reuses_a_matching_dataset_and_refuses_another(tiny_dataset, tiny_data_cfg):
+  path, _ = tiny_dataset
+  before = (path / store.META).stat().st_mtime_ns
+  assert ensure_dataset(tiny_data_cfg, path).meta == load_dataset(path).meta
+  assert (path / store.META).stat().st_mtime_ns == before  # loaded, not regenerated
+  other = data_config("block", "tiny", episodes=4, steps=6, size=32)
+  with pytest.raises(KpnerfError, match=r"other settings than asked for \(differing: size\)"):
+    ensure_dataset(other, path)
+  with pytest.raises(KpnerfError, match=r"\(differing: env\)"):
+    ensure_dataset(data_config("door", "tiny", episodes=4, steps=6, size=16), path)
 
 
 def test_show_data_writes_a_contact_sheet(tiny_dataset, tmp_path, capsys):

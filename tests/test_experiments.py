@@ -61,7 +61,7 @@ def test_table1_include_keeps_other_models_of_a_task_and_refuses_other_settings(
   over = {"steps": 3000, "field_bf16": True}
   a, b = tmp_path / "a.json", tmp_path / "b.json"
   a.write_text(json.dumps({"preset": "paper", "overrides": over, "results": {"block": {"nerf": {"psnr": 21.0}}},
-                           "runs": {"block": {"models": {"nerf": {"train_s": 1.0}}}}}))
+                           "runs": {"block": {"data_s": 5.0, "models": {"nerf": {"train_s": 1.0}}}}}))
   b.write_text(json.dumps({"preset": "paper", "overrides": over,
                            "results": {"block": {"kpnerf": {"psnr": 22.0}, "nerf": {"psnr": 21.5}},
                                        "door": {"nerf": {"psnr": 20.0}}}}))
@@ -70,7 +70,7 @@ def test_table1_include_keeps_other_models_of_a_task_and_refuses_other_settings(
   assert meta["block"]["models"] == {} and meta["door"]["models"] == {}  # b replaced a's row, without a record
   rows, meta = table1.load_includes([str(b), str(a)], "paper", over)
   assert rows["block"] == {"nerf": {"psnr": 21.0}, "kpnerf": {"psnr": 22.0}}
-  assert meta["block"]["models"] == {"nerf": {"train_s": 1.0}}
+  assert meta["block"] == {"data_s": 5.0, "models": {"nerf": {"train_s": 1.0}}}  # the task's own record kept
   argv = ["--preset", "paper", "--steps", "2000", "--bf16", "--include", str(a), "--runs", str(tmp_path / "runs"),
           "--out", str(tmp_path / "out")]
   assert table1.main(argv) == 2

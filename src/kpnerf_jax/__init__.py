@@ -31,6 +31,7 @@ from kpnerf_jax.config import (CEMConfig, DataConfig, DynConfig, EnvConfig, MPCC
                                vae_config)
 from kpnerf_jax.control.cem import cem
 from kpnerf_jax.control.mpc import evaluate_mpc
+from kpnerf_jax.data.generate import ensure as ensure_dataset
 from kpnerf_jax.data.generate import generate
 from kpnerf_jax.data.store import Dataset
 from kpnerf_jax.data.store import load as load_dataset
@@ -47,7 +48,7 @@ __version__ = "0.1.0"
 
 __all__ = ["CEMConfig", "Camera", "DataConfig", "Dataset", "DynConfig", "Env", "EnvConfig", "GeomPoses", "Image",
            "KpnerfError", "MPCConfig", "Raycaster", "RenderTrainConfig", "State", "VAEConfig", "camera_matrices",
-           "cem", "data_config", "dyn_config", "encode_dataset", "env_config", "evaluate_mpc", "evaluate_render",
-           "evaluate_video", "generate", "load_dataset", "load_dyn", "load_run", "load_vae", "make_env",
-           "mpc_config", "raycaster", "render_config", "sample_moving_pose", "train_dyn", "train_render",
+           "cem", "data_config", "dyn_config", "encode_dataset", "ensure_dataset", "env_config", "evaluate_mpc",
+           "evaluate_render", "evaluate_video", "generate", "load_dataset", "load_dyn", "load_run", "load_vae",
+           "make_env", "mpc_config", "raycaster", "render_config", "sample_moving_pose", "train_dyn", "train_render",
            "train_vae", "vae_config"]

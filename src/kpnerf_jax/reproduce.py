@@ -178,17 +178,15 @@ class Reproduction:
 
   # -- stages -----------------------------------------------------------------------------
   def stage_data(self) -> None:
-    from kpnerf_jax.data.generate import generate
-    from kpnerf_jax.data.store import load
+    from kpnerf_jax.data.generate import ensure
 
     for task in self.tasks:
       for views, over in (("multi", self.data_over), ("single", self.single_over)):
         d = self.data_dir(task, views)
-        if (d / "meta.json").exists():
-          load(d, verify=False)
-          continue
-        self._check_budget(f"data {task} {views}")
-        generate(config.data_config(task, self.preset, views, **over), d, progress=self.progress)
+        if not (d / "meta.json").exists():
+          self._check_budget(f"data {task} {views}")
+        # A folder left by a call with other data settings is refused, not reused.
+        ensure(config.data_config(task, self.preset, views, **over), d, progress=self.progress, verify=False)
 
   def stage_table1(self) -> None:
     path = self.results / "table1.json"

@@ -9,6 +9,7 @@ render function of a fixed chunk shape, so the number of compiles does not grow 
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import os
 import pathlib
 import sys
@@ -27,6 +28,7 @@ from kpnerf_jax.data import store
 from kpnerf_jax.data.rollout import (batched_rollout, fixed_camera, make_frame_renderer,
                                      moving_cameras)
 from kpnerf_jax.envs.base import make_env
+from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.envs.camera import Camera, camera_to_world, intrinsics
 from kpnerf_jax.envs.raycast import raycaster as make_raycaster
 
@@ -126,3 +128,20 @@ def generate(cfg: DataConfig, out: str | os.PathLike, overwrite: bool = False,
         "splits": episode_splits(cfg), "geoms": [env.mj_model.geom(i).name for i in range(env.mj_model.ngeom)],
         "stats": {"moving_fraction": stats["moving_fraction"]}})
   return dict(meta, run_stats=stats, path=str(out))
+
+
+def ensure(cfg: DataConfig, out: str | os.PathLike, progress: bool = True, verify: bool = True) -> store.Dataset:
+  """The dataset of `cfg` at `out`, generated if missing. An existing one must have been made from
+  `cfg`: a folder left by another preset, other overrides or an older default fails in one line
+  instead of silently feeding a run."""
+  out = pathlib.Path(out)
+  if not (out / store.META).exists():
+    generate(cfg, out, progress=progress)
+  ds = store.load(out, verify=verify)
+  want = json.loads(json.dumps(config_lib.to_dict(cfg)))
+  have = config_lib.fill_defaults(DataConfig, ds.meta["config"])
+  differ = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+  if differ:
+    raise KpnerfError(f"{out} holds a dataset made with other settings than asked for (differing: "
+                      f"{', '.join(differ)}); delete it or name another folder")
+  return ds
