@@ -28,9 +28,9 @@ from kpnerf_jax.data import store
 from kpnerf_jax.data.rollout import (batched_rollout, fixed_camera, make_frame_renderer,
                                      moving_cameras)
 from kpnerf_jax.envs.base import make_env
-from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.envs.camera import Camera, camera_to_world, intrinsics
 from kpnerf_jax.envs.raycast import raycaster as make_raycaster
+from kpnerf_jax.errors import KpnerfError
 
 PACKAGES = ("kpnerf-jax", "jax", "jaxlib", "flax", "mujoco", "mujoco-mjx", "numpy")
 
