@@ -5,8 +5,9 @@
 For each task: the multi-view dataset of the preset (generated if missing, under data/; one found
 there must have been made with the preset's settings), then train-render and eval-render of
 kpnerf, kpnerf_nolocal, nerf and nerf_lowdim (each resumes its run folder if it exists), then
-`table1.json` and `table1.md` in the paper's layout, with the paper's numbers beside ours. A table can be built over several calls: `--models` a subset, then
-`--include` the earlier table1.json (made with the same preset and overrides) to keep its rows.
+`table1.json` and `table1.md` in the paper's layout, with the paper's numbers beside ours. A
+table can be built over several calls: `--models` a subset, then `--include` the earlier
+table1.json (made with the same preset and overrides) to keep its rows.
 """
 
 from __future__ import annotations

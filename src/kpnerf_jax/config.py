@@ -190,6 +190,13 @@ def to_dict(cfg: Any) -> dict[str, Any]:
   return dataclasses.asdict(cfg)
 
 
+def differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+  """The dotted paths (`field.bf16`) at which two nested dicts, such as saved configs, differ."""
+  if isinstance(a, dict) and isinstance(b, dict):
+    return [d for k in sorted(set(a) | set(b)) for d in differences(a.get(k), b.get(k), f"{prefix}{k}.")]
+  return [] if a == b else [prefix[:-1]]
+
+
 def fill_defaults(cls: type, saved: dict[str, Any]) -> dict[str, Any]:
   """A saved `to_dict` output (as read back from JSON) with the fields it lacks, nested configs
   included, at `cls`'s defaults: a config saved before those fields existed. Keys `cls` no longer

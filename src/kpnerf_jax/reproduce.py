@@ -178,12 +178,13 @@ class Reproduction:
 
   # -- stages -----------------------------------------------------------------------------
   def stage_data(self) -> None:
+    from kpnerf_jax.data import store
     from kpnerf_jax.data.generate import ensure
 
     for task in self.tasks:
       for views, over in (("multi", self.data_over), ("single", self.single_over)):
         d = self.data_dir(task, views)
-        if not (d / "meta.json").exists():
+        if not (d / store.META).exists():
           self._check_budget(f"data {task} {views}")
         # A folder left by a call with other data settings is refused, not reused.
         ensure(config.data_config(task, self.preset, views, **over), d, progress=self.progress, verify=False)

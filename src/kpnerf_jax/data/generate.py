@@ -140,7 +140,7 @@ def ensure(cfg: DataConfig, out: str | os.PathLike, progress: bool = True, verif
   ds = store.load(out, verify=verify)
   want = json.loads(json.dumps(config_lib.to_dict(cfg)))
   have = config_lib.fill_defaults(DataConfig, ds.meta["config"])
-  differ = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+  differ = config_lib.differences(have, want)
   if differ:
     raise KpnerfError(f"{out} holds a dataset made with other settings than asked for (differing: "
                       f"{', '.join(differ)}); delete it or name another folder")

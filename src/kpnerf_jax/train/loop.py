@@ -18,15 +18,9 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from kpnerf_jax.config import fill_defaults
+from kpnerf_jax.config import differences, fill_defaults
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train import checkpoint as ckpt
-
-
-def _differences(a: Any, b: Any, prefix: str = "") -> list[str]:
-  if isinstance(a, dict) and isinstance(b, dict):
-    return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{prefix}{k}.")]
-  return [] if a == b else [prefix[:-1]]
 
 
 def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any] | None = None,
@@ -43,7 +37,7 @@ def check_run_folder(out: pathlib.Path, resume: bool, resolved: dict[str, Any] |
     if config_cls is not None and isinstance(saved.get("config"), dict):
       saved = {**saved, "config": fill_defaults(config_cls, saved["config"])}
     if saved != resolved:
-      changed = _differences(saved, resolved)
+      changed = differences(saved, resolved)
       shown = ", ".join(changed[:4]) + (f" and {len(changed) - 4} more" if len(changed) > 4 else "")
       raise KpnerfError(f"--resume: the config differs from the run's ({shown})")
   elif out.exists() and any(out.iterdir()):
