@@ -68,12 +68,14 @@ def _main(argv=None) -> None:
                  help="the median image that change rays are drawn against (every model alike)")
   p.add_argument("--keypoint-concentration", type=float,
                  help="weight of the squared-heatmap-spread loss (keypoint models only)")
+  p.add_argument("--num-keypoints", type=int, help="keypoints k of the keypoint models (default: the paper's 6)")
   p.add_argument("--include", nargs="*", default=[], help="earlier table1.json files whose rows to keep")
   p.add_argument("--export", nargs="*", default=[], help="models whose run folders to pack as .tar.gz into --out")
   args = p.parse_args(argv)
   over = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
                                 change_reference=args.change_reference,
-                                keypoint_concentration=args.keypoint_concentration).items() if v is not None}
+                                keypoint_concentration=args.keypoint_concentration,
+                                field_num_keypoints=args.num_keypoints).items() if v is not None}
   if args.bf16:
     over["field_bf16"] = True
   # Validated up front, before any data or include is read.

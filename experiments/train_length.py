@@ -129,6 +129,7 @@ def _main(argv=None) -> None:
   p.add_argument("--change-reference", choices=["episode", "dataset"], help="as train-render's (default episode)")
   p.add_argument("--keypoint-concentration", type=float,
                  help="as train-render's, for the keypoint models (default 0: off)")
+  p.add_argument("--num-keypoints", type=int, help="as train-render's, for the keypoint models (default 6)")
   p.add_argument("--max-frames", type=int, help="test frames per evaluation (evenly spaced)")
   p.add_argument("--runs", default="runs/train_length", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a PNG of the curves goes beside it)")
@@ -142,7 +143,8 @@ def _main(argv=None) -> None:
   over: dict[str, Any] = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup,
                                                  change_ray_fraction=args.change_ray_fraction,
                                                  change_reference=args.change_reference,
-                                                 keypoint_concentration=args.keypoint_concentration).items()
+                                                 keypoint_concentration=args.keypoint_concentration,
+                                                 field_num_keypoints=args.num_keypoints).items()
                               if v is not None}
   if args.bf16:
     over["field_bf16"] = True

@@ -188,9 +188,18 @@ def test_config_checks():
       render_config(model, "tiny", keypoint_concentration=0.01)
   assert render_config("kpnerf_nolocal", "tiny", keypoint_separation=0.1).keypoint_separation == 0.1
   # Overrides meant for every model keep the keypoint losses for the keypoint models only.
-  over = {"steps": 20, "keypoint_concentration": 0.01}
+  over = {"steps": 20, "keypoint_concentration": 0.01, "field_num_keypoints": 12}
   assert config.model_overrides("nerf", over) == {"steps": 20}
   assert config.model_overrides("kpnerf", over) == over
+  assert config.shared_render_config("nerf", "tiny", over) == render_config("nerf", "tiny", steps=20)
+  assert config.shared_render_config("kpnerf_nolocal", "tiny", over).field.num_keypoints == 12
+  with pytest.raises(KpnerfError, match="num-keypoints counts keypoints; model nerf has none"):
+    render_config("nerf", "tiny", field_num_keypoints=12)
+  for bad in (0, 2.5):
+    with pytest.raises(KpnerfError, match="num-keypoints must be a positive integer"):
+      render_config("kpnerf", "tiny", field_num_keypoints=bad)
+  with pytest.raises(KpnerfError, match="num-keypoints must be a positive integer"):  # even where dropped
+    config.shared_render_config("nerf", "tiny", {"field_num_keypoints": 0})
   with pytest.raises(KpnerfError, match="one stride per conv layer"):
     render_config("kpnerf", "tiny", field_encoder_features=(32, 32, 64, 64, 64))
   with pytest.raises(KpnerfError, match="unknown preset"):

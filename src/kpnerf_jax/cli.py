@@ -83,6 +83,8 @@ def cmd_train_render(args) -> int:
               change_reference=args.change_reference,
               keypoint_separation=args.keypoint_separation,
               keypoint_concentration=args.keypoint_concentration)
+  if args.num_keypoints is not None:
+    over["field_num_keypoints"] = args.num_keypoints
   if args.bf16:
     over["field_bf16"] = True
   if args.distributed:  # several hosts: coordinator and process ids from the environment
@@ -228,7 +230,8 @@ def cmd_reproduce(args) -> int:
 
   pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
   render = pick(steps=args.render_steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
-                change_reference=args.change_reference, keypoint_concentration=args.keypoint_concentration)
+                change_reference=args.change_reference, keypoint_concentration=args.keypoint_concentration,
+                field_num_keypoints=args.num_keypoints)
   if args.bf16:
     render["field_bf16"] = True
   rep = Reproduction(args.out, args.preset, tasks=args.tasks, budget_s=args.budget_s, render_over=render,
@@ -294,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
   t.add_argument("--keypoint-concentration", type=float,
                  help="weight of a loss on the squared heatmap spread (one place per keypoint)")
+  t.add_argument("--num-keypoints", type=int, help="keypoints k of a keypoint model (the paper's: 6)")
   t.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the field")
   t.add_argument("--seed", type=int, help="random seed")
   t.add_argument("--out", help="run folder (default runs/<env>_<model>_<preset>)")
@@ -428,6 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
                  help="train-render: the median image that change rays are drawn against (every model alike)")
   r.add_argument("--keypoint-concentration", type=float,
                  help="train-render: weight of the squared-heatmap-spread loss (keypoint models)")
+  r.add_argument("--num-keypoints", type=int, help="train-render: keypoints k of the keypoint models (paper: 6)")
   r.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the fields")
   r.add_argument("--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)")
   r.add_argument("--dyn-steps", type=int, help="train-dyn steps")

@@ -276,20 +276,29 @@ RENDER_PRESETS: dict[str, dict[str, Any]] = {
 
 # Auxiliary losses on keypoints: they act on the keypoint models only.
 KEYPOINT_LOSSES = ("keypoint_separation", "keypoint_concentration")
+# Overrides that only a model with keypoints has a use for: its losses and the keypoint count k.
+KEYPOINT_SETTINGS = KEYPOINT_LOSSES + ("field_num_keypoints",)
 
 
 def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
-  """`overrides` meant for several models, less the keypoint losses where `model` has no
-  keypoints, so a NeRF run's config is the same with or without them."""
+  """`overrides` meant for several models, less the keypoint settings (losses, k) where `model`
+  has no keypoints, so a NeRF run's config is the same with or without them."""
   from kpnerf_jax.models.scene import KEYPOINT_MODELS
 
-  return {k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_LOSSES}
+  return {k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_SETTINGS}
 
 
 def shared_render_config(model: str, preset: str, overrides: dict[str, Any]) -> RenderTrainConfig:
   """`render_config` of `model` under `overrides` given to several models at once (reproduce,
   table1.py, train_length.py): the keypoint losses reach the keypoint models only."""
+  if "field_num_keypoints" in overrides:  # checked even for a model that drops it
+    _check_num_keypoints(overrides["field_num_keypoints"])
   return render_config(model, preset, **model_overrides(model, overrides))
+
+
+def _check_num_keypoints(k: Any) -> None:
+  if not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
+    raise KpnerfError(f"--num-keypoints must be a positive integer, got {k!r}")
 
 
 def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderTrainConfig:
@@ -302,6 +311,11 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
     raise KpnerfError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
   base = RenderTrainConfig(**RENDER_PRESETS[preset])
   field_over = {k[len("field_"):]: overrides.pop(k) for k in list(overrides) if k.startswith("field_")}
+  if "num_keypoints" in field_over:
+    if model not in KEYPOINT_MODELS:
+      raise KpnerfError(f"--num-keypoints counts keypoints; model {model} has none "
+                        f"(keypoint models: {', '.join(KEYPOINT_MODELS)})")
+    _check_num_keypoints(field_over["num_keypoints"])
   cfg = replace(base, **overrides)
   cfg = dataclasses.replace(cfg, field=replace(cfg.field, model=model, **field_over))
   _check_training(cfg, ("steps", "frames_per_step", "rays_per_frame", "eval_chunk"))
