@@ -82,9 +82,7 @@ def cmd_train_render(args) -> int:
               fixed_ray_fraction=args.fixed_ray_fraction, change_ray_fraction=args.change_ray_fraction,
               change_reference=args.change_reference,
               keypoint_separation=args.keypoint_separation,
-              keypoint_concentration=args.keypoint_concentration)
-  if args.num_keypoints is not None:
-    over["field_num_keypoints"] = args.num_keypoints
+              keypoint_concentration=args.keypoint_concentration, field_num_keypoints=args.num_keypoints)
   if args.bf16:
     over["field_bf16"] = True
   if args.distributed:  # several hosts: coordinator and process ids from the environment

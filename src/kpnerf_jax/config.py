@@ -290,15 +290,13 @@ def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
 
 def shared_render_config(model: str, preset: str, overrides: dict[str, Any]) -> RenderTrainConfig:
   """`render_config` of `model` under `overrides` given to several models at once (reproduce,
-  table1.py, train_length.py): the keypoint losses reach the keypoint models only."""
-  if "field_num_keypoints" in overrides:  # checked even for a model that drops it
-    _check_num_keypoints(overrides["field_num_keypoints"])
+  table1.py, train_length.py): the keypoint settings reach the keypoint models only, and are
+  checked even where they are dropped."""
+  from kpnerf_jax.models.scene import KEYPOINT_MODELS
+
+  if model not in KEYPOINT_MODELS and any(overrides.get(k) is not None for k in KEYPOINT_SETTINGS):
+    render_config(KEYPOINT_MODELS[0], preset, **overrides)
   return render_config(model, preset, **model_overrides(model, overrides))
-
-
-def _check_num_keypoints(k: Any) -> None:
-  if not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
-    raise KpnerfError(f"--num-keypoints must be a positive integer, got {k!r}")
 
 
 def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderTrainConfig:
@@ -311,11 +309,13 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
     raise KpnerfError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
   base = RenderTrainConfig(**RENDER_PRESETS[preset])
   field_over = {k[len("field_"):]: overrides.pop(k) for k in list(overrides) if k.startswith("field_")}
-  if "num_keypoints" in field_over:
+  k = field_over.get("num_keypoints")
+  if k is not None:
     if model not in KEYPOINT_MODELS:
       raise KpnerfError(f"--num-keypoints counts keypoints; model {model} has none "
                         f"(keypoint models: {', '.join(KEYPOINT_MODELS)})")
-    _check_num_keypoints(field_over["num_keypoints"])
+    if not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
+      raise KpnerfError(f"--num-keypoints must be a positive integer, got {k!r}")
   cfg = replace(base, **overrides)
   cfg = dataclasses.replace(cfg, field=replace(cfg.field, model=model, **field_over))
   _check_training(cfg, ("steps", "frames_per_step", "rays_per_frame", "eval_chunk"))
