@@ -77,3 +77,11 @@ def tiny_dataset(tmp_path_factory, tiny_data_cfg):
   out = tmp_path_factory.mktemp("data") / "block"
   meta = generate(tiny_data_cfg, out, progress=False)
   return out, meta
+
+
+@pytest.fixture(scope="session")
+def single_door_dataset(tmp_path_factory):
+  """A tiny single-view door dataset (fixed camera only): (path, meta)."""
+  out = tmp_path_factory.mktemp("data") / "door_single"
+  meta = generate(data_config("door", "tiny", views="single", episodes=4, steps=24, size=16), out, progress=False)
+  return out, meta

@@ -105,10 +105,9 @@ def test_hidden_geoms_leave_the_images_not_the_physics(tmp_path, tiny_dataset, c
   assert not (tmp_path / "bad").exists()
 
 
-def test_single_view_door_dataset_moves_the_door(tmp_path):
-  cfg = data_config("door", "tiny", views="single", episodes=4, steps=24, size=16)
-  meta = generate(cfg, tmp_path / "door", progress=False)
-  ds = load_dataset(tmp_path / "door")
+def test_single_view_door_dataset_moves_the_door(single_door_dataset):
+  path, meta = single_door_dataset
+  ds = load_dataset(path)
   assert "moving_rgb" not in ds.arrays and "door_angle" in ds.arrays
   assert "moving" not in meta["cameras"]
   assert meta["stats"]["moving_fraction"] > 0.05

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from kpnerf_jax import KpnerfError, config, data_config, generate
+from kpnerf_jax import KpnerfError, config
 from kpnerf_jax.cli import main
 from kpnerf_jax.config import render_config
 from kpnerf_jax.train import checkpoint as ckpt
@@ -216,11 +216,11 @@ def test_eval_render_bad_input(trained, tiny_dataset, tmp_path, capsys):
   assert not (tmp_path / "e.json").exists()
 
 
-def test_single_view_data_is_refused(tmp_path, capsys):
-  single = tmp_path / "single"
-  generate(data_config("block", "tiny", views="single", episodes=3, steps=2, size=16), single, progress=False)
-  assert main(["train-render", "--data", str(single), "--out", str(tmp_path / "r"), "--quiet"]) == 2
+def test_single_view_data_is_refused(single_door_dataset, tmp_path, capsys):
+  single, _ = single_door_dataset
+  assert main(["train-render", "--env", "door", "--data", str(single), "--out", str(tmp_path / "r"), "--quiet"]) == 2
   assert "single-view dataset" in capsys.readouterr().err
+  assert not (tmp_path / "r").exists()
 
 
 def test_change_masks_find_what_moved():
