@@ -636,3 +636,28 @@ def test_train_vae_bad_input(vae_run, tiny_dataset, tmp_path, capsys):
   for name in ("none", "zero", "lat", "pre"):
     assert not (tmp_path / name).exists(), name
   assert [r["step"] for r in ckpt.read_metrics(vae_run)][-1] == 60  # the refused calls left the run alone
+
+
+def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms():
+  """oracle_keypoints' z is the world positions of env.tracked at each observed state (against
+  MuJoCo C kinematics of the same qpos); z_g is the goal image's state (the target block on the
+  goal, the other block where it was, the hand moved rigidly to home), and the cost it records
+  is eq. (9) between them."""
+  from kpnerf_jax.eval.render_eval import geom_poses_from_qpos
+
+  env = make_env("block")
+  cfg = mpc_config("tiny", trials=2, steps=2, oracle_population=4, oracle_iterations=1, cem_horizon=2,
+                   cem_elites=2)
+  out, _ = run_trials(env, load_method("oracle_keypoints", None, None, None), cfg, 16, RenderConfig())
+  traj = out["traj"]
+  observed = np.concatenate([out["qpos0"][:, None], traj["qpos"][:, :-1]], axis=1)  # before each action
+  xpos, _ = geom_poses_from_qpos(env, observed.reshape(-1, observed.shape[-1]))
+  z = xpos[:, env.tracked_geoms].reshape(2, 2, 9)
+  np.testing.assert_allclose(traj["z"], z, atol=1e-5)
+  assert np.abs(np.diff(traj["z"], axis=1)).max() > 1e-4  # the hand moved: the states differ
+  goal, z0 = out["z_goal"].reshape(2, 3, 3), z[:, 0].reshape(2, 3, 3)
+  np.testing.assert_allclose(goal[:, 1, :2], out["goal"][:, :2], atol=1e-5)
+  np.testing.assert_allclose(goal[:, 2], z0[:, 2], atol=1e-5)
+  np.testing.assert_allclose(goal[:, 0] - z0[:, 0], np.asarray(env.cfg.home) - out["qpos0"][:, env.hand_qadr], atol=1e-5)
+  np.testing.assert_allclose(traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5)
+  assert np.isfinite(traj["plan_cost"]).all() and (traj["plan_cost"] > 0).all()

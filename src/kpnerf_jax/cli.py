@@ -12,6 +12,7 @@ from typing import Sequence
 
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
+from kpnerf_jax.config import FIGURE7_METHODS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -199,7 +200,7 @@ def cmd_eval_mpc(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.control.mpc import evaluate_mpc
 
-  oracle = args.method == "oracle"  # the oracle has its own (smaller) sample budget
+  oracle = args.method in ("oracle", "oracle_keypoints")  # the oracles have their own (smaller) sample budget
   cfg = config.mpc_config(args.preset, trials=args.trials, steps=args.steps, seed=args.seed,
                           cem_population=None if oracle else args.population,
                           cem_iterations=None if oracle else args.iterations,
@@ -390,7 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "dynamics with the cost of eq. (9) -> the first action in MJX. Writes JSON and a "
                      "Figure-6 rollout GIF beside it.")
   m.add_argument("--env", default="block", help="task: block or door")
-  m.add_argument("--method", default="kpnerf", help="kpnerf | nerf | vae | oracle | random")
+  m.add_argument("--method", default="kpnerf", help="kpnerf | nerf | vae | oracle | random | oracle_keypoints (CEM on MJX with eq. (9) on the true "
+                      "positions of the hand and objects: perfect keypoints under the image-goal protocol)")
   m.add_argument("--run", help="train-render run (kpnerf, nerf) or train-vae run (vae)")
   m.add_argument("--dyn", help="train-dyn run on that run's representation")
   m.add_argument("--data", required=True, help="a dataset of the task (sets image size and renderer)")
@@ -398,8 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
   m.add_argument("--trials", type=int, help="trials, all batched (default: the preset's)")
   m.add_argument("--steps", type=int, help="control steps per trial")
   m.add_argument("--seed", type=int, help="random seed; same seed, same result")
-  m.add_argument("--population", type=int, help="CEM population (for the oracle: its own, default 16/64)")
-  m.add_argument("--iterations", type=int, help="CEM iterations (for the oracle: its own)")
+  m.add_argument("--population", type=int, help="CEM population (for the oracles: their own, default 16/64)")
+  m.add_argument("--iterations", type=int, help="CEM iterations (for the oracles: their own)")
   m.add_argument("--horizon", type=int, help="CEM planning horizon")
   m.add_argument("--cost", help="eq. (9) summed over the horizon (sum) or at its end (final)")
   m.add_argument("--goal-hand", help="the hand in the goal image: home (default) or push_end (where a "
@@ -418,8 +420,8 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--tasks", nargs="+", default=["block", "door"], help="tasks")
   r.add_argument("--models", nargs="+", default=["nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf"],
                  help="table1: the fields to train and evaluate")
-  r.add_argument("--methods", nargs="+", default=["kpnerf", "nerf", "vae", "oracle", "random"],
-                 help="figure7: the MPC methods, in this order")
+  r.add_argument("--methods", nargs="+", default=list(FIGURE7_METHODS),
+                 help="figure7: the MPC methods, in this order (oracle_keypoints too, if named)")
   r.add_argument("--budget-s", type=float, help="start no new piece of work after this many seconds")
   r.add_argument("--episodes", type=int, help="multi-view episodes per task (default: the preset's)")
   r.add_argument("--single-episodes", type=int, help="single-view episodes per task (default: the preset's)")

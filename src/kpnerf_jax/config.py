@@ -457,7 +457,8 @@ class MPCConfig:
   trials: int = 4
   steps: int = 10  # control steps per trial
   seed: int = 0
-  # The oracle plans with the MJX simulator itself: fewer samples keep it affordable.
+  # The oracles (oracle, oracle_keypoints) plan with the MJX simulator itself: fewer samples keep
+  # them affordable.
   oracle_population: int = 16
   oracle_iterations: int = 2
   oracle_reach_weight: float = 0.1  # its cost adds this x (hand to object distance)^2
@@ -472,7 +473,8 @@ MPC_PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(trials=100, steps=40, oracle_population=64, oracle_iterations=3,
                   cem=CEMConfig(population=256, elites=25, iterations=4, horizon=10)),
 }
-MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")
+MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random", "oracle_keypoints")
+FIGURE7_METHODS = MPC_METHODS[:5]  # the paper's Figure 7 and our two bounds; oracle_keypoints is a diagnostic
 GOAL_HANDS = ("home", "push_end")
 
 

@@ -3,7 +3,8 @@
     data     multi-view (200 x 50) and single-view (1,000 x 50) datasets of both tasks
     table1   the four fields trained and evaluated on both tasks (Table I, Fig. 3)
     figure4  F_dyn on kpnerf keypoints and nerf embeddings; video prediction (Figs. 4-5)
-    figure7  the VAE and its dynamics; MPC for kpnerf, nerf, vae, oracle, random (Figs. 6-7)
+    figure7  the VAE and its dynamics; MPC for kpnerf, nerf, vae, oracle, random (Figs. 6-7;
+             oracle_keypoints too, if named in --methods)
 
 Everything lands in OUT: data/, runs/ (render, dyn, vae run folders), results/ (JSON, tables,
 pictures) and results/stages.json (what each stage did and how long it took). A stage skips
@@ -34,7 +35,7 @@ PAPER_TABLE1 = {
     "nerf_lowdim": ((18.30, 0.0154), (23.00, 0.0050)), "nerf": ((20.42, 0.0095), (23.19, 0.0050)),
     "kpnerf_nolocal": ((12.86, 0.0524), (12.99, 0.0512)), "kpnerf": ((22.85, 0.0054), (23.65, 0.0045))}
 VIDEO_REPS = ("kpnerf", "nerf")
-MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")
+MPC_METHODS, FIGURE7_METHODS = config.MPC_METHODS, config.FIGURE7_METHODS
 
 
 class OutOfBudget(Exception):
@@ -111,7 +112,7 @@ class Reproduction:
                budget_s: float | None = None, render_over: dict | None = None, dyn_over: dict | None = None,
                vae_over: dict | None = None, mpc_over: dict | None = None, data_over: dict | None = None,
                single_over: dict | None = None, max_eval_frames: int | None = 200, video_episodes: int | None = None,
-               horizon: int | None = None, models=MODELS, methods=MPC_METHODS, progress: bool = True):
+               horizon: int | None = None, models=MODELS, methods=FIGURE7_METHODS, progress: bool = True):
     self.out = pathlib.Path(out)
     self.preset, self.tasks, self.budget_s = preset, tuple(tasks), budget_s
     self.render_over, self.dyn_over, self.vae_over = render_over or {}, dyn_over or {}, vae_over or {}

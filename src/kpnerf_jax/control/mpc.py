@@ -12,7 +12,10 @@ results one by one would.
 
 Methods: `kpnerf`, `nerf` (a train-render run and its train-dyn model), `vae` (a train-vae run
 and its train-dyn model), `oracle` (CEM with the MJX simulator itself as the model and the
-ground-truth cost error^2 + w * |hand - object|^2: an upper bound that shows the planner works)
+ground-truth cost error^2 + w * |hand - object|^2: an upper bound that shows the planner works),
+`oracle_keypoints` (CEM on MJX with the cost of eq. (9) on perfect keypoints: z is the true
+positions of the env's `tracked` geoms, z_g the same in the goal image's state; what the image-goal
+protocol gives a keypoint representation that binds to every moving body and a perfect model)
 and `random` (uniform random actions: a lower bound).
 """
 
@@ -39,6 +42,7 @@ from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.models.dynamics import rollout
 
 LEARNED = ("kpnerf", "nerf", "vae")
+SIMULATED = ("oracle", "oracle_keypoints", "random")  # no learned parts: nothing to load
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,10 +60,10 @@ class Method:
 
 def load_method(name: str, run: str | None, dyn: str | None, ds: store.Dataset) -> Method:
   """A method by name; the learned ones need `run` (render or VAE run) and `dyn`."""
-  if name in ("oracle", "random"):
+  if name in SIMULATED:
     return Method(name)
   if name not in LEARNED:
-    raise KpnerfError(f"unknown method {name!r}; choose one of kpnerf, nerf, vae, oracle, random")
+    raise KpnerfError(f"unknown method {name!r}; choose one of {', '.join(LEARNED + SIMULATED)}")
   if not run or not dyn:
     raise KpnerfError(f"method {name} needs --run and --dyn")
   from kpnerf_jax.train.dynamics import check_dyn_matches, load_dyn, load_encoder
@@ -108,21 +112,42 @@ def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> C
     _, per_step = jax.lax.scan(body, state, actions)
     return _horizon_cost(per_step, c.cost)
 
+  def true_keypoints(state):  # oracle_keypoints' z: the tracked geoms' world positions, flattened
+    return env.tracked_positions(state.data).reshape(-1)
+
+  def keypoint_cost(state, z_goal, actions):  # eq. (9) on true keypoints, rolled out in MJX
+    def body(s, a):
+      s = env.step(s, a)
+      return s, jnp.sum((true_keypoints(s) - z_goal) ** 2)
+
+    _, per_step = jax.lax.scan(body, state, actions)
+    return _horizon_cost(per_step, c.cost)
+
+  def represent(params, state, image=None):  # z of `state` (whose fixed-camera image is `image`, if given)
+    if method.encode:
+      return method.encode(params, observe(state) if image is None else image)
+    return true_keypoints(state) if method.name == "oracle_keypoints" else jnp.zeros((1,))
+
   def trial(params, key):
     k_reset, k_goal, k_loop = jax.random.split(key, 3)
     state0 = env.reset(k_reset)
     goal = env.sample_goal(k_goal, state0)
     goal_hand = env.push_end_hand(state0, goal) if cfg.goal_hand == "push_end" else jnp.asarray(env.cfg.home)
-    goal_image = observe(env.goal_state(state0, goal, goal_hand))
-    z_goal = method.encode(params, goal_image) if method.encode else jnp.zeros((1,))
+    goal_state = env.goal_state(state0, goal, goal_hand)
+    goal_image = observe(goal_state)
+    z_goal = represent(params, goal_state, goal_image)
 
     def body(carry, k):
       state, mean = carry
-      z = method.encode(params, observe(state)) if method.encode else jnp.zeros((1,))
+      z = represent(params, state)
       if method.name == "random":
         action, plan_cost, mean_next = jax.random.uniform(k, (3,), minval=c.low, maxval=c.high), jnp.zeros(()), mean
       elif method.name == "oracle":
         plan = cem(lambda a: oracle_cost(state, goal, a), k, mean, c, cfg.oracle_population, cfg.oracle_iterations)
+        action, plan_cost, mean_next = plan.mean[0], plan.mean_cost, warm_start(plan.mean)
+      elif method.name == "oracle_keypoints":
+        plan = cem(lambda a: keypoint_cost(state, z_goal, a), k, mean, c, cfg.oracle_population,
+                   cfg.oracle_iterations)
         action, plan_cost, mean_next = plan.mean[0], plan.mean_cost, warm_start(plan.mean)
       else:
         def cost(a):

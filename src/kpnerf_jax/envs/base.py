@@ -40,6 +40,10 @@ class Env(abc.ABC):
 
   name: str = ""
   xml: str = ""
+  # The moving geoms whose world positions stand for the scene's state: the bodies that the
+  # keypoint-binding measure compares keypoints with, and the "keypoints" of the oracle_keypoints
+  # MPC method.
+  tracked: tuple[str, ...] = ()
 
   def __init__(self, cfg: EnvConfig):
     self.cfg = cfg
@@ -51,6 +55,7 @@ class Env(abc.ABC):
     self.hand_dofadr = np.array([self.mj_model.joint(n).dofadr[0] for n in ("hand_x", "hand_y", "hand_z")])
     self.hand_low = jnp.asarray(cfg.hand_low, jnp.float32)
     self.hand_high = jnp.asarray(cfg.hand_high, jnp.float32)
+    self.tracked_geoms = np.array([self.mj_model.geom(n).id for n in self.tracked], np.int32)
 
   # -- physics -----------------------------------------------------------------------------
   def _make_state(self, qpos: jax.Array, setpoint: jax.Array) -> State:
@@ -81,6 +86,11 @@ class Env(abc.ABC):
 
   def hand_pos(self, data: Any) -> jax.Array:
     return data.qpos[self.hand_qadr]
+
+  def tracked_positions(self, data: Any) -> jax.Array:
+    """World positions (len(tracked), 3) of the `tracked` geoms at `data.qpos`. Kinematics runs
+    again: after `step`, `data.geom_xpos` still holds the poses from before the last substep."""
+    return mjx.kinematics(self.mjx_model, data).geom_xpos[self.tracked_geoms]
 
   def set_configuration(self, state: State, qpos: jax.Array) -> State:
     """`state` moved to joint positions `qpos`, at rest, with the set point on the hand."""

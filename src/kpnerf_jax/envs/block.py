@@ -27,6 +27,7 @@ def _spread(key: jax.Array, anchor: jax.Array, lo: float, hi: float, gap: float)
 class BlockEnv(Env):
   name = "block"
   xml = "block.xml"
+  tracked = ("hand", "block_target", "block_other")
 
   def __init__(self, cfg):
     super().__init__(cfg)

@@ -18,6 +18,7 @@ HAND_GAP = 0.03  # a push-end hand stands this far in front of the panel's face
 class DoorEnv(Env):
   name = "door"
   xml = "door.xml"
+  tracked = ("hand", "door_panel", "door_handle")
 
   def __init__(self, cfg):
     super().__init__(cfg)

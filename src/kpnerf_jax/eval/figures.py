@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kpnerf_jax.data.store import Dataset  # noqa: E402
+from kpnerf_jax.config import MPC_METHODS  # noqa: E402
 from kpnerf_jax.errors import KpnerfError  # noqa: E402
 
 
@@ -226,8 +227,7 @@ def success_bars(results: dict[str, dict[str, dict]], out: str | os.PathLike = "
   success_rate and success_ci95."""
   tasks = list(results)
   methods = sorted({m for t in tasks for m in results[t]},
-                   key=lambda m: ("kpnerf", "nerf", "vae", "oracle", "random").index(m) if m in
-                   ("kpnerf", "nerf", "vae", "oracle", "random") else 99)
+                   key=lambda m: MPC_METHODS.index(m) if m in MPC_METHODS else 99)
   fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
   for ax, task in zip(axes[0], tasks):
     x = np.arange(len(methods))

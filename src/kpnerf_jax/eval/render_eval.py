@@ -33,9 +33,6 @@ from kpnerf_jax.render.rays import make_rays
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train.render import load_run
 
-TRACKED = {"block": ("hand", "block_target", "block_other"), "door": ("hand", "door_panel", "door_handle")}
-
-
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """World geom positions (N, G, 3) and rotations (N, G, 3, 3) by MuJoCo C kinematics."""
   m = env.mj_model
@@ -164,8 +161,7 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
       "render_seconds": render_s, "rays_per_s": idx.size * S * S / max(render_s, 1e-9)}
 
   if cfg.field.model in KEYPOINT_MODELS:
-    names = list(TRACKED[task])
-    gid = [env.mj_model.geom(n).id for n in names]
+    names, gid = list(env.tracked), env.tracked_geoms
     bodies = geom_xpos[:, gid]
     result["keypoint_binding"] = metrics.keypoint_binding(enc["keypoints"], bodies, ds["episode"][idx], names)
     # Heatmap spread (0 for a delta, 0.408 uniform): a large one means the keypoint is the mean of
