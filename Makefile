@@ -36,7 +36,7 @@ help:
 	@echo "make train-dyn ENV=block REP=kpnerf|nerf|vae PRESET=tiny|paper   F_dyn on the single-view data"
 	@echo "make eval-video ENV=block REP=kpnerf PRESET=tiny   video-prediction PSNR per step (Fig. 4-5)"
 	@echo "make train-vae ENV=block PRESET=tiny   the 2-D VAE baseline"
-	@echo "make eval-mpc ENV=block METHOD=kpnerf|nerf|vae|oracle|random PRESET=tiny   image-goal MPC (Fig. 7)"
+	@echo "make eval-mpc ENV=block METHOD=kpnerf|nerf|vae|oracle|random|oracle_keypoints PRESET=tiny   image-goal MPC (Fig. 7)"
 	@echo "make figure4 / make figure7 PRESET=tiny|paper   -> experiments/results/figure4.*, figure7.*"
 	@echo "make reproduce       every stage of the paper on one GPU (resumable) -> runs/reproduce"
 	@echo "make wheelhouse PY_WHEELS=3.12   wheels an offline GPU host needs beyond its jax stack"

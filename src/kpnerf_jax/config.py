@@ -474,7 +474,7 @@ MPC_PRESETS: dict[str, dict[str, Any]] = {
                   cem=CEMConfig(population=256, elites=25, iterations=4, horizon=10)),
 }
 MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random", "oracle_keypoints")
-FIGURE7_METHODS = MPC_METHODS[:5]  # the paper's Figure 7 and our two bounds; oracle_keypoints is a diagnostic
+FIGURE7_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")  # the paper's Figure 7 and two bounds; not the diagnostic
 GOAL_HANDS = ("home", "push_end")
 
 

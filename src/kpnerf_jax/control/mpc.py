@@ -128,6 +128,9 @@ def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> C
       return method.encode(params, observe(state) if image is None else image)
     return true_keypoints(state) if method.name == "oracle_keypoints" else jnp.zeros((1,))
 
+  if method.name == "oracle_keypoints" and not len(env.tracked):
+    raise KpnerfError(f"oracle_keypoints needs the tracked geoms of the {env.name} task; its Env lists none")
+
   def trial(params, key):
     k_reset, k_goal, k_loop = jax.random.split(key, 3)
     state0 = env.reset(k_reset)
@@ -216,7 +219,7 @@ def _diagnostics(env: Env, out: dict[str, Any]) -> dict[str, Any]:
   d = {"hand_path_m_mean": float(np.linalg.norm(np.diff(hand, axis=1), axis=-1).sum(1).mean()),
        "hand_to_goal_image_pose_m": [float(x) for x in np.linalg.norm(hand - pose, axis=-1).mean(0)],
        "action_abs_mean": float(np.abs(np.asarray(traj["action"])).mean())}
-  if np.any(lat):  # learned methods: the cost they plan with, at the states they reached
+  if np.any(lat):  # methods with a representation (learned, oracle_keypoints): their eq.-(9) cost at the states reached
     d["representation_cost_relative"] = [float(x) for x in (lat / first).mean(0)]
   return d
 
