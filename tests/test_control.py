@@ -658,6 +658,7 @@ def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms()
   goal, z0 = out["z_goal"].reshape(2, 3, 3), z[:, 0].reshape(2, 3, 3)
   np.testing.assert_allclose(goal[:, 1, :2], out["goal"][:, :2], atol=1e-5)
   np.testing.assert_allclose(goal[:, 2], z0[:, 2], atol=1e-5)
-  np.testing.assert_allclose(goal[:, 0] - z0[:, 0], np.asarray(env.cfg.home) - out["qpos0"][:, env.hand_qadr], atol=1e-5)
+  np.testing.assert_allclose(goal[:, 0] - z0[:, 0], np.asarray(env.cfg.home) - out["qpos0"][:, env.hand_qadr],
+                             atol=1e-5)
   np.testing.assert_allclose(traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5)
   assert np.isfinite(traj["plan_cost"]).all() and (traj["plan_cost"] > 0).all()

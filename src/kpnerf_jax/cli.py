@@ -198,9 +198,9 @@ def cmd_train_vae(args) -> int:
 
 def cmd_eval_mpc(args) -> int:
   from kpnerf_jax import config
-  from kpnerf_jax.control.mpc import evaluate_mpc
+  from kpnerf_jax.control.mpc import ORACLES, evaluate_mpc
 
-  oracle = args.method in ("oracle", "oracle_keypoints")  # the oracles have their own (smaller) sample budget
+  oracle = args.method in ORACLES  # the oracles have their own (smaller) sample budget
   cfg = config.mpc_config(args.preset, trials=args.trials, steps=args.steps, seed=args.seed,
                           cem_population=None if oracle else args.population,
                           cem_iterations=None if oracle else args.iterations,
@@ -391,8 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "dynamics with the cost of eq. (9) -> the first action in MJX. Writes JSON and a "
                      "Figure-6 rollout GIF beside it.")
   m.add_argument("--env", default="block", help="task: block or door")
-  m.add_argument("--method", default="kpnerf", help="kpnerf | nerf | vae | oracle | random | oracle_keypoints (CEM on MJX with eq. (9) on the true "
-                      "positions of the hand and objects: perfect keypoints under the image-goal protocol)")
+  m.add_argument("--method", default="kpnerf",
+                 help="kpnerf | nerf | vae | oracle | random | oracle_keypoints (CEM on MJX with eq. (9) on "
+                      "the true positions of the hand and objects: perfect keypoints under the image-goal protocol)")
   m.add_argument("--run", help="train-render run (kpnerf, nerf) or train-vae run (vae)")
   m.add_argument("--dyn", help="train-dyn run on that run's representation")
   m.add_argument("--data", required=True, help="a dataset of the task (sets image size and renderer)")

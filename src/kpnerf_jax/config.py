@@ -474,7 +474,8 @@ MPC_PRESETS: dict[str, dict[str, Any]] = {
                   cem=CEMConfig(population=256, elites=25, iterations=4, horizon=10)),
 }
 MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random", "oracle_keypoints")
-FIGURE7_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")  # the paper's Figure 7 and two bounds; not the diagnostic
+# Figure 7: the paper's methods and our two bounds (not the oracle_keypoints diagnostic).
+FIGURE7_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")
 GOAL_HANDS = ("home", "push_end")
 
 

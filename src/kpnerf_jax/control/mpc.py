@@ -42,7 +42,8 @@ from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.models.dynamics import rollout
 
 LEARNED = ("kpnerf", "nerf", "vae")
-SIMULATED = ("oracle", "oracle_keypoints", "random")  # no learned parts: nothing to load
+ORACLES = ("oracle", "oracle_keypoints")  # CEM with MJX as the model, on their own sample budget
+SIMULATED = ORACLES + ("random",)  # no learned parts: nothing to load
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,28 +103,25 @@ def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> C
   c = cfg.cem
   H = c.horizon
 
-  def oracle_cost(state, goal, actions):
-    def body(s, a):
-      s = env.step(s, a)
-      err = env.success(s, goal)["error"]
-      reach = jnp.sum((s.truth["hand_pos"] - env.reach_point(s)) ** 2)
-      return s, err ** 2 + cfg.oracle_reach_weight * reach
-
-    _, per_step = jax.lax.scan(body, state, actions)
-    return _horizon_cost(per_step, c.cost)
-
   def true_keypoints(state):  # oracle_keypoints' z: the tracked geoms' world positions, flattened
     return env.tracked_positions(state.data).reshape(-1)
 
-  def keypoint_cost(state, z_goal, actions):  # eq. (9) on true keypoints, rolled out in MJX
+  def oracle_step_cost(s, goal, z_goal):
+    if method.name == "oracle_keypoints":  # eq. (9) on true keypoints
+      return jnp.sum((true_keypoints(s) - z_goal) ** 2)
+    err = env.success(s, goal)["error"]  # the true cost, with the hand drawn to the object
+    reach = jnp.sum((s.truth["hand_pos"] - env.reach_point(s)) ** 2)
+    return err ** 2 + cfg.oracle_reach_weight * reach
+
+  def oracle_cost(state, goal, z_goal, actions):  # the plan rolled out in MJX itself
     def body(s, a):
       s = env.step(s, a)
-      return s, jnp.sum((true_keypoints(s) - z_goal) ** 2)
+      return s, oracle_step_cost(s, goal, z_goal)
 
     _, per_step = jax.lax.scan(body, state, actions)
     return _horizon_cost(per_step, c.cost)
 
-  def represent(params, state, image=None):  # z of `state` (whose fixed-camera image is `image`, if given)
+  def represent(params, state, image=None):  # z of `state` (its fixed-camera image `image`, if given)
     if method.encode:
       return method.encode(params, observe(state) if image is None else image)
     return true_keypoints(state) if method.name == "oracle_keypoints" else jnp.zeros((1,))
@@ -145,11 +143,8 @@ def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> C
       z = represent(params, state)
       if method.name == "random":
         action, plan_cost, mean_next = jax.random.uniform(k, (3,), minval=c.low, maxval=c.high), jnp.zeros(()), mean
-      elif method.name == "oracle":
-        plan = cem(lambda a: oracle_cost(state, goal, a), k, mean, c, cfg.oracle_population, cfg.oracle_iterations)
-        action, plan_cost, mean_next = plan.mean[0], plan.mean_cost, warm_start(plan.mean)
-      elif method.name == "oracle_keypoints":
-        plan = cem(lambda a: keypoint_cost(state, z_goal, a), k, mean, c, cfg.oracle_population,
+      elif method.name in ORACLES:
+        plan = cem(lambda a: oracle_cost(state, goal, z_goal, a), k, mean, c, cfg.oracle_population,
                    cfg.oracle_iterations)
         action, plan_cost, mean_next = plan.mean[0], plan.mean_cost, warm_start(plan.mean)
       else:
@@ -219,7 +214,7 @@ def _diagnostics(env: Env, out: dict[str, Any]) -> dict[str, Any]:
   d = {"hand_path_m_mean": float(np.linalg.norm(np.diff(hand, axis=1), axis=-1).sum(1).mean()),
        "hand_to_goal_image_pose_m": [float(x) for x in np.linalg.norm(hand - pose, axis=-1).mean(0)],
        "action_abs_mean": float(np.abs(np.asarray(traj["action"])).mean())}
-  if np.any(lat):  # methods with a representation (learned, oracle_keypoints): their eq.-(9) cost at the states reached
+  if np.any(lat):  # methods with a representation (learned, oracle_keypoints): eq. (9) at the states reached
     d["representation_cost_relative"] = [float(x) for x in (lat / first).mean(0)]
   return d
 
