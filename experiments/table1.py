@@ -68,7 +68,8 @@ def _main(argv=None) -> None:
                  help="the median image that change rays are drawn against (every model alike)")
   p.add_argument("--keypoint-concentration", type=float,
                  help="weight of the squared-heatmap-spread loss (keypoint models only)")
-  p.add_argument("--num-keypoints", type=int, help="keypoints k of the keypoint models (default: the paper's 6)")
+  p.add_argument("--num-keypoints", type=int,
+                 help="keypoints k of the keypoint models (default: the paper's 6); nerf_lowdim gets a 3k-d embedding")
   p.add_argument("--include", nargs="*", default=[], help="earlier table1.json files whose rows to keep")
   p.add_argument("--export", nargs="*", default=[], help="models whose run folders to pack as .tar.gz into --out")
   args = p.parse_args(argv)

@@ -129,7 +129,8 @@ def _main(argv=None) -> None:
   p.add_argument("--change-reference", choices=["episode", "dataset"], help="as train-render's (default episode)")
   p.add_argument("--keypoint-concentration", type=float,
                  help="as train-render's, for the keypoint models (default 0: off)")
-  p.add_argument("--num-keypoints", type=int, help="as train-render's, for the keypoint models (default 6)")
+  p.add_argument("--num-keypoints", type=int,
+                 help="as train-render's, for the keypoint models (default 6); nerf_lowdim gets a 3k-d embedding")
   p.add_argument("--max-frames", type=int, help="test frames per evaluation (evenly spaced)")
   p.add_argument("--runs", default="runs/train_length", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a PNG of the curves goes beside it)")

@@ -193,6 +193,10 @@ def test_config_checks():
   assert config.model_overrides("kpnerf", over) == over
   assert config.shared_render_config("nerf", "tiny", over) == render_config("nerf", "tiny", steps=20)
   assert config.shared_render_config("kpnerf_nolocal", "tiny", over).field.num_keypoints == 12
+  # NeRF low dim keeps as many numbers as the keypoints: 3k.
+  assert config.shared_render_config("nerf_lowdim", "tiny", over).field.lowdim_embed == 36
+  assert config.shared_render_config("nerf_lowdim", "tiny", {"steps": 20}).field.lowdim_embed == 18
+  assert config.shared_render_config("nerf_lowdim", "tiny", over | {"field_lowdim_embed": 8}).field.lowdim_embed == 8
   with pytest.raises(KpnerfError, match="num-keypoints counts keypoints; model nerf has none"):
     render_config("nerf", "tiny", field_num_keypoints=12)
   for bad in (0, 2.5):

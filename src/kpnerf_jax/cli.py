@@ -433,7 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
                  help="train-render: the median image that change rays are drawn against (every model alike)")
   r.add_argument("--keypoint-concentration", type=float,
                  help="train-render: weight of the squared-heatmap-spread loss (keypoint models)")
-  r.add_argument("--num-keypoints", type=int, help="train-render: keypoints k of the keypoint models (paper: 6)")
+  r.add_argument("--num-keypoints", type=int,
+                 help="train-render: keypoints k of the keypoint models (paper: 6); nerf_lowdim gets a 3k-d embedding")
   r.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the fields")
   r.add_argument("--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)")
   r.add_argument("--dyn-steps", type=int, help="train-dyn steps")

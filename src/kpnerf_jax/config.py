@@ -282,10 +282,16 @@ KEYPOINT_SETTINGS = KEYPOINT_LOSSES + ("field_num_keypoints",)
 
 def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
   """`overrides` meant for several models, less the keypoint settings (losses, k) where `model`
-  has no keypoints, so a NeRF run's config is the same with or without them."""
+  has no keypoints, so a NeRF run's config is the same with or without them. One exception keeps
+  the baselines comparable: `nerf_lowdim`'s embedding is as many numbers as the keypoints (3k;
+  18 for the paper's k = 6), so a k given to every model sets it to 3k unless it is set itself."""
   from kpnerf_jax.models.scene import KEYPOINT_MODELS
 
-  return {k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_SETTINGS}
+  out = {k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_SETTINGS}
+  k = overrides.get("field_num_keypoints")
+  if model == "nerf_lowdim" and isinstance(k, int) and not isinstance(k, bool) and k >= 1:
+    out.setdefault("field_lowdim_embed", 3 * k)
+  return out
 
 
 def shared_render_config(model: str, preset: str, overrides: dict[str, Any]) -> RenderTrainConfig:
