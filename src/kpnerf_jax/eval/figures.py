@@ -162,7 +162,9 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
                     side_offset: tuple[float, float, float] = (0.5, -0.4, 0.45)) -> pathlib.Path:
   """Figure-6-style rollout of one trial as a GIF: the fixed-camera observation at each step,
   beside a view from another camera (the field's render with the keypoints projected for
-  KP-NeRF and NeRF, the simulator's picture otherwise), and the goal image at the end."""
+  KP-NeRF and NeRF, the simulator's picture otherwise), and the goal image at the end. For
+  `oracle_keypoints` the side view marks the true tracked positions it plans on, and the goal
+  image their goal positions."""
   import imageio.v2 as imageio
   import jax
   import jax.numpy as jnp
@@ -192,13 +194,18 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
   enc = getattr(method, "encoder", None)
   scene = getattr(enc, "scene", None)
   frames = []
-  goal = (np.clip(out["goal_image"][trial], 0, 1) * 255).astype(np.uint8)
+  goal = _upscale((np.clip(out["goal_image"][trial], 0, 1) * 255).astype(np.uint8), k)
+  K_m = jnp.asarray(intrinsics(float(ds.meta["config"]["camera"]["fovy_deg"]), size, size, np), jnp.float32)
+  c2w = camera_to_world(jax.tree.map(lambda a: a[0], cam_side))
+  zs = np.asarray(out["traj"]["z"][trial])
+  true_marks = method.name == "oracle_keypoints"  # z is the tracked geoms' world positions
+  if true_marks:
+    K_f = jnp.asarray(intrinsics(float(cam_f.fovy), size, size, np), jnp.float32)
+    uv_goal, _ = project(jnp.asarray(np.asarray(out["z_goal"][trial]).reshape(-1, 3)), K_f, camera_to_world(cam_f))
+    goal = _mark(goal, np.asarray(uv_goal), k)
   if scene is not None:
     from kpnerf_jax.train.dynamics import condition
-    K_m = jnp.asarray(intrinsics(float(ds.meta["config"]["camera"]["fovy_deg"]), size, size, np), jnp.float32)
-    c2w = camera_to_world(jax.tree.map(lambda a: a[0], cam_side))
     chunk = make_chunk_renderer(scene)
-    zs = np.asarray(out["traj"]["z"][trial])
   for t in range(T):
     obs = _upscale(fixed[t], k)
     if scene is not None:
@@ -210,8 +217,11 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
         view = _mark(view, np.asarray(uv), k)
     else:
       view = _upscale(side[t], k)
+      if true_marks:
+        uv, _ = project(jnp.asarray(zs[min(t, len(zs) - 1)].reshape(-1, 3)), K_m, c2w)
+        view = _mark(view, np.asarray(uv), k)
     gap = np.full((obs.shape[0], 4, 3), 255, np.uint8)
-    frames.append(np.concatenate([obs, gap, view, gap, _upscale(goal, k)], axis=1))
+    frames.append(np.concatenate([obs, gap, view, gap, goal], axis=1))
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.gif")
