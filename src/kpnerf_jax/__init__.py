@@ -26,6 +26,10 @@ The public API a notebook uses:
     plan = cem(cost_fn, key, jnp.zeros((H, 3)), CEMConfig())   # any cost of an (H, 3) action plan
 """
 
+from kpnerf_jax import _xla
+
+_xla.use_small_cholesky_on_cpu()  # jaxlib 0.10's CPU LAPACK batches can deadlock (see _xla)
+
 from kpnerf_jax.config import (CEMConfig, DataConfig, DynConfig, EnvConfig, MPCConfig, RenderTrainConfig,
                                VAEConfig, data_config, dyn_config, env_config, mpc_config, render_config,
                                vae_config)
