@@ -280,6 +280,11 @@ KEYPOINT_LOSSES = ("keypoint_separation", "keypoint_concentration")
 KEYPOINT_SETTINGS = KEYPOINT_LOSSES + ("field_num_keypoints",)
 
 
+def _is_keypoint_count(k: Any) -> bool:
+  """Whether `k` is a valid --num-keypoints: a positive integer (not a bool)."""
+  return isinstance(k, int) and not isinstance(k, bool) and k >= 1
+
+
 def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
   """`overrides` meant for several models, less the keypoint settings (losses, k) where `model`
   has no keypoints, so a NeRF run's config is the same with or without them. One exception keeps
@@ -289,7 +294,7 @@ def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
 
   out = {k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_SETTINGS}
   k = overrides.get("field_num_keypoints")
-  if model == "nerf_lowdim" and isinstance(k, int) and not isinstance(k, bool) and k >= 1:
+  if model == "nerf_lowdim" and _is_keypoint_count(k):
     out.setdefault("field_lowdim_embed", 3 * k)
   return out
 
@@ -320,7 +325,7 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
     if model not in KEYPOINT_MODELS:
       raise KpnerfError(f"--num-keypoints counts keypoints; model {model} has none "
                         f"(keypoint models: {', '.join(KEYPOINT_MODELS)})")
-    if not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
+    if not _is_keypoint_count(k):
       raise KpnerfError(f"--num-keypoints must be a positive integer, got {k!r}")
   cfg = replace(base, **overrides)
   cfg = dataclasses.replace(cfg, field=replace(cfg.field, model=model, **field_over))
