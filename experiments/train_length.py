@@ -132,6 +132,7 @@ def _main(argv=None) -> None:
   p.add_argument("--num-keypoints", type=int,
                  help="as train-render's, for the keypoint models (default 6); nerf_lowdim gets a 3k-d embedding")
   p.add_argument("--max-frames", type=int, help="test frames per evaluation (evenly spaced)")
+  p.add_argument("--seed", type=int, help="training seed of every model (default: the preset's)")
   p.add_argument("--runs", default="runs/train_length", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a PNG of the curves goes beside it)")
   p.add_argument("--budget-s", type=float, help="start no new chunk or evaluation after this many seconds")
@@ -145,7 +146,8 @@ def _main(argv=None) -> None:
                                                  change_ray_fraction=args.change_ray_fraction,
                                                  change_reference=args.change_reference,
                                                  keypoint_concentration=args.keypoint_concentration,
-                                                 field_num_keypoints=args.num_keypoints).items()
+                                                 field_num_keypoints=args.num_keypoints,
+                                                 seed=args.seed).items()
                               if v is not None}
   if args.bf16:
     over["field_bf16"] = True

@@ -141,6 +141,9 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_p
   assert train_length.main(cli(eval_at=("15", "20"))) == 2  # before the last evaluated point
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and "a new evaluation point must come later (got 15)" in err
+  assert train_length.main(args + ["--seed", "1"]) == 2  # another seed is another run: it reaches the config
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "holds a run with other settings (kpnerf config)" in err
 
 
 def test_train_length_continues_a_results_file_saved_before_a_config_field():
