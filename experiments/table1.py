@@ -70,13 +70,14 @@ def _main(argv=None) -> None:
                  help="weight of the squared-heatmap-spread loss (keypoint models only)")
   p.add_argument("--num-keypoints", type=int,
                  help="keypoints k of the keypoint models (default: the paper's 6); nerf_lowdim gets a 3k-d embedding")
+  p.add_argument("--seed", type=int, help="training seed of every model (default: the preset's)")
   p.add_argument("--include", nargs="*", default=[], help="earlier table1.json files whose rows to keep")
   p.add_argument("--export", nargs="*", default=[], help="models whose run folders to pack as .tar.gz into --out")
   args = p.parse_args(argv)
   over = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
                                 change_reference=args.change_reference,
                                 keypoint_concentration=args.keypoint_concentration,
-                                field_num_keypoints=args.num_keypoints).items() if v is not None}
+                                field_num_keypoints=args.num_keypoints, seed=args.seed).items() if v is not None}
   if args.bf16:
     over["field_bf16"] = True
   # Validated up front, before any data or include is read.

@@ -626,6 +626,7 @@ def test_train_vae_bad_input(vae_run, tiny_dataset, tmp_path, capsys):
       (["--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
       (["--out", str(tmp_path / "zero"), "--steps", "0"], "--steps must be positive"),
       (["--out", str(tmp_path / "lat"), "--latent", "0"], "--latent must be positive"),
+      (["--out", str(tmp_path / "neg"), "--seed", "-1"], "--seed must be non-negative"),
       (["--out", str(tmp_path / "pre"), "--preset", "huge"], "unknown preset 'huge'"),
   ]
   for args, message in cases:

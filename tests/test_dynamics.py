@@ -484,6 +484,7 @@ def test_dynamics_cli_bad_input(render_run, dyn_run, tiny_dataset, tmp_path, cap
       (["train-dyn", *common, "--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
       (["train-dyn", *common, "--out", str(tmp_path / "long"), "--horizon", "6"], "horizon 6 needs episodes"),
       (["train-dyn", *common, "--out", str(tmp_path / "zero"), "--steps", "0"], "--steps must be positive"),
+      (["train-dyn", *common, "--out", str(tmp_path / "neg"), "--seed", "-1"], "--seed must be non-negative"),
       (["encode", "--run", str(render_run), "--data", str(tmp_path / "not_data"), "--out", str(tmp_path / "e.npz")],
        "is not a kpnerf dataset"),
       (["encode", "--run", str(render_run), "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "e.npz")],

@@ -120,12 +120,15 @@ def check_task(task: str) -> None:
 
 
 def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
-  """The named fields and the logging/checkpoint periods positive; checkpoints on logged steps."""
+  """The named fields and the logging/checkpoint periods positive; checkpoints on logged steps; the
+  seed non-negative."""
   for name in positive + ("log_every", "ckpt_every"):
     if getattr(cfg, name) <= 0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
   if cfg.ckpt_every % cfg.log_every:
     raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+  if cfg.seed < 0:
+    raise KpnerfError(f"--seed must be non-negative, got {cfg.seed}")
 
 
 CHANGE_REFERENCES = ("episode", "dataset")  # RenderTrainConfig.change_reference
