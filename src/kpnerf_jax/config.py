@@ -119,6 +119,11 @@ def check_task(task: str) -> None:
     raise KpnerfError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
 
 
+def _check_seed(seed: int) -> None:
+  if seed < 0:
+    raise KpnerfError(f"--seed must be non-negative, got {seed}")
+
+
 def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
   """The named fields and the logging/checkpoint periods positive; checkpoints on logged steps; the
   seed non-negative."""
@@ -127,8 +132,7 @@ def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
       raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
   if cfg.ckpt_every % cfg.log_every:
     raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
-  if cfg.seed < 0:
-    raise KpnerfError(f"--seed must be non-negative, got {cfg.seed}")
+  _check_seed(cfg.seed)
 
 
 CHANGE_REFERENCES = ("episode", "dataset")  # RenderTrainConfig.change_reference
@@ -181,8 +185,7 @@ def data_config(env: str, preset: str = "tiny", views: str = "multi", **override
   if not (MIN_SIZE <= cfg.size <= MAX_SIZE) or cfg.size % 8:
     raise KpnerfError(
         f"unsupported image size {cfg.size}; use a multiple of 8 from {MIN_SIZE} to {MAX_SIZE}")
-  if cfg.seed < 0:
-    raise KpnerfError(f"--seed must be non-negative, got {cfg.seed}")
+  _check_seed(cfg.seed)
   if cfg.render.chunk <= 0:
     raise KpnerfError(f"render chunk must be positive, got {cfg.render.chunk}")
   return cfg
