@@ -576,6 +576,7 @@ def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, ca
       (["--method", "random", "--goal-hand", "side"], "unknown goal hand 'side'"),
       (["--method", "random", "--trials", "0"], "--trials must be positive"),
       (["--method", "random", "--population", "2"], "must not exceed the population (2"),
+      (["--method", "random", "--seed", "-1"], "--seed must be non-negative"),
   ]
   for args, message in cases:
     assert main(["eval-mpc", *data, *args]) == 2, args

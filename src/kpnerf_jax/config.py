@@ -517,4 +517,5 @@ def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
     raise KpnerfError(f"unknown goal hand {cfg.goal_hand!r}; choose {' or '.join(GOAL_HANDS)}")
   if not c.low < c.high:
     raise KpnerfError(f"action bounds must satisfy low < high, got [{c.low}, {c.high}]")
+  _check_seed(cfg.seed)
   return cfg
