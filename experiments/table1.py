@@ -20,6 +20,7 @@ import time
 
 from kpnerf_jax import config, ensure_dataset, reproduce
 from kpnerf_jax._util import enable_compilation_cache, provenance, write_text
+from kpnerf_jax.cli import add_render_options, render_overrides
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
 
@@ -61,25 +62,11 @@ def _main(argv=None) -> None:
   p.add_argument("--runs", default="runs/table1")
   p.add_argument("--out", default="experiments/results")
   p.add_argument("--quiet", action="store_true", help="no progress bars")
-  p.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in every field")
-  p.add_argument("--warmup", type=int, help="learning-rate warm-up steps (default: the preset's)")
-  p.add_argument("--change-ray-fraction", type=float, help="as train-render's (default: the preset's)")
-  p.add_argument("--change-reference", choices=list(config.CHANGE_REFERENCES),
-                 help="the median image that change rays are drawn against (every model alike)")
-  p.add_argument("--keypoint-concentration", type=float,
-                 help="weight of the squared-heatmap-spread loss (keypoint models only)")
-  p.add_argument("--num-keypoints", type=int,
-                 help="keypoints k of the keypoint models (default: the paper's 6); nerf_lowdim gets a 3k-d embedding")
-  p.add_argument("--seed", type=int, help="training seed of every model (default: the preset's)")
+  add_render_options(p)
   p.add_argument("--include", nargs="*", default=[], help="earlier table1.json files whose rows to keep")
   p.add_argument("--export", nargs="*", default=[], help="models whose run folders to pack as .tar.gz into --out")
   args = p.parse_args(argv)
-  over = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
-                                change_reference=args.change_reference,
-                                keypoint_concentration=args.keypoint_concentration,
-                                field_num_keypoints=args.num_keypoints, seed=args.seed).items() if v is not None}
-  if args.bf16:
-    over["field_bf16"] = True
+  over = render_overrides(args, args.steps)
   # Validated up front, before any data or include is read.
   cfgs = {m: config.shared_render_config(m, args.preset, over) for m in args.models}
   rows, meta = load_includes(args.include, args.preset, over)

@@ -28,6 +28,7 @@ from typing import Any
 
 from kpnerf_jax import config, ensure_dataset, load_dataset
 from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
+from kpnerf_jax.cli import add_render_options, render_overrides
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
 
@@ -123,16 +124,8 @@ def _main(argv=None) -> None:
   p.add_argument("--steps", type=int, required=True, help="length of each run (its schedule spans it)")
   p.add_argument("--eval-at", type=int, nargs="+", required=True, help="steps at which to evaluate")
   p.add_argument("--chunk", type=int, default=1000, help="most steps between budget checks")
-  p.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the fields")
-  p.add_argument("--warmup", type=int, help="learning-rate warm-up steps (default: the preset's)")
-  p.add_argument("--change-ray-fraction", type=float, help="as train-render's (default: the preset's)")
-  p.add_argument("--change-reference", choices=["episode", "dataset"], help="as train-render's (default episode)")
-  p.add_argument("--keypoint-concentration", type=float,
-                 help="as train-render's, for the keypoint models (default 0: off)")
-  p.add_argument("--num-keypoints", type=int,
-                 help="as train-render's, for the keypoint models (default 6); nerf_lowdim gets a 3k-d embedding")
+  add_render_options(p)
   p.add_argument("--max-frames", type=int, help="test frames per evaluation (evenly spaced)")
-  p.add_argument("--seed", type=int, help="training seed of every model (default: the preset's)")
   p.add_argument("--runs", default="runs/train_length", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a PNG of the curves goes beside it)")
   p.add_argument("--budget-s", type=float, help="start no new chunk or evaluation after this many seconds")
@@ -142,15 +135,7 @@ def _main(argv=None) -> None:
   eval_at = check_points(args.eval_at, args.steps)
   if args.chunk < 1:
     raise KpnerfError(f"--chunk must be positive, got {args.chunk}")
-  over: dict[str, Any] = {k: v for k, v in dict(steps=args.steps, warmup=args.warmup,
-                                                 change_ray_fraction=args.change_ray_fraction,
-                                                 change_reference=args.change_reference,
-                                                 keypoint_concentration=args.keypoint_concentration,
-                                                 field_num_keypoints=args.num_keypoints,
-                                                 seed=args.seed).items()
-                              if v is not None}
-  if args.bf16:
-    over["field_bf16"] = True
+  over = render_overrides(args, args.steps)
   cfgs = {m: config.shared_render_config(m, args.preset, over) for m in args.models}  # validated up front
   data = pathlib.Path(args.data or f"data/{args.env}_{args.preset}_multi")
   if args.data is None or not data.exists():  # the preset's data; a folder named by --data is taken as it is

@@ -12,12 +12,40 @@ from typing import Sequence
 
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
-from kpnerf_jax.config import FIGURE7_METHODS
+from kpnerf_jax.config import CHANGE_REFERENCES, FIGURE7_METHODS
 
 
 class _Parser(argparse.ArgumentParser):
   def error(self, message: str):  # one line instead of usage + error
     self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool = True) -> None:
+  """The train-render options that the multi-model drivers (`reproduce`, experiments/table1.py and
+  experiments/train_length.py) apply to every field alike; `render_overrides` reads them back."""
+  p.add_argument("--warmup", type=int, help=f"{prefix}learning-rate warm-up steps (default: the preset's)")
+  p.add_argument("--change-ray-fraction", type=float,
+                 help=f"{prefix}share of fixed-camera rays drawn where the frame changes (default: the preset's)")
+  p.add_argument("--change-reference", choices=list(CHANGE_REFERENCES),
+                 help=f"{prefix}the median image that change rays are drawn against (default episode)")
+  p.add_argument("--keypoint-concentration", type=float,
+                 help=f"{prefix}weight of the squared-heatmap-spread loss, keypoint models only (default 0: off)")
+  p.add_argument("--num-keypoints", type=int,
+                 help=f"{prefix}keypoints k of the keypoint models (the paper's: 6); nerf_lowdim gets a 3k-d embedding")
+  p.add_argument("--bf16", action="store_true", help=f"{prefix}bfloat16 matmuls in the fields")
+  if seed:
+    p.add_argument("--seed", type=int, help=f"{prefix}training seed of every model (default: the preset's)")
+
+
+def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
+  """`RenderTrainConfig` overrides from the options of `add_render_options` (the ones given) and `steps`."""
+  over = dict(steps=steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
+              change_reference=args.change_reference, keypoint_concentration=args.keypoint_concentration,
+              field_num_keypoints=args.num_keypoints, seed=getattr(args, "seed", None))
+  over = {k: v for k, v in over.items() if v is not None}
+  if args.bf16:
+    over["field_bf16"] = True
+  return over
 
 
 def cmd_data(args) -> int:
@@ -228,11 +256,7 @@ def cmd_reproduce(args) -> int:
   from kpnerf_jax.reproduce import Reproduction
 
   pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
-  render = pick(steps=args.render_steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
-                change_reference=args.change_reference, keypoint_concentration=args.keypoint_concentration,
-                field_num_keypoints=args.num_keypoints)
-  if args.bf16:
-    render["field_bf16"] = True
+  render = render_overrides(args, args.render_steps)
   rep = Reproduction(args.out, args.preset, tasks=args.tasks, budget_s=args.budget_s, render_over=render,
                      dyn_over=pick(steps=args.dyn_steps), vae_over=pick(steps=args.vae_steps),
                      mpc_over=pick(trials=args.trials, steps=args.mpc_steps, cem_population=args.population,
@@ -291,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--fixed-ray-fraction", type=float, help="share of rays from the fixed camera")
   t.add_argument("--change-ray-fraction", type=float,
                  help="share of fixed-camera rays drawn where the frame differs from a median image")
-  t.add_argument("--change-reference", choices=["episode", "dataset"],
+  t.add_argument("--change-reference", choices=list(CHANGE_REFERENCES),
                  help="that median: the frame's episode's (default) or the whole training split's")
   t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
   t.add_argument("--keypoint-concentration", type=float,
@@ -427,15 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--episodes", type=int, help="multi-view episodes per task (default: the preset's)")
   r.add_argument("--single-episodes", type=int, help="single-view episodes per task (default: the preset's)")
   r.add_argument("--render-steps", type=int, help="train-render steps per field (default: the preset's)")
-  r.add_argument("--warmup", type=int, help="train-render warm-up steps")
-  r.add_argument("--change-ray-fraction", type=float, help="train-render change-ray share (every model alike)")
-  r.add_argument("--change-reference", choices=["episode", "dataset"],
-                 help="train-render: the median image that change rays are drawn against (every model alike)")
-  r.add_argument("--keypoint-concentration", type=float,
-                 help="train-render: weight of the squared-heatmap-spread loss (keypoint models)")
-  r.add_argument("--num-keypoints", type=int,
-                 help="train-render: keypoints k of the keypoint models (paper: 6); nerf_lowdim gets a 3k-d embedding")
-  r.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the fields")
+  add_render_options(r, prefix="train-render: ", seed=False)
   r.add_argument("--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)")
   r.add_argument("--dyn-steps", type=int, help="train-dyn steps")
   r.add_argument("--horizon", type=int, help="eval-video horizon (default 20, or what the episodes hold)")
