@@ -85,7 +85,8 @@ def test_table1_checks_every_config_before_any_data(tmp_path, monkeypatch, capsy
   monkeypatch.chdir(tmp_path)
   for args, message in [(["--keypoint-concentration", "-1"], "--keypoint-concentration must be non-negative"),
                         (["--change-ray-fraction", "2"], "--change-ray-fraction must be in [0, 1]"),
-                        (["--seed", "-1"], "--seed must be non-negative")]:
+                        (["--seed", "-1"], "--seed must be non-negative"),
+                        (["--warmup", "-1"], "--warmup must be non-negative")]:
     assert table1.main([*args, "--tasks", "block", "--runs", "runs", "--out", "out"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("table1: error: ") and message in err, err

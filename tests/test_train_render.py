@@ -140,6 +140,7 @@ def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
       (["--data", str(path), "--env", "door", "--out", str(tmp_path / "x")], "holds the block task"),
       (["--data", str(path), "--steps", "0", "--out", str(tmp_path / "y")], "--steps must be positive"),
       (["--data", str(path), "--seed", "-1", "--out", str(tmp_path / "y")], "--seed must be non-negative"),
+      (["--data", str(path), "--warmup", "-1", "--out", str(tmp_path / "y")], "--warmup must be non-negative"),
       (["--data", str(path), "--keypoint-concentration", "-0.1", "--out", str(tmp_path / "y")],
        "--keypoint-concentration must be non-negative"),
       (["--data", str(tmp_path / "missing")], "is not a folder"),

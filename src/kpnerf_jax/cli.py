@@ -21,8 +21,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool = True) -> None:
-  """The train-render options that the multi-model drivers (`reproduce`, experiments/table1.py and
-  experiments/train_length.py) apply to every field alike; `render_overrides` reads them back."""
+  """The train-render options shared by `train-render` and the multi-model drivers (`reproduce`,
+  experiments/table1.py and experiments/train_length.py, which apply them to every field alike);
+  `render_overrides` reads them back."""
   p.add_argument("--warmup", type=int, help=f"{prefix}learning-rate warm-up steps (default: the preset's)")
   p.add_argument("--change-ray-fraction", type=float,
                  help=f"{prefix}share of fixed-camera rays drawn where the frame changes (default: the preset's)")
@@ -107,13 +108,10 @@ def cmd_train_render(args) -> int:
   from kpnerf_jax.data.store import load
   from kpnerf_jax.train.render import train_render
 
-  over = dict(steps=args.steps, seed=args.seed, frames_per_step=args.frames, rays_per_frame=args.rays,
-              fixed_ray_fraction=args.fixed_ray_fraction, change_ray_fraction=args.change_ray_fraction,
-              change_reference=args.change_reference,
-              keypoint_separation=args.keypoint_separation,
-              keypoint_concentration=args.keypoint_concentration, field_num_keypoints=args.num_keypoints)
-  if args.bf16:
-    over["field_bf16"] = True
+  over = render_overrides(args, args.steps) | dict(
+      frames_per_step=args.frames, rays_per_frame=args.rays, fixed_ray_fraction=args.fixed_ray_fraction,
+      keypoint_separation=args.keypoint_separation)
+  over = {k: v for k, v in over.items() if v is not None}
   if args.distributed:  # several hosts: coordinator and process ids from the environment
     import jax
 
@@ -313,16 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--frames", type=int, help="frames per step")
   t.add_argument("--rays", type=int, help="rays per frame")
   t.add_argument("--fixed-ray-fraction", type=float, help="share of rays from the fixed camera")
-  t.add_argument("--change-ray-fraction", type=float,
-                 help="share of fixed-camera rays drawn where the frame differs from a median image")
-  t.add_argument("--change-reference", choices=list(CHANGE_REFERENCES),
-                 help="that median: the frame's episode's (default) or the whole training split's")
   t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
-  t.add_argument("--keypoint-concentration", type=float,
-                 help="weight of a loss on the squared heatmap spread (one place per keypoint)")
-  t.add_argument("--num-keypoints", type=int, help="keypoints k of a keypoint model (the paper's: 6)")
-  t.add_argument("--bf16", action="store_true", help="bfloat16 matmuls in the field")
-  t.add_argument("--seed", type=int, help="random seed")
+  add_render_options(t)
   t.add_argument("--out", help="run folder (default runs/<env>_<model>_<preset>)")
   t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
   t.add_argument("--distributed", action="store_true",

@@ -126,10 +126,12 @@ def _check_seed(seed: int) -> None:
 
 def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
   """The named fields and the logging/checkpoint periods positive; checkpoints on logged steps; the
-  seed non-negative."""
+  warm-up and the seed non-negative."""
   for name in positive + ("log_every", "ckpt_every"):
     if getattr(cfg, name) <= 0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+  if getattr(cfg, "warmup", 0) < 0:
+    raise KpnerfError(f"--warmup must be non-negative, got {cfg.warmup}")
   if cfg.ckpt_every % cfg.log_every:
     raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
   _check_seed(cfg.seed)
