@@ -577,6 +577,7 @@ def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, ca
       (["--method", "random", "--trials", "0"], "--trials must be positive"),
       (["--method", "random", "--population", "2"], "must not exceed the population (2"),
       (["--method", "random", "--seed", "-1"], "--seed must be non-negative"),
+      (["--method", "random", "--oracle-bodies", "objects"], "--oracle-bodies acts on oracle_keypoints only"),
   ]
   for args, message in cases:
     assert main(["eval-mpc", *data, *args]) == 2, args
@@ -588,6 +589,8 @@ def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, ca
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and err.startswith("kpnerf eval-mpc: error: ") and "Traceback" not in err
   assert not out.exists()
+  with pytest.raises(KpnerfError, match="unknown --oracle-bodies 'hand'; choose all or objects"):
+    mpc_config("tiny", oracle_bodies="hand")  # the CLI's choices stop it before; the library checks too
 
 
 @pytest.fixture(scope="module")
@@ -664,3 +667,22 @@ def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms()
                              atol=1e-5)
   np.testing.assert_allclose(traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5)
   assert np.isfinite(traj["plan_cost"]).all() and (traj["plan_cost"] > 0).all()
+
+
+def test_oracle_keypoints_on_the_objects_alone_leave_the_hand_out():
+  """oracle_bodies='objects': z and z_g are the door panel's and handle's positions only (the
+  tracked geoms after the hand), against MuJoCo C kinematics; eq. (9) is taken between them."""
+  from kpnerf_jax.eval.render_eval import geom_poses_from_qpos
+
+  env = make_env("door")
+  assert env.tracked[0] == "hand"
+  cfg = mpc_config("tiny", trials=2, steps=2, oracle_population=4, oracle_iterations=1, cem_horizon=2,
+                   cem_elites=2, oracle_bodies="objects")
+  out, _ = run_trials(env, load_method("oracle_keypoints", None, None, None), cfg, 16, RenderConfig())
+  traj = out["traj"]
+  observed = np.concatenate([out["qpos0"][:, None], traj["qpos"][:, :-1]], axis=1)
+  xpos, _ = geom_poses_from_qpos(env, observed.reshape(-1, observed.shape[-1]))
+  np.testing.assert_allclose(traj["z"], xpos[:, env.tracked_geoms[1:]].reshape(2, 2, 6), atol=1e-5)
+  assert out["z_goal"].shape == (2, 6)
+  np.testing.assert_allclose(traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5)
+  assert np.isfinite(traj["plan_cost"]).all()

@@ -12,7 +12,7 @@ from typing import Sequence
 
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
-from kpnerf_jax.config import CHANGE_REFERENCES, FIGURE7_METHODS
+from kpnerf_jax.config import CHANGE_REFERENCES, FIGURE7_METHODS, ORACLE_BODIES
 
 
 class _Parser(argparse.ArgumentParser):
@@ -232,7 +232,8 @@ def cmd_eval_mpc(args) -> int:
                           cem_iterations=None if oracle else args.iterations,
                           oracle_population=args.population if oracle else None,
                           oracle_iterations=args.iterations if oracle else None,
-                          cem_horizon=args.horizon, cem_cost=args.cost, goal_hand=args.goal_hand)
+                          cem_horizon=args.horizon, cem_cost=args.cost, goal_hand=args.goal_hand,
+                          oracle_bodies=args.oracle_bodies)
   out = pathlib.Path(args.out)
   res = evaluate_mpc(args.env, args.method, cfg, args.data, run=args.run, dyn=args.dyn,
                      gif=None if args.no_gif else out.with_suffix(".gif"))
@@ -421,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
   m.add_argument("--cost", help="eq. (9) summed over the horizon (sum) or at its end (final)")
   m.add_argument("--goal-hand", help="the hand in the goal image: home (default) or push_end (where a "
                  "successful push leaves it)")
+  m.add_argument("--oracle-bodies", choices=list(ORACLE_BODIES),
+                 help="oracle_keypoints: its perfect keypoints on all tracked bodies (default: the hand and "
+                 "every object) or on the objects alone (keypoints that lost the hand)")
   m.add_argument("--out", required=True, help="JSON path; the GIF goes beside it")
   m.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
   m.set_defaults(fn=cmd_eval_mpc)

@@ -484,6 +484,9 @@ class MPCConfig:
   # The hand in the goal image: at "home" (out of the way), or "push_end", where it stands once
   # it has moved the object to the goal (behind the goal block; against the closed panel).
   goal_hand: str = "home"
+  # oracle_keypoints only: the bodies its perfect keypoints sit on, "all" of the task's tracked
+  # geoms (the hand and every object) or the "objects" alone (keypoints that lost the hand).
+  oracle_bodies: str = "all"
 
 
 MPC_PRESETS: dict[str, dict[str, Any]] = {
@@ -496,6 +499,7 @@ MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random", "oracle_keypoints")
 # Figure 7: the paper's methods and our two bounds (not the oracle_keypoints diagnostic).
 FIGURE7_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")
 GOAL_HANDS = ("home", "push_end")
+ORACLE_BODIES = ("all", "objects")  # MPCConfig.oracle_bodies
 
 
 def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
@@ -517,6 +521,8 @@ def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
     raise KpnerfError(f"unknown CEM cost {c.cost!r}; choose sum or final")
   if cfg.goal_hand not in GOAL_HANDS:
     raise KpnerfError(f"unknown goal hand {cfg.goal_hand!r}; choose {' or '.join(GOAL_HANDS)}")
+  if cfg.oracle_bodies not in ORACLE_BODIES:
+    raise KpnerfError(f"unknown --oracle-bodies {cfg.oracle_bodies!r}; choose {' or '.join(ORACLE_BODIES)}")
   if not c.low < c.high:
     raise KpnerfError(f"action bounds must satisfy low < high, got [{c.low}, {c.high}]")
   _check_seed(cfg.seed)

@@ -15,7 +15,8 @@ and its train-dyn model), `oracle` (CEM with the MJX simulator itself as the mod
 ground-truth cost error^2 + w * |hand - object|^2: an upper bound that shows the planner works),
 `oracle_keypoints` (CEM on MJX with the cost of eq. (9) on perfect keypoints: z is the true
 positions of the env's `tracked` geoms, z_g the same in the goal image's state; what the image-goal
-protocol gives a keypoint representation that binds to every moving body and a perfect model)
+protocol gives a keypoint representation that binds to every moving body and a perfect model;
+`MPCConfig.oracle_bodies="objects"` drops the hand, as keypoints that lost it)
 and `random` (uniform random actions: a lower bound).
 """
 
@@ -98,13 +99,21 @@ def _horizon_cost(per_step: jax.Array, how: str) -> jax.Array:
   return jnp.sum(per_step) if how == "sum" else per_step[-1]
 
 
+def _check_oracle_bodies(method_name: str, cfg: MPCConfig) -> None:
+  if method_name != "oracle_keypoints" and cfg.oracle_bodies != "all":
+    raise KpnerfError(f"--oracle-bodies acts on oracle_keypoints only, not {method_name}")
+
+
 def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> Callable:
   """trial(params, key) -> a dict of the trial's outcome and per-step trajectory (pure)."""
   c = cfg.cem
   H = c.horizon
 
-  def true_keypoints(state):  # oracle_keypoints' z: the tracked geoms' world positions, flattened
-    return env.tracked_positions(state.data).reshape(-1)
+  # oracle_keypoints' z: the world positions of the tracked geoms it keeps, flattened.
+  keep = np.array([i for i, n in enumerate(env.tracked) if cfg.oracle_bodies == "all" or n != "hand"], np.int32)
+
+  def true_keypoints(state):
+    return env.tracked_positions(state.data)[keep].reshape(-1)
 
   def oracle_step_cost(s, goal, z_goal):
     if method.name == "oracle_keypoints":  # eq. (9) on true keypoints
@@ -126,8 +135,10 @@ def make_trial(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> C
       return method.encode(params, observe(state) if image is None else image)
     return true_keypoints(state) if method.name == "oracle_keypoints" else jnp.zeros((1,))
 
-  if method.name == "oracle_keypoints" and not len(env.tracked):
-    raise KpnerfError(f"oracle_keypoints needs the tracked geoms of the {env.name} task; its Env lists none")
+  if method.name == "oracle_keypoints" and not len(keep):
+    raise KpnerfError(f"oracle_keypoints needs tracked geoms ({cfg.oracle_bodies}) of the {env.name} task; "
+                      f"its Env lists {list(env.tracked) or 'none'}")
+  _check_oracle_bodies(method.name, cfg)
 
   def trial(params, key):
     k_reset, k_goal, k_loop = jax.random.split(key, 3)
@@ -226,6 +237,7 @@ def evaluate_mpc(env_name: str, method_name: str, cfg: MPCConfig, data_dir: str 
 
   `data_dir` is a dataset of the task (any views): it fixes the image size and the renderer
   settings the encoder was trained on."""
+  _check_oracle_bodies(method_name, cfg)  # before anything is loaded
   ds = store.load(data_dir, verify=False)
   if ds.meta["config"]["env"] != env_name:
     raise KpnerfError(f"--env {env_name} but {data_dir} holds the {ds.meta['config']['env']} task")
