@@ -60,22 +60,31 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def provenance() -> dict[str, Any]:
-  """Where a result came from: git commit, device, versions and time (for results JSON)."""
+  """Where a result came from: git commit, device, versions and time (for results JSON).
+
+  The commit is $KPNERF_GIT_COMMIT if set (a copy of the tree without its git history), else the
+  checkout's HEAD; `git_dirty` says whether tracked files then differed from HEAD (None where
+  git could not tell), so a result from uncommitted code is not credited to its parent commit."""
   import datetime
   import platform
   import subprocess
 
   import jax
 
-  commit = os.environ.get("KPNERF_GIT_COMMIT")
+  commit, dirty = os.environ.get("KPNERF_GIT_COMMIT"), None
   if not commit:
+    here = pathlib.Path(__file__).parent
     try:
       commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                              cwd=pathlib.Path(__file__).parent).stdout.strip() or "unknown"
+                              cwd=here).stdout.strip() or "unknown"
+      if commit != "unknown":
+        code = subprocess.run(["git", "diff", "--quiet", "HEAD", "--"], capture_output=True, timeout=30,
+                              cwd=here).returncode
+        dirty = {0: False, 1: True}.get(code)
     except (OSError, subprocess.SubprocessError):
       commit = "unknown"
   dev = jax.devices()[0]
-  return {"git_commit": commit, "device": getattr(dev, "device_kind", dev.platform),
+  return {"git_commit": commit, "git_dirty": dirty, "device": getattr(dev, "device_kind", dev.platform),
           "device_count": jax.device_count(), "platform": dev.platform, "jax": jax.__version__,
           "python": platform.python_version(),
           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
