@@ -130,7 +130,7 @@ def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
   for name in positive + ("log_every", "ckpt_every"):
     if getattr(cfg, name) <= 0:
       raise KpnerfError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
-  if getattr(cfg, "warmup", 0) < 0:
+  if cfg.warmup < 0:  # every trained config has one
     raise KpnerfError(f"--warmup must be non-negative, got {cfg.warmup}")
   if cfg.ckpt_every % cfg.log_every:
     raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
