@@ -41,8 +41,9 @@ def test_batched_cholesky_on_the_cpu_uses_the_small_lowering_where_jaxlib_is_aff
   assert "potrf" in single  # one matrix keeps LAPACK
 
 
-# Two independent batched Cholesky factorisations in one program: on 2 cores and jaxlib 0.10 the
-# LAPACK lowering of this never returns (each kernel blocks a pool thread waiting for its pieces).
+# Eight independent batched Cholesky factorisations in one program: on 2 cores and jaxlib 0.10 the
+# LAPACK lowering of this never returns (each kernel blocks a pool thread waiting for its pieces;
+# with KPNERF_JAX_CPU_LAPACK=1 it hung 16 of 16 runs, two hung 5 of 20).
 PROGRAM = textwrap.dedent("""
     import jax, jax.numpy as jnp
     import kpnerf_jax
@@ -50,10 +51,10 @@ PROGRAM = textwrap.dedent("""
     def spd(k):
       a = jax.random.normal(k, (B, n, n))
       return a @ jnp.swapaxes(a, -1, -2) + n * jnp.eye(n)
-    f = jax.jit(lambda a, b: jnp.linalg.cholesky(a).sum() + jnp.linalg.cholesky(b).sum())
-    a, b = spd(jax.random.PRNGKey(0)), spd(jax.random.PRNGKey(1))
+    f = jax.jit(lambda xs: sum(jnp.linalg.cholesky(x).sum() for x in xs))
+    xs = [spd(jax.random.PRNGKey(i)) for i in range(8)]
     for _ in range(10):
-      f(a, b).block_until_ready()
+      f(xs).block_until_ready()
     print("done")
 """)
 
@@ -62,6 +63,6 @@ def test_concurrent_batched_cholesky_after_importing_kpnerf_jax_does_not_deadloc
   try:
     out = subprocess.run([sys.executable, "-c", PROGRAM], capture_output=True, text=True, timeout=120)
   except subprocess.TimeoutExpired:
-    pytest.fail("two batched Cholesky kernels deadlocked (no result in 120 s)")
+    pytest.fail("eight batched Cholesky kernels deadlocked (no result in 120 s)")
   assert out.returncode == 0, out.stderr[-2000:]
   assert out.stdout.strip() == "done"
