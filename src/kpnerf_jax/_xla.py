@@ -5,8 +5,9 @@ block until the pieces finish. When two such kernels run at once and every pool 
 one of these waiters, nothing runs: the process sits at zero CPU forever. MJX factorises with
 Cholesky (the mass matrix, the implicit integrator and the Newton solver) and solves
 triangular systems, so batched MJX programs hit it: on a 2-core machine, 256 batched rollouts
-(the oracles' paper CEM budget with 4 trials) hang, and so do two independent
-`jnp.linalg.cholesky` calls on 2048 15x15 matrices in one jit. XLA's scheduler flags do not
+(the oracles' paper CEM budget with 4 trials) hang, and so do independent
+`jnp.linalg.cholesky` calls on 2048 15x15 matrices in one jit: two of them in a quarter of
+runs, eight in every run (tests/test_xla.py). XLA's scheduler flags do not
 prevent it reliably (the depth-first scheduler still hung 2 runs of 3).
 
 `use_small_cholesky_on_cpu` lowers a batched `cholesky` on the CPU without the LAPACK custom
