@@ -40,7 +40,7 @@ help:
 	@echo "make figure4 / make figure7 PRESET=tiny|paper   -> experiments/results/figure4.*, figure7.*"
 	@echo "make reproduce       every stage of the paper on one GPU (resumable) -> runs/reproduce"
 	@echo "make wheelhouse PY_WHEELS=3.12   wheels an offline GPU host needs beyond its jax stack"
-	@echo "make bench           env-steps/s and rendered frames/s on the default JAX device"
+	@echo "make bench           env-steps/s, rendered frames/s, frames at default vs highest matmul precision"
 	@echo "make bench-render    train-render rays/s and fraction of the matmul rate"
 
 $(STAMP): pyproject.toml
@@ -92,6 +92,7 @@ data: install
 
 bench: install
 	$(KPNERF) bench sim --out runs/bench_sim.json
+	$(KPNERF) bench precision --sizes 64 --out runs/bench_precision.json
 
 bench-render: install
 	$(KPNERF) bench render --preset $(PRESET) --out runs/bench_render_$(PRESET).json

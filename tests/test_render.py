@@ -73,6 +73,90 @@ def test_matches_mujoco_renderer(sims, renderers, name, camera, seed):
                                                                 rgb[ours_seg < 0].shape), atol=1e-6)
 
 
+def _interior(geom, rgb):
+  """Pixels whose 3x3 neighbourhood shows one geom in one colour: no silhouette or face edge, where
+  MuJoCo's multisampling blends neighbours."""
+  from scipy import ndimage
+  one_geom = ndimage.minimum_filter(geom, 3) == ndimage.maximum_filter(geom, 3)
+  flat = np.stack([ndimage.maximum_filter(rgb[..., c], 3) - ndimage.minimum_filter(rgb[..., c], 3)
+                   for c in range(3)], -1).max(-1) < 0.01
+  return one_geom & flat
+
+
+@pytest.mark.parametrize("name", ["block", "door"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rgb_matches_mujoco_renderer_on_object_pixels(sims, name, seed):
+  """Colour, not only depth and ids: on the moving bodies' pixels (away from edges) our Lambertian
+  shading equals MuJoCo's OpenGL image to about one uint8 level (MuJoCo casts no shadow here:
+  the scenes' light has castshadow off, so ours is off too)."""
+  from kpnerf_jax.config import RenderConfig
+  sim = sims[name]
+  m = sim.env.mj_model
+  state = sim.reset(jax.random.PRNGKey(seed))
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(state.data.qpos)
+  mujoco.mj_forward(m, d)
+  cam = jax.tree.map(jnp.asarray, cam_lib.named_camera(m, d, "fixed"))
+  rc = raycaster(sim.env, RenderConfig(shadows=False))
+  img = jax.jit(lambda p, c: rc.render(p, c, 64, 64))(GeomPoses.of(state.data), cam)
+  r = mujoco.Renderer(m, 64, 64)
+  try:
+    r.update_scene(d, camera="fixed")
+    ref = r.render().astype(np.float32) / 255.0
+  finally:
+    r.close()
+  _, geom = _mujoco_images(m, d, "fixed", 64)
+  ours, seg = np.asarray(img.rgb), np.asarray(img.seg)
+  moving = np.nonzero(m.geom_bodyid != 0)[0]
+  mask = np.isin(geom, moving) & (seg == geom) & _interior(geom, ours)
+  assert mask.sum() >= 30, mask.sum()
+  err = np.abs(ours - ref).max(-1)[mask]
+  assert np.mean(err < 0.01) >= 0.99, np.percentile(err, [50, 99, 100])
+
+
+def _dot_precisions(lowered) -> list[str]:
+  """The precision of every matrix product (dot_general) of a lowered function, 'DEFAULT' where
+  none is set."""
+  import re
+  dots = re.findall(r"stablehlo\.dot_general[^\n]*", lowered.as_text())
+  return [(re.search(r"precision = \[(\w+)", d) or [None, "DEFAULT"])[1] for d in dots]
+
+
+def test_geometry_and_physics_are_traced_at_full_precision(sims):
+  """Under a low default matmul precision (TensorFloat32 on a GPU is the default there), the
+  renderer's and MJX's products stay at full float32 (MJX sets HIGH itself in one collision
+  routine), while a learned field's keep the default: the guard is scoped."""
+  from kpnerf_jax.models.fields import Field
+  sim = sims["block"]
+  env = sim.env
+  state = sim.reset(jax.random.PRNGKey(0))
+  rc = raycaster(env)
+  cam = fixed_camera(env)
+  with jax.default_matmul_precision("bfloat16"):
+    lowered = {"render": jax.jit(lambda p, c: rc.render(p, c, 8, 8)).lower(GeomPoses.of(state.data), cam),
+               "step": jax.jit(env.step).lower(state, jnp.zeros(3)),
+               "reset": jax.jit(env.reset).lower(jax.random.PRNGKey(0)),
+               "goal_state": jax.jit(env.goal_state).lower(state, jnp.zeros(3)),
+               "tracked_positions": jax.jit(env.tracked_positions).lower(state.data)}
+    field = Field(width=8, depth=2)
+    x = jnp.zeros((4, 3))
+    params = field.init(jax.random.PRNGKey(0), x, x, jnp.zeros((6, 3)))
+    field_dots = _dot_precisions(jax.jit(field.apply).lower(params, x, x, jnp.zeros((6, 3))))
+  for name, low in lowered.items():
+    got = _dot_precisions(low)
+    assert got and set(got) <= {"HIGHEST", "HIGH"}, (name, sorted(set(got)))
+  assert field_dots and set(field_dots) == {"DEFAULT"}, field_dots
+
+
+def test_frames_are_equal_at_default_and_highest_precision():
+  """`kpnerf bench precision` (run by `make bench` on a GPU too): the same scenes rendered and
+  stepped at the device's default and at highest matmul precision agree exactly."""
+  from kpnerf_jax.bench import bench_precision
+  res = bench_precision(tasks=("block",), scenes=2, size=16, steps=0, log=lambda s: None)
+  row, = [r for r in res["rows"] if r["mode"] == "default"]
+  assert row["rgb_pixels_differing"] == 0 and row["seg_pixels_differing"] == 0 and row["qpos_max_abs_diff"] == 0
+
+
 def test_render_vmaps_over_scenes_and_cameras(sims, renderers):
   sim = sims["block"]
   rc, _ = renderers["block"]

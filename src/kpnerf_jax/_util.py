@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import pathlib
@@ -22,6 +23,32 @@ def enable_compilation_cache() -> None:
   if path and path != "0":
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+# The precision `full_precision` traces under; None leaves the caller's default (`kpnerf bench
+# precision` sets it to show what the guard changes). Read at trace time.
+GEOMETRY_PRECISION: str | None = "highest"
+
+
+def full_precision(fn: Any) -> Any:
+  """`fn` traced under full float32 matrix-product precision, whatever the caller's default.
+
+  On recent NVIDIA GPUs JAX computes float32 matmuls at TensorFloat32 precision by default (10
+  bits of mantissa): rotations and ray-geometry products then lose about three digits, enough
+  to put a hit point inside its own surface (the shadow ray's 1e-4 m offset is smaller than the
+  error) and to shift MJX's contacts. Geometry and physics (envs/, the raycaster, camera math)
+  are wrapped in this; the learned fields' matmuls keep the default (or bfloat16 where asked).
+  The scope is trace time: a jitted caller's other operations are not affected."""
+  import jax
+
+  @functools.wraps(fn)
+  def wrapped(*args: Any, **kwargs: Any) -> Any:
+    if GEOMETRY_PRECISION is None:
+      return fn(*args, **kwargs)
+    with jax.default_matmul_precision(GEOMETRY_PRECISION):
+      return fn(*args, **kwargs)
+
+  return wrapped
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:

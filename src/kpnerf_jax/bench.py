@@ -76,6 +76,62 @@ def bench_sim(tasks=("block", "door"), batches=(1, 16, 64), render_batches=(1, 1
   return results
 
 
+def bench_precision(tasks=("block", "door"), scenes: int = 8, size: int = 64, steps: int = 20,
+                    log: Callable[[str], None] = print) -> dict[str, Any]:
+  """Do frames and physics depend on the default matmul precision? `scenes` random rollouts of
+  `steps` control steps per task, each final scene rendered from a moving camera, three ways: at
+  "highest" default precision, at the device's default (TensorFloat32 on recent NVIDIA GPUs), and
+  at the default with the geometry guard off (`_util.GEOMETRY_PRECISION = None`, the code before
+  the guard). Reports, against the first, the fraction of pixels whose uint8 colour differs, the
+  fraction whose geom id differs, and the largest joint-position difference. The guard holds when
+  the "default" rows are all zero; the "unguarded" rows show what it fixes (zero on a CPU, which
+  has no TensorFloat32)."""
+  import contextlib
+
+  from kpnerf_jax import _util
+  from kpnerf_jax.envs.raycast import Raycaster, to_uint8
+
+  modes = {"highest": ("highest", "highest"), "default": (None, "highest"), "unguarded": (None, None)}
+  results: dict[str, Any] = {"device": device_info(), "scenes": scenes, "size": size, "steps": steps, "rows": []}
+  for task in tasks:
+    env = make_env(task)
+    keys = jax.random.split(jax.random.PRNGKey(0), scenes)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, scenes, 3), minval=-1, maxval=1)
+    cams = moving_cameras(CameraConfig(), jax.random.PRNGKey(2), scenes)
+    got = {}
+    for mode, (default, guard) in modes.items():
+      old = _util.GEOMETRY_PRECISION
+      _util.GEOMETRY_PRECISION = guard
+      try:
+        with (jax.default_matmul_precision(default) if default else contextlib.nullcontext()):
+          rc = Raycaster(env.mj_model, RenderConfig())  # fresh: nothing traced under another mode
+
+          @jax.jit
+          def run(keys, actions, cams):
+            s = jax.vmap(env.reset)(keys)
+            if steps:
+              s = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, actions)[0]
+            img = jax.vmap(lambda d, c: rc.render(GeomPoses.of(d), c, size, size))(s.data, cams)
+            return s.data.qpos, to_uint8(img.rgb), img.seg
+
+          got[mode] = jax.device_get(run(keys, actions, cams))
+      finally:
+        _util.GEOMETRY_PRECISION = old
+    ref = got["highest"]
+    for mode in ("default", "unguarded"):
+      q, rgb, seg = got[mode]
+      row = {"task": task, "mode": mode,
+             "rgb_pixels_differing": float(np.mean(np.any(rgb != ref[1], axis=-1))),
+             "rgb_max_abs_diff": int(np.max(np.abs(rgb.astype(np.int32) - ref[1]))),
+             "seg_pixels_differing": float(np.mean(seg != ref[2])),
+             "qpos_max_abs_diff": float(np.max(np.abs(q - ref[0])))}
+      results["rows"].append(row)
+      log(f"precision {task:5s} {mode:9s} vs highest: {100 * row['rgb_pixels_differing']:6.2f}% pixels differ "
+          f"(max {row['rgb_max_abs_diff']} levels), seg {100 * row['seg_pixels_differing']:.2f}%, "
+          f"qpos {row['qpos_max_abs_diff']:.2e}")
+  return results
+
+
 def matmul_rate(dtype: str, n: int | None = None, repeats: int = 5) -> float:
   """Measured FLOP/s of an n x n x n matrix product in `dtype` on the default device."""
   if n is None:
@@ -204,3 +260,131 @@ def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 2
       log(f"train  {name:14s} {dtype:8s}: {row['rays_per_s']:12,.0f} rays/s, {row['field_evals_per_s']:14,.0f} "
           f"field evals/s, {flops / 1e9:8.2f} GFLOP/step = {100 * row['fraction_of_matmul_rate']:5.1f}% of matmul rate")
   return results
+
+
+# Kinds of work in a train-render step, from the name scopes of an HLO op (its metadata op_name):
+# the first pattern that matches names the kind.
+PROFILE_KINDS = (("optimiser", ("optimizer",)), ("ray and pixel sampling", ("sample_batch",)),
+                 ("encoder", ("/encoder/",)), ("positional encoding", ("positional_encoding",)),
+                 ("samples and sorting", ("sample_pdf", "stratified_samples", "sort_samples")),
+                 ("compositing", ("composite",)), ("field matmuls", ("/field/|dot_general",)),
+                 ("field elementwise", ("/field/",)))
+
+
+def op_kind(op_name: str, kernel: str = "") -> str:
+  """The kind of work (PROFILE_KINDS) of an HLO op from its op_name; copies and transposes by the
+  kernel's name; 'other' for the rest (loss, reductions, the step's bookkeeping)."""
+  for kind, patterns in PROFILE_KINDS:
+    for pat in patterns:
+      if all(part in op_name for part in pat.split("|")):
+        return kind
+  low = kernel.lower()
+  if low.startswith(("copy", "transpose")) or "memcpy" in low or "memset" in low:
+    return "copies"
+  return "other"
+
+
+def hlo_op_names(hlo_text: str) -> dict[str, str]:
+  """{instruction name: metadata op_name} of every instruction of an optimised HLO module."""
+  import re
+
+  out = {}
+  for m in re.finditer(r"^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?metadata=\{[^}]*?op_name=\"([^\"]*)\"", hlo_text,
+                       re.MULTILINE):
+    out.setdefault(m.group(1), m.group(2))
+  return out
+
+
+def summarise_trace(trace: dict, hlo_text: str, steps: int) -> dict[str, Any]:
+  """Device time per step by kind (op_kind) and the top kernels, from a profiler trace
+  (Chrome trace JSON: `*.trace.json.gz`) of `steps` train steps and the step's optimised HLO."""
+  names = hlo_op_names(hlo_text)
+  procs = {e["pid"]: e["args"]["name"] for e in trace["traceEvents"]
+           if e.get("ph") == "M" and e.get("name") == "process_name"}
+  gpu = {pid for pid, n in procs.items() if "/device:GPU" in n}
+  by_kind: dict[str, float] = {}
+  by_op: dict[str, list] = {}
+  for e in trace["traceEvents"]:
+    args = e.get("args", {})
+    op = args.get("hlo_op", e.get("name", ""))
+    # A GPU's kernels; on a CPU, the host events named after the step's HLO instructions.
+    if e.get("ph") != "X" or (e.get("pid") not in gpu if gpu else op not in names):
+      continue
+    kind = op_kind(names.get(op, ""), e.get("name", ""))
+    by_kind[kind] = by_kind.get(kind, 0.0) + e["dur"]
+    rec = by_op.setdefault(op, [0.0, 0, kind, names.get(op, "")[:160]])
+    rec[0] += e["dur"]
+    rec[1] += 1
+  total = sum(by_kind.values())
+  top = sorted(by_op.items(), key=lambda kv: -kv[1][0])[:40]
+  return {"device_us_per_step": total / steps,
+          "by_kind_us_per_step": {k: v / steps for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])},
+          "by_kind_fraction": {k: v / max(total, 1e-9) for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])},
+          "top_ops": [{"op": op, "us_per_step": r[0] / steps, "calls_per_step": r[1] / steps, "kind": r[2],
+                       "op_name": r[3]} for op, r in top]}
+
+
+def bench_profile(preset: str = "paper", model: str = "kpnerf", bf16: bool = True, steps: int = 5,
+                  out_dir: str | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+  """One train-render step of `model` at `preset` profiled: wall time per step, XLA's cost analysis
+  (FLOPs, bytes) beside `Field.trunk_flops`, and, from a `jax.profiler` trace of `steps` steps,
+  device time by kind of work (`summarise_trace`). `out_dir` keeps the raw trace and the
+  optimised HLO for a closer look."""
+  import gzip
+  import json
+  import pathlib
+  import tempfile
+
+  from jax.sharding import Mesh
+
+  from kpnerf_jax.config import render_config
+  from kpnerf_jax.models.fields import Field
+  from kpnerf_jax.models.scene import SceneModel
+  from kpnerf_jax.train import render as tr
+
+  size = 128 if preset == "paper" else 32
+  data = _synthetic_render_data(size)
+  mesh = Mesh(np.array(jax.devices()), ("data",))
+  cfg = render_config(model, preset, steps=10 ** 6, field_bf16=bf16)
+  sm = SceneModel(cfg.field)
+  tx = tr.make_optimizer(cfg)
+  state = tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed)
+  step_fn = tr.make_train_step(sm, cfg, tx, mesh)
+  compiled = step_fn.lower(state, data).compile()
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  hlo = compiled.as_text()
+  sec = _seconds_per_step(step_fn, state, data, 10, 3)
+  held = [tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed)]
+  for _ in range(3):
+    held[0], stats = step_fn(held[0], data)
+  jax.block_until_ready(stats)
+  tmp = pathlib.Path(out_dir or tempfile.mkdtemp(prefix="kpnerf_profile_"))
+  tmp.mkdir(parents=True, exist_ok=True)
+  with jax.profiler.trace(str(tmp / "trace")):
+    for _ in range(steps):
+      held[0], stats = step_fn(held[0], data)
+    jax.block_until_ready(stats)
+  trace_file = max((tmp / "trace").rglob("*.trace.json.gz"), key=lambda p: p.stat().st_mtime)
+  with gzip.open(trace_file) as f:
+    summary = summarise_trace(json.load(f), hlo, steps)
+  if out_dir:
+    with gzip.open(tmp / "hlo.txt.gz", "wt") as f:
+      f.write(hlo)
+  f = cfg.field
+  points = cfg.frames_per_step * cfg.rays_per_frame * (f.n_samples + (f.n_samples + f.n_fine if f.n_fine else 0))
+  dim = f.embed_dim if model == "nerf" else f.lowdim_embed
+  per_point = Field(kind=model, width=f.width, depth=f.depth, pos_freqs=f.pos_freqs, kp_freqs=f.kp_freqs,
+                    view_freqs=f.view_freqs, use_position=f.use_position).trunk_flops(f.num_keypoints, dim)
+  res = {"device": device_info(), "preset": preset, "model": model, "bf16": bf16, "step_seconds": sec,
+         "rays_per_s": cfg.frames_per_step * cfg.rays_per_frame / sec,
+         "xla_flops_per_step": float(cost.get("flops", float("nan"))),
+         "xla_bytes_accessed_per_step": float(cost.get("bytes accessed", float("nan"))),
+         "analytic_field_flops_per_step": float(3 * per_point * points), "points_per_step": points,
+         "trace": summary, "trace_file": str(trace_file) if out_dir else None}
+  log(f"profile {model} {preset} bf16={bf16}: {1e3 * sec:.2f} ms/step wall, "
+      f"{summary['device_us_per_step'] / 1e3:.2f} ms/step on the device; XLA {res['xla_flops_per_step'] / 1e9:.1f} "
+      f"GFLOP, {res['xla_bytes_accessed_per_step'] / 1e9:.2f} GB; analytic field {res['analytic_field_flops_per_step'] / 1e9:.1f} GFLOP")
+  for k, v in summary["by_kind_us_per_step"].items():
+    log(f"  {k:24s} {v / 1e3:8.3f} ms  {100 * summary['by_kind_fraction'][k]:5.1f}%")
+  return res

@@ -90,6 +90,16 @@ def cmd_bench(args) -> int:
     from kpnerf_jax.bench import bench_scaling
     results = bench_scaling(args.preset, tuple(args.models), tuple(args.devices), steps=args.steps,
                             repeats=args.repeats, bf16=args.bf16)
+  elif args.what == "profile":
+    for m in args.models:
+      config.render_config(m, args.preset)
+    from kpnerf_jax.bench import bench_profile
+    results = {m: bench_profile(args.preset, m, bf16=args.bf16, steps=args.steps,
+                                out_dir=None if args.trace_dir is None else str(pathlib.Path(args.trace_dir) / m))
+               for m in args.models}
+  elif args.what == "precision":
+    from kpnerf_jax.bench import bench_precision
+    results = bench_precision(size=args.sizes[0], steps=args.steps)
   elif args.what == "sim":
     results = bench_sim(batches=tuple(args.batch), render_batches=tuple(args.render_batch),
                         sizes=tuple(args.sizes), steps=args.steps, repeats=args.repeats)
@@ -462,11 +472,16 @@ def build_parser() -> argparse.ArgumentParser:
                      description="sim: batched env-steps/s and rendered frames/s; render: train-render "
                      "rays/s, field evaluations/s and the fraction of the measured matmul rate "
                      "(float32 and bfloat16), on the default JAX device; scaling: data-parallel "
-                     "train-render rays/s on the first n local devices, weak and strong scaling.")
-  b.add_argument("what", choices=["sim", "render", "scaling"],
-                 help="what to measure (scaling: train-render rays/s on 1, 2, 4, 8 local devices)")
+                     "train-render rays/s on the first n local devices, weak and strong scaling; "
+                     "precision: whether frames and physics change with the default matmul precision "
+                     "(TensorFloat32 on recent NVIDIA GPUs), with and without the geometry guard.")
+  b.add_argument("what", choices=["sim", "render", "scaling", "precision", "profile"],
+                 help="what to measure (scaling: train-render rays/s on 1, 2, 4, 8 local devices; "
+                      "precision: frames at default against highest matmul precision, at the first --sizes; "
+                      "profile: one train-render step's device time by kind of work, from a jax.profiler trace)")
+  b.add_argument("--trace-dir", help="profile: keep the raw trace and the optimised HLO here")
   b.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts")
-  b.add_argument("--bf16", action="store_true", help="scaling: bfloat16 matmuls in the field")
+  b.add_argument("--bf16", action="store_true", help="scaling, profile: bfloat16 matmuls in the field")
   b.add_argument("--preset", default="tiny", help="render: the train-render preset to time")
   b.add_argument("--models", nargs="+", default=["kpnerf", "nerf"], help="render: fields to time")
   b.add_argument("--batch", type=int, nargs="+", default=[1, 16, 64], help="scenes stepped at once")

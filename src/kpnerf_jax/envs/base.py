@@ -20,9 +20,21 @@ import numpy as np
 from flax import struct
 
 from kpnerf_jax._mjx import mjx, mujoco
+from kpnerf_jax._util import full_precision
 from kpnerf_jax.config import EnvConfig, env_config
 
 SCENES = pathlib.Path(__file__).parent / "scenes"
+
+
+def full_precision_methods(cls: type) -> type:
+  """`cls` with every method it defines (not dunders, not abstract ones) traced at full float32
+  matmul precision (`_util.full_precision`): its physics and geometry stay exact on GPUs that
+  default to TensorFloat32."""
+  for name, fn in list(vars(cls).items()):
+    if (callable(fn) and not isinstance(fn, type) and not name.startswith("__")
+        and not getattr(fn, "__isabstractmethod__", False)):
+      setattr(cls, name, full_precision(fn))
+  return cls
 
 
 @struct.dataclass
@@ -44,6 +56,10 @@ class Env(abc.ABC):
   # keypoint-binding measure compares keypoints with, and the "keypoints" of the oracle_keypoints
   # MPC method.
   tracked: tuple[str, ...] = ()
+
+  def __init_subclass__(cls, **kwargs: Any):
+    super().__init_subclass__(**kwargs)
+    full_precision_methods(cls)  # a task's own methods too (goals, aims, reach points)
 
   def __init__(self, cfg: EnvConfig):
     self.cfg = cfg
@@ -139,6 +155,8 @@ class Env(abc.ABC):
   def moved(self, before: dict[str, jax.Array], after: dict[str, jax.Array]) -> jax.Array:
     """Whether an object moved between two truths (for the dataset's contact statistics)."""
 
+
+full_precision_methods(Env)
 
 _REGISTRY: dict[str, type[Env]] = {}
 

@@ -30,6 +30,12 @@ class Camera:
   fovy: jax.Array  # () vertical field of view, degrees
 
 
+def _matmul(a: Any, b: Any, xp: Any) -> Any:
+  """a @ b, at full float32 precision under jax.numpy (not TensorFloat32; see
+  `kpnerf_jax._util.full_precision`)."""
+  return xp.matmul(a, b, precision="highest") if xp is jnp else a @ b
+
+
 def focal(fovy_deg: Any, height: int, xp: Any = jnp) -> Any:
   """Focal length in pixels of a camera with vertical field of view `fovy_deg`."""
   return 0.5 * height / xp.tan(xp.deg2rad(fovy_deg) / 2.0)
@@ -91,7 +97,7 @@ def pixel_rays(cam: Camera, width: int, height: int, xp: Any = jnp) -> tuple[Any
   v = -(xp.arange(height) + 0.5 - height / 2.0) / f
   uu, vv = xp.meshgrid(u, v)  # (H, W): x right, y up
   local = xp.stack([uu, vv, -xp.ones_like(uu)], axis=-1)
-  dirs = local @ cam.xmat.T
+  dirs = _matmul(local, cam.xmat.T, xp)
   dirs = dirs / xp.linalg.norm(dirs, axis=-1, keepdims=True)
   origins = xp.broadcast_to(cam.pos, dirs.shape)
   return origins, dirs
@@ -103,7 +109,7 @@ def project(points: Any, K: Any, c2w: Any, xp: Any = jnp) -> tuple[Any, Any]:
   Depth is along the viewing axis (MuJoCo's depth image), positive in front of the camera.
   """
   rot, pos = c2w[:3, :3], c2w[:3, 3]
-  local = (points - pos) @ rot  # world -> camera frame (x right, y up, -z forward)
+  local = _matmul(points - pos, rot, xp)  # world -> camera frame (x right, y up, -z forward)
   depth = -local[..., 2]
   uv = xp.stack([K[0, 0] * local[..., 0] / depth + K[0, 2],
                  -K[1, 1] * local[..., 1] / depth + K[1, 2]], axis=-1)
@@ -115,7 +121,7 @@ def unproject(uv: Any, depth: Any, K: Any, c2w: Any, xp: Any = jnp) -> Any:
   x = (uv[..., 0] - K[0, 2]) / K[0, 0] * depth
   y = -(uv[..., 1] - K[1, 2]) / K[1, 1] * depth
   local = xp.stack([x, y, -depth], axis=-1)
-  return local @ c2w[:3, :3].T + c2w[:3, 3]
+  return _matmul(local, c2w[:3, :3].T, xp) + c2w[:3, 3]
 
 
 def named_camera(mj_model: Any, mj_data: Any, name: str) -> Camera:

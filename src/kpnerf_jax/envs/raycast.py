@@ -22,6 +22,7 @@ from flax import struct
 
 from kpnerf_jax._mjx import mjx, mujoco
 from kpnerf_jax.config import RenderConfig
+from kpnerf_jax.envs.base import full_precision_methods
 from kpnerf_jax.envs.camera import Camera, pixel_rays
 from kpnerf_jax.errors import KpnerfError
 
@@ -57,8 +58,10 @@ def _raycaster(env: Any, cfg: RenderConfig) -> "Raycaster":
   return Raycaster(env.mj_model, cfg)
 
 
+@full_precision_methods
 class Raycaster:
-  """Renders a fixed MuJoCo model; static model data is read once here."""
+  """Renders a fixed MuJoCo model; static model data is read once here. Its geometry is traced at
+  full float32 precision (no TensorFloat32 hit points, normals or shadow rays)."""
 
   def __init__(self, mj_model: mujoco.MjModel, cfg: RenderConfig = RenderConfig()):
     self.cfg = cfg

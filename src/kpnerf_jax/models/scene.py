@@ -72,7 +72,8 @@ class SceneModel(nn.Module):
       mids = 0.5 * (s[:, 1:] + s[:, :-1])
       bins = jnp.concatenate([rays.near[:, None], mids, rays.far[:, None]], axis=-1)
       s_fine = sample_pdf(k2, bins, out["coarse"].weights, self.cfg.n_fine)
-      s_all = jnp.sort(jnp.concatenate([s, s_fine], axis=-1), axis=-1)
+      with jax.named_scope("sort_samples"):
+        s_all = jnp.sort(jnp.concatenate([s, s_fine], axis=-1), axis=-1)
       out["fine"] = self._shade(cond, rays, s_all)
     return out
 

@@ -25,7 +25,7 @@ def pixel_directions(uv: jax.Array, K: jax.Array, c2w: jax.Array) -> jax.Array:
   x = (uv[..., 0] - K[0, 2]) / K[0, 0]
   y = -(uv[..., 1] - K[1, 2]) / K[1, 1]
   local = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1)
-  d = local @ c2w[:3, :3].T
+  d = jnp.matmul(local, c2w[:3, :3].T, precision="highest")  # geometry: not TF32
   return d / jnp.linalg.norm(d, axis=-1, keepdims=True)
 
 
@@ -52,6 +52,7 @@ def make_rays(uv: jax.Array, K: jax.Array, c2w: jax.Array, lo: jax.Array, hi: ja
   return Rays(origins=o, directions=d, near=near, far=far, hit=hit)
 
 
+@jax.named_scope("stratified_samples")
 def stratified_samples(key: jax.Array | None, near: jax.Array, far: jax.Array, n: int) -> jax.Array:
   """n sorted distances (..., n) in [near, far]: one uniform draw per equal bin, or the bin
   centres when `key` is None (evaluation)."""
@@ -65,6 +66,7 @@ def stratified_samples(key: jax.Array | None, near: jax.Array, far: jax.Array, n
   return near[..., None] + (far - near)[..., None] * u
 
 
+@jax.named_scope("positional_encoding")
 def positional_encoding(x: jax.Array, num_freqs: int, include_input: bool = True) -> jax.Array:
   """gamma(x) = [x, sin(2^l pi x), cos(2^l pi x)]_{l<L} (NeRF): (..., D) -> (..., D(2L+1))."""
   if num_freqs == 0:
@@ -75,6 +77,7 @@ def positional_encoding(x: jax.Array, num_freqs: int, include_input: bool = True
   return jnp.concatenate([x, enc], axis=-1) if include_input else enc
 
 
+@jax.named_scope("sample_pdf")
 def sample_pdf(key: jax.Array | None, bins: jax.Array, weights: jax.Array, n: int) -> jax.Array:
   """n distances (..., n) drawn from the piecewise-constant pdf `weights` (..., B) over the B
   intervals of `bins` (..., B + 1): hierarchical (coarse-to-fine) sampling of NeRF."""

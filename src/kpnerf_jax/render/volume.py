@@ -30,6 +30,7 @@ def alpha_and_transmittance(sigma: jax.Array, s: jax.Array, far: jax.Array) -> t
   return alpha, T
 
 
+@jax.named_scope("composite")
 def composite(sigma: jax.Array, rgb: jax.Array, s: jax.Array, far: jax.Array,
               background: jax.Array) -> Composite:
   """C_hat(r) = sum_i T_i alpha_i c_i + (1 - sum_i T_i alpha_i) * background (eqs. 2-4).

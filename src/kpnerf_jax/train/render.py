@@ -203,13 +203,15 @@ def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.Gradien
   def step(state: TrainState, data: RenderData):
     key = jax.random.fold_in(base_key, state.step)
     k_batch, k_render = jax.random.split(key)
-    images, rays, targets = sample_batch(k_batch, data, cfg)
+    with jax.named_scope("sample_batch"):
+      images, rays, targets = sample_batch(k_batch, data, cfg)
     images, rays, targets = jax.lax.with_sharding_constraint((images, rays, targets), batch_sharding)
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         state.params, images, rays, targets, k_render, data.K_fixed, data.c2w_fixed)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
-    stats["train/grad_norm"] = _tree_norm(grads)
+    with jax.named_scope("optimizer"):
+      updates, opt_state = tx.update(grads, state.opt_state, state.params)
+      params = optax.apply_updates(state.params, updates)
+      stats["train/grad_norm"] = _tree_norm(grads)
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), stats
 
   return jax.jit(step, donate_argnums=0)
