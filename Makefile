@@ -23,12 +23,14 @@ MPC_DYN ?= runs/$(ENV)_$(METHOD)_$(PRESET)_dyn
 PY_WHEELS ?= 3.12
 WHEELHOUSE ?= wheelhouse
 
-.PHONY: install demo test data bench bench-render train-render eval-render table1 train-dyn eval-video \
+.PHONY: install demo test test-fast format lint data bench bench-render train-render eval-render table1 train-dyn eval-video \
         figure4 train-vae eval-mpc figure7 reproduce wheelhouse clean help
 
 help:
 	@echo "make demo            tiny datasets of both tasks and their contact sheets (CPU, ~2 min)"
-	@echo "make test            the test suite"
+	@echo "make test            the whole test suite (what CI runs)"
+	@echo "make test-fast       the suite without the end-to-end tests marked slow"
+	@echo "make format / lint   ruff's formatter (100 columns) / its checks"
 	@echo "make data ENV=block PRESET=tiny|paper VIEWS=multi|single [OVERWRITE=1]"
 	@echo "make train-render ENV=block MODEL=kpnerf|kpnerf_nolocal|nerf|nerf_lowdim PRESET=tiny|paper"
 	@echo "make eval-render ENV=block MODEL=kpnerf PRESET=tiny"
@@ -85,6 +87,16 @@ demo: install
 
 test: install
 	$(PYRUN) -m pytest -q
+
+test-fast: install
+	$(PYRUN) -m pytest -q -m "not slow"
+
+format: install
+	$(BIN)/ruff format src tests experiments
+
+lint: install
+	$(BIN)/ruff check src tests experiments
+	$(BIN)/ruff format --check src tests experiments
 
 data: install
 	$(KPNERF) data --env $(ENV) --preset $(PRESET) --views $(VIEWS) --out $(DATA) $(if $(OVERWRITE),--overwrite)

@@ -45,11 +45,16 @@ def motion(track: np.ndarray, step_eps: float, episode_eps: float, unit: str) ->
   changes it by more than `episode_eps` (net, first to last frame)."""
   travel = np.linalg.norm(track[:, -1] - track[:, 0], axis=-1)
   step = np.linalg.norm(np.diff(track, axis=1), axis=-1)
-  return {"unit": unit, "episode_net_change_mean": float(travel.mean()),
-          "episode_threshold": episode_eps, "episodes_changed_fraction": float((travel > episode_eps).mean()),
-          "step_threshold": step_eps, "steps_moving_fraction": float((step > step_eps).mean()),
-          "within_episode_std": float(np.linalg.norm(track.std(axis=1), axis=-1).mean()),
-          "over_all_frames_std": float(np.linalg.norm(track.reshape(-1, track.shape[-1]).std(0)))}
+  return {
+    "unit": unit,
+    "episode_net_change_mean": float(travel.mean()),
+    "episode_threshold": episode_eps,
+    "episodes_changed_fraction": float((travel > episode_eps).mean()),
+    "step_threshold": step_eps,
+    "steps_moving_fraction": float((step > step_eps).mean()),
+    "within_episode_std": float(np.linalg.norm(track.std(axis=1), axis=-1).mean()),
+    "over_all_frames_std": float(np.linalg.norm(track.reshape(-1, track.shape[-1]).std(0))),
+  }
 
 
 def _main(argv=None) -> None:
@@ -65,16 +70,28 @@ def _main(argv=None) -> None:
     over = {} if args.episodes is None else {"episodes": args.episodes}
     cfg = config.data_config(task, args.preset, args.views, **over)
     t0 = time.time()
-    frames = batched_rollout(make_env(task), cfg.explore, jax.random.PRNGKey(cfg.seed), cfg.episodes, cfg.steps)
+    frames = batched_rollout(
+      make_env(task), cfg.explore, jax.random.PRNGKey(cfg.seed), cfg.episodes, cfg.steps
+    )
     frames = jax.tree.map(np.asarray, frames)
     # 1 mm a step, 2 cm an episode for positions; 0.01 and 0.1 rad for the door's hinge.
-    rows = {name: motion(track, *((0.01, 0.1, "rad") if name == "door_angle" else (1e-3, 0.02, "m")))
-            for name, track in bodies(frames.truth).items()}
-    result["tasks"][task] = {"episodes": cfg.episodes, "steps": cfg.steps, "seed": cfg.seed,
-                             "frames_with_motion": float(frames.moved.mean()), "bodies": rows,
-                             "seconds": round(time.time() - t0, 1)}
-    print(task, {n: round(r["episode_net_change_mean"], 3) for n, r in rows.items()},
-          f"moving frames {frames.moved.mean():.2f}")
+    rows = {
+      name: motion(track, *((0.01, 0.1, "rad") if name == "door_angle" else (1e-3, 0.02, "m")))
+      for name, track in bodies(frames.truth).items()
+    }
+    result["tasks"][task] = {
+      "episodes": cfg.episodes,
+      "steps": cfg.steps,
+      "seed": cfg.seed,
+      "frames_with_motion": float(frames.moved.mean()),
+      "bodies": rows,
+      "seconds": round(time.time() - t0, 1),
+    }
+    print(
+      task,
+      {n: round(r["episode_net_change_mean"], 3) for n, r in rows.items()},
+      f"moving frames {frames.moved.mean():.2f}",
+    )
   write_json(args.out, result)
 
 

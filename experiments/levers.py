@@ -29,7 +29,11 @@ from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
 from kpnerf_jax.errors import KpnerfError, exit_status
 
 
-RESERVED = {"steps": "--steps", "change_ray_fraction": "--change-ray-fraction", "field_model": "kpnerf only"}
+RESERVED = {
+  "steps": "--steps",
+  "change_ray_fraction": "--change-ray-fraction",
+  "field_model": "kpnerf only",
+}
 
 
 def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
@@ -44,7 +48,9 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
       raise KpnerfError(f"--set {text}: baseline= combines with nothing")
     if len(set(names)) < len(names):
       raise KpnerfError(f"--set {text}: names a field twice")
-    return ",".join(label for label, _ in parts), {k: v for _, over in parts for k, v in over.items()}
+    return ",".join(label for label, _ in parts), {
+      k: v for _, over in parts for k, v in over.items()
+    }
   name, sep, value = text.partition("=")
   if not sep or not name:
     raise KpnerfError(f"--set wants NAME=VALUE (or baseline=), got {text!r}")
@@ -54,7 +60,11 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
     return "baseline", {}
   if name in RESERVED:
     raise KpnerfError(f"--set {name}: the same for every setting ({RESERVED[name]})")
-  cls, key = (config.FieldConfig, name[len("field_"):]) if name.startswith("field_") else (config.RenderTrainConfig, name)
+  cls, key = (
+    (config.FieldConfig, name[len("field_") :])
+    if name.startswith("field_")
+    else (config.RenderTrainConfig, name)
+  )
   fields = {f.name: f for f in dataclasses.fields(cls)}
   if key not in fields:
     raise KpnerfError(f"--set {name}: {cls.__name__} has no field {key!r}")
@@ -68,7 +78,9 @@ def parse_setting(text: str) -> tuple[str, dict[str, Any]]:
       v = kind(value)
     elif kind is str:
       v = value
-    elif kind is tuple:  # colon-separated, of the default's element type: field_encoder_features=32:64:64
+    elif (
+      kind is tuple
+    ):  # colon-separated, of the default's element type: field_encoder_features=32:64:64
       elem = type(getattr(cls(), key)[0])
       v = tuple(elem(x) for x in value.split(":"))
     else:
@@ -93,33 +105,58 @@ def _main(argv=None) -> None:
   p.add_argument("--preset", default="tiny", help="train-render preset")
   p.add_argument("--steps", type=int, default=1500, help="training steps per setting")
   p.add_argument("--change-ray-fraction", type=float, default=0.5, help="for every setting alike")
-  p.add_argument("--set", dest="settings", action="append", required=True,
-                 help="NAME=VALUE[,NAME=VALUE...], render_config overrides (field_* for the field) "
-                      "trained as one setting, or baseline=")
+  p.add_argument(
+    "--set",
+    dest="settings",
+    action="append",
+    required=True,
+    help="NAME=VALUE[,NAME=VALUE...], render_config overrides (field_* for the field) "
+    "trained as one setting, or baseline=",
+  )
   p.add_argument("--runs", default="runs/levers", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON")
   args = p.parse_args(argv)
   settings = [parse_setting(s) for s in args.settings]
   labels = [label for label, _ in settings]
   if len(set(labels)) < len(labels):
-    raise KpnerfError(f"--set repeats a setting: {', '.join(sorted({l for l in labels if labels.count(l) > 1}))}")
-  cfgs = {label: config.render_config("kpnerf", args.preset, steps=args.steps,
-                                      change_ray_fraction=args.change_ray_fraction, **over)
-          for label, over in settings}  # all validated before any training
+    raise KpnerfError(
+      f"--set repeats a setting: {', '.join(sorted({l for l in labels if labels.count(l) > 1}))}"
+    )
+  cfgs = {
+    label: config.render_config(
+      "kpnerf", args.preset, steps=args.steps, change_ray_fraction=args.change_ray_fraction, **over
+    )
+    for label, over in settings
+  }  # all validated before any training
   results = {}
   for label, cfg in cfgs.items():
     run = pathlib.Path(args.runs) / label.replace("=", "_").replace(",", "+")
     t0 = time.time()
     train_render(cfg, args.data, run, resume=(run / "config.json").exists(), progress=False)
     res = evaluate_render(run, args.data, "test", progress=False)
-    results[label] = summary(res) | {"seconds": round(time.time() - t0, 1), "override": dict(settings)[label]}
-    print(f"{label}: PSNR {res['psnr']:.2f} dB, object {res['object_psnr']:.2f} dB, best correlation "
-          f"{ {k: round(v, 2) for k, v in results[label]['best_corr_per_body'].items()} }, probe R^2 "
-          f"{ {k: round(v, 2) for k, v in results[label]['linear_probe_r2'].items()} }", flush=True)
-    write_json(args.out, {"what": __doc__.split("\n")[0], "data": args.data, "preset": args.preset,
-                          "steps": args.steps, "change_ray_fraction": args.change_ray_fraction,
-                          "command": " ".join(["python", "experiments/levers.py", *(argv or sys.argv[1:])]),
-                          "provenance": provenance(), "results": results})
+    results[label] = summary(res) | {
+      "seconds": round(time.time() - t0, 1),
+      "override": dict(settings)[label],
+    }
+    print(
+      f"{label}: PSNR {res['psnr']:.2f} dB, object {res['object_psnr']:.2f} dB, best correlation "
+      f"{ {k: round(v, 2) for k, v in results[label]['best_corr_per_body'].items()} }, probe R^2 "
+      f"{ {k: round(v, 2) for k, v in results[label]['linear_probe_r2'].items()} }",
+      flush=True,
+    )
+    write_json(
+      args.out,
+      {
+        "what": __doc__.split("\n")[0],
+        "data": args.data,
+        "preset": args.preset,
+        "steps": args.steps,
+        "change_ray_fraction": args.change_ray_fraction,
+        "command": " ".join(["python", "experiments/levers.py", *(argv or sys.argv[1:])]),
+        "provenance": provenance(),
+        "results": results,
+      },
+    )
 
 
 def main(argv=None) -> int:

@@ -39,13 +39,17 @@ def load_includes(files: list[str], preset: str, over: dict) -> tuple[dict, dict
     if "results" not in old:
       raise KpnerfError(f"{f} is not a table1.json (no 'results')")
     if (old.get("preset"), old.get("overrides")) != (preset, over):
-      raise KpnerfError(f"--include {f} was made with other settings (preset {old.get('preset')}, "
-                        f"overrides {old.get('overrides')}; this call: preset {preset}, overrides {over})")
+      raise KpnerfError(
+        f"--include {f} was made with other settings (preset {old.get('preset')}, "
+        f"overrides {old.get('overrides')}; this call: preset {preset}, overrides {over})"
+      )
     for t, r in old["results"].items():
       rows.setdefault(t, {}).update(r)
       task_meta = meta.setdefault(t, {"models": {}})
       record = old.get("runs", {}).get(t, {})
-      task_meta.update({k: v for k, v in record.items() if k != "models"})  # the task's data time, provenance
+      task_meta.update(
+        {k: v for k, v in record.items() if k != "models"}
+      )  # the task's data time, provenance
       for m in r:  # a replaced row takes its own file's run record, or none
         task_meta["models"].pop(m, None)
       task_meta["models"].update(record.get("models", {}))
@@ -63,8 +67,12 @@ def _main(argv=None) -> None:
   p.add_argument("--out", default="experiments/results")
   p.add_argument("--quiet", action="store_true", help="no progress bars")
   add_render_options(p)
-  p.add_argument("--include", nargs="*", default=[], help="earlier table1.json files whose rows to keep")
-  p.add_argument("--export", nargs="*", default=[], help="models whose run folders to pack as .tar.gz into --out")
+  p.add_argument(
+    "--include", nargs="*", default=[], help="earlier table1.json files whose rows to keep"
+  )
+  p.add_argument(
+    "--export", nargs="*", default=[], help="models whose run folders to pack as .tar.gz into --out"
+  )
   args = p.parse_args(argv)
   over = render_overrides(args, args.steps)
   # Validated up front, before any data or include is read.
@@ -76,23 +84,34 @@ def _main(argv=None) -> None:
     t0 = time.time()
     ensure_dataset(config.data_config(task, args.preset), data, progress=not args.quiet)
     rows.setdefault(task, {})
-    meta[task] = {"provenance": provenance(), "data_s": round(time.time() - t0, 1),
-                  "models": meta.get(task, {}).get("models", {})}
+    meta[task] = {
+      "provenance": provenance(),
+      "data_s": round(time.time() - t0, 1),
+      "models": meta.get(task, {}).get("models", {}),
+    }
     for model in args.models:
       run = pathlib.Path(args.runs) / args.preset / f"{task}_{model}"
-      res, info = reproduce.train_and_evaluate(cfgs[model], data, run, run / "eval_test.png", args.max_frames,
-                                               progress=not args.quiet)
+      res, info = reproduce.train_and_evaluate(
+        cfgs[model], data, run, run / "eval_test.png", args.max_frames, progress=not args.quiet
+      )
       ckpt.write_json(run / "eval_test.json", res)
       rows[task][model] = res
       meta[task]["models"][model] = info | {"provenance": provenance()}
-      print(f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB, "
-            f"train {info['train_s']:.0f} s", flush=True)
+      print(
+        f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB, "
+        f"train {info['train_s']:.0f} s",
+        flush=True,
+      )
       out.mkdir(parents=True, exist_ok=True)
       shutil.copyfile(run / "eval_test.png", out / f"table1_{task}_{model}.png")
       if model in args.export:
-        shutil.make_archive(str(out / f"run_{task}_{model}"), "gztar", root_dir=run.parent, base_dir=run.name)
-      ckpt.write_json(out / "table1.json", {"preset": args.preset, "overrides": over, "results": rows,
-                                             "runs": meta, "paper": PAPER})  # after each model
+        shutil.make_archive(
+          str(out / f"run_{task}_{model}"), "gztar", root_dir=run.parent, base_dir=run.name
+        )
+      ckpt.write_json(
+        out / "table1.json",
+        {"preset": args.preset, "overrides": over, "results": rows, "runs": meta, "paper": PAPER},
+      )  # after each model
   write_text(out / "table1.md", reproduce.table1_markdown(rows))
   print((out / "table1.md").read_text())
 

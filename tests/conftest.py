@@ -49,7 +49,9 @@ class Sim:
     states = [state]
     for waypoint, n in plan:
       for _ in range(n):
-        action = jnp.clip((jnp.asarray(waypoint) - state.truth["hand_pos"]) / self.env.cfg.max_delta, -1, 1)
+        action = jnp.clip(
+          (jnp.asarray(waypoint) - state.truth["hand_pos"]) / self.env.cfg.max_delta, -1, 1
+        )
         state = self.step(state, action)
         states.append(state)
     return states
@@ -61,9 +63,14 @@ def sims():
 
 
 # Scripted pushes used by several tests: (initial qpos entries, waypoints).
-BLOCK_PUSH = ([(slice(0, 3), [-0.12, 0.0, 0.1]), (slice(3, 10), [0, 0, 0.025, 1, 0, 0, 0]),
-               (slice(10, 17), [-0.15, 0.15, 0.025, 1, 0, 0, 0])],
-              [((-0.07, 0.0, 0.1), 5), ((-0.07, 0.0, 0.015), 6), ((0.12, 0.0, 0.015), 15)])
+BLOCK_PUSH = (
+  [
+    (slice(0, 3), [-0.12, 0.0, 0.1]),
+    (slice(3, 10), [0, 0, 0.025, 1, 0, 0, 0]),
+    (slice(10, 17), [-0.15, 0.15, 0.025, 1, 0, 0, 0]),
+  ],
+  [((-0.07, 0.0, 0.1), 5), ((-0.07, 0.0, 0.015), 6), ((0.12, 0.0, 0.015), 15)],
+)
 DOOR_PUSH = ([(slice(0, 3), [-0.09, -0.09, 0.12]), (3, 1.0)], [((0.09, 0.1, 0.12), 20)])
 
 
@@ -83,5 +90,7 @@ def tiny_dataset(tmp_path_factory, tiny_data_cfg):
 def single_door_dataset(tmp_path_factory):
   """A tiny single-view door dataset (fixed camera only): (path, meta)."""
   out = tmp_path_factory.mktemp("data") / "door_single"
-  meta = generate(data_config("door", "tiny", views="single", episodes=4, steps=24, size=16), out, progress=False)
+  meta = generate(
+    data_config("door", "tiny", views="single", episodes=4, steps=24, size=16), out, progress=False
+  )
   return out, meta

@@ -17,10 +17,25 @@ import pytest
 
 from kpnerf_jax import KpnerfError
 from kpnerf_jax.cli import main
-from kpnerf_jax.config import CEMConfig, RenderConfig, env_config, from_dict, mpc_config, render_config, vae_config
+from kpnerf_jax.config import (
+  CEMConfig,
+  RenderConfig,
+  env_config,
+  from_dict,
+  mpc_config,
+  render_config,
+  vae_config,
+)
 from kpnerf_jax.control.cem import cem, warm_start
 from kpnerf_jax.control import mpc as mpc_lib
-from kpnerf_jax.control.mpc import Method, load_method, make_observe, run_trials, trial_keys, wilson_interval
+from kpnerf_jax.control.mpc import (
+  Method,
+  load_method,
+  make_observe,
+  run_trials,
+  trial_keys,
+  wilson_interval,
+)
 from kpnerf_jax.data.store import load
 from kpnerf_jax.envs import make_env
 from kpnerf_jax.models.vae import VAE, kl_divergence
@@ -39,6 +54,7 @@ def fresh():
 
 
 # --------------------------------------------------------------------------- CEM on a known quadratic
+
 
 def quadratic(seed=0, lo=-0.6, hi=0.6):
   rng = np.random.default_rng(seed)
@@ -114,7 +130,10 @@ def test_cem_respects_the_bounds():
   np.testing.assert_allclose(mean[~outside], target[~outside], atol=0.1)
   # The best cost is close to the constrained optimum's (a* clipped to the box).
   optimum = float(cost(jnp.asarray(bound)))
-  assert optimum > 1.0 and optimum <= float(plan.best_cost) < optimum + 0.05, (optimum, float(plan.best_cost))
+  assert optimum > 1.0 and optimum <= float(plan.best_cost) < optimum + 0.05, (
+    optimum,
+    float(plan.best_cost),
+  )
   # A mean that starts outside the bounds competes clipped.
   far = run_cem(cost, cem_cfg(low=lo, high=hi, iterations=1), mean=jnp.full((H, A), 5.0))
   assert np.asarray(far.best).max() <= hi + 1e-6
@@ -149,6 +168,7 @@ def test_warm_start_shifts_and_appends_zeros():
 
 # --------------------------------------------------------------------------- Wilson intervals
 
+
 def wilson_roots(k, n, z=1.96):
   """The Wilson interval as the roots p of (p - k/n)^2 = z^2 p (1 - p) / n."""
   ph, c = k / n, z * z / n
@@ -182,11 +202,14 @@ def test_trial_keys_fold_in_the_trial_index():
   base = jax.random.PRNGKey(3)
   for i in range(5):
     np.testing.assert_array_equal(np.asarray(keys[i]), np.asarray(jax.random.fold_in(base, i)))
-  np.testing.assert_array_equal(np.asarray(trial_keys(3, 2)), np.asarray(keys[:2]))  # more trials: a prefix
+  np.testing.assert_array_equal(
+    np.asarray(trial_keys(3, 2)), np.asarray(keys[:2])
+  )  # more trials: a prefix
   assert not np.array_equal(np.asarray(trial_keys(4, 2)), np.asarray(keys[:2]))
 
 
 # --------------------------------------------------------------------------- observations
+
 
 def test_observation_is_the_datasets_fixed_image(tiny_dataset):
   """The MPC's rendered observation of a recorded configuration is the dataset's fixed-camera
@@ -198,7 +221,9 @@ def test_observation_is_the_datasets_fixed_image(tiny_dataset):
   env = make_env("block")
   size = int(meta["image_size"])
   observe = make_observe(env, size, from_dict(RenderConfig, meta["config"]["render"]))
-  fn = jax.jit(jax.vmap(lambda q: observe(env.set_configuration(env.reset(jax.random.PRNGKey(0)), q))))
+  fn = jax.jit(
+    jax.vmap(lambda q: observe(env.set_configuration(env.reset(jax.random.PRNGKey(0)), q)))
+  )
   imgs = np.asarray(fn(jnp.asarray(ds["qpos"])))
   assert imgs.shape == (len(ds), size, size, 3) and imgs.dtype == np.float32
   assert imgs.min() >= 0 and imgs.max() <= 1
@@ -269,14 +294,18 @@ def test_push_end_goal_images_move_only_the_hand(closed_loop):
     return env.push_end_hand(s0, env.sample_goal(k_goal, s0))
 
   np.testing.assert_allclose(res["goal_hand"], np.asarray(jax.jit(jax.vmap(want))(keys)), atol=1e-6)
-  np.testing.assert_allclose(home["goal_hand"], np.broadcast_to(env.cfg.home, home["goal_hand"].shape))
+  np.testing.assert_allclose(
+    home["goal_hand"], np.broadcast_to(env.cfg.home, home["goal_hand"].shape)
+  )
   np.testing.assert_array_equal(res["goal"], home["goal"])
   np.testing.assert_array_equal(res["initial_error"], home["initial_error"])
   for i in range(len(keys)):
     assert not np.array_equal(res["goal_image"][i], home["goal_image"][i])  # the hand moved
   hand = res["traj"]["qpos"][:, :, env.hand_qadr]
   d = mpc_lib._diagnostics(env, res)["hand_to_goal_image_pose_m"]
-  np.testing.assert_allclose(d[1:], np.linalg.norm(hand - res["goal_hand"][:, None], axis=-1).mean(0), rtol=1e-5)
+  np.testing.assert_allclose(
+    d[1:], np.linalg.norm(hand - res["goal_hand"][:, None], axis=-1).mean(0), rtol=1e-5
+  )
 
 
 def test_oracle_beats_random_on_easy_trials(closed_loop):
@@ -290,13 +319,18 @@ def test_oracle_beats_random_on_easy_trials(closed_loop):
     assert not res["initial_success"].any()  # goals are sampled beyond the success tolerance
     np.testing.assert_array_equal(res["initial_error"], orc["initial_error"])  # the same trials
     np.testing.assert_array_equal(res["traj"]["error"][:, -1], res["final"]["error"])
-    np.testing.assert_array_equal(res["final"]["success"], res["final"]["error"] < (
-        env.cfg.success_radius if env.name == "block" else env.cfg.door_tolerance))
+    np.testing.assert_array_equal(
+      res["final"]["success"],
+      res["final"]["error"]
+      < (env.cfg.success_radius if env.name == "block" else env.cfg.door_tolerance),
+    )
   n_orc, n_rnd = int(orc["final"]["success"].sum()), int(rnd["final"]["success"].sum())
   assert n_orc >= (2 if env.name == "block" else 3), orc["final"]["error"]
   assert n_rnd < n_orc
-  assert orc["final"]["error"].mean() < rnd["final"]["error"].mean() - unit, (orc["final"]["error"],
-                                                                               rnd["final"]["error"])
+  assert orc["final"]["error"].mean() < rnd["final"]["error"].mean() - unit, (
+    orc["final"]["error"],
+    rnd["final"]["error"],
+  )
   # The oracle closes most of its gap in most trials; its plans have finite costs.
   assert np.median(orc["initial_error"] - orc["final"]["error"]) > unit
   assert np.all(np.isfinite(orc["traj"]["plan_cost"]))
@@ -305,12 +339,15 @@ def test_oracle_beats_random_on_easy_trials(closed_loop):
 
 # --------------------------------------------------------------------------- the VAE
 
+
 def test_kl_divergence_matches_the_closed_form():
   rng = np.random.default_rng(0)
   mu, logvar = rng.normal(size=(4, 7)), rng.normal(scale=0.8, size=(4, 7))
   got = np.asarray(kl_divergence(jnp.asarray(mu, jnp.float32), jnp.asarray(logvar, jnp.float32)))
   assert got.shape == (4,)
-  for i in range(4):  # KL(N(mu, S) || N(0, I)) = (tr S + mu'mu - k - log det S) / 2, S = diag(exp(logvar))
+  for i in range(
+    4
+  ):  # KL(N(mu, S) || N(0, I)) = (tr S + mu'mu - k - log det S) / 2, S = diag(exp(logvar))
     S = np.diag(np.exp(logvar[i]))
     ref = 0.5 * (np.trace(S) + mu[i] @ mu[i] - 7 - np.log(np.linalg.det(S)))
     assert got[i] == pytest.approx(ref, rel=1e-5)
@@ -335,7 +372,9 @@ def test_vae_shapes(tiny_dataset):
 
 
 def vae_quick(**over):
-  return vae_config("tiny", **{**dict(steps=40, batch=8, warmup=5, log_every=10, ckpt_every=20), **over})
+  return vae_config(
+    "tiny", **{**dict(steps=40, batch=8, warmup=5, log_every=10, ckpt_every=20), **over}
+  )
 
 
 def test_vae_training_lowers_the_reconstruction_error(tiny_dataset, tmp_path):
@@ -349,12 +388,16 @@ def test_vae_training_lowers_the_reconstruction_error(tiny_dataset, tmp_path):
   assert rows[-1]["train/loss"] < rows[0]["train/loss"]
   assert all(np.isfinite(r["train/kl"]) and r["train/kl"] >= 0 for r in rows)
   saved = json.loads((tmp_path / "vae" / "config.json").read_text())
-  assert saved["kind"] == "train-vae" and saved["config"]["steps"] == 150 and saved["env"] == "block"
+  assert (
+    saved["kind"] == "train-vae" and saved["config"]["steps"] == 150 and saved["env"] == "block"
+  )
   # Validation is logged at every row, and load_vae gives the parameters of its lowest value
   # (RUN/best): their reconstructions are as good as the log says.
   assert all(np.isfinite(r["val/loss"]) and np.isfinite(r["val/recon_mse"]) for r in rows)
   _, model, params, step, saved = vae_lib.load_vae(tmp_path / "vae")
-  assert step == min(rows, key=lambda r: r["val/loss"])["step"] == vae_lib.best_step(tmp_path / "vae")
+  assert (
+    step == min(rows, key=lambda r: r["val/loss"])["step"] == vae_lib.best_step(tmp_path / "vae")
+  )
   assert saved["selected_by"] == "lowest validation loss"
   assert vae_lib.load_vae(tmp_path / "vae", step=150)[3] == 150
   images = jnp.asarray(load(path)["fixed_rgb"], jnp.float32) / 255.0
@@ -369,7 +412,9 @@ def test_vae_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   vae_lib.train_vae(cfg, path, tmp_path / "straight", progress=False)
   vae_lib.train_vae(cfg, path, tmp_path / "killed", progress=False, stop_after=20)
   assert [r["step"] for r in ckpt.read_metrics(tmp_path / "killed")] == [10, 20]
-  ckpt.append_metrics(tmp_path / "killed", {"step": 30, "train/loss": 123.0})  # lost work after the checkpoint
+  ckpt.append_metrics(
+    tmp_path / "killed", {"step": 30, "train/loss": 123.0}
+  )  # lost work after the checkpoint
   with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:
     f.write('{"step": 31, "train/lo')  # a torn line
   vae_lib.train_vae(cfg, path, tmp_path / "killed", resume=True, progress=False)
@@ -377,10 +422,15 @@ def test_vae_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
   for key in ("train/loss", "train/recon_mse", "train/kl", "train/grad_norm"):
     np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-5, err_msg=key)
-  assert vae_lib.best_step(tmp_path / "straight") == vae_lib.best_step(tmp_path / "killed") is not None
+  assert (
+    vae_lib.best_step(tmp_path / "straight") == vae_lib.best_step(tmp_path / "killed") is not None
+  )
   pa, pb = vae_lib.load_vae(tmp_path / "straight")[2], vae_lib.load_vae(tmp_path / "killed")[2]
-  jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5,
-                                                                 atol=1e-7), pa, pb)
+  jax.tree_util.tree_map(
+    lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7),
+    pa,
+    pb,
+  )
   with pytest.raises(KpnerfError, match=r"config differs from the run's \(config.lr\)"):
     vae_lib.train_vae(vae_quick(lr=1e-2), path, tmp_path / "killed", resume=True, progress=False)
   with pytest.raises(KpnerfError, match="exists; pass --resume"):
@@ -398,8 +448,23 @@ MPC_ARGS = ["--trials", "3", "--steps", "2"]  # the tiny CEM (32 x 2 iterations,
 def vae_run(tiny_dataset, tmp_path_factory):
   path, _ = tiny_dataset
   out = tmp_path_factory.mktemp("vae") / "vae_run"
-  assert main(["train-vae", "--data", str(path), "--out", str(out), "--steps", "60", "--batch", "8",
-               "--quiet"]) == 0
+  assert (
+    main(
+      [
+        "train-vae",
+        "--data",
+        str(path),
+        "--out",
+        str(out),
+        "--steps",
+        "60",
+        "--batch",
+        "8",
+        "--quiet",
+      ]
+    )
+    == 0
+  )
   return out
 
 
@@ -407,8 +472,29 @@ def vae_run(tiny_dataset, tmp_path_factory):
 def vae_dyn(vae_run, tiny_dataset, tmp_path_factory):
   path, _ = tiny_dataset
   out = tmp_path_factory.mktemp("vae_dyn") / "dyn"
-  assert main(["train-dyn", "--run", str(vae_run), "--data", str(path), "--out", str(out), "--steps", "30",
-               "--horizon", "3", "--batch", "8", "--width", "32", "--quiet"]) == 0
+  assert (
+    main(
+      [
+        "train-dyn",
+        "--run",
+        str(vae_run),
+        "--data",
+        str(path),
+        "--out",
+        str(out),
+        "--steps",
+        "30",
+        "--horizon",
+        "3",
+        "--batch",
+        "8",
+        "--width",
+        "32",
+        "--quiet",
+      ]
+    )
+    == 0
+  )
   return out
 
 
@@ -427,8 +513,24 @@ def vae_mpc(vae_run, vae_dyn, tiny_dataset, tmp_path_factory):
   real = mpc_lib.run_trials
   with pytest.MonkeyPatch.context() as mp:
     mp.setattr(mpc_lib, "run_trials", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
-    assert eval_mpc("--method", "vae", "--run", str(vae_run), "--dyn", str(vae_dyn), "--data", str(path),
-                    *MPC_ARGS, "--seed", "11", "--out", str(out)) == 0
+    assert (
+      eval_mpc(
+        "--method",
+        "vae",
+        "--run",
+        str(vae_run),
+        "--dyn",
+        str(vae_dyn),
+        "--data",
+        str(path),
+        *MPC_ARGS,
+        "--seed",
+        "11",
+        "--out",
+        str(out),
+      )
+      == 0
+    )
   assert len(seen) == 1
   return out, json.loads(out.read_text()), seen[0][0]
 
@@ -438,10 +540,24 @@ def kp_run(tiny_dataset, tmp_path_factory):
   """A tiny kpnerf train-render run (for representation mismatches)."""
   path, _ = tiny_dataset
   run = tmp_path_factory.mktemp("kp") / "kp"
-  cfg = render_config("kpnerf", "tiny", steps=10, frames_per_step=2, rays_per_frame=16, log_every=10,
-                      ckpt_every=10, warmup=5, field_width=16, field_depth=1, field_pos_freqs=2, field_kp_freqs=1,
-                      field_view_freqs=1, field_encoder_features=(8, 8), field_encoder_strides=(1, 2),
-                      field_n_samples=8)
+  cfg = render_config(
+    "kpnerf",
+    "tiny",
+    steps=10,
+    frames_per_step=2,
+    rays_per_frame=16,
+    log_every=10,
+    ckpt_every=10,
+    warmup=5,
+    field_width=16,
+    field_depth=1,
+    field_pos_freqs=2,
+    field_kp_freqs=1,
+    field_view_freqs=1,
+    field_encoder_features=(8, 8),
+    field_encoder_strides=(1, 2),
+    field_n_samples=8,
+  )
   render_lib.train_render(cfg, path, run, progress=False)
   return run
 
@@ -449,14 +565,24 @@ def kp_run(tiny_dataset, tmp_path_factory):
 def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
   path, meta = tiny_dataset
   saved = json.loads((vae_run / "config.json").read_text())
-  assert saved["kind"] == "train-vae" and saved["config"]["steps"] == 60 and saved["config"]["latent"] == 18
+  assert (
+    saved["kind"] == "train-vae"
+    and saved["config"]["steps"] == 60
+    and saved["config"]["latent"] == 18
+  )
   assert [r["step"] for r in ckpt.read_metrics(vae_run)][-1] == 60
   dyn_saved = json.loads((vae_dyn / "config.json").read_text())
   assert dyn_saved["model"] == "vae" and dyn_saved["dim"] == 18
   out, res, raw = vae_mpc
-  assert res["task"] == "block" and res["method"] == "vae" and res["trials"] == 3 and res["steps"] == 2
+  assert (
+    res["task"] == "block" and res["method"] == "vae" and res["trials"] == 3 and res["steps"] == 2
+  )
   assert res["run"] == str(vae_run) and res["dyn"] == str(vae_dyn)
-  assert res["config"]["trials"] == 3 and res["config"]["seed"] == 11 and res["config"]["cem"]["population"] == 32
+  assert (
+    res["config"]["trials"] == 3
+    and res["config"]["seed"] == 11
+    and res["config"]["cem"]["population"] == 32
+  )
   # The summary is of the batch's outcomes.
   succ = res["per_trial"]["success"]
   np.testing.assert_allclose(res["per_trial"]["final_error"], raw["final"]["error"], rtol=1e-6)
@@ -466,42 +592,67 @@ def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
   np.testing.assert_allclose(res["error_per_step"], raw["traj"]["error"].mean(0), rtol=1e-5)
   assert res["success_rate"] == pytest.approx(np.mean(succ))
   assert tuple(res["success_ci95"]) == pytest.approx(wilson_interval(sum(succ), 3))
-  assert res["final_error_mean"] == pytest.approx(np.mean(res["per_trial"]["final_error"]), rel=1e-6)
-  assert res["final_error_median"] == pytest.approx(np.median(res["per_trial"]["final_error"]), rel=1e-6)
-  assert res["initial_error_mean"] == pytest.approx(np.mean(res["per_trial"]["initial_error"]), rel=1e-6)
+  assert res["final_error_mean"] == pytest.approx(
+    np.mean(res["per_trial"]["final_error"]), rel=1e-6
+  )
+  assert res["final_error_median"] == pytest.approx(
+    np.median(res["per_trial"]["final_error"]), rel=1e-6
+  )
+  assert res["initial_error_mean"] == pytest.approx(
+    np.mean(res["per_trial"]["initial_error"]), rel=1e-6
+  )
   assert res["success_any_step_rate"] == pytest.approx(raw["traj"]["success"].any(axis=1).mean())
   assert res["initial_success_rate"] == 0.0
   assert min(res["per_trial"]["initial_error"]) >= 0.1  # block goals beyond the success radius
   # Two 2 cm steps cannot move a block more than a few cm.
-  assert np.all(np.abs(np.subtract(res["per_trial"]["final_error"], res["per_trial"]["initial_error"])) < 0.06)
+  assert np.all(
+    np.abs(np.subtract(res["per_trial"]["final_error"], res["per_trial"]["initial_error"])) < 0.06
+  )
   assert "success_rate_strict" in res and res["error_unit"].startswith("m")
   assert all(res[k] > 0 for k in TIMING)
   # The representation is the VAE's 18-number mean latent, of the observation before each step.
   assert raw["traj"]["z"].shape == (3, 2, 18) and raw["z_goal"].shape == (3, 18)
   assert raw["goal_image"].shape == (3, 16, 16, 3)
-  np.testing.assert_allclose(raw["traj"]["latent_error"], ((raw["traj"]["z"] - raw["z_goal"][:, None]) ** 2).sum(-1),
-                             rtol=1e-4)
+  np.testing.assert_allclose(
+    raw["traj"]["latent_error"],
+    ((raw["traj"]["z"] - raw["z_goal"][:, None]) ** 2).sum(-1),
+    rtol=1e-4,
+  )
   ds = load(path, verify=False)
   enc = load_method("vae", str(vae_run), str(vae_dyn), ds)
-  np.testing.assert_allclose(np.asarray(jax.vmap(lambda im: enc.encode(enc.params, im))(jnp.asarray(raw["goal_image"]))),
-                             raw["z_goal"], rtol=1e-4, atol=1e-5)
-  assert np.all(np.isfinite(raw["traj"]["plan_cost"])) and np.abs(raw["traj"]["action"]).max() <= 1.0
+  np.testing.assert_allclose(
+    np.asarray(jax.vmap(lambda im: enc.encode(enc.params, im))(jnp.asarray(raw["goal_image"]))),
+    raw["z_goal"],
+    rtol=1e-4,
+    atol=1e-5,
+  )
+  assert (
+    np.all(np.isfinite(raw["traj"]["plan_cost"])) and np.abs(raw["traj"]["action"]).max() <= 1.0
+  )
   # Diagnostics, re-derived from the raw trajectory: the hand's path and its distance to the
   # goal image's pose, the representation cost relative to the first step.
   diag = res["diagnostics"]
   model = make_env("block").mj_model
   qadr = [model.joint(n).qposadr[0] for n in ("hand_x", "hand_y", "hand_z")]
   hand = np.concatenate([raw["qpos0"][:, None], raw["traj"]["qpos"]], 1)[..., qadr]
-  np.testing.assert_allclose(diag["hand_path_m_mean"], np.linalg.norm(np.diff(hand, axis=1), axis=-1).sum(1).mean(),
-                             rtol=1e-5)
+  np.testing.assert_allclose(
+    diag["hand_path_m_mean"],
+    np.linalg.norm(np.diff(hand, axis=1), axis=-1).sum(1).mean(),
+    rtol=1e-5,
+  )
   home = np.asarray(env_config("block").home)
-  np.testing.assert_allclose(diag["hand_to_goal_image_pose_m"], np.linalg.norm(hand - home, axis=-1).mean(0), rtol=1e-5)
+  np.testing.assert_allclose(
+    diag["hand_to_goal_image_pose_m"], np.linalg.norm(hand - home, axis=-1).mean(0), rtol=1e-5
+  )
   lat = raw["traj"]["latent_error"]
-  np.testing.assert_allclose(diag["representation_cost_relative"], (lat / lat[:, :1]).mean(0), rtol=1e-5)
+  np.testing.assert_allclose(
+    diag["representation_cost_relative"], (lat / lat[:, :1]).mean(0), rtol=1e-5
+  )
   assert diag["representation_cost_relative"][0] == pytest.approx(1.0)
   gif = out.with_suffix(".gif")
   assert res["gif"] == str(gif) and gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
   import imageio.v2 as imageio
+
   frames = imageio.mimread(gif)
   assert len(frames) >= 3  # the start, 2 steps (and the goal)
 
@@ -520,17 +671,19 @@ def test_batch_equals_trials_one_by_one(vae_run, vae_dyn, vae_mpc, tiny_dataset)
   singles = []
   for i in range(3):
     fresh()
-    singles.append(run_trials(env, method, cfg, 16, rc, keys=keys[i:i + 1])[0])
+    singles.append(run_trials(env, method, cfg, 16, rc, keys=keys[i : i + 1])[0])
   for i, one in enumerate(singles):
-    for name, a, b in (("final error", batch["final"]["error"][i], one["final"]["error"][0]),
-                       ("initial error", batch["initial_error"][i], one["initial_error"][0]),
-                       ("goal", batch["goal"][i], one["goal"][0]),
-                       ("actions", batch["traj"]["action"][i], one["traj"]["action"][0]),
-                       ("plan costs", batch["traj"]["plan_cost"][i], one["traj"]["plan_cost"][0]),
-                       ("errors", batch["traj"]["error"][i], one["traj"]["error"][0]),
-                       ("z", batch["traj"]["z"][i], one["traj"]["z"][0]),
-                       ("z_goal", batch["z_goal"][i], one["z_goal"][0]),
-                       ("qpos", batch["traj"]["qpos"][i], one["traj"]["qpos"][0])):
+    for name, a, b in (
+      ("final error", batch["final"]["error"][i], one["final"]["error"][0]),
+      ("initial error", batch["initial_error"][i], one["initial_error"][0]),
+      ("goal", batch["goal"][i], one["goal"][0]),
+      ("actions", batch["traj"]["action"][i], one["traj"]["action"][0]),
+      ("plan costs", batch["traj"]["plan_cost"][i], one["traj"]["plan_cost"][0]),
+      ("errors", batch["traj"]["error"][i], one["traj"]["error"][0]),
+      ("z", batch["traj"]["z"][i], one["traj"]["z"][0]),
+      ("z_goal", batch["z_goal"][i], one["z_goal"][0]),
+      ("qpos", batch["traj"]["qpos"][i], one["traj"]["qpos"][0]),
+    ):
       np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, err_msg=f"trial {i}: {name}")
     np.testing.assert_array_equal(batch["traj"]["success"][i], one["traj"]["success"][0])
     assert batch["final"]["success"][i] == one["final"]["success"][0]
@@ -542,7 +695,18 @@ def test_batch_equals_trials_one_by_one(vae_run, vae_dyn, vae_mpc, tiny_dataset)
 def test_eval_mpc_same_seed_same_result(vae_run, vae_dyn, vae_mpc, tiny_dataset, tmp_path):
   path, _ = tiny_dataset
   _, first, _ = vae_mpc
-  base = ["--method", "vae", "--run", str(vae_run), "--dyn", str(vae_dyn), "--data", str(path), *MPC_ARGS, "--no-gif"]
+  base = [
+    "--method",
+    "vae",
+    "--run",
+    str(vae_run),
+    "--dyn",
+    str(vae_dyn),
+    "--data",
+    str(path),
+    *MPC_ARGS,
+    "--no-gif",
+  ]
   assert eval_mpc(*base, "--seed", "11", "--out", str(tmp_path / "again.json")) == 0
   assert eval_mpc(*base, "--seed", "12", "--out", str(tmp_path / "other.json")) == 0
   assert not (tmp_path / "again.gif").exists() and not (tmp_path / "other.gif").exists()
@@ -560,24 +724,29 @@ def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, ca
   out = tmp_path / "bad.json"
   data = ["--data", str(path), "--out", str(out), *MPC_ARGS]
   cases = [
-      (["--method", "bogus"], "unknown method 'bogus'"),
-      (["--method", "kpnerf"], "method kpnerf needs --run and --dyn"),
-      (["--method", "vae", "--run", str(vae_run)], "method vae needs --run and --dyn"),
-      (["--method", "nerf", "--dyn", str(vae_dyn)], "method nerf needs --run and --dyn"),
-      (["--method", "oracle", "--env", "door"], "--env door but"),
-      (["--method", "random", "--env", "door"], "holds the block task"),
-      (["--method", "kpnerf", "--run", str(kp_run), "--dyn", str(vae_dyn)],
-       "was trained on vae representations, not kpnerf"),
-      (["--method", "vae", "--run", str(kp_run), "--dyn", str(vae_dyn)], "is a kpnerf run"),
-      (["--method", "kpnerf", "--run", str(vae_run), "--dyn", str(vae_dyn)], "is a vae run"),
-      (["--method", "vae", "--run", str(vae_run), "--dyn", str(vae_run)], "is not a train-dyn run"),
-      (["--method", "random", "--population", "0"], "--population must be positive"),
-      (["--method", "random", "--cost", "mean"], "unknown CEM cost 'mean'"),
-      (["--method", "random", "--goal-hand", "side"], "unknown goal hand 'side'"),
-      (["--method", "random", "--trials", "0"], "--trials must be positive"),
-      (["--method", "random", "--population", "2"], "must not exceed the population (2"),
-      (["--method", "random", "--seed", "-1"], "--seed must be non-negative"),
-      (["--method", "random", "--oracle-bodies", "objects"], "--oracle-bodies acts on oracle_keypoints only"),
+    (["--method", "bogus"], "unknown method 'bogus'"),
+    (["--method", "kpnerf"], "method kpnerf needs --run and --dyn"),
+    (["--method", "vae", "--run", str(vae_run)], "method vae needs --run and --dyn"),
+    (["--method", "nerf", "--dyn", str(vae_dyn)], "method nerf needs --run and --dyn"),
+    (["--method", "oracle", "--env", "door"], "--env door but"),
+    (["--method", "random", "--env", "door"], "holds the block task"),
+    (
+      ["--method", "kpnerf", "--run", str(kp_run), "--dyn", str(vae_dyn)],
+      "was trained on vae representations, not kpnerf",
+    ),
+    (["--method", "vae", "--run", str(kp_run), "--dyn", str(vae_dyn)], "is a kpnerf run"),
+    (["--method", "kpnerf", "--run", str(vae_run), "--dyn", str(vae_dyn)], "is a vae run"),
+    (["--method", "vae", "--run", str(vae_run), "--dyn", str(vae_run)], "is not a train-dyn run"),
+    (["--method", "random", "--population", "0"], "--population must be positive"),
+    (["--method", "random", "--cost", "mean"], "unknown CEM cost 'mean'"),
+    (["--method", "random", "--goal-hand", "side"], "unknown goal hand 'side'"),
+    (["--method", "random", "--trials", "0"], "--trials must be positive"),
+    (["--method", "random", "--population", "2"], "must not exceed the population (2"),
+    (["--method", "random", "--seed", "-1"], "--seed must be non-negative"),
+    (
+      ["--method", "random", "--oracle-bodies", "objects"],
+      "--oracle-bodies acts on oracle_keypoints only",
+    ),
   ]
   for args, message in cases:
     assert main(["eval-mpc", *data, *args]) == 2, args
@@ -585,12 +754,21 @@ def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, ca
     assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err, (args, err)
     assert err.startswith("kpnerf eval-mpc: error: "), err
     assert not out.exists() and not out.with_suffix(".gif").exists(), args
-  assert main(["eval-mpc", "--method", "random", "--data", str(tmp_path / "missing"), "--out", str(out)]) == 2
+  assert (
+    main(["eval-mpc", "--method", "random", "--data", str(tmp_path / "missing"), "--out", str(out)])
+    == 2
+  )
   err = capsys.readouterr().err.strip()
-  assert len(err.splitlines()) == 1 and err.startswith("kpnerf eval-mpc: error: ") and "Traceback" not in err
+  assert (
+    len(err.splitlines()) == 1
+    and err.startswith("kpnerf eval-mpc: error: ")
+    and "Traceback" not in err
+  )
   assert not out.exists()
   with pytest.raises(KpnerfError, match="unknown --oracle-bodies 'hand'; choose all or objects"):
-    mpc_config("tiny", oracle_bodies="hand")  # the CLI's choices stop it before; the library checks too
+    mpc_config(
+      "tiny", oracle_bodies="hand"
+    )  # the CLI's choices stop it before; the library checks too
 
 
 @pytest.fixture(scope="module")
@@ -603,14 +781,42 @@ def other_vae_runs(tiny_dataset, tmp_path_factory):
   return root / "same_dim", root / "latent8"
 
 
-def test_eval_mpc_refuses_a_dyn_of_another_latent_size(vae_dyn, other_vae_runs, tiny_dataset, tmp_path, capsys):
+def test_eval_mpc_refuses_a_dyn_of_another_latent_size(
+  vae_dyn, other_vae_runs, tiny_dataset, tmp_path, capsys
+):
   path, _ = tiny_dataset
   _, latent8 = other_vae_runs
   out = tmp_path / "dim.json"
-  assert main(["eval-mpc", "--method", "vae", "--run", str(latent8), "--dyn", str(vae_dyn), "--data", str(path),
-               "--trials", "1", "--steps", "1", "--no-gif", "--out", str(out)]) == 2
+  assert (
+    main(
+      [
+        "eval-mpc",
+        "--method",
+        "vae",
+        "--run",
+        str(latent8),
+        "--dyn",
+        str(vae_dyn),
+        "--data",
+        str(path),
+        "--trials",
+        "1",
+        "--steps",
+        "1",
+        "--no-gif",
+        "--out",
+        str(out),
+      ]
+    )
+    == 2
+  )
   err = capsys.readouterr().err.strip()
-  assert len(err.splitlines()) == 1 and err.startswith("kpnerf eval-mpc: error: ") and "18" in err and "8" in err
+  assert (
+    len(err.splitlines()) == 1
+    and err.startswith("kpnerf eval-mpc: error: ")
+    and "18" in err
+    and "8" in err
+  )
   assert not out.exists()
 
 
@@ -625,13 +831,13 @@ def test_load_method_refuses_a_dyn_of_another_run(vae_dyn, other_vae_runs, tiny_
 def test_train_vae_bad_input(vae_run, tiny_dataset, tmp_path, capsys):
   path, _ = tiny_dataset
   cases = [
-      (["--out", str(vae_run)], "exists; pass --resume"),
-      (["--out", str(vae_run), "--resume", "--steps", "80"], "config differs"),
-      (["--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
-      (["--out", str(tmp_path / "zero"), "--steps", "0"], "--steps must be positive"),
-      (["--out", str(tmp_path / "lat"), "--latent", "0"], "--latent must be positive"),
-      (["--out", str(tmp_path / "neg"), "--seed", "-1"], "--seed must be non-negative"),
-      (["--out", str(tmp_path / "pre"), "--preset", "huge"], "unknown preset 'huge'"),
+    (["--out", str(vae_run)], "exists; pass --resume"),
+    (["--out", str(vae_run), "--resume", "--steps", "80"], "config differs"),
+    (["--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
+    (["--out", str(tmp_path / "zero"), "--steps", "0"], "--steps must be positive"),
+    (["--out", str(tmp_path / "lat"), "--latent", "0"], "--latent must be positive"),
+    (["--out", str(tmp_path / "neg"), "--seed", "-1"], "--seed must be non-negative"),
+    (["--out", str(tmp_path / "pre"), "--preset", "huge"], "unknown preset 'huge'"),
   ]
   for args, message in cases:
     assert main(["train-vae", "--data", str(path), *args, "--quiet"]) == 2, args
@@ -640,7 +846,9 @@ def test_train_vae_bad_input(vae_run, tiny_dataset, tmp_path, capsys):
     assert err.startswith("kpnerf train-vae: error: "), err
   for name in ("none", "zero", "lat", "pre"):
     assert not (tmp_path / name).exists(), name
-  assert [r["step"] for r in ckpt.read_metrics(vae_run)][-1] == 60  # the refused calls left the run alone
+  assert [r["step"] for r in ckpt.read_metrics(vae_run)][
+    -1
+  ] == 60  # the refused calls left the run alone
 
 
 def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms():
@@ -651,11 +859,16 @@ def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms()
   from kpnerf_jax.eval.render_eval import geom_poses_from_qpos
 
   env = make_env("block")
-  cfg = mpc_config("tiny", trials=2, steps=2, oracle_population=4, oracle_iterations=1, cem_horizon=2,
-                   cem_elites=2)
-  out, _ = run_trials(env, load_method("oracle_keypoints", None, None, None), cfg, 16, RenderConfig())
+  cfg = mpc_config(
+    "tiny", trials=2, steps=2, oracle_population=4, oracle_iterations=1, cem_horizon=2, cem_elites=2
+  )
+  out, _ = run_trials(
+    env, load_method("oracle_keypoints", None, None, None), cfg, 16, RenderConfig()
+  )
   traj = out["traj"]
-  observed = np.concatenate([out["qpos0"][:, None], traj["qpos"][:, :-1]], axis=1)  # before each action
+  observed = np.concatenate(
+    [out["qpos0"][:, None], traj["qpos"][:, :-1]], axis=1
+  )  # before each action
   xpos, _ = geom_poses_from_qpos(env, observed.reshape(-1, observed.shape[-1]))
   z = xpos[:, env.tracked_geoms].reshape(2, 2, 9)
   np.testing.assert_allclose(traj["z"], z, atol=1e-5)
@@ -663,9 +876,12 @@ def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms()
   goal, z0 = out["z_goal"].reshape(2, 3, 3), z[:, 0].reshape(2, 3, 3)
   np.testing.assert_allclose(goal[:, 1, :2], out["goal"][:, :2], atol=1e-5)
   np.testing.assert_allclose(goal[:, 2], z0[:, 2], atol=1e-5)
-  np.testing.assert_allclose(goal[:, 0] - z0[:, 0], np.asarray(env.cfg.home) - out["qpos0"][:, env.hand_qadr],
-                             atol=1e-5)
-  np.testing.assert_allclose(traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5)
+  np.testing.assert_allclose(
+    goal[:, 0] - z0[:, 0], np.asarray(env.cfg.home) - out["qpos0"][:, env.hand_qadr], atol=1e-5
+  )
+  np.testing.assert_allclose(
+    traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5
+  )
   assert np.isfinite(traj["plan_cost"]).all() and (traj["plan_cost"] > 0).all()
 
 
@@ -676,13 +892,25 @@ def test_oracle_keypoints_on_the_objects_alone_leave_the_hand_out():
 
   env = make_env("door")
   assert env.tracked[0] == "hand"
-  cfg = mpc_config("tiny", trials=2, steps=2, oracle_population=4, oracle_iterations=1, cem_horizon=2,
-                   cem_elites=2, oracle_bodies="objects")
-  out, _ = run_trials(env, load_method("oracle_keypoints", None, None, None), cfg, 16, RenderConfig())
+  cfg = mpc_config(
+    "tiny",
+    trials=2,
+    steps=2,
+    oracle_population=4,
+    oracle_iterations=1,
+    cem_horizon=2,
+    cem_elites=2,
+    oracle_bodies="objects",
+  )
+  out, _ = run_trials(
+    env, load_method("oracle_keypoints", None, None, None), cfg, 16, RenderConfig()
+  )
   traj = out["traj"]
   observed = np.concatenate([out["qpos0"][:, None], traj["qpos"][:, :-1]], axis=1)
   xpos, _ = geom_poses_from_qpos(env, observed.reshape(-1, observed.shape[-1]))
   np.testing.assert_allclose(traj["z"], xpos[:, env.tracked_geoms[1:]].reshape(2, 2, 6), atol=1e-5)
   assert out["z_goal"].shape == (2, 6)
-  np.testing.assert_allclose(traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5)
+  np.testing.assert_allclose(
+    traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5
+  )
   assert np.isfinite(traj["plan_cost"]).all()

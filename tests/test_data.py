@@ -62,11 +62,16 @@ def test_frames_match_a_rerender_of_their_state(tiny_dataset, sims):
   for i in (0, len(ds) - 1):
     d.qpos[:] = ds["qpos"][i]
     mujoco.mj_kinematics(m, d)
-    poses = GeomPoses(xpos=jnp.asarray(d.geom_xpos, jnp.float32),
-                      xmat=jnp.asarray(d.geom_xmat.reshape(-1, 3, 3), jnp.float32))
+    poses = GeomPoses(
+      xpos=jnp.asarray(d.geom_xpos, jnp.float32),
+      xmat=jnp.asarray(d.geom_xmat.reshape(-1, 3, 3), jnp.float32),
+    )
     c2w = ds["moving_c2w"][i]
-    cam = Camera(pos=jnp.asarray(c2w[:3, 3]), xmat=jnp.asarray(c2w[:3, :3]),
-                 fovy=jnp.asarray(ds.meta["cameras"]["moving"]["fovy"], jnp.float32))
+    cam = Camera(
+      pos=jnp.asarray(c2w[:3, 3]),
+      xmat=jnp.asarray(c2w[:3, :3]),
+      fovy=jnp.asarray(ds.meta["cameras"]["moving"]["fovy"], jnp.float32),
+    )
     img = rc.render(poses, cam, S, S)
     assert np.mean(np.asarray(img.seg) == ds["moving_seg"][i]) > 0.98
     rgb = np.round(np.asarray(img.rgb) * 255)
@@ -83,15 +88,38 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path, tiny_dataset, tin
   generate(tiny_data_cfg, again, progress=False)
   assert _files(again) == _files(path)
   other = tmp_path / "other"
-  generate(data_config("block", "tiny", episodes=4, steps=6, size=16, seed=1), other, progress=False)
+  generate(
+    data_config("block", "tiny", episodes=4, steps=6, size=16, seed=1), other, progress=False
+  )
   assert np.any(load_dataset(other)["qpos"][:] != load_dataset(path)["qpos"][:])
 
 
 def test_hidden_geoms_leave_the_images_not_the_physics(tmp_path, tiny_dataset, capsys):
   path, _ = tiny_dataset
   hidden = tmp_path / "hidden"
-  assert main(["data", "--env", "block", "--episodes", "4", "--steps", "6", "--size", "16", "--hide", "arm",
-               "hand", "finger", "--out", str(hidden), "--quiet"]) == 0
+  assert (
+    main(
+      [
+        "data",
+        "--env",
+        "block",
+        "--episodes",
+        "4",
+        "--steps",
+        "6",
+        "--size",
+        "16",
+        "--hide",
+        "arm",
+        "hand",
+        "finger",
+        "--out",
+        str(hidden),
+        "--quiet",
+      ]
+    )
+    == 0
+  )
   a, b = load_dataset(path), load_dataset(hidden)
   assert b.meta["config"]["render"]["hidden"] == ["arm", "hand", "finger"]
   np.testing.assert_array_equal(a["qpos"][:], b["qpos"][:])  # the same rollouts
@@ -101,7 +129,9 @@ def test_hidden_geoms_leave_the_images_not_the_physics(tmp_path, tiny_dataset, c
   capsys.readouterr()
   assert main(["data", "--hide", "hnd", "--out", str(tmp_path / "bad")]) == 2
   err = capsys.readouterr().err.strip()
-  assert len(err.splitlines()) == 1 and "cannot hide unknown geom(s) 'hnd'" in err and "finger" in err
+  assert (
+    len(err.splitlines()) == 1 and "cannot hide unknown geom(s) 'hnd'" in err and "finger" in err
+  )
   assert not (tmp_path / "bad").exists()
 
 
@@ -191,9 +221,15 @@ def _corrupt_copy(path, tmp_path, how):
   return bad
 
 
-@pytest.mark.parametrize("how,message", [
-    ("checksum", "checksum mismatch"), ("truncated", "truncated"), ("missing", "missing"),
-    ("schema", "schema version 99")])
+@pytest.mark.parametrize(
+  "how,message",
+  [
+    ("checksum", "checksum mismatch"),
+    ("truncated", "truncated"),
+    ("missing", "missing"),
+    ("schema", "schema version 99"),
+  ],
+)
 def test_loader_rejects_broken_datasets(tiny_dataset, tmp_path, capsys, how, message):
   path, _ = tiny_dataset
   bad = _corrupt_copy(path, tmp_path, how)
@@ -205,7 +241,9 @@ def test_loader_rejects_broken_datasets(tiny_dataset, tmp_path, capsys, how, mes
   assert not (bad / "contact_sheet.png").exists()
 
 
-@pytest.mark.parametrize("args,message", [
+@pytest.mark.parametrize(
+  "args,message",
+  [
     (["data", "--env", "drawer"], "unknown task 'drawer'"),
     (["data", "--preset", "huge"], "unknown preset 'huge'"),
     (["data", "--views", "stereo"], "unknown views 'stereo'"),
@@ -216,7 +254,8 @@ def test_loader_rejects_broken_datasets(tiny_dataset, tmp_path, capsys, how, mes
     (["data", "--seed", "-1"], "--seed must be non-negative"),
     (["show-data", "/nonexistent/folder"], "is not a folder"),
     (["bench", "sim", "--batch", "0"], "--batch values must be positive"),
-])
+  ],
+)
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
   out = tmp_path / "out"
   argv = args + (["--out", str(out)] if args[0] == "data" else [])
@@ -240,14 +279,31 @@ def test_existing_output_and_non_dataset_folders_are_refused(tmp_path, capsys, t
 
 
 def test_cli_error_has_no_traceback_in_a_real_process(tmp_path):
-  res = subprocess.run([sys.executable, "-m", "kpnerf_jax.cli", "data", "--env", "drawer",
-                        "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+  res = subprocess.run(
+    [
+      sys.executable,
+      "-m",
+      "kpnerf_jax.cli",
+      "data",
+      "--env",
+      "drawer",
+      "--out",
+      str(tmp_path / "x"),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
   assert res.returncode == 2
-  assert res.stderr.strip() == "kpnerf data: error: unknown task 'drawer'; choose one of block, door"
+  assert (
+    res.stderr.strip() == "kpnerf data: error: unknown task 'drawer'; choose one of block, door"
+  )
   assert "Traceback" not in res.stderr and res.stdout == ""
 
 
-@pytest.mark.parametrize("verb", [[], ["data"], ["show-data"], ["train-render"], ["eval-render"], ["bench"]])
+@pytest.mark.parametrize(
+  "verb", [[], ["data"], ["show-data"], ["train-render"], ["eval-render"], ["bench"]]
+)
 def test_every_subcommand_has_help(verb, capsys):
   with pytest.raises(SystemExit) as exc:
     main(verb + ["--help"])

@@ -20,9 +20,21 @@ from kpnerf_jax.train import dynamics as dyn_lib
 from kpnerf_jax.train import render as render_lib
 
 # A render model small enough for a CPU test (as in test_train_render.py).
-SMALL = dict(frames_per_step=2, rays_per_frame=32, log_every=10, ckpt_every=10, warmup=10,
-             field_width=32, field_depth=2, field_pos_freqs=3, field_kp_freqs=2, field_view_freqs=1,
-             field_encoder_features=(8, 8), field_encoder_strides=(1, 2), field_n_samples=12)
+SMALL = dict(
+  frames_per_step=2,
+  rays_per_frame=32,
+  log_every=10,
+  ckpt_every=10,
+  warmup=10,
+  field_width=32,
+  field_depth=2,
+  field_pos_freqs=3,
+  field_kp_freqs=2,
+  field_view_freqs=1,
+  field_encoder_features=(8, 8),
+  field_encoder_strides=(1, 2),
+  field_n_samples=12,
+)
 MODELS = ("kpnerf", "kpnerf_nolocal", "nerf", "nerf_lowdim")
 D, A = 6, 3
 
@@ -32,6 +44,7 @@ def small(model="kpnerf", **over):
 
 
 # --------------------------------------------------------------------------- a known system
+
 
 def linear_system(seed=0):
   """A stable z_{t+1} = A z_t + B a_t: a rotation (Cayley transform of a skew matrix) times 0.95."""
@@ -51,14 +64,29 @@ def encoding_of(z, action, order=None, splits=None):
   ids = np.arange(E) if order is None else np.asarray(order)
   if splits is None:
     n_test = n_val = max(1, E // 10)
-    splits = {"train": sorted(ids[:E - n_val - n_test].tolist()),
-              "val": sorted(ids[E - n_val - n_test:E - n_test].tolist()), "test": sorted(ids[E - n_test:].tolist())}
-  return {"z": z.reshape(E * T, -1).astype(np.float32), "action": action.reshape(E * T, -1).astype(np.float32),
-          "episode": np.repeat(ids, T).astype(np.int32), "step": np.tile(np.arange(T), E).astype(np.int32),
-          "moved": np.ones(E * T, bool),
-          "meta": {"splits": splits, "episode_steps": T, "model": "kpnerf", "run": "synthetic-run",
-                   "data": "synthetic-data", "env": "block", "dim": z.shape[-1], "run_step": 0,
-                   "data_sha": {"z": "0" * 64}}}
+    splits = {
+      "train": sorted(ids[: E - n_val - n_test].tolist()),
+      "val": sorted(ids[E - n_val - n_test : E - n_test].tolist()),
+      "test": sorted(ids[E - n_test :].tolist()),
+    }
+  return {
+    "z": z.reshape(E * T, -1).astype(np.float32),
+    "action": action.reshape(E * T, -1).astype(np.float32),
+    "episode": np.repeat(ids, T).astype(np.int32),
+    "step": np.tile(np.arange(T), E).astype(np.int32),
+    "moved": np.ones(E * T, bool),
+    "meta": {
+      "splits": splits,
+      "episode_steps": T,
+      "model": "kpnerf",
+      "run": "synthetic-run",
+      "data": "synthetic-data",
+      "env": "block",
+      "dim": z.shape[-1],
+      "run_step": 0,
+      "data_sha": {"z": "0" * 64},
+    },
+  }
 
 
 def linear_encoding(episodes=200, T=20, seed=0):
@@ -87,7 +115,10 @@ def test_encoding_round_trips(linear_npz, tmp_path):
   for k in ("z", "action", "episode", "step", "moved"):
     np.testing.assert_array_equal(back[k], enc[k])
   (tmp_path / "junk.npz").write_bytes(b"not a zip")
-  for bad, msg in ((tmp_path / "none.npz", "is not an encoding file"), (tmp_path / "junk.npz", "not a readable .npz")):
+  for bad, msg in (
+    (tmp_path / "none.npz", "is not an encoding file"),
+    (tmp_path / "junk.npz", "not a readable .npz"),
+  ):
     with pytest.raises(KpnerfError, match=msg):
       dyn_lib.load_encoding(bad)
 
@@ -116,8 +147,12 @@ def test_learns_a_known_linear_system(linear_npz, tmp_path):
   held = enc["meta"]["splits"]["test"]
   starts = dyn_lib.window_starts(enc, "test", H)
   assert len(starts) == len(held) * (20 - H) and not set(held) & set(enc["meta"]["splits"]["train"])
-  z0, actions, targets = (np.asarray(x) for x in dyn_lib.gather_windows(
-      jnp.asarray(enc["z"]), jnp.asarray(enc["action"]), jnp.asarray(starts), H))
+  z0, actions, targets = (
+    np.asarray(x)
+    for x in dyn_lib.gather_windows(
+      jnp.asarray(enc["z"]), jnp.asarray(enc["action"]), jnp.asarray(starts), H
+    )
+  )
   pred = np.asarray(jax.vmap(lambda z, a: rollout(model, params, norm, z, a))(z0, actions))
   err = np.linalg.norm(pred - targets, axis=-1).mean(0)  # (H,)
   naive = np.linalg.norm(targets - z0[:, None], axis=-1).mean(0)  # no change predicted
@@ -126,13 +161,16 @@ def test_learns_a_known_linear_system(linear_npz, tmp_path):
   assert ratio[0] < 0.05 and ratio[-1] < 0.05, ratio
   # One step from every held-out state (not only window starts).
   t = dyn_lib.window_starts(enc, "test", 1)
-  one = np.asarray(jax.vmap(lambda z, a: predict(model, params, norm, z, a))(enc["z"][t], enc["action"][t]))
+  one = np.asarray(
+    jax.vmap(lambda z, a: predict(model, params, norm, z, a))(enc["z"][t], enc["action"][t])
+  )
   e1 = np.linalg.norm(one - enc["z"][t + 1], axis=-1).mean()
   n1 = np.linalg.norm(enc["z"][t] - enc["z"][t + 1], axis=-1).mean()
   assert e1 < 0.05 * n1, (e1, n1)
 
 
 # --------------------------------------------------------------------------- eq. (8) and rollout
+
 
 def random_model(seed=0, dim=D, width=16, depth=2):
   """A Dynamics with every parameter random (the zero-initialised last layer too), a random
@@ -141,18 +179,28 @@ def random_model(seed=0, dim=D, width=16, depth=2):
   params = model.init(jax.random.PRNGKey(seed), jnp.zeros(dim), jnp.zeros(A))
   leaves, tree = jax.tree_util.tree_flatten(params)
   keys = jax.random.split(jax.random.PRNGKey(seed + 1), len(leaves))
-  params = jax.tree_util.tree_unflatten(tree, [0.4 * jax.random.normal(k, l.shape) for k, l in zip(keys, leaves)])
+  params = jax.tree_util.tree_unflatten(
+    tree, [0.4 * jax.random.normal(k, l.shape) for k, l in zip(keys, leaves)]
+  )
   rng = np.random.default_rng(seed)
   f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
   u = lambda *s: jnp.asarray(rng.uniform(0.2, 3.0, size=s), jnp.float32)
-  norm = Normaliser(z_mean=f(dim), z_std=u(dim), a_mean=f(A), a_std=u(A), dz_mean=0.1 * f(dim), dz_std=u(dim))
+  norm = Normaliser(
+    z_mean=f(dim), z_std=u(dim), a_mean=f(A), a_std=u(A), dz_mean=0.1 * f(dim), dz_std=u(dim)
+  )
   return model, params, norm
 
 
 def numpy_predict(params, norm, z, a, depth):
   """predict re-derived in numpy (float64): whiten, ReLU MLP, unwhiten the change."""
-  p = {k: {n: np.asarray(v, np.float64) for n, v in layer.items()} for k, layer in params["params"].items()}
-  n = {k: np.asarray(getattr(norm, k), np.float64) for k in ("z_mean", "z_std", "a_mean", "a_std", "dz_mean", "dz_std")}
+  p = {
+    k: {n: np.asarray(v, np.float64) for n, v in layer.items()}
+    for k, layer in params["params"].items()
+  }
+  n = {
+    k: np.asarray(getattr(norm, k), np.float64)
+    for k in ("z_mean", "z_std", "a_mean", "a_std", "dz_mean", "dz_std")
+  }
   h = np.concatenate([(z - n["z_mean"]) / n["z_std"], (a - n["a_mean"]) / n["a_std"]])
   for i in range(depth):
     h = np.maximum(h @ p[f"hidden_{i}"]["kernel"] + p[f"hidden_{i}"]["bias"], 0.0)
@@ -165,8 +213,14 @@ def test_multistep_loss_is_the_sum_of_whitened_squared_errors():
   model, params, norm = random_model(depth=depth)
   rng = np.random.default_rng(5)
   z0, actions, targets = rng.normal(size=D), rng.normal(size=(H, A)), rng.normal(size=(H, D))
-  loss, per_step = multistep_loss(model, params, norm, jnp.asarray(z0, jnp.float32),
-                                  jnp.asarray(actions, jnp.float32), jnp.asarray(targets, jnp.float32))
+  loss, per_step = multistep_loss(
+    model,
+    params,
+    norm,
+    jnp.asarray(z0, jnp.float32),
+    jnp.asarray(actions, jnp.float32),
+    jnp.asarray(targets, jnp.float32),
+  )
   z, ref, ref_jax = z0, [], []
   zj = jnp.asarray(z0, jnp.float32)
   for h in range(H):
@@ -182,27 +236,42 @@ def test_multistep_loss_is_the_sum_of_whitened_squared_errors():
   # Perturbing one target changes its step's term only.
   bumped = targets.copy()
   bumped[2, 1] += 1.0
-  _, per_bumped = multistep_loss(model, params, norm, jnp.asarray(z0, jnp.float32),
-                                 jnp.asarray(actions, jnp.float32), jnp.asarray(bumped, jnp.float32))
-  np.testing.assert_allclose(np.delete(np.asarray(per_bumped), 2), np.delete(np.asarray(per_step), 2), rtol=1e-6)
+  _, per_bumped = multistep_loss(
+    model,
+    params,
+    norm,
+    jnp.asarray(z0, jnp.float32),
+    jnp.asarray(actions, jnp.float32),
+    jnp.asarray(bumped, jnp.float32),
+  )
+  np.testing.assert_allclose(
+    np.delete(np.asarray(per_bumped), 2), np.delete(np.asarray(per_step), 2), rtol=1e-6
+  )
   assert not np.isclose(float(per_bumped[2]), float(per_step[2]))
 
 
 def test_batch_loss_is_the_mean_over_windows():
   model, params, norm = random_model(seed=3)
   rng = np.random.default_rng(1)
-  z0, acts, tg = (jnp.asarray(rng.normal(size=s), jnp.float32) for s in ((5, D), (5, 3, A), (5, 3, D)))
+  z0, acts, tg = (
+    jnp.asarray(rng.normal(size=s), jnp.float32) for s in ((5, D), (5, 3, A), (5, 3, D))
+  )
   loss, per_step = dyn_lib.batch_loss(model, params, norm, z0, acts, tg)
   each = [multistep_loss(model, params, norm, z0[i], acts[i], tg[i]) for i in range(5)]
   np.testing.assert_allclose(float(loss), np.mean([float(l) for l, _ in each]), rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(per_step), np.mean([np.asarray(p) for _, p in each], 0), rtol=1e-5)
+  np.testing.assert_allclose(
+    np.asarray(per_step), np.mean([np.asarray(p) for _, p in each], 0), rtol=1e-5
+  )
 
 
 @pytest.mark.parametrize("H", [1, 7])
 def test_rollout_matches_a_loop_of_predict(H):
   model, params, norm = random_model(seed=H)
   rng = np.random.default_rng(H)
-  z0, actions = jnp.asarray(rng.normal(size=D), jnp.float32), jnp.asarray(rng.normal(size=(H, A)), jnp.float32)
+  z0, actions = (
+    jnp.asarray(rng.normal(size=D), jnp.float32),
+    jnp.asarray(rng.normal(size=(H, A)), jnp.float32),
+  )
   z, loop = z0, []
   for h in range(H):
     z = predict(model, params, norm, z, actions[h])
@@ -219,8 +288,11 @@ def test_a_fresh_model_predicts_the_mean_change():
   params = model.init(jax.random.PRNGKey(0), jnp.zeros(D), jnp.zeros(A))
   _, _, norm = random_model()
   z = jnp.arange(D, dtype=jnp.float32)
-  np.testing.assert_allclose(np.asarray(predict(model, params, norm, z, jnp.ones(A))),
-                             np.asarray(z + norm.dz_mean), rtol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(predict(model, params, norm, z, jnp.ones(A))),
+    np.asarray(z + norm.dz_mean),
+    rtol=1e-6,
+  )
 
 
 def test_normaliser_fit():
@@ -232,19 +304,26 @@ def test_normaliser_fit():
   np.testing.assert_allclose(np.asarray(n.dz_std), dz.std(0), rtol=1e-5)
   assert float(n.a_std[1]) == pytest.approx(1e-2 * a.std(0).mean(), rel=1e-5)
   assert float(n.a_mean[1]) == pytest.approx(0.5)
-  still = Normaliser.fit(np.stack([z[:, 0], 1e-7 * z[:, 1]], -1), a, dz[:, :2])  # a keypoint that barely moves
-  assert float(still.z_std[1]) == pytest.approx(1e-2 * np.mean([z[:, 0].std(), 1e-7 * z[:, 1].std()]), rel=1e-4)
+  still = Normaliser.fit(
+    np.stack([z[:, 0], 1e-7 * z[:, 1]], -1), a, dz[:, :2]
+  )  # a keypoint that barely moves
+  assert float(still.z_std[1]) == pytest.approx(
+    1e-2 * np.mean([z[:, 0].std(), 1e-7 * z[:, 1].std()]), rel=1e-4
+  )
   assert all(getattr(n, k).dtype == jnp.float32 for k in ("z_mean", "z_std", "a_std"))
 
 
 # --------------------------------------------------------------------------- windows
+
 
 def test_window_starts_stay_inside_one_episode_of_the_split():
   E, T = 7, 6
   rng = np.random.default_rng(0)
   order = [4, 0, 6, 2, 5, 1, 3]  # episodes stored in blocks, not in id order
   splits = {"train": [0, 2, 4, 6], "val": [1, 5], "test": [3]}
-  enc = encoding_of(rng.normal(size=(E, T, 2)), rng.normal(size=(E, T, A)), order=order, splits=splits)
+  enc = encoding_of(
+    rng.normal(size=(E, T, 2)), rng.normal(size=(E, T, A)), order=order, splits=splits
+  )
   ep, st = enc["episode"], enc["step"]
   for split, episodes in splits.items():
     for H in range(1, T):
@@ -263,12 +342,16 @@ def test_window_starts_stay_inside_one_episode_of_the_split():
   np.testing.assert_array_equal(acts, enc["action"][t])
   H = 3
   t = dyn_lib.window_starts(enc, "train", H)
-  g0, ga, gt = (np.asarray(x) for x in dyn_lib.gather_windows(jnp.asarray(enc["z"]), jnp.asarray(enc["action"]),
-                                                               jnp.asarray(t), H))
+  g0, ga, gt = (
+    np.asarray(x)
+    for x in dyn_lib.gather_windows(
+      jnp.asarray(enc["z"]), jnp.asarray(enc["action"]), jnp.asarray(t), H
+    )
+  )
   assert g0.shape == (len(t), 2) and ga.shape == (len(t), H, A) and gt.shape == (len(t), H, 2)
   for i, s in enumerate(t):
-    np.testing.assert_array_equal(ga[i], enc["action"][s:s + H])
-    np.testing.assert_array_equal(gt[i], enc["z"][s + 1:s + H + 1])
+    np.testing.assert_array_equal(ga[i], enc["action"][s : s + H])
+    np.testing.assert_array_equal(gt[i], enc["z"][s + 1 : s + H + 1])
   with pytest.raises(KpnerfError, match="horizon 6 needs episodes of at least 7 frames"):
     dyn_lib.window_starts(enc, "train", T)
   with pytest.raises(KpnerfError, match="unknown split 'dev'"):
@@ -277,15 +360,20 @@ def test_window_starts_stay_inside_one_episode_of_the_split():
 
 # --------------------------------------------------------------------------- training mechanics
 
+
 def quick(**over):
-  return dyn_config("tiny", **{**dict(steps=40, width=32, depth=2, batch=16, log_every=10, ckpt_every=20), **over})
+  return dyn_config(
+    "tiny", **{**dict(steps=40, width=32, depth=2, batch=16, log_every=10, ckpt_every=20), **over}
+  )
 
 
 def test_resume_reproduces_the_uninterrupted_run(linear_npz, tmp_path):
   path, _ = linear_npz
   cfg = quick()
   dyn_lib.train_dyn(cfg, None, None, tmp_path / "straight", progress=False, encoding=path)
-  dyn_lib.train_dyn(cfg, None, None, tmp_path / "killed", progress=False, encoding=path, stop_after=20)
+  dyn_lib.train_dyn(
+    cfg, None, None, tmp_path / "killed", progress=False, encoding=path, stop_after=20
+  )
   assert [r["step"] for r in ckpt.read_metrics(tmp_path / "killed")] == [10, 20]
   # A kill after step 20's checkpoint: a row of lost work and a torn line.
   ckpt.append_metrics(tmp_path / "killed", {"step": 30, "train/loss": 123.0})
@@ -295,18 +383,27 @@ def test_resume_reproduces_the_uninterrupted_run(linear_npz, tmp_path):
   dyn_lib.train_dyn(cfg, None, None, tmp_path / "killed", resume=True, progress=False)
   a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
   assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
-  for key in ("train/loss", "val/loss", "train/grad_norm", "val/first_step_error", "val/last_step_error"):
+  for key in (
+    "train/loss",
+    "val/loss",
+    "train/grad_norm",
+    "val/first_step_error",
+    "val/last_step_error",
+  ):
     np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-6, err_msg=key)
   la, lb = dyn_lib.load_dyn(tmp_path / "straight"), dyn_lib.load_dyn(tmp_path / "killed")
   assert la[4]["selected_step"] == lb[4]["selected_step"]  # the same best-validation step
-  jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6),
-                         la[2], lb[2])
+  jax.tree_util.tree_map(
+    lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6), la[2], lb[2]
+  )
   with pytest.raises(KpnerfError, match=r"config differs from the run's \(config.lr\)"):
     dyn_lib.train_dyn(quick(lr=1e-2), None, None, tmp_path / "killed", resume=True, progress=False)
   with pytest.raises(KpnerfError, match="exists; pass --resume"):
     dyn_lib.train_dyn(cfg, None, None, tmp_path / "killed", progress=False, encoding=path)
   with pytest.raises(KpnerfError, match="holds no run to resume"):
-    dyn_lib.train_dyn(cfg, None, None, tmp_path / "nothing", resume=True, progress=False, encoding=path)
+    dyn_lib.train_dyn(
+      cfg, None, None, tmp_path / "nothing", resume=True, progress=False, encoding=path
+    )
 
 
 def test_selects_the_parameters_of_the_lowest_validation_loss(tmp_path):
@@ -316,32 +413,49 @@ def test_selects_the_parameters_of_the_lowest_validation_loss(tmp_path):
   rng = np.random.default_rng(3)
   E, T = 10, 20
   z = np.cumsum(rng.normal(size=(E, T, D)), axis=1)
-  enc = encoding_of(z, rng.uniform(-1, 1, (E, T, A)),
-                    splits={"train": [0, 1, 2], "val": [3, 4, 5, 6], "test": [7, 8, 9]})
+  enc = encoding_of(
+    z,
+    rng.uniform(-1, 1, (E, T, A)),
+    splits={"train": [0, 1, 2], "val": [3, 4, 5, 6], "test": [7, 8, 9]},
+  )
   path = tmp_path / "noise.npz"
   dyn_lib.save_encoding(path, enc)
   cfg = quick(steps=300, width=128, lr=3e-3, warmup=1, log_every=20, ckpt_every=100)
   dyn_lib.train_dyn(cfg, None, None, tmp_path / "best", progress=False, encoding=path)
   rows = ckpt.read_metrics(tmp_path / "best")
   best = min(rows, key=lambda r: r["val/loss"])
-  assert best["step"] < 300 and rows[-1]["val/loss"] > 1.2 * best["val/loss"], [r["val/loss"] for r in rows]
+  assert best["step"] < 300 and rows[-1]["val/loss"] > 1.2 * best["val/loss"], [
+    r["val/loss"] for r in rows
+  ]
   _, model, params, norm, saved = dyn_lib.load_dyn(tmp_path / "best")
   assert saved["selected_step"] == best["step"] and saved["selected_by"] == "lowest validation loss"
   val = dyn_lib._dyn_data(enc, cfg).val
-  np.testing.assert_allclose(float(dyn_lib.batch_loss(model, params, norm, *val)[0]), best["val/loss"], rtol=1e-5)
+  np.testing.assert_allclose(
+    float(dyn_lib.batch_loss(model, params, norm, *val)[0]), best["val/loss"], rtol=1e-5
+  )
   # The last step on request, and for a run trained with select="last" (which keeps no best).
   assert dyn_lib.load_dyn(tmp_path / "best", step=300)[4]["selected_step"] == 300
-  dyn_lib.train_dyn(quick(steps=300, width=128, lr=3e-3, warmup=1, log_every=20, ckpt_every=100, select="last"),
-                    None, None, tmp_path / "last", progress=False, encoding=path)
+  dyn_lib.train_dyn(
+    quick(steps=300, width=128, lr=3e-3, warmup=1, log_every=20, ckpt_every=100, select="last"),
+    None,
+    None,
+    tmp_path / "last",
+    progress=False,
+    encoding=path,
+  )
   assert not (tmp_path / "last" / dyn_lib.BEST).exists()
   _, _, p_last, _, s_last = dyn_lib.load_dyn(tmp_path / "last")
   assert s_last["selected_step"] == 300 and s_last["selected_by"] == "last step"
-  np.testing.assert_allclose(float(dyn_lib.batch_loss(model, p_last, norm, *val)[0]), rows[-1]["val/loss"], rtol=1e-5)
+  np.testing.assert_allclose(
+    float(dyn_lib.batch_loss(model, p_last, norm, *val)[0]), rows[-1]["val/loss"], rtol=1e-5
+  )
   with pytest.raises(KpnerfError, match="unknown --select 'first'"):
     dyn_config("tiny", select="first")
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_npz, tmp_path, monkeypatch):
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
+  linear_npz, tmp_path, monkeypatch
+):
   path, _ = linear_npz
   cfg = quick(ckpt_every=10)
   run = tmp_path / "nan"
@@ -353,7 +467,9 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(linear_npz, tm
     return loss * jnp.nan, per_step
 
   monkeypatch.setattr(dyn_lib, "multistep_loss", poisoned)
-  with pytest.raises(KpnerfError, match=r"non-finite loss or gradient at step 11.*last good checkpoint \(step 10\)"):
+  with pytest.raises(
+    KpnerfError, match=r"non-finite loss or gradient at step 11.*last good checkpoint \(step 10\)"
+  ):
     dyn_lib.train_dyn(cfg, None, None, run, resume=True, progress=False)
   mgr = ckpt.manager(run)
   assert mgr.all_steps() == [10]
@@ -372,12 +488,15 @@ def test_train_step_traces_once(linear_npz, tmp_path, monkeypatch):
     return real(z, action, starts, horizon)
 
   monkeypatch.setattr(dyn_lib, "gather_windows", counting)
-  row = dyn_lib.train_dyn(quick(steps=35), None, None, tmp_path / "once", progress=False, encoding=path)
+  row = dyn_lib.train_dyn(
+    quick(steps=35), None, None, tmp_path / "once", progress=False, encoding=path
+  )
   assert row["step"] == 35
   assert traced == [(16,)]
 
 
 # --------------------------------------------------------------------------- representations
+
 
 @pytest.mark.parametrize("kind", MODELS)
 def test_representation_and_condition_shapes(kind, tiny_dataset):
@@ -386,28 +505,42 @@ def test_representation_and_condition_shapes(kind, tiny_dataset):
   cfg = small(kind)
   model = render_lib.build_model(cfg, ds.meta)
   K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
-  params = render_lib.initial_state(model, cfg, render_lib.make_optimizer(cfg), ds.meta["image_size"], K, c2w).params
+  params = render_lib.initial_state(
+    model, cfg, render_lib.make_optimizer(cfg), ds.meta["image_size"], K, c2w
+  ).params
   images = jnp.asarray(ds["fixed_rgb"][:3], jnp.float32) / 255.0
   enc = jax.vmap(lambda im: model.apply(params, im, K, c2w, method=SceneModel.encode))(images)
-  expect = {"kpnerf": 18, "kpnerf_nolocal": 18, "nerf": cfg.field.embed_dim, "nerf_lowdim": cfg.field.lowdim_embed}
+  expect = {
+    "kpnerf": 18,
+    "kpnerf_nolocal": 18,
+    "nerf": cfg.field.embed_dim,
+    "nerf_lowdim": cfg.field.lowdim_embed,
+  }
   assert expect["nerf"] == 128 and expect["nerf_lowdim"] == 18  # FieldConfig defaults
   z = dyn_lib.representation(kind, enc)
   assert z.shape == (3, expect[kind])
-  np.testing.assert_allclose(np.asarray(dyn_lib.make_encode_fn(model)(params, images, K, c2w)), np.asarray(z),
-                             rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(dyn_lib.make_encode_fn(model)(params, images, K, c2w)),
+    np.asarray(z),
+    rtol=1e-5,
+    atol=1e-6,
+  )
   for i in range(3):
     cond = dyn_lib.condition(model, z[i])
     assert cond.shape == enc["cond"][i].shape
     np.testing.assert_allclose(np.asarray(cond), np.asarray(enc["cond"][i]), rtol=1e-5, atol=1e-6)
     if kind in ("kpnerf", "kpnerf_nolocal"):
       assert cond.shape == (6, 3)
-      np.testing.assert_allclose(np.asarray(cond), np.asarray(model.normalise(enc["keypoints"][i])), rtol=1e-5, atol=1e-6)
+      np.testing.assert_allclose(
+        np.asarray(cond), np.asarray(model.normalise(enc["keypoints"][i])), rtol=1e-5, atol=1e-6
+      )
       np.testing.assert_allclose(np.asarray(z[i]).reshape(6, 3), np.asarray(enc["keypoints"][i]))
     else:
       np.testing.assert_array_equal(np.asarray(cond), np.asarray(enc["embedding"][i]))
 
 
 # --------------------------------------------------------------------------- end to end on the tiny dataset
+
 
 @pytest.fixture(scope="module")
 def render_run(tiny_dataset, tmp_path_factory):
@@ -421,8 +554,26 @@ def render_run(tiny_dataset, tmp_path_factory):
 def dyn_run(render_run, tiny_dataset, tmp_path_factory):
   path, _ = tiny_dataset
   out = tmp_path_factory.mktemp("dyn") / "kp_dyn"
-  rc = main(["train-dyn", "--run", str(render_run), "--data", str(path), "--out", str(out), "--steps", "30",
-             "--horizon", "3", "--batch", "8", "--width", "32", "--quiet"])
+  rc = main(
+    [
+      "train-dyn",
+      "--run",
+      str(render_run),
+      "--data",
+      str(path),
+      "--out",
+      str(out),
+      "--steps",
+      "30",
+      "--horizon",
+      "3",
+      "--batch",
+      "8",
+      "--width",
+      "32",
+      "--quiet",
+    ]
+  )
   assert rc == 0
   return out
 
@@ -438,7 +589,10 @@ def test_encode_train_dyn_eval_video(render_run, dyn_run, tiny_dataset, tmp_path
   assert enc["z"].shape == (N, 18) and np.all(np.isfinite(enc["z"]))
   # `kpnerf encode` writes the same z as train-dyn computed.
   npz = tmp_path / "enc.npz"
-  assert main(["encode", "--run", str(render_run), "--data", str(path), "--out", str(npz), "--quiet"]) == 0
+  assert (
+    main(["encode", "--run", str(render_run), "--data", str(path), "--out", str(npz), "--quiet"])
+    == 0
+  )
   assert "dim 18" in capsys.readouterr().out
   standalone = dyn_lib.load_encoding(npz)
   np.testing.assert_allclose(standalone["z"], enc["z"], rtol=1e-5, atol=1e-6)
@@ -446,23 +600,50 @@ def test_encode_train_dyn_eval_video(render_run, dyn_run, tiny_dataset, tmp_path
 
   out = tmp_path / "video.json"
   H = 3
-  assert main(["eval-video", "--run", str(render_run), "--dyn", str(dyn_run), "--data", str(path),
-               "--horizon", str(H), "--out", str(out), "--quiet"]) == 0
+  assert (
+    main(
+      [
+        "eval-video",
+        "--run",
+        str(render_run),
+        "--dyn",
+        str(dyn_run),
+        "--data",
+        str(path),
+        "--horizon",
+        str(H),
+        "--out",
+        str(out),
+        "--quiet",
+      ]
+    )
+    == 0
+  )
   assert "predicted PSNR" in capsys.readouterr().out
   res = json.loads(out.read_text())
-  assert res["horizon"] == H and res["episodes"] == len(meta["splits"]["test"]) and res["model"] == "kpnerf"
+  assert (
+    res["horizon"] == H
+    and res["episodes"] == len(meta["splits"]["test"])
+    and res["model"] == "kpnerf"
+  )
   ps = res["per_step"]
-  assert set(ps) == {f"{k}{v}_psnr" for k in ("pred", "encoded", "hold") for v in ("", "_fixed", "_moving")}
+  assert set(ps) == {
+    f"{k}{v}_psnr" for k in ("pred", "encoded", "hold") for v in ("", "_fixed", "_moving")
+  }
   for key, curve in ps.items():
     assert len(curve) == H + 1 and np.all(np.isfinite(curve)) and min(curve) > 5, (key, curve)
   # Step 0 is the encoded first frame for all three.
-  assert ps["pred_psnr"][0] == pytest.approx(ps["encoded_psnr"][0]) == pytest.approx(ps["hold_psnr"][0])
+  assert (
+    ps["pred_psnr"][0] == pytest.approx(ps["encoded_psnr"][0]) == pytest.approx(ps["hold_psnr"][0])
+  )
   assert ps["pred_fixed_psnr"][0] == pytest.approx(ps["hold_fixed_psnr"][0])
   assert len(res["representation_error"]) == H + 1 and res["representation_error"][0] == 0
   assert len(res["keypoint_error_cm"]) == H + 1 and res["keypoint_error_cm"][0] == 0
   for key in ("mean_pred_psnr", "mean_hold_psnr", "mean_encoded_psnr"):
     assert np.isfinite(res[key])
-  assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG" and res["strip"] == str(out.with_suffix(".png"))
+  assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG" and res["strip"] == str(
+    out.with_suffix(".png")
+  )
 
 
 def test_dynamics_cli_bad_input(render_run, dyn_run, tiny_dataset, tmp_path, capsys):
@@ -473,24 +654,89 @@ def test_dynamics_cli_bad_input(render_run, dyn_run, tiny_dataset, tmp_path, cap
   exists.write_bytes(b"")
   common = ["--run", str(render_run), "--data", str(path)]
   cases = [
-      (["eval-video", *common, "--dyn", str(dyn_run), "--horizon", "6", "--out", str(tmp_path / "v.json")],
-       "--horizon must be in [1, 5] for episodes of 6 frames"),
-      (["eval-video", *common, "--dyn", str(dyn_run), "--horizon", "0", "--out", str(tmp_path / "v.json")],
-       "--horizon must be in [1, 5]"),
-      (["eval-video", *common, "--dyn", str(render_run), "--horizon", "2", "--out", str(tmp_path / "v.json")],
-       "is not a train-dyn run"),
-      (["train-dyn", *common, "--out", str(dyn_run)], "exists; pass --resume"),
-      (["train-dyn", *common, "--out", str(dyn_run), "--resume", "--steps", "40"], "config differs"),
-      (["train-dyn", *common, "--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
-      (["train-dyn", *common, "--out", str(tmp_path / "long"), "--horizon", "6"], "horizon 6 needs episodes"),
-      (["train-dyn", *common, "--out", str(tmp_path / "zero"), "--steps", "0"], "--steps must be positive"),
-      (["train-dyn", *common, "--out", str(tmp_path / "neg"), "--seed", "-1"], "--seed must be non-negative"),
-      (["encode", "--run", str(render_run), "--data", str(tmp_path / "not_data"), "--out", str(tmp_path / "e.npz")],
-       "is not a kpnerf dataset"),
-      (["encode", "--run", str(render_run), "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "e.npz")],
-       "is not a folder"),
-      (["encode", *common, "--out", str(exists)], "exists; pass --overwrite"),
-      (["encode", *common, "--out", str(tmp_path / "e.npz"), "--batch", "0"], "--batch must be positive"),
+    (
+      [
+        "eval-video",
+        *common,
+        "--dyn",
+        str(dyn_run),
+        "--horizon",
+        "6",
+        "--out",
+        str(tmp_path / "v.json"),
+      ],
+      "--horizon must be in [1, 5] for episodes of 6 frames",
+    ),
+    (
+      [
+        "eval-video",
+        *common,
+        "--dyn",
+        str(dyn_run),
+        "--horizon",
+        "0",
+        "--out",
+        str(tmp_path / "v.json"),
+      ],
+      "--horizon must be in [1, 5]",
+    ),
+    (
+      [
+        "eval-video",
+        *common,
+        "--dyn",
+        str(render_run),
+        "--horizon",
+        "2",
+        "--out",
+        str(tmp_path / "v.json"),
+      ],
+      "is not a train-dyn run",
+    ),
+    (["train-dyn", *common, "--out", str(dyn_run)], "exists; pass --resume"),
+    (["train-dyn", *common, "--out", str(dyn_run), "--resume", "--steps", "40"], "config differs"),
+    (["train-dyn", *common, "--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
+    (
+      ["train-dyn", *common, "--out", str(tmp_path / "long"), "--horizon", "6"],
+      "horizon 6 needs episodes",
+    ),
+    (
+      ["train-dyn", *common, "--out", str(tmp_path / "zero"), "--steps", "0"],
+      "--steps must be positive",
+    ),
+    (
+      ["train-dyn", *common, "--out", str(tmp_path / "neg"), "--seed", "-1"],
+      "--seed must be non-negative",
+    ),
+    (
+      [
+        "encode",
+        "--run",
+        str(render_run),
+        "--data",
+        str(tmp_path / "not_data"),
+        "--out",
+        str(tmp_path / "e.npz"),
+      ],
+      "is not a kpnerf dataset",
+    ),
+    (
+      [
+        "encode",
+        "--run",
+        str(render_run),
+        "--data",
+        str(tmp_path / "missing"),
+        "--out",
+        str(tmp_path / "e.npz"),
+      ],
+      "is not a folder",
+    ),
+    (["encode", *common, "--out", str(exists)], "exists; pass --overwrite"),
+    (
+      ["encode", *common, "--out", str(tmp_path / "e.npz"), "--batch", "0"],
+      "--batch must be positive",
+    ),
   ]
   for args, message in cases:
     assert main([*args, "--quiet"]) == 2, args

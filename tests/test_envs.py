@@ -17,10 +17,16 @@ def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
   sim = sims[name]
   env = sim.env
   # One batch shape (64) for every batched reset in this file: one compile per task.
-  states = jax.tree.map(lambda a: a[:4], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64)))
+  states = jax.tree.map(
+    lambda a: a[:4], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64))
+  )
   assert states.data.qpos.shape == (4, env.mj_model.nq)
-  starts = np.asarray(jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(5), 64)).truth["hand_pos"])
-  assert np.all(starts >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(starts <= np.asarray(env.cfg.hand_high) + 1e-6)
+  starts = np.asarray(
+    jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(5), 64)).truth["hand_pos"]
+  )
+  assert np.all(starts >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(
+    starts <= np.asarray(env.cfg.hand_high) + 1e-6
+  )
   assert states.truth["hand_pos"].shape == (4, 3)
   step = jax.jit(jax.vmap(env.step))
   rng = np.random.default_rng(0)
@@ -30,7 +36,9 @@ def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
     if jnp.issubdtype(leaf.dtype, jnp.floating):
       assert jnp.all(jnp.isfinite(leaf))
   lo, hi = np.asarray(env.cfg.hand_low), np.asarray(env.cfg.hand_high)
-  assert np.all(np.asarray(states.setpoint) >= lo - 1e-6) and np.all(np.asarray(states.setpoint) <= hi + 1e-6)
+  assert np.all(np.asarray(states.setpoint) >= lo - 1e-6) and np.all(
+    np.asarray(states.setpoint) <= hi + 1e-6
+  )
   # The position controller tracks the set point within 2 cm (it lags while moving).
   assert np.all(np.abs(np.asarray(states.truth["hand_pos"]) - np.asarray(states.setpoint)) < 0.02)
   assert np.all(np.asarray(states.t) == 15)
@@ -62,10 +70,13 @@ def _c_rollout(env, states):
 
 # Tolerances: MJX runs in float32 with its own collision routines; C in float64. Free motion
 # agrees to ~1e-5 m; through a push the objects stay within a few millimetres.
-@pytest.mark.parametrize("name,push,obj,tol", [
+@pytest.mark.parametrize(
+  "name,push,obj,tol",
+  [
     ("block", BLOCK_PUSH, slice(3, 6), 5e-3),  # target block centre, metres
     ("door", DOOR_PUSH, slice(3, 4), 2e-2),  # hinge angle, radians
-])
+  ],
+)
 def test_mjx_matches_mujoco_c(sims, name, push, obj, tol):
   sim = sims[name]
   states = sim.drive(sim.configured(push[0]), push[1])
@@ -109,8 +120,12 @@ def test_block_success_criteria(sims):
   env = sims["block"].env
   state = sims["block"].configured(BLOCK_PUSH[0])
   pos = np.asarray(state.truth["block_pos"][0])
-  for offset, ok, strict in [(0.0, True, True), (0.04, True, True), (0.07, True, False),
-                             (0.12, False, False)]:
+  for offset, ok, strict in [
+    (0.0, True, True),
+    (0.04, True, True),
+    (0.07, True, False),
+    (0.12, False, False),
+  ]:
     res = env.success(state, jnp.asarray(pos + np.array([offset, 0.0, 0.0])))
     assert bool(res["success"]) == ok and bool(res["success_strict"]) == strict
     assert float(res["error"]) == pytest.approx(offset, abs=1e-5)
@@ -179,7 +194,9 @@ def test_push_end_goal_hands(sims):
   env = door.env
   states = jax.vmap(door.reset)(jax.random.split(jax.random.PRNGKey(6), 64))
   goals = door.sample_goals(jax.random.split(jax.random.PRNGKey(7), 64), states)
-  one, goal, hand = jax.tree.map(lambda a: a[0], (states, goals, door.push_end_hands(states, goals)))
+  one, goal, hand = jax.tree.map(
+    lambda a: a[0], (states, goals, door.push_end_hands(states, goals))
+  )
   hand = np.asarray(hand)
   s = door.goal_state(one, goal, jnp.asarray(hand))
   np.testing.assert_allclose(np.asarray(s.truth["hand_pos"]), hand, atol=1e-5)
@@ -187,14 +204,18 @@ def test_push_end_goal_hands(sims):
   rot, origin = np.asarray(s.data.xmat[env.door_body]), np.asarray(s.data.xpos[env.door_body])
   local = rot.T @ (hand - origin)  # panel frame: x along the panel from the hinge, -y its front
   assert 0 < local[0] < 0.3 and local[1] < -0.012, local
-  assert np.all(hand >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(hand <= np.asarray(env.cfg.hand_high) + 1e-6)
+  assert np.all(hand >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(
+    hand <= np.asarray(env.cfg.hand_high) + 1e-6
+  )
 
 
 def test_block_starts_are_apart(sims):
   sim = sims["block"]
   states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(3), 64))
   pos = np.asarray(states.truth["block_pos"])
-  assert np.all(np.linalg.norm(pos[:, 0, :2] - pos[:, 1, :2], axis=-1) >= sim.env.cfg.block_gap - 1e-6)
+  assert np.all(
+    np.linalg.norm(pos[:, 0, :2] - pos[:, 1, :2], axis=-1) >= sim.env.cfg.block_gap - 1e-6
+  )
 
 
 def test_step_compiles_once(sims):

@@ -19,23 +19,46 @@ def test_levers_settings_take_their_config_field_types():
   assert label == "field_num_keypoints=8" and over == {"field_num_keypoints": 8}
   assert type(over["field_num_keypoints"]) is int
   assert levers.parse_setting("field_bf16=true")[1] == {"field_bf16": True}
-  assert levers.parse_setting("field_encoder_strides=1:2:1:1:1")[1] == {"field_encoder_strides": (1, 2, 1, 1, 1)}
+  assert levers.parse_setting("field_encoder_strides=1:2:1:1:1")[1] == {
+    "field_encoder_strides": (1, 2, 1, 1, 1)
+  }
   assert levers.parse_setting("field_num_keypoints=12,change_reference=dataset") == (
-      "change_reference=dataset,field_num_keypoints=12", {"change_reference": "dataset", "field_num_keypoints": 12})
-  for text, message in [("baseline=1", "takes no value"), ("steps=10", "the same for every setting"),
-                        ("field_num_keypoints=1.5", "is not a int"), ("nope=1", "has no field 'nope'"),
-                        ("encoder_lr", "wants NAME=VALUE"), ("field_bf16=maybe", "is not a bool"),
-                        ("field_encoder_features=32:x", "is not a tuple"),
-                        ("lr=1,lr=2", "names a field twice"), ("baseline=,lr=1", "combines with nothing"),
-                        ("lr=1,", "wants NAME=VALUE"), ("lr=1,steps=5", "the same for every setting")]:
+    "change_reference=dataset,field_num_keypoints=12",
+    {"change_reference": "dataset", "field_num_keypoints": 12},
+  )
+  for text, message in [
+    ("baseline=1", "takes no value"),
+    ("steps=10", "the same for every setting"),
+    ("field_num_keypoints=1.5", "is not a int"),
+    ("nope=1", "has no field 'nope'"),
+    ("encoder_lr", "wants NAME=VALUE"),
+    ("field_bf16=maybe", "is not a bool"),
+    ("field_encoder_features=32:x", "is not a tuple"),
+    ("lr=1,lr=2", "names a field twice"),
+    ("baseline=,lr=1", "combines with nothing"),
+    ("lr=1,", "wants NAME=VALUE"),
+    ("lr=1,steps=5", "the same for every setting"),
+  ]:
     with pytest.raises(KpnerfError, match=message):
       levers.parse_setting(text)
 
 
 def test_levers_bad_settings_stop_before_any_training(tmp_path, capsys):
   out = tmp_path / "levers.json"
-  code = levers.main(["--data", str(tmp_path), "--runs", str(tmp_path / "runs"), "--out", str(out),
-                      "--set", "baseline=", "--set", "baseline="])
+  code = levers.main(
+    [
+      "--data",
+      str(tmp_path),
+      "--runs",
+      str(tmp_path / "runs"),
+      "--out",
+      str(out),
+      "--set",
+      "baseline=",
+      "--set",
+      "baseline=",
+    ]
+  )
   err = capsys.readouterr().err.strip()
   assert code == 2 and len(err.splitlines()) == 1 and "repeats a setting: baseline" in err
   assert not out.exists() and not (tmp_path / "runs").exists()
@@ -47,7 +70,12 @@ def test_table1_include_of_a_missing_or_broken_file_is_one_line(tmp_path, capsys
   bad = tmp_path / "bad.json"
   bad.write_text("{x")
   for f, message in [(tmp_path / "missing.json", "no such file"), (bad, "is not valid JSON")]:
-    assert table1.main(["--include", str(f), "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 2
+    assert (
+      table1.main(
+        ["--include", str(f), "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]
+      )
+      == 2
+    )
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("table1: error: ") and message in err, err
   assert not (tmp_path / "out").exists()
@@ -60,22 +88,60 @@ def test_table1_include_keeps_other_models_of_a_task_and_refuses_other_settings(
 
   over = {"steps": 3000, "field_bf16": True}
   a, b = tmp_path / "a.json", tmp_path / "b.json"
-  a.write_text(json.dumps({"preset": "paper", "overrides": over, "results": {"block": {"nerf": {"psnr": 21.0}}},
-                           "runs": {"block": {"data_s": 5.0, "models": {"nerf": {"train_s": 1.0}}}}}))
-  b.write_text(json.dumps({"preset": "paper", "overrides": over,
-                           "results": {"block": {"kpnerf": {"psnr": 22.0}, "nerf": {"psnr": 21.5}},
-                                       "door": {"nerf": {"psnr": 20.0}}}}))
+  a.write_text(
+    json.dumps(
+      {
+        "preset": "paper",
+        "overrides": over,
+        "results": {"block": {"nerf": {"psnr": 21.0}}},
+        "runs": {"block": {"data_s": 5.0, "models": {"nerf": {"train_s": 1.0}}}},
+      }
+    )
+  )
+  b.write_text(
+    json.dumps(
+      {
+        "preset": "paper",
+        "overrides": over,
+        "results": {
+          "block": {"kpnerf": {"psnr": 22.0}, "nerf": {"psnr": 21.5}},
+          "door": {"nerf": {"psnr": 20.0}},
+        },
+      }
+    )
+  )
   rows, meta = table1.load_includes([str(a), str(b)], "paper", over)
-  assert rows == {"block": {"nerf": {"psnr": 21.5}, "kpnerf": {"psnr": 22.0}}, "door": {"nerf": {"psnr": 20.0}}}
-  assert meta["block"]["models"] == {} and meta["door"]["models"] == {}  # b replaced a's row, without a record
+  assert rows == {
+    "block": {"nerf": {"psnr": 21.5}, "kpnerf": {"psnr": 22.0}},
+    "door": {"nerf": {"psnr": 20.0}},
+  }
+  assert (
+    meta["block"]["models"] == {} and meta["door"]["models"] == {}
+  )  # b replaced a's row, without a record
   rows, meta = table1.load_includes([str(b), str(a)], "paper", over)
   assert rows["block"] == {"nerf": {"psnr": 21.0}, "kpnerf": {"psnr": 22.0}}
-  assert meta["block"] == {"data_s": 5.0, "models": {"nerf": {"train_s": 1.0}}}  # the task's own record kept
-  argv = ["--preset", "paper", "--steps", "2000", "--bf16", "--include", str(a), "--runs", str(tmp_path / "runs"),
-          "--out", str(tmp_path / "out")]
+  assert meta["block"] == {
+    "data_s": 5.0,
+    "models": {"nerf": {"train_s": 1.0}},
+  }  # the task's own record kept
+  argv = [
+    "--preset",
+    "paper",
+    "--steps",
+    "2000",
+    "--bf16",
+    "--include",
+    str(a),
+    "--runs",
+    str(tmp_path / "runs"),
+    "--out",
+    str(tmp_path / "out"),
+  ]
   assert table1.main(argv) == 2
   err = capsys.readouterr().err.strip()
-  assert len(err.splitlines()) == 1 and "was made with other settings" in err and "'steps': 3000" in err, err
+  assert (
+    len(err.splitlines()) == 1 and "was made with other settings" in err and "'steps': 3000" in err
+  ), err
   assert not (tmp_path / "out").exists() and not (tmp_path / "runs").exists()
 
 
@@ -83,17 +149,21 @@ def test_table1_checks_every_config_before_any_data(tmp_path, monkeypatch, capsy
   import table1  # noqa: E402
 
   monkeypatch.chdir(tmp_path)
-  for args, message in [(["--keypoint-concentration", "-1"], "--keypoint-concentration must be non-negative"),
-                        (["--change-ray-fraction", "2"], "--change-ray-fraction must be in [0, 1]"),
-                        (["--seed", "-1"], "--seed must be non-negative"),
-                        (["--warmup", "-1"], "--warmup must be non-negative")]:
+  for args, message in [
+    (["--keypoint-concentration", "-1"], "--keypoint-concentration must be non-negative"),
+    (["--change-ray-fraction", "2"], "--change-ray-fraction must be in [0, 1]"),
+    (["--seed", "-1"], "--seed must be non-negative"),
+    (["--warmup", "-1"], "--warmup must be non-negative"),
+  ]:
     assert table1.main([*args, "--tasks", "block", "--runs", "runs", "--out", "out"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("table1: error: ") and message in err, err
   assert not any(tmp_path.iterdir())  # no data, run or result was started
 
 
-def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_path, monkeypatch, capsys):
+def test_train_length_trains_in_chunks_evaluates_and_resumes(
+  tiny_dataset, tmp_path, monkeypatch, capsys
+):
   import json
 
   import train_length  # noqa: E402
@@ -106,10 +176,31 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_p
   monkeypatch.setattr(config, "render_config", lambda m, p, **o: real(m, p, **{**SMALL, **o}))
   path, _ = tiny_dataset
   runs, out = tmp_path / "runs", tmp_path / "tl.json"
+
   def cli(models=("kpnerf",), steps="20", eval_at=("10", "20")):
-    return ["--env", "block", "--preset", "tiny", "--data", str(path), "--models", *models, "--steps", steps,
-            "--eval-at", *eval_at, "--chunk", "5", "--max-frames", "2", "--runs", str(runs), "--out", str(out),
-            "--quiet"]
+    return [
+      "--env",
+      "block",
+      "--preset",
+      "tiny",
+      "--data",
+      str(path),
+      "--models",
+      *models,
+      "--steps",
+      steps,
+      "--eval-at",
+      *eval_at,
+      "--chunk",
+      "5",
+      "--max-frames",
+      "2",
+      "--runs",
+      str(runs),
+      "--out",
+      str(out),
+      "--quiet",
+    ]
 
   args = cli()
   assert train_length.main(args + ["--budget-s", "0"]) == 0  # stops before any work, says so
@@ -123,19 +214,28 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_p
   assert res["settings"]["eval_at"] == [10, 20]
   pts = res["points"]["kpnerf"]
   assert sorted(pts, key=int) == ["10", "20"] and pts["10"]["train_s"] <= pts["20"]["train_s"]
-  assert all(np.isfinite(p["psnr"]) and set(p["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
-             for p in pts.values())
+  assert all(
+    np.isfinite(p["psnr"]) and set(p["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
+    for p in pts.values()
+  )
   run = runs / "block_tiny" / "kpnerf"
   assert [r["step"] for r in ckpt.read_metrics(run)] == [5, 10, 15, 20]  # one row per chunk end
   assert out.with_suffix(".png").exists() and (tmp_path / "tl_kpnerf_20.png").exists()
 
   assert train_length.main(args) == 0  # all done: nothing retrained
   again = json.loads(out.read_text())
-  assert again["points"] == res["points"] and again["train_s"] == res["train_s"] and len(again["calls"]) == 4
-  assert train_length.main(cli(models=("kpnerf", "nerf_lowdim")) + ["--budget-s", "0"]) == 0  # a model joins
+  assert (
+    again["points"] == res["points"]
+    and again["train_s"] == res["train_s"]
+    and len(again["calls"]) == 4
+  )
+  assert (
+    train_length.main(cli(models=("kpnerf", "nerf_lowdim")) + ["--budget-s", "0"]) == 0
+  )  # a model joins
   joined = json.loads(out.read_text())
-  assert joined["points"] == {**res["points"], "nerf_lowdim": {}} and set(joined["settings"]["configs"]) == {
-      "kpnerf", "nerf_lowdim"}
+  assert joined["points"] == {**res["points"], "nerf_lowdim": {}} and set(
+    joined["settings"]["configs"]
+  ) == {"kpnerf", "nerf_lowdim"}
   capsys.readouterr()
   assert train_length.main(cli(steps="30")) == 2  # --steps 30 over the same run folders
   err = capsys.readouterr().err.strip()
@@ -143,7 +243,9 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(tiny_dataset, tmp_p
   assert train_length.main(cli(eval_at=("15", "20"))) == 2  # before the last evaluated point
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and "a new evaluation point must come later (got 15)" in err
-  assert train_length.main(args + ["--seed", "1"]) == 2  # another seed is another run: it reaches the config
+  assert (
+    train_length.main(args + ["--seed", "1"]) == 2
+  )  # another seed is another run: it reaches the config
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and "holds a run with other settings (kpnerf config)" in err
 
@@ -158,14 +260,30 @@ def test_train_length_continues_a_results_file_saved_before_a_config_field():
   from kpnerf_jax import config
 
   cfg = json.loads(json.dumps(config.to_dict(config.render_config("kpnerf", "tiny", steps=20))))
-  settings = {"env": "block", "preset": "tiny", "data": "d", "steps": 20, "eval_at": [10], "max_frames": 2,
-              "configs": {"kpnerf": cfg}}
+  settings = {
+    "env": "block",
+    "preset": "tiny",
+    "data": "d",
+    "steps": 20,
+    "eval_at": [10],
+    "max_frames": 2,
+    "configs": {"kpnerf": cfg},
+  }
   old_cfg = copy.deepcopy(cfg)
   del old_cfg["keypoint_concentration"], old_cfg["field"]["bf16"]
-  old = {"settings": {**settings, "configs": {"kpnerf": old_cfg}}, "points": {"kpnerf": {"10": {"psnr": 20.0}}}}
-  merged = train_length.merge_settings(copy.deepcopy(old), {**settings, "eval_at": [20]}, pathlib.Path("x.json"))
-  assert merged["settings"]["eval_at"] == [10, 20] and merged["settings"]["configs"]["kpnerf"] == cfg
-  assert merged["points"]["kpnerf"] == {"10": {"psnr": 20.0}} and merged["train_s"] == {"kpnerf": 0.0}
+  old = {
+    "settings": {**settings, "configs": {"kpnerf": old_cfg}},
+    "points": {"kpnerf": {"10": {"psnr": 20.0}}},
+  }
+  merged = train_length.merge_settings(
+    copy.deepcopy(old), {**settings, "eval_at": [20]}, pathlib.Path("x.json")
+  )
+  assert (
+    merged["settings"]["eval_at"] == [10, 20] and merged["settings"]["configs"]["kpnerf"] == cfg
+  )
+  assert merged["points"]["kpnerf"] == {"10": {"psnr": 20.0}} and merged["train_s"] == {
+    "kpnerf": 0.0
+  }
   changed = copy.deepcopy(settings)
   changed["configs"]["kpnerf"]["lr"] = 0.5
   with pytest.raises(KpnerfError, match=r"other settings \(kpnerf config\)"):
@@ -179,8 +297,13 @@ def test_provenance_names_the_commit_and_whether_the_tree_differs_from_it(tmp_pa
 
   from kpnerf_jax import _util
 
-  git = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path,
-                                  check=True, capture_output=True, text=True).stdout.strip()
+  git = lambda *a: subprocess.run(
+    ["git", "-c", "user.name=t", "-c", "user.email=t@t", *a],
+    cwd=tmp_path,
+    check=True,
+    capture_output=True,
+    text=True,
+  ).stdout.strip()
   git("init", "-q")
   (tmp_path / "mod.py").write_text("x = 1\n")
   git("add", "mod.py")

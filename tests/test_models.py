@@ -40,15 +40,23 @@ def test_heatmap_spread_against_numpy_and_known_maps():
   U, V = np.meshgrid(u, v)  # (12, 16)
   mu = np.einsum("nhwk,hw->nk", h, U)
   mv = np.einsum("nhwk,hw->nk", h, V)
-  ref = np.sqrt(np.einsum("nhwk,nkhw->nk", h, (U[None, None] - mu[..., None, None]) ** 2
-                          + (V[None, None] - mv[..., None, None]) ** 2))
+  ref = np.sqrt(
+    np.einsum(
+      "nhwk,nkhw->nk",
+      h,
+      (U[None, None] - mu[..., None, None]) ** 2 + (V[None, None] - mv[..., None, None]) ** 2,
+    )
+  )
   np.testing.assert_allclose(np.asarray(heatmap_spread(heat)), ref, rtol=1e-4)
   known = np.zeros((16, 16, 3), np.float32)
   known[5, 9, 0] = 1.0
   known[:, :, 1] = 1.0 / 256
   known[8, 2, 2] = known[8, 10, 2] = 0.5
-  np.testing.assert_allclose(np.asarray(heatmap_spread(jnp.asarray(known))),
-                             [0.0, np.sqrt((1 - 1 / 256) / 6), 0.25], atol=2e-5)
+  np.testing.assert_allclose(
+    np.asarray(heatmap_spread(jnp.asarray(known))),
+    [0.0, np.sqrt((1 - 1 / 256) / 6), 0.25],
+    atol=2e-5,
+  )
   delta = jnp.full((16, 16, 1), -1e4).at[4, 4, 0].set(0.0)
   g = jax.grad(lambda l: jnp.sum(heatmap_spread(spatial_softmax(l)[0]) ** 2))(delta)
   assert np.all(np.isfinite(np.asarray(g)))
@@ -60,7 +68,9 @@ def test_keypoints_project_back_to_their_pixels_and_depths():
   image = jax.random.uniform(jax.random.PRNGKey(0), (32, 32, 3))
   params = enc.init(jax.random.PRNGKey(1), image, K, c2w)
   out = enc.apply(params, image, K, c2w)
-  assert out["keypoints"].shape == (6, 3) and out["uv"].shape == (6, 2) and out["spread"].shape == (6,)
+  assert (
+    out["keypoints"].shape == (6, 3) and out["uv"].shape == (6, 2) and out["spread"].shape == (6,)
+  )
   uv, depth = project(out["keypoints"], K, c2w)
   np.testing.assert_allclose(np.asarray(uv), np.asarray(out["uv"]), atol=1e-3)
   np.testing.assert_allclose(np.asarray(depth), np.asarray(out["depth"]), atol=1e-5)
@@ -68,12 +78,17 @@ def test_keypoints_project_back_to_their_pixels_and_depths():
 
 
 def _field_and_params(kind, use_position=True, cond_dim=None):
-  field = Field(kind=kind, width=32, depth=4, pos_freqs=3, kp_freqs=2, view_freqs=1, use_position=use_position)
+  field = Field(
+    kind=kind, width=32, depth=4, pos_freqs=3, kp_freqs=2, view_freqs=1, use_position=use_position
+  )
   x = jax.random.uniform(jax.random.PRNGKey(0), (50, 3), minval=-1, maxval=1)
   d = jax.random.normal(jax.random.PRNGKey(1), (50, 3))
   d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-  cond = (jax.random.uniform(jax.random.PRNGKey(2), (6, 3), minval=-1, maxval=1) if cond_dim is None
-          else jax.random.normal(jax.random.PRNGKey(2), (cond_dim,)))
+  cond = (
+    jax.random.uniform(jax.random.PRNGKey(2), (6, 3), minval=-1, maxval=1)
+    if cond_dim is None
+    else jax.random.normal(jax.random.PRNGKey(2), (cond_dim,))
+  )
   return field, field.init(jax.random.PRNGKey(3), x, d, cond), x, d, cond
 
 
@@ -96,8 +111,9 @@ def test_local_encoding_is_invariant_to_a_common_shift():
   assert np.abs(np.asarray(s3 - s0)).max() > 1e-4
 
 
-@pytest.mark.parametrize("kind,cond_dim", [("kpnerf", None), ("kpnerf_nolocal", None), ("nerf", 128),
-                                           ("nerf_lowdim", 18)])
+@pytest.mark.parametrize(
+  "kind,cond_dim", [("kpnerf", None), ("kpnerf_nolocal", None), ("nerf", 128), ("nerf_lowdim", 18)]
+)
 def test_fields_have_the_same_trunk_and_finite_gradients(kind, cond_dim):
   field, params, x, d, cond = _field_and_params(kind, cond_dim=cond_dim)
   sigma, rgb = field.apply(params, x, d, cond)
@@ -105,8 +121,10 @@ def test_fields_have_the_same_trunk_and_finite_gradients(kind, cond_dim):
   assert np.all(np.asarray(sigma) >= 0) and np.all((np.asarray(rgb) >= 0) & (np.asarray(rgb) <= 1))
   widths = [params["params"][f"trunk_{i}"]["kernel"].shape[1] for i in range(4)]
   assert widths == [32] * 4
-  grads = jax.grad(lambda p, c: jnp.sum(field.apply(p, x, d, c)[0]) + jnp.sum(field.apply(p, x, d, c)[1]),
-                   argnums=(0, 1))(params, cond)
+  grads = jax.grad(
+    lambda p, c: jnp.sum(field.apply(p, x, d, c)[0]) + jnp.sum(field.apply(p, x, d, c)[1]),
+    argnums=(0, 1),
+  )(params, cond)
   assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
   assert np.abs(np.asarray(grads[1])).max() > 0  # the condition reaches the output
 
@@ -114,8 +132,18 @@ def test_fields_have_the_same_trunk_and_finite_gradients(kind, cond_dim):
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("n_fine", [0, 8])
 def test_scene_model_renders_and_has_finite_gradients(model, n_fine):
-  cfg = FieldConfig(model=model, width=32, depth=2, pos_freqs=2, kp_freqs=2, view_freqs=1,
-                    encoder_features=(8, 8), encoder_strides=(1, 2), n_samples=8, n_fine=n_fine)
+  cfg = FieldConfig(
+    model=model,
+    width=32,
+    depth=2,
+    pos_freqs=2,
+    kp_freqs=2,
+    view_freqs=1,
+    encoder_features=(8, 8),
+    encoder_strides=(1, 2),
+    n_samples=8,
+    n_fine=n_fine,
+  )
   sm = SceneModel(cfg)
   K, c2w = _camera(16)
   image = jax.random.uniform(jax.random.PRNGKey(0), (16, 16, 3))

@@ -63,23 +63,37 @@ def test_matches_mujoco_renderer(sims, renderers, name, camera, seed):
   ours_seg, ours_depth = np.asarray(img.seg), np.asarray(img.depth)
   seg_agree = np.mean(ours_seg == geom)
   both = (geom >= 0) & (ours_seg >= 0)
-  depth_agree = np.mean(np.where(both, np.abs(depth - ours_depth) < 0.01, (geom < 0) & (ours_seg < 0)))
+  depth_agree = np.mean(
+    np.where(both, np.abs(depth - ours_depth) < 0.01, (geom < 0) & (ours_seg < 0))
+  )
   assert seg_agree >= 0.98, seg_agree
   assert depth_agree >= 0.99, depth_agree
   assert 0.02 < np.mean(geom < 0) < 0.9  # the view holds both scene and background
   rgb = np.asarray(img.rgb)
   assert rgb.min() >= 0 and rgb.max() <= 1
-  np.testing.assert_allclose(rgb[ours_seg < 0], np.broadcast_to(renderers[name][0].background,
-                                                                rgb[ours_seg < 0].shape), atol=1e-6)
+  np.testing.assert_allclose(
+    rgb[ours_seg < 0],
+    np.broadcast_to(renderers[name][0].background, rgb[ours_seg < 0].shape),
+    atol=1e-6,
+  )
 
 
 def _interior(geom, rgb):
   """Pixels whose 3x3 neighbourhood shows one geom in one colour: no silhouette or face edge, where
   MuJoCo's multisampling blends neighbours."""
   from scipy import ndimage
+
   one_geom = ndimage.minimum_filter(geom, 3) == ndimage.maximum_filter(geom, 3)
-  flat = np.stack([ndimage.maximum_filter(rgb[..., c], 3) - ndimage.minimum_filter(rgb[..., c], 3)
-                   for c in range(3)], -1).max(-1) < 0.01
+  flat = (
+    np.stack(
+      [
+        ndimage.maximum_filter(rgb[..., c], 3) - ndimage.minimum_filter(rgb[..., c], 3)
+        for c in range(3)
+      ],
+      -1,
+    ).max(-1)
+    < 0.01
+  )
   return one_geom & flat
 
 
@@ -90,6 +104,7 @@ def test_rgb_matches_mujoco_renderer_on_object_pixels(sims, name, seed):
   shading equals MuJoCo's OpenGL image to about one uint8 level (MuJoCo casts no shadow here:
   the scenes' light has castshadow off, so ours is off too)."""
   from kpnerf_jax.config import RenderConfig
+
   sim = sims[name]
   m = sim.env.mj_model
   state = sim.reset(jax.random.PRNGKey(seed))
@@ -118,6 +133,7 @@ def _dot_precisions(lowered) -> list[str]:
   """The precision of every matrix product (dot_general) of a lowered function, 'DEFAULT' where
   none is set."""
   import re
+
   dots = re.findall(r"stablehlo\.dot_general[^\n]*", lowered.as_text())
   return [(re.search(r"precision = \[(\w+)", d) or [None, "DEFAULT"])[1] for d in dots]
 
@@ -127,17 +143,20 @@ def test_geometry_and_physics_are_traced_at_full_precision(sims):
   renderer's and MJX's products stay at full float32 (MJX sets HIGH itself in one collision
   routine), while a learned field's keep the default: the guard is scoped."""
   from kpnerf_jax.models.fields import Field
+
   sim = sims["block"]
   env = sim.env
   state = sim.reset(jax.random.PRNGKey(0))
   rc = raycaster(env)
   cam = fixed_camera(env)
   with jax.default_matmul_precision("bfloat16"):
-    lowered = {"render": jax.jit(lambda p, c: rc.render(p, c, 8, 8)).lower(GeomPoses.of(state.data), cam),
-               "step": jax.jit(env.step).lower(state, jnp.zeros(3)),
-               "reset": jax.jit(env.reset).lower(jax.random.PRNGKey(0)),
-               "goal_state": jax.jit(env.goal_state).lower(state, jnp.zeros(3)),
-               "tracked_positions": jax.jit(env.tracked_positions).lower(state.data)}
+    lowered = {
+      "render": jax.jit(lambda p, c: rc.render(p, c, 8, 8)).lower(GeomPoses.of(state.data), cam),
+      "step": jax.jit(env.step).lower(state, jnp.zeros(3)),
+      "reset": jax.jit(env.reset).lower(jax.random.PRNGKey(0)),
+      "goal_state": jax.jit(env.goal_state).lower(state, jnp.zeros(3)),
+      "tracked_positions": jax.jit(env.tracked_positions).lower(state.data),
+    }
     field = Field(width=8, depth=2)
     x = jnp.zeros((4, 3))
     params = field.init(jax.random.PRNGKey(0), x, x, jnp.zeros((6, 3)))
@@ -152,32 +171,47 @@ def test_frames_are_equal_at_default_and_highest_precision():
   """`kpnerf bench precision` (run by `make bench` on a GPU too): the same scenes rendered and
   stepped at the device's default and at highest matmul precision agree exactly."""
   from kpnerf_jax.bench import bench_precision
+
   res = bench_precision(tasks=("block",), scenes=2, size=16, steps=0, log=lambda s: None)
-  row, = [r for r in res["rows"] if r["mode"] == "default"]
-  assert row["rgb_pixels_differing"] == 0 and row["seg_pixels_differing"] == 0 and row["qpos_max_abs_diff"] == 0
+  (row,) = [r for r in res["rows"] if r["mode"] == "default"]
+  assert (
+    row["rgb_pixels_differing"] == 0
+    and row["seg_pixels_differing"] == 0
+    and row["qpos_max_abs_diff"] == 0
+  )
 
 
 def test_render_vmaps_over_scenes_and_cameras(sims, renderers):
   sim = sims["block"]
   rc, _ = renderers["block"]
-  states = jax.tree.map(lambda a: a[:3], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64)))  # test_envs' shape
-  cams = jax.vmap(lambda k: sample_moving_pose(k, CameraConfig()))(jax.random.split(jax.random.PRNGKey(1), 2))
+  states = jax.tree.map(
+    lambda a: a[:3], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64))
+  )  # test_envs' shape
+  cams = jax.vmap(lambda k: sample_moving_pose(k, CameraConfig()))(
+    jax.random.split(jax.random.PRNGKey(1), 2)
+  )
   fn = jax.jit(jax.vmap(jax.vmap(lambda p, c: rc.render(p, c, 16, 16), (None, 0)), (0, None)))
   img = fn(GeomPoses.of(states.data), cams)
   assert img.rgb.shape == (3, 2, 16, 16, 3) and img.seg.shape == (3, 2, 16, 16)
   single = jax.jit(lambda p, c: rc.render(p, c, 16, 16))(
-      GeomPoses.of(jax.tree.map(lambda a: a[1], states.data)), jax.tree.map(lambda a: a[0], cams))
+    GeomPoses.of(jax.tree.map(lambda a: a[1], states.data)), jax.tree.map(lambda a: a[0], cams)
+  )
   np.testing.assert_allclose(img.rgb[1, 0], single.rgb, atol=1e-5)
   np.testing.assert_array_equal(img.seg[1, 0], single.seg)
 
 
 def test_shadow_ray_darkens_some_pixels(sims):
   from kpnerf_jax.config import RenderConfig
+
   sim = sims["block"]
   state = sim.reset(jax.random.PRNGKey(0))
   cam = fixed_camera(sim.env)
-  lit = raycaster(sim.env, RenderConfig(shadows=False)).render(GeomPoses.of(state.data), cam, 24, 24)
-  shaded = raycaster(sim.env, RenderConfig(shadows=True)).render(GeomPoses.of(state.data), cam, 24, 24)
+  lit = raycaster(sim.env, RenderConfig(shadows=False)).render(
+    GeomPoses.of(state.data), cam, 24, 24
+  )
+  shaded = raycaster(sim.env, RenderConfig(shadows=True)).render(
+    GeomPoses.of(state.data), cam, 24, 24
+  )
   diff = np.asarray(lit.rgb - shaded.rgb)
   assert diff.min() >= -1e-6 and (diff.max(axis=-1) > 0.05).mean() > 0.005
   np.testing.assert_array_equal(lit.seg, shaded.seg)
@@ -188,6 +222,7 @@ def test_hidden_geoms_vanish_as_in_mujoco_with_their_group_off(sims, renderers):
 
   from kpnerf_jax import KpnerfError
   from kpnerf_jax.config import RenderConfig
+
   sim = sims["block"]
   names = ("arm", "hand", "finger")
   m = copy.deepcopy(sim.env.mj_model)
@@ -218,8 +253,11 @@ def test_hidden_geoms_vanish_as_in_mujoco_with_their_group_off(sims, renderers):
 def test_project_unproject_are_inverses(xp):
   rng = np.random.default_rng(0)
   pos = np.array([0.3, -0.5, 0.4])
-  cam = cam_lib.Camera(pos=xp.asarray(pos), xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray([0.0, 0.0, 0.05]), xp=xp),
-                       fovy=xp.asarray(45.0))
+  cam = cam_lib.Camera(
+    pos=xp.asarray(pos),
+    xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray([0.0, 0.0, 0.05]), xp=xp),
+    fovy=xp.asarray(45.0),
+  )
   K, c2w = camera_matrices(cam, 64, 48, xp=xp)
   uv = xp.asarray(rng.uniform(0, 64, (100, 2)))
   depth = xp.asarray(rng.uniform(0.2, 2.0, 100))
@@ -247,7 +285,9 @@ def test_pixel_rays_pass_through_pixel_centres():
 
 def test_moving_poses_lie_on_the_cap_and_look_at_the_centre():
   cfg = CameraConfig()
-  cams = jax.vmap(lambda k: sample_moving_pose(k, cfg))(jax.random.split(jax.random.PRNGKey(0), 200))
+  cams = jax.vmap(lambda k: sample_moving_pose(k, cfg))(
+    jax.random.split(jax.random.PRNGKey(0), 200)
+  )
   rel = np.asarray(cams.pos) - np.asarray(cfg.center)
   r = np.linalg.norm(rel, axis=-1)
   assert np.all((r >= cfg.radius[0] - 1e-5) & (r <= cfg.radius[1] + 1e-5))

@@ -40,7 +40,9 @@ RTOL = 1e-5
 
 def _ref_composite(sigma, rgb, s, far, background):
   """Eqs. (2)-(4) ray by ray, sample by sample, in float64: (rgb, depth, opacity, weights, T, alpha)."""
-  sigma, rgb, s, far, background = (np.asarray(a, np.float64) for a in (sigma, rgb, s, far, background))
+  sigma, rgb, s, far, background = (
+    np.asarray(a, np.float64) for a in (sigma, rgb, s, far, background)
+  )
   batch, n = sigma.shape[:-1], sigma.shape[-1]
   out_rgb, out_depth, out_opacity = np.zeros(batch + (3,)), np.zeros(batch), np.zeros(batch)
   out_w, out_T, out_alpha = np.zeros(batch + (n,)), np.zeros(batch + (n,)), np.zeros(batch + (n,))
@@ -66,9 +68,11 @@ def _random_ray_inputs(rng, batch, n):
   s = np.sort(near[..., None] + rng.uniform(0.0, 2.0, batch + (n,)), axis=-1)
   far = s[..., -1] + rng.uniform(0.01, 0.5, batch)
   kind = rng.integers(0, 4, batch + (n,))
-  sigma = np.select([kind == 0, kind == 1, kind == 2],
-                    [0.0, rng.uniform(0.0, 5.0, kind.shape), rng.uniform(10.0, 60.0, kind.shape)],
-                    rng.choice([1e3, 1e6], kind.shape))
+  sigma = np.select(
+    [kind == 0, kind == 1, kind == 2],
+    [0.0, rng.uniform(0.0, 5.0, kind.shape), rng.uniform(10.0, 60.0, kind.shape)],
+    rng.choice([1e3, 1e6], kind.shape),
+  )
   rgb = rng.uniform(0.0, 1.0, batch + (n, 3))
   background = rng.uniform(0.0, 1.0, 3)
   f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
@@ -112,7 +116,9 @@ def test_composite_matches_numpy_loop(batch, n):
   """composite() and alpha_and_transmittance() equal a loop over eqs. (2)-(4) on random rays."""
   rng = np.random.default_rng(100 + 10 * len(batch) + n)
   sigma, rgb, s, far, bg = _random_ray_inputs(rng, batch, n)
-  out = composite(jnp.asarray(sigma), jnp.asarray(rgb), jnp.asarray(s), jnp.asarray(far), jnp.asarray(bg))
+  out = composite(
+    jnp.asarray(sigma), jnp.asarray(rgb), jnp.asarray(s), jnp.asarray(far), jnp.asarray(bg)
+  )
   alpha, T = alpha_and_transmittance(jnp.asarray(sigma), jnp.asarray(s), jnp.asarray(far))
   ref_rgb, ref_depth, ref_opacity, ref_w, ref_T, ref_alpha = _ref_composite(sigma, rgb, s, far, bg)
 
@@ -146,7 +152,13 @@ def test_composite_zero_density_is_background():
   """With sigma == 0 everywhere the colour is exactly the background and the opacity exactly 0."""
   rng = np.random.default_rng(1)
   _, rgb, s, far, bg = _random_ray_inputs(rng, (4, 3), 10)
-  out = composite(np.zeros((4, 3, 10), np.float32), jnp.asarray(rgb), jnp.asarray(s), jnp.asarray(far), jnp.asarray(bg))
+  out = composite(
+    np.zeros((4, 3, 10), np.float32),
+    jnp.asarray(rgb),
+    jnp.asarray(s),
+    jnp.asarray(far),
+    jnp.asarray(bg),
+  )
   np.testing.assert_array_equal(out.rgb, np.broadcast_to(bg, (4, 3, 3)))
   np.testing.assert_array_equal(out.opacity, 0.0)
   np.testing.assert_array_equal(out.weights, 0.0)
@@ -158,7 +170,9 @@ def test_composite_weights_are_a_sub_probability(seed):
   """Weights are >= 0, sum to the opacity, and the opacity lies in [0, 1]."""
   rng = np.random.default_rng(seed)
   sigma, rgb, s, far, bg = _random_ray_inputs(rng, (64,), 24)
-  out = composite(jnp.asarray(sigma), jnp.asarray(rgb), jnp.asarray(s), jnp.asarray(far), jnp.asarray(bg))
+  out = composite(
+    jnp.asarray(sigma), jnp.asarray(rgb), jnp.asarray(s), jnp.asarray(far), jnp.asarray(bg)
+  )
   w = np.asarray(out.weights)
   assert np.all(w >= 0.0)
   np.testing.assert_allclose(w.sum(-1), out.opacity, atol=1e-6)
@@ -189,7 +203,9 @@ EXTREME_SIGMAS = [0.0, 1e-8, 1.0, 1e3, 1e6, 1e10]
 
 def _scalar_of_composite(sigma, rgb, s, far, bg, coeffs):
   out = volume_lib.composite(sigma, rgb, s, far, bg)
-  return jnp.sum(out.rgb * coeffs) + jnp.sum(out.depth) + jnp.sum(out.opacity) + jnp.sum(out.weights ** 2)
+  return (
+    jnp.sum(out.rgb * coeffs) + jnp.sum(out.depth) + jnp.sum(out.opacity) + jnp.sum(out.weights**2)
+  )
 
 
 def _loss_of_composite(sigma, rgb, s, far, bg, target):
@@ -235,7 +251,9 @@ def test_opacity_gradient_matches_analytic():
   rng = np.random.default_rng(4)
   sigma, _, s, far, _ = _random_ray_inputs(rng, (5,), 6)
   sigma = np.minimum(sigma, 3.0).astype(np.float32)  # keep exp(-sum) away from 0
-  opacity = lambda sg: jnp.sum(volume_lib.composite(sg, jnp.zeros((5, 6, 3)), s, far, jnp.zeros(3)).opacity)  # noqa: E731
+  opacity = lambda sg: jnp.sum(
+    volume_lib.composite(sg, jnp.zeros((5, 6, 3)), s, far, jnp.zeros(3)).opacity
+  )  # noqa: E731
   g = jax.jit(jax.grad(opacity))(sigma)
   s64, far64, sig64 = (np.asarray(a, np.float64) for a in (s, far, sigma))
   delta = np.concatenate([s64[:, 1:], far64[:, None]], -1) - s64
@@ -277,10 +295,13 @@ def test_photometric_loss_mask_counts_only_masked_rays(as_float):
   loss2 = photometric_loss(jnp.asarray(pred, jnp.float32), jnp.asarray(target2, jnp.float32), m)
   np.testing.assert_allclose(loss2, loss, rtol=1e-6)
 
-  empty = photometric_loss(jnp.asarray(pred, jnp.float32), jnp.asarray(target, jnp.float32), jnp.zeros(12, bool))
+  empty = photometric_loss(
+    jnp.asarray(pred, jnp.float32), jnp.asarray(target, jnp.float32), jnp.zeros(12, bool)
+  )
   assert float(empty) == 0.0
-  g = jax.jit(jax.grad(volume_lib.photometric_loss))(jnp.asarray(pred, jnp.float32),
-                                                     jnp.asarray(target, jnp.float32), m)
+  g = jax.jit(jax.grad(volume_lib.photometric_loss))(
+    jnp.asarray(pred, jnp.float32), jnp.asarray(target, jnp.float32), m
+  )
   assert np.all(np.isfinite(g))
   np.testing.assert_array_equal(np.asarray(g)[~mask], 0.0)
 
@@ -302,7 +323,9 @@ def test_stratified_samples(batch, n):
 
   centres = stratified_samples(None, jn, jf, n)
   assert centres.shape == batch + (n,)
-  np.testing.assert_allclose(centres, near[..., None] + (i + 0.5) / n * length, atol=ATOL, rtol=RTOL)
+  np.testing.assert_allclose(
+    centres, near[..., None] + (i + 0.5) / n * length, atol=ATOL, rtol=RTOL
+  )
 
   for seed in range(3):
     t = np.asarray(stratified_samples(jax.random.PRNGKey(seed), jn, jf, n), np.float64)
@@ -337,14 +360,22 @@ def _ref_encoding(x, num_freqs, include_input=True):
     for fn in (math.sin, math.cos):
       for l in range(num_freqs):
         for d in range(x.shape[-1]):
-          feats.append(fn(2.0 ** l * math.pi * x[idx][d]))
+          feats.append(fn(2.0**l * math.pi * x[idx][d]))
     out[idx] = feats
   return out
 
 
-@pytest.mark.parametrize("batch,dim,num_freqs,include_input", [
-    ((), 3, 4, True), ((5,), 3, 6, True), ((2, 4), 2, 1, True), ((6,), 1, 4, True),
-    ((5,), 3, 6, False), ((2, 4), 2, 1, False)])
+@pytest.mark.parametrize(
+  "batch,dim,num_freqs,include_input",
+  [
+    ((), 3, 4, True),
+    ((5,), 3, 6, True),
+    ((2, 4), 2, 1, True),
+    ((6,), 1, 4, True),
+    ((5,), 3, 6, False),
+    ((2, 4), 2, 1, False),
+  ],
+)
 def test_positional_encoding_matches_numpy_loop(batch, dim, num_freqs, include_input):
   """Shape (..., D(2L+1)) (D 2L without the input) and values as in _ref_encoding's layout."""
   rng = np.random.default_rng(8)
@@ -388,9 +419,18 @@ def test_make_rays_enter_and_leave_box_on_its_surface(cam_index):
   width = height = 32
   K = _intrinsics(40.0, width, height)
   # The principal point (straight at the centre) and pixels close to it (still through the box).
-  uv = np.array([[K[0, 2], K[1, 2]], [K[0, 2] + 2.5, K[1, 2]], [K[0, 2], K[1, 2] - 3.0],
-                 [K[0, 2] - 1.5, K[1, 2] + 1.5]], np.float32)
-  rays = make_rays(jnp.asarray(uv), jnp.asarray(K), jnp.asarray(c2w), jnp.asarray(BOX_LO), jnp.asarray(BOX_HI))
+  uv = np.array(
+    [
+      [K[0, 2], K[1, 2]],
+      [K[0, 2] + 2.5, K[1, 2]],
+      [K[0, 2], K[1, 2] - 3.0],
+      [K[0, 2] - 1.5, K[1, 2] + 1.5],
+    ],
+    np.float32,
+  )
+  rays = make_rays(
+    jnp.asarray(uv), jnp.asarray(K), jnp.asarray(c2w), jnp.asarray(BOX_LO), jnp.asarray(BOX_HI)
+  )
   o, d = np.asarray(rays.origins, np.float64), np.asarray(rays.directions, np.float64)
   near, far = np.asarray(rays.near, np.float64), np.asarray(rays.far, np.float64)
   np.testing.assert_allclose(o, np.broadcast_to(pos, o.shape), atol=1e-6)
@@ -409,29 +449,39 @@ def test_make_rays_enter_and_leave_box_on_its_surface(cam_index):
   assert near[0] < t_centre < far[0]
 
 
-@pytest.mark.parametrize("origin,direction,near,far", [
+@pytest.mark.parametrize(
+  "origin,direction,near,far",
+  [
     ((-2.0, 0.0, 0.2), (1.0, 0.0, 0.0), 1.7, 2.3),  # axis-aligned: two components exactly 0
     ((0.0, 0.0, 1.4), (0.0, 0.0, -1.0), 1.0, 1.4),
     ((0.0, 0.0, 0.2), (0.0, 1.0, 0.0), 1e-3, 0.2),  # origin inside: near clamps to min_near
-])
+  ],
+)
 def test_box_bounds_known_answers(origin, direction, near, far):
   """The slab method on axis-aligned rays, where near and far are known exactly."""
-  n, f, hit = box_bounds(jnp.asarray(origin), jnp.asarray(direction), jnp.asarray(BOX_LO), jnp.asarray(BOX_HI))
+  n, f, hit = box_bounds(
+    jnp.asarray(origin), jnp.asarray(direction), jnp.asarray(BOX_LO), jnp.asarray(BOX_HI)
+  )
   assert bool(hit)
   np.testing.assert_allclose([n, f], [near, far], atol=1e-5)
 
 
-@pytest.mark.parametrize("origin,direction", [
+@pytest.mark.parametrize(
+  "origin,direction",
+  [
     ((-2.0, 0.0, 0.2), (-1.0, 0.0, 0.0)),  # pointing straight away from the box
     ((-2.0, 0.0, 0.2), (-0.6, 0.0, -0.8)),
     ((-2.0, 0.5, 0.2), (1.0, 0.0, 0.0)),  # parallel to a slab it is outside of
     ((0.0, 0.0, 3.0), (0.0, 0.6, 0.8)),
-])
+  ],
+)
 def test_box_bounds_miss(origin, direction):
   """A ray pointing away from (or passing beside) the box has hit False and far > near."""
   d = np.asarray(direction, np.float32)
   d /= np.linalg.norm(d)
-  n, f, hit = box_bounds(jnp.asarray(origin), jnp.asarray(d), jnp.asarray(BOX_LO), jnp.asarray(BOX_HI))
+  n, f, hit = box_bounds(
+    jnp.asarray(origin), jnp.asarray(d), jnp.asarray(BOX_LO), jnp.asarray(BOX_HI)
+  )
   assert not bool(hit)
   assert np.isfinite(n) and np.isfinite(f) and float(f) > float(n)
 
@@ -445,8 +495,12 @@ def test_box_bounds_miss_placeholder_interval_is_non_empty(direction):
   on |d| makes the y slab t in [0.3e9, 0.7e9]; with d_y = 1e-12 it is 3e11), and in float32
   3e8 + 1e-3 == 3e8: far == near, an empty interval ~3e8 away from the camera.
   """
-  n, f, hit = box_bounds(jnp.asarray([-2.0, -0.5, 0.2]), jnp.asarray(direction, jnp.float32),
-                         jnp.asarray(BOX_LO), jnp.asarray(BOX_HI))
+  n, f, hit = box_bounds(
+    jnp.asarray([-2.0, -0.5, 0.2]),
+    jnp.asarray(direction, jnp.float32),
+    jnp.asarray(BOX_LO),
+    jnp.asarray(BOX_HI),
+  )
   assert not bool(hit)
   assert np.isfinite(n) and np.isfinite(f)
   assert float(f) > float(n), f"missed ray got near={float(n)}, far={float(f)}"
@@ -458,7 +512,9 @@ def test_make_rays_from_camera_pointing_away_miss():
   c2w = _look_at_c2w(pos, pos + np.array([1.0, 0.0, 0.0]))
   K = _intrinsics(20.0, 16, 16)
   uv = np.stack(np.meshgrid(np.arange(16) + 0.5, np.arange(16) + 0.5), -1).astype(np.float32)
-  rays = make_rays(jnp.asarray(uv), jnp.asarray(K), jnp.asarray(c2w), jnp.asarray(BOX_LO), jnp.asarray(BOX_HI))
+  rays = make_rays(
+    jnp.asarray(uv), jnp.asarray(K), jnp.asarray(c2w), jnp.asarray(BOX_LO), jnp.asarray(BOX_HI)
+  )
   assert rays.hit.shape == (16, 16)
   assert not np.any(rays.hit)
 
@@ -533,7 +589,7 @@ def test_sample_pdf_single_interval(k):
   bins, _ = _random_bins_and_weights(rng, (4,), 16)
   weights = np.zeros((4, 16), np.float32)
   weights[:, k] = rng.uniform(0.5, 2.0, 4)
-  lo, hi = bins[:, k:k + 1] - 1e-6, bins[:, k + 1:k + 2] + 1e-6
+  lo, hi = bins[:, k : k + 1] - 1e-6, bins[:, k + 1 : k + 2] + 1e-6
 
   t = np.asarray(sample_pdf(None, jnp.asarray(bins), jnp.asarray(weights), 64))
   assert np.all((t >= lo) & (t <= hi))
@@ -542,7 +598,9 @@ def test_sample_pdf_single_interval(k):
   inside = (t >= lo) & (t <= hi)
   assert np.mean(inside) > 1.0 - 2e-3
   # With weights large against the floor, the leak vanishes.
-  t = np.asarray(sample_pdf(jax.random.PRNGKey(1), jnp.asarray(bins), jnp.asarray(1e4 * weights), 500))
+  t = np.asarray(
+    sample_pdf(jax.random.PRNGKey(1), jnp.asarray(bins), jnp.asarray(1e4 * weights), 500)
+  )
   assert np.all((t >= lo) & (t <= hi))
 
 
@@ -566,8 +624,15 @@ def test_sample_pdf_histogram_matches_weights():
   num_bins, rays, n = 8, 64, 4096
   bins = np.sort(rng.uniform(0.0, 4.0, num_bins + 1)).astype(np.float32)
   weights = np.array([0.1, 0.0, 2.0, 0.5, 0.0, 1.2, 0.3, 0.9], np.float32)
-  t = np.asarray(sample_pdf(jax.random.PRNGKey(2), jnp.asarray(np.tile(bins, (rays, 1))),
-                            jnp.asarray(np.tile(weights, (rays, 1))), n), np.float64).ravel()
+  t = np.asarray(
+    sample_pdf(
+      jax.random.PRNGKey(2),
+      jnp.asarray(np.tile(bins, (rays, 1))),
+      jnp.asarray(np.tile(weights, (rays, 1))),
+      n,
+    ),
+    np.float64,
+  ).ravel()
 
   w = weights.astype(np.float64) + 1e-5
   pdf = w / w.sum()

@@ -6,9 +6,35 @@ import pytest
 
 from kpnerf_jax.cli import main
 
-ARGS = ["--preset", "tiny", "--tasks", "block", "--models", "kpnerf", "nerf", "--methods", "random", "kpnerf",
-        "--episodes", "4", "--single-episodes", "4", "--render-steps", "20", "--dyn-steps", "20",
-        "--max-eval-frames", "4", "--video-episodes", "1", "--trials", "2", "--mpc-steps", "2", "--quiet"]
+ARGS = [
+  "--preset",
+  "tiny",
+  "--tasks",
+  "block",
+  "--models",
+  "kpnerf",
+  "nerf",
+  "--methods",
+  "random",
+  "kpnerf",
+  "--episodes",
+  "4",
+  "--single-episodes",
+  "4",
+  "--render-steps",
+  "20",
+  "--dyn-steps",
+  "20",
+  "--max-eval-frames",
+  "4",
+  "--video-episodes",
+  "1",
+  "--trials",
+  "2",
+  "--mpc-steps",
+  "2",
+  "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +62,13 @@ def test_every_stage_writes_its_results(repro):
   f7 = json.loads((res / "figure7.json").read_text())["results"]["block"]
   assert set(f7) == {"random", "kpnerf"} and f7["kpnerf"]["trials"] == 2
   assert f7["kpnerf"]["provenance"]["git_commit"]
-  for name in ("figure4.png", "figure7.png", "figure5_block_kpnerf.png", "figure6_block_kpnerf.gif",
-               "table1_block_nerf.png"):
+  for name in (
+    "figure4.png",
+    "figure7.png",
+    "figure5_block_kpnerf.png",
+    "figure6_block_kpnerf.gif",
+    "table1_block_nerf.png",
+  ):
     assert (res / name).stat().st_size > 0, name
 
 
@@ -62,18 +93,24 @@ def test_fewer_models_limit_the_later_stages(repro, tmp_path, capsys):
   shutil.copytree(repro, out)
   for name in ("figure4.json", "figure7.json"):
     (out / "results" / name).unlink()
-  for dyn in ("block_kpnerf_dyn", "block_nerf_dyn"):  # they name the original runs: retrain on the copies
+  for dyn in (
+    "block_kpnerf_dyn",
+    "block_nerf_dyn",
+  ):  # they name the original runs: retrain on the copies
     shutil.rmtree(out / "runs" / dyn)
   args = [a for a in ARGS]
   i = args.index("--models")
-  args[i + 1:i + 3] = ["kpnerf"]
+  args[i + 1 : i + 3] = ["kpnerf"]
   j = args.index("--methods")
-  args[j + 1:j + 3] = ["random", "nerf", "kpnerf"]
+  args[j + 1 : j + 3] = ["random", "nerf", "kpnerf"]
   assert main(["reproduce", "--out", str(out), "--stages", "figure4", "figure7", *args]) == 0
   assert "figure7 block nerf skipped (nerf is not among --models" in capsys.readouterr().err
   res = out / "results"
   assert set(json.loads((res / "figure4.json").read_text())["results"]["block"]) == {"kpnerf"}
-  assert set(json.loads((res / "figure7.json").read_text())["results"]["block"]) == {"random", "kpnerf"}
+  assert set(json.loads((res / "figure7.json").read_text())["results"]["block"]) == {
+    "random",
+    "kpnerf",
+  }
 
 
 def test_offline_make_runs_the_package_from_src(tmp_path):
@@ -85,26 +122,49 @@ def test_offline_make_runs_the_package_from_src(tmp_path):
 
   root = pathlib.Path(__file__).resolve().parents[1]
   (tmp_path / "mujoco-0-py3-none-any.whl").write_bytes(b"")
-  plan = subprocess.run(["make", "-n", "-C", str(root), "reproduce", f"WHEELS={tmp_path}", f"PY={sys.executable}"],
-                        capture_output=True, text=True, check=True).stdout
+  plan = subprocess.run(
+    ["make", "-n", "-C", str(root), "reproduce", f"WHEELS={tmp_path}", f"PY={sys.executable}"],
+    capture_output=True,
+    text=True,
+    check=True,
+  ).stdout
   assert "--no-index --no-deps" in plan and f"{tmp_path}/*.whl" in plan
   assert f"{root}/src {sys.executable} -m kpnerf_jax reproduce --preset paper" in plan
   assert "-m venv" not in plan and "install -q -e" not in plan  # no venv, no index
   env = {**__import__("os").environ, "PYTHONPATH": str(root / "src")}
-  out = subprocess.run([sys.executable, "-m", "kpnerf_jax", "reproduce", "--help"], capture_output=True,
-                       text=True, env=env)
+  out = subprocess.run(
+    [sys.executable, "-m", "kpnerf_jax", "reproduce", "--help"],
+    capture_output=True,
+    text=True,
+    env=env,
+  )
   assert out.returncode == 0 and "--budget-s" in out.stdout
 
 
 def test_figure4_curves_draw_each_representations_lines():
   from kpnerf_jax.reproduce import figure4_curves
 
-  step = lambda a: {"pred_psnr": [a, a - 1], "encoded_psnr": [a + 1, a + 1], "hold_psnr": [a, a - 3]}
-  curves = figure4_curves({"block": {"kpnerf": {"per_step": step(20.0)}, "nerf": {"per_step": step(21.0)}}})
-  assert sorted(curves["block"]) == ["kpnerf (encoded)", "kpnerf (hold)", "kpnerf (predicted)",
-                                     "nerf (encoded)", "nerf (hold)", "nerf (predicted)"]
+  step = lambda a: {
+    "pred_psnr": [a, a - 1],
+    "encoded_psnr": [a + 1, a + 1],
+    "hold_psnr": [a, a - 3],
+  }
+  curves = figure4_curves(
+    {"block": {"kpnerf": {"per_step": step(20.0)}, "nerf": {"per_step": step(21.0)}}}
+  )
+  assert sorted(curves["block"]) == [
+    "kpnerf (encoded)",
+    "kpnerf (hold)",
+    "kpnerf (predicted)",
+    "nerf (encoded)",
+    "nerf (hold)",
+    "nerf (predicted)",
+  ]
   assert curves["block"]["nerf (predicted)"] == [21.0, 20.0]
-  assert curves["block"]["kpnerf (hold)"] == [20.0, 17.0] and curves["block"]["nerf (hold)"] == [21.0, 18.0]
+  assert curves["block"]["kpnerf (hold)"] == [20.0, 17.0] and curves["block"]["nerf (hold)"] == [
+    21.0,
+    18.0,
+  ]
 
 
 def test_bad_late_stage_settings_fail_before_any_work(tmp_path, capsys):
@@ -129,15 +189,24 @@ def test_a_finished_run_saved_before_a_config_field_existed_still_counts(repro, 
   del saved["config"]["keypoint_concentration"]
   (run / "config.json").write_text(json.dumps(saved))
   assert _finished(run, cfg, 20)  # the missing field takes its default
-  assert not _finished(run, config.render_config("kpnerf", "tiny", steps=20, keypoint_concentration=0.1), 20)
+  assert not _finished(
+    run, config.render_config("kpnerf", "tiny", steps=20, keypoint_concentration=0.1), 20
+  )
 
 
 def test_keypoint_loss_reaches_the_keypoint_models_only(tmp_path):
   from kpnerf_jax.reproduce import Reproduction
 
   # One --keypoint-concentration for every model: accepted, and kept out of the NeRF configs.
-  rep = Reproduction(tmp_path / "r", "tiny", tasks=["block"], render_over={"keypoint_concentration": 0.01},
-                     models=["kpnerf", "nerf"], methods=["random"], progress=False)
+  rep = Reproduction(
+    tmp_path / "r",
+    "tiny",
+    tasks=["block"],
+    render_over={"keypoint_concentration": 0.01},
+    models=["kpnerf", "nerf"],
+    methods=["random"],
+    progress=False,
+  )
   assert rep.render_config("kpnerf").keypoint_concentration == 0.01
   assert rep.render_config("nerf").keypoint_concentration == 0.0
 
@@ -157,7 +226,11 @@ def test_wheelhouse_pins_match_the_package():
   assert wheels, "no quoted requirements in the Makefile's wheelhouse recipe"
   for name, spec in wheels:
     if name.lower() in package:
-      assert package[name.lower()] == name + spec, f"Makefile wheelhouse {name + spec} != pyproject {package[name.lower()]}"
-  mujoco = package["mujoco"][len("mujoco"):]
+      assert package[name.lower()] == name + spec, (
+        f"Makefile wheelhouse {name + spec} != pyproject {package[name.lower()]}"
+      )
+  mujoco = package["mujoco"][len("mujoco") :]
   assert ("mujoco-core", mujoco) in wheels, "mujoco-core must be pinned like mujoco"
-  assert package["mujoco-mjx"].endswith(mujoco.split(",")[-1]), "mujoco-mjx needs the same upper bound as mujoco"
+  assert package["mujoco-mjx"].endswith(mujoco.split(",")[-1]), (
+    "mujoco-mjx needs the same upper bound as mujoco"
+  )

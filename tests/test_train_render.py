@@ -15,9 +15,21 @@ from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train import render as train_lib
 
 # A field small enough for a CPU test; same code path as the presets.
-SMALL = dict(frames_per_step=2, rays_per_frame=32, log_every=10, ckpt_every=10, warmup=10,
-             field_width=32, field_depth=2, field_pos_freqs=3, field_kp_freqs=2, field_view_freqs=1,
-             field_encoder_features=(8, 8), field_encoder_strides=(1, 2), field_n_samples=12)
+SMALL = dict(
+  frames_per_step=2,
+  rays_per_frame=32,
+  log_every=10,
+  ckpt_every=10,
+  warmup=10,
+  field_width=32,
+  field_depth=2,
+  field_pos_freqs=3,
+  field_kp_freqs=2,
+  field_view_freqs=1,
+  field_encoder_features=(8, 8),
+  field_encoder_strides=(1, 2),
+  field_n_samples=12,
+)
 
 
 def small(model="kpnerf", **over):
@@ -58,18 +70,29 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
   assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
   np.testing.assert_allclose([r["train/loss"] for r in b], [r["train/loss"] for r in a], rtol=1e-6)
-  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config.field.width, config.lr\)"):
-    train_lib.train_render(small(steps=40, lr=1e-2, field_width=16), path, tmp_path / "killed", resume=True,
-                           progress=False)
+  with pytest.raises(
+    KpnerfError, match=r"config differs from the run's \(config.field.width, config.lr\)"
+  ):
+    train_lib.train_render(
+      small(steps=40, lr=1e-2, field_width=16),
+      path,
+      tmp_path / "killed",
+      resume=True,
+      progress=False,
+    )
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_dataset, tmp_path, monkeypatch):
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
+  tiny_dataset, tmp_path, monkeypatch
+):
   path, _ = tiny_dataset
   cfg = small(steps=40)
   run = tmp_path / "nan"
   train_lib.train_render(cfg, path, run, progress=False, stop_after=10)
   monkeypatch.setattr(train_lib, "photometric_loss", lambda pred, target: np.nan * pred.sum())
-  with pytest.raises(KpnerfError, match=r"non-finite loss or gradient at step 11.*last good checkpoint \(step 10\)"):
+  with pytest.raises(
+    KpnerfError, match=r"non-finite loss or gradient at step 11.*last good checkpoint \(step 10\)"
+  ):
     train_lib.train_render(cfg, path, run, resume=True, progress=False)
   mgr = ckpt.manager(run)
   assert mgr.all_steps() == [10]
@@ -99,14 +122,24 @@ print(json.dumps({"devices": jax.device_count(), "loss": [r["train/loss"] for r 
 
 def test_two_and_four_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path):
   path, _ = tiny_dataset
-  over = {**SMALL, "steps": 20, "frames_per_step": 4, "field_encoder_features": [8, 8],
-          "field_encoder_strides": [1, 2]}
+  over = {
+    **SMALL,
+    "steps": 20,
+    "frames_per_step": 4,
+    "field_encoder_features": [8, 8],
+    "field_encoder_strides": [1, 2],
+  }
   env = dict(os.environ)
   out = {}
   for n in (1, 2, 4):
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
-    res = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(path), str(tmp_path / f"d{n}"), json.dumps(over)],
-                         capture_output=True, text=True, env=env, timeout=600)
+    res = subprocess.run(
+      [sys.executable, "-c", SHARD_SCRIPT, str(path), str(tmp_path / f"d{n}"), json.dumps(over)],
+      capture_output=True,
+      text=True,
+      env=env,
+      timeout=600,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     out[n] = json.loads(res.stdout.strip().splitlines()[-1])
   assert [out[n]["devices"] for n in (1, 2, 4)] == [1, 2, 4]
@@ -117,13 +150,20 @@ def test_two_and_four_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path
 def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_path, capsys):
   path, _ = tiny_dataset
   out = tmp_path / "eval.json"
-  assert main(["eval-render", "--run", str(trained), "--data", str(path), "--out", str(out), "--quiet"]) == 0
+  assert (
+    main(["eval-render", "--run", str(trained), "--data", str(path), "--out", str(out), "--quiet"])
+    == 0
+  )
   res = json.loads(out.read_text())
   for key in ("psnr", "mse", "ssim", "object_psnr", "static_floor_psnr"):
     assert np.isfinite(res[key]), key
   assert 10 < res["psnr"] < 60 and 0 < res["mse"] < 0.1 and -1 <= res["ssim"] <= 1
   kb = res["keypoint_binding"]
-  assert len(kb["keypoints"]) == 6 and set(kb["best_corr_per_body"]) == {"hand", "block_target", "block_other"}
+  assert len(kb["keypoints"]) == 6 and set(kb["best_corr_per_body"]) == {
+    "hand",
+    "block_target",
+    "block_other",
+  }
   assert set(res["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
   spread = res["heatmap_spread"]
   assert len(spread["per_keypoint"]) == 6 and 0.0 < spread["mean"] < 0.41
@@ -134,16 +174,27 @@ def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_
 def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
   path, _ = tiny_dataset
   cases = [
-      (["--model", "gan", "--data", str(path)], "unknown model 'gan'"),
-      (["--data", str(path), "--out", str(trained)], "exists; pass --resume"),
-      (["--data", str(path), "--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
-      (["--data", str(path), "--env", "door", "--out", str(tmp_path / "x")], "holds the block task"),
-      (["--data", str(path), "--steps", "0", "--out", str(tmp_path / "y")], "--steps must be positive"),
-      (["--data", str(path), "--seed", "-1", "--out", str(tmp_path / "y")], "--seed must be non-negative"),
-      (["--data", str(path), "--warmup", "-1", "--out", str(tmp_path / "y")], "--warmup must be non-negative"),
-      (["--data", str(path), "--keypoint-concentration", "-0.1", "--out", str(tmp_path / "y")],
-       "--keypoint-concentration must be non-negative"),
-      (["--data", str(tmp_path / "missing")], "is not a folder"),
+    (["--model", "gan", "--data", str(path)], "unknown model 'gan'"),
+    (["--data", str(path), "--out", str(trained)], "exists; pass --resume"),
+    (["--data", str(path), "--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
+    (["--data", str(path), "--env", "door", "--out", str(tmp_path / "x")], "holds the block task"),
+    (
+      ["--data", str(path), "--steps", "0", "--out", str(tmp_path / "y")],
+      "--steps must be positive",
+    ),
+    (
+      ["--data", str(path), "--seed", "-1", "--out", str(tmp_path / "y")],
+      "--seed must be non-negative",
+    ),
+    (
+      ["--data", str(path), "--warmup", "-1", "--out", str(tmp_path / "y")],
+      "--warmup must be non-negative",
+    ),
+    (
+      ["--data", str(path), "--keypoint-concentration", "-0.1", "--out", str(tmp_path / "y")],
+      "--keypoint-concentration must be non-negative",
+    ),
+    (["--data", str(tmp_path / "missing")], "is not a folder"),
   ]
   for args, message in cases:
     assert main(["train-render", "--quiet"] + args) == 2, args
@@ -165,17 +216,21 @@ def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_da
   cfg = small()
   data = train_lib.render_data(ds, "train")
   model = train_lib.build_model(cfg, ds.meta)
-  state = train_lib.initial_state(model, cfg, train_lib.make_optimizer(cfg), ds.meta["image_size"],
-                                  data.K_fixed, data.c2w_fixed)
+  state = train_lib.initial_state(
+    model, cfg, train_lib.make_optimizer(cfg), ds.meta["image_size"], data.K_fixed, data.c2w_fixed
+  )
   images, rays, targets = train_lib.sample_batch(jax.random.PRNGKey(0), data, cfg)
   args = (state.params, images, rays, targets, jax.random.PRNGKey(1), data.K_fixed, data.c2w_fixed)
   base, stats = train_lib.make_loss(model, cfg)(*args)
   w = 0.5
   with_term, _ = train_lib.make_loss(model, small(keypoint_concentration=w))(*args)
-  spread = jax.vmap(lambda im: model.apply(state.params, im, data.K_fixed, data.c2w_fixed,
-                                           method=SceneModel.encode)["spread"])(images)
+  spread = jax.vmap(
+    lambda im: model.apply(
+      state.params, im, data.K_fixed, data.c2w_fixed, method=SceneModel.encode
+    )["spread"]
+  )(images)
   assert 0.0 < float(stats["train/heat_spread"]) < 0.41
-  np.testing.assert_allclose(float(with_term - base), w * float(jnp.mean(spread ** 2)), rtol=1e-5)
+  np.testing.assert_allclose(float(with_term - base), w * float(jnp.mean(spread**2)), rtol=1e-5)
 
 
 def test_config_checks():
@@ -186,25 +241,36 @@ def test_config_checks():
   with pytest.raises(KpnerfError, match="keypoint-concentration must be non-negative"):
     render_config("kpnerf", "tiny", keypoint_concentration=-1.0)
   for model in ("nerf", "nerf_lowdim"):  # a keypoint loss on a model without keypoints is refused
-    with pytest.raises(KpnerfError, match=f"keypoint-concentration acts on keypoints; model {model} has none"):
+    with pytest.raises(
+      KpnerfError, match=f"keypoint-concentration acts on keypoints; model {model} has none"
+    ):
       render_config(model, "tiny", keypoint_concentration=0.01)
   assert render_config("kpnerf_nolocal", "tiny", keypoint_separation=0.1).keypoint_separation == 0.1
   # Overrides meant for every model keep the keypoint losses for the keypoint models only.
   over = {"steps": 20, "keypoint_concentration": 0.01, "field_num_keypoints": 12}
   assert config.model_overrides("nerf", over) == {"steps": 20}
   assert config.model_overrides("kpnerf", over) == over
-  assert config.shared_render_config("nerf", "tiny", over) == render_config("nerf", "tiny", steps=20)
+  assert config.shared_render_config("nerf", "tiny", over) == render_config(
+    "nerf", "tiny", steps=20
+  )
   assert config.shared_render_config("kpnerf_nolocal", "tiny", over).field.num_keypoints == 12
   # NeRF low dim keeps as many numbers as the keypoints: 3k.
   assert config.shared_render_config("nerf_lowdim", "tiny", over).field.lowdim_embed == 36
   assert config.shared_render_config("nerf_lowdim", "tiny", {"steps": 20}).field.lowdim_embed == 18
-  assert config.shared_render_config("nerf_lowdim", "tiny", over | {"field_lowdim_embed": 8}).field.lowdim_embed == 8
+  assert (
+    config.shared_render_config(
+      "nerf_lowdim", "tiny", over | {"field_lowdim_embed": 8}
+    ).field.lowdim_embed
+    == 8
+  )
   with pytest.raises(KpnerfError, match="num-keypoints counts keypoints; model nerf has none"):
     render_config("nerf", "tiny", field_num_keypoints=12)
   for bad in (0, 2.5):
     with pytest.raises(KpnerfError, match="num-keypoints must be a positive integer"):
       render_config("kpnerf", "tiny", field_num_keypoints=bad)
-  with pytest.raises(KpnerfError, match="num-keypoints must be a positive integer"):  # even where dropped
+  with pytest.raises(
+    KpnerfError, match="num-keypoints must be a positive integer"
+  ):  # even where dropped
     config.shared_render_config("nerf", "tiny", {"field_num_keypoints": 0})
   with pytest.raises(KpnerfError, match="one stride per conv layer"):
     render_config("kpnerf", "tiny", field_encoder_features=(32, 32, 64, 64, 64))
@@ -214,17 +280,58 @@ def test_config_checks():
 
 def test_eval_render_bad_input(trained, tiny_dataset, tmp_path, capsys):
   path, _ = tiny_dataset
-  assert main(["eval-render", "--run", str(trained), "--data", str(path), "--max-frames", "-1",
-               "--out", str(tmp_path / "e.json")]) == 2
+  assert (
+    main(
+      [
+        "eval-render",
+        "--run",
+        str(trained),
+        "--data",
+        str(path),
+        "--max-frames",
+        "-1",
+        "--out",
+        str(tmp_path / "e.json"),
+      ]
+    )
+    == 2
+  )
   assert "--max-frames must be positive" in capsys.readouterr().err
-  assert main(["eval-render", "--run", str(tmp_path), "--data", str(path), "--out", str(tmp_path / "e.json")]) == 2
+  assert (
+    main(
+      [
+        "eval-render",
+        "--run",
+        str(tmp_path),
+        "--data",
+        str(path),
+        "--out",
+        str(tmp_path / "e.json"),
+      ]
+    )
+    == 2
+  )
   assert "is not a train-render run" in capsys.readouterr().err
   assert not (tmp_path / "e.json").exists()
 
 
 def test_single_view_data_is_refused(single_door_dataset, tmp_path, capsys):
   single, _ = single_door_dataset
-  assert main(["train-render", "--env", "door", "--data", str(single), "--out", str(tmp_path / "r"), "--quiet"]) == 2
+  assert (
+    main(
+      [
+        "train-render",
+        "--env",
+        "door",
+        "--data",
+        str(single),
+        "--out",
+        str(tmp_path / "r"),
+        "--quiet",
+      ]
+    )
+    == 2
+  )
   assert "single-view dataset" in capsys.readouterr().err
   assert not (tmp_path / "r").exists()
 
@@ -256,11 +363,15 @@ def test_change_rays_land_on_changed_pixels(tiny_dataset):
   from kpnerf_jax.envs.camera import project
 
   path, _ = tiny_dataset
-  cfg = small(change_ray_fraction=0.5, fixed_ray_fraction=0.5)  # 16 fixed rays, 8 of them on changes
+  cfg = small(
+    change_ray_fraction=0.5, fixed_ray_fraction=0.5
+  )  # 16 fixed rays, 8 of them on changes
   data = train_lib.render_data(load(path), "train", cfg.change_threshold)
   assert 0 < float(data.fixed_change.mean()) < 0.5  # the real masks mark a small moving part
   only = jnp.zeros_like(data.fixed_change).at[:, 3, 5].set(True)  # one changed pixel: (u 5, v 3)
-  _, rays, targets = train_lib.sample_batch(jax.random.PRNGKey(0), data.replace(fixed_change=only), cfg)
+  _, rays, targets = train_lib.sample_batch(
+    jax.random.PRNGKey(0), data.replace(fixed_change=only), cfg
+  )
   uv, _ = project(rays.origins + rays.directions, data.K_fixed, data.c2w_fixed)
   pix = np.floor(np.asarray(uv)).astype(int)
   assert np.all(pix[:, :8] == [5, 3])  # every change ray
@@ -270,7 +381,9 @@ def test_change_rays_land_on_changed_pixels(tiny_dataset):
 def test_bench_render_runs_and_counts_flops():
   from kpnerf_jax.bench import bench_render
 
-  res = bench_render("tiny", models=("nerf",), steps=1, repeats=1, dtypes=("float32",), log=lambda _: None)
+  res = bench_render(
+    "tiny", models=("nerf",), steps=1, repeats=1, dtypes=("float32",), log=lambda _: None
+  )
   (row,) = res["rows"]
   assert row["rays_per_step"] == 8 * 64 and row["points_per_step"] == 8 * 64 * 32
   assert row["rays_per_s"] > 0 and 0 < row["fraction_of_matmul_rate"]

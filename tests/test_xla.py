@@ -61,7 +61,9 @@ PROGRAM = textwrap.dedent("""
 
 def test_concurrent_batched_cholesky_after_importing_kpnerf_jax_does_not_deadlock():
   try:
-    out = subprocess.run([sys.executable, "-c", PROGRAM], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+      [sys.executable, "-c", PROGRAM], capture_output=True, text=True, timeout=120
+    )
   except subprocess.TimeoutExpired:
     pytest.fail("eight batched Cholesky kernels deadlocked (no result in 120 s)")
   assert out.returncode == 0, out.stderr[-2000:]

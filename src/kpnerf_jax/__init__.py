@@ -30,17 +30,39 @@ from kpnerf_jax import _xla
 
 _xla.use_small_cholesky_on_cpu()  # jaxlib 0.10's CPU LAPACK batches can deadlock (see _xla)
 
-from kpnerf_jax.config import (CEMConfig, DataConfig, DynConfig, EnvConfig, MPCConfig, RenderTrainConfig,
-                               VAEConfig, data_config, dyn_config, env_config, mpc_config, render_config,
-                               vae_config)
+from kpnerf_jax.config import (
+  CEMConfig,
+  DataConfig,
+  DynConfig,
+  EnvConfig,
+  MPCConfig,
+  RenderTrainConfig,
+  VAEConfig,
+  data_config,
+  dyn_config,
+  env_config,
+  mpc_config,
+  render_config,
+  vae_config,
+)
 from kpnerf_jax.control.cem import cem
 from kpnerf_jax.control.mpc import evaluate_mpc
 from kpnerf_jax.data.generate import ensure as ensure_dataset
 from kpnerf_jax.data.generate import generate
 from kpnerf_jax.data.store import Dataset
 from kpnerf_jax.data.store import load as load_dataset
-from kpnerf_jax.envs import (Camera, Env, GeomPoses, Image, Raycaster, State, camera_matrices, raycaster,
-                             make_env, sample_moving_pose)
+from kpnerf_jax.envs import (
+  Camera,
+  Env,
+  GeomPoses,
+  Image,
+  Raycaster,
+  State,
+  camera_matrices,
+  raycaster,
+  make_env,
+  sample_moving_pose,
+)
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.eval.render_eval import evaluate_render
 from kpnerf_jax.eval.video import evaluate_video
@@ -50,9 +72,44 @@ from kpnerf_jax.train.vae import load_vae, train_vae
 
 __version__ = "0.1.0"
 
-__all__ = ["CEMConfig", "Camera", "DataConfig", "Dataset", "DynConfig", "Env", "EnvConfig", "GeomPoses", "Image",
-           "KpnerfError", "MPCConfig", "Raycaster", "RenderTrainConfig", "State", "VAEConfig", "camera_matrices",
-           "cem", "data_config", "dyn_config", "encode_dataset", "ensure_dataset", "env_config", "evaluate_mpc",
-           "evaluate_render", "evaluate_video", "generate", "load_dataset", "load_dyn", "load_run", "load_vae",
-           "make_env", "mpc_config", "raycaster", "render_config", "sample_moving_pose", "train_dyn", "train_render",
-           "train_vae", "vae_config"]
+__all__ = [
+  "CEMConfig",
+  "Camera",
+  "DataConfig",
+  "Dataset",
+  "DynConfig",
+  "Env",
+  "EnvConfig",
+  "GeomPoses",
+  "Image",
+  "KpnerfError",
+  "MPCConfig",
+  "Raycaster",
+  "RenderTrainConfig",
+  "State",
+  "VAEConfig",
+  "camera_matrices",
+  "cem",
+  "data_config",
+  "dyn_config",
+  "encode_dataset",
+  "ensure_dataset",
+  "env_config",
+  "evaluate_mpc",
+  "evaluate_render",
+  "evaluate_video",
+  "generate",
+  "load_dataset",
+  "load_dyn",
+  "load_run",
+  "load_vae",
+  "make_env",
+  "mpc_config",
+  "raycaster",
+  "render_config",
+  "sample_moving_pose",
+  "train_dyn",
+  "train_render",
+  "train_vae",
+  "vae_config",
+]

@@ -19,7 +19,9 @@ def enable_compilation_cache() -> None:
   0 turns it off."""
   import jax
 
-  path = os.environ.get("KPNERF_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "kpnerf_jax" / "jax"))
+  path = os.environ.get(
+    "KPNERF_JAX_CACHE", str(pathlib.Path.home() / ".cache" / "kpnerf_jax" / "jax")
+  )
   if path and path != "0":
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
@@ -102,16 +104,27 @@ def provenance() -> dict[str, Any]:
   if not commit:
     here = pathlib.Path(__file__).parent
     try:
-      commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                              cwd=here).stdout.strip() or "unknown"
+      commit = (
+        subprocess.run(
+          ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, cwd=here
+        ).stdout.strip()
+        or "unknown"
+      )
       if commit != "unknown":
-        code = subprocess.run(["git", "diff", "--quiet", "HEAD", "--"], capture_output=True, timeout=30,
-                              cwd=here).returncode
+        code = subprocess.run(
+          ["git", "diff", "--quiet", "HEAD", "--"], capture_output=True, timeout=30, cwd=here
+        ).returncode
         dirty = {0: False, 1: True}.get(code)
     except (OSError, subprocess.SubprocessError):
       commit = "unknown"
   dev = jax.devices()[0]
-  return {"git_commit": commit, "git_dirty": dirty, "device": getattr(dev, "device_kind", dev.platform),
-          "device_count": jax.device_count(), "platform": dev.platform, "jax": jax.__version__,
-          "python": platform.python_version(),
-          "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+  return {
+    "git_commit": commit,
+    "git_dirty": dirty,
+    "device": getattr(dev, "device_kind", dev.platform),
+    "device_count": jax.device_count(),
+    "platform": dev.platform,
+    "jax": jax.__version__,
+    "python": platform.python_version(),
+    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+  }

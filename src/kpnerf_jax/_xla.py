@@ -29,7 +29,11 @@ import re
 from importlib import metadata
 
 FIXED_IN = (0, 11, 2)  # jaxlib runs the LAPACK batch inline on the calling thread from here on
-SPLIT_SINCE = (0, 10, 0)  # "LAPACK operations are now parallelized along the batch dimension on CPU"
+SPLIT_SINCE = (
+  0,
+  10,
+  0,
+)  # "LAPACK operations are now parallelized along the batch dimension on CPU"
 
 
 def jaxlib_version() -> tuple[int, ...]:
@@ -60,7 +64,7 @@ def small_cholesky(a):
     if j:
       prev = jnp.stack(cols, axis=-1)  # (..., n, j)
       v = v - jnp.einsum("...ik,...k->...i", prev, prev[..., j, :])
-    cols.append(jnp.where(rows >= j, v / jnp.sqrt(v[..., j:j + 1]), 0.0).astype(a.dtype))
+    cols.append(jnp.where(rows >= j, v / jnp.sqrt(v[..., j : j + 1]), 0.0).astype(a.dtype))
   factor = jnp.stack(cols, axis=-1)
   ok = jnp.all(jnp.diagonal(factor, axis1=-2, axis2=-1) > 0, axis=-1)[..., None, None]
   return jnp.where(ok, factor, jnp.nan).astype(a.dtype)
@@ -76,6 +80,7 @@ def use_small_cholesky_on_cpu() -> bool:
     import numpy as np
     from jax._src.interpreters import mlir
     from jax._src.lax import linalg
+
     unrolled = mlir.lower_fun(small_cholesky, multiple_results=False)
     hlo_cholesky = linalg._cholesky_lowering
     cpu_lapack = linalg._cholesky_cpu_lowering
@@ -83,7 +88,7 @@ def use_small_cholesky_on_cpu() -> bool:
     return False
 
   def rule(ctx, operand):
-    aval, = ctx.avals_in
+    (aval,) = ctx.avals_in
     if not np.issubdtype(aval.dtype, np.floating) or int(np.prod(aval.shape[:-2])) == 1:
       return cpu_lapack(ctx, operand)  # complex, or a single matrix (nothing to split): LAPACK
     return (unrolled if aval.shape[-1] <= SMALL else hlo_cholesky)(ctx, operand)

@@ -31,18 +31,35 @@ def _time(fn: Callable[[], Any], repeats: int) -> float:
 
 def device_info() -> dict[str, Any]:
   dev = jax.devices()[0]
-  return {"platform": dev.platform, "device_kind": dev.device_kind, "device_count": jax.device_count(),
-          "host": platform.machine(), "python": sys.version.split()[0], "packages": package_versions()}
+  return {
+    "platform": dev.platform,
+    "device_kind": dev.device_kind,
+    "device_count": jax.device_count(),
+    "host": platform.machine(),
+    "python": sys.version.split()[0],
+    "packages": package_versions(),
+  }
 
 
-def bench_sim(tasks=("block", "door"), batches=(1, 16, 64), render_batches=(1, 16),
-              sizes=(64, 128), steps: int = 20, repeats: int = 3,
-              log: Callable[[str], None] = print) -> dict[str, Any]:
+def bench_sim(
+  tasks=("block", "door"),
+  batches=(1, 16, 64),
+  render_batches=(1, 16),
+  sizes=(64, 128),
+  steps: int = 20,
+  repeats: int = 3,
+  log: Callable[[str], None] = print,
+) -> dict[str, Any]:
   """env-steps/s of `vmap(env.step)` scanned over `steps` control steps, and frames/s of
   `vmap(render)` over moving-camera views of as many different scenes."""
-  results: dict[str, Any] = {"device": device_info(), "steps_per_call": steps, "repeats": repeats,
-                             "shadow_rays": RenderConfig().shadows,
-                             "sim": [], "render": []}
+  results: dict[str, Any] = {
+    "device": device_info(),
+    "steps_per_call": steps,
+    "repeats": repeats,
+    "shadow_rays": RenderConfig().shadows,
+    "sim": [],
+    "render": [],
+  }
   for task in tasks:
     env = make_env(task)
     raycaster = make_raycaster(env, RenderConfig())
@@ -56,11 +73,17 @@ def bench_sim(tasks=("block", "door"), batches=(1, 16, 64), render_batches=(1, 1
         return jax.lax.scan(lambda s, a_t: (jax.vmap(env.step)(s, a_t), None), s, a)[0]
 
       sec = _time(lambda: run(states, actions), repeats)
-      row = {"task": task, "batch": b, "env_steps_per_s": b * steps / sec,
-             "physics_steps_per_s": b * steps * env.cfg.frame_skip / sec}
+      row = {
+        "task": task,
+        "batch": b,
+        "env_steps_per_s": b * steps / sec,
+        "physics_steps_per_s": b * steps * env.cfg.frame_skip / sec,
+      }
       results["sim"].append(row)
-      log(f"sim    {task:5s} batch {b:5d}: {row['env_steps_per_s']:12,.0f} env-steps/s "
-          f"({row['physics_steps_per_s']:,.0f} physics steps/s)")
+      log(
+        f"sim    {task:5s} batch {b:5d}: {row['env_steps_per_s']:12,.0f} env-steps/s "
+        f"({row['physics_steps_per_s']:,.0f} physics steps/s)"
+      )
     for b in render_batches:
       keys = jax.random.split(jax.random.PRNGKey(0), b)
       poses = GeomPoses.of(jax.jit(jax.vmap(env.reset))(keys).data)
@@ -68,16 +91,28 @@ def bench_sim(tasks=("block", "door"), batches=(1, 16, 64), render_batches=(1, 1
       for size in sizes:
         render = make_frame_renderer(raycaster, size)
         sec = _time(lambda: render(poses, cams), repeats)
-        row = {"task": task, "batch": b, "size": size, "frames_per_s": b / sec,
-               "rays_per_s": b * size * size / sec}
+        row = {
+          "task": task,
+          "batch": b,
+          "size": size,
+          "frames_per_s": b / sec,
+          "rays_per_s": b * size * size / sec,
+        }
         results["render"].append(row)
-        log(f"render {task:5s} batch {b:5d} {size}x{size}: {row['frames_per_s']:10,.1f} frames/s "
-            f"({row['rays_per_s']:,.0f} rays/s)")
+        log(
+          f"render {task:5s} batch {b:5d} {size}x{size}: {row['frames_per_s']:10,.1f} frames/s "
+          f"({row['rays_per_s']:,.0f} rays/s)"
+        )
   return results
 
 
-def bench_precision(tasks=("block", "door"), scenes: int = 8, size: int = 64, steps: int = 20,
-                    log: Callable[[str], None] = print) -> dict[str, Any]:
+def bench_precision(
+  tasks=("block", "door"),
+  scenes: int = 8,
+  size: int = 64,
+  steps: int = 20,
+  log: Callable[[str], None] = print,
+) -> dict[str, Any]:
   """Do frames and physics depend on the default matmul precision? `scenes` random rollouts of
   `steps` control steps per task, each final scene rendered from a moving camera, three ways: at
   "highest" default precision, at the device's default (TensorFloat32 on recent NVIDIA GPUs), and
@@ -91,8 +126,18 @@ def bench_precision(tasks=("block", "door"), scenes: int = 8, size: int = 64, st
   from kpnerf_jax import _util
   from kpnerf_jax.envs.raycast import Raycaster, to_uint8
 
-  modes = {"highest": ("highest", "highest"), "default": (None, "highest"), "unguarded": (None, None)}
-  results: dict[str, Any] = {"device": device_info(), "scenes": scenes, "size": size, "steps": steps, "rows": []}
+  modes = {
+    "highest": ("highest", "highest"),
+    "default": (None, "highest"),
+    "unguarded": (None, None),
+  }
+  results: dict[str, Any] = {
+    "device": device_info(),
+    "scenes": scenes,
+    "size": size,
+    "steps": steps,
+    "rows": [],
+  }
   for task in tasks:
     env = make_env(task)
     keys = jax.random.split(jax.random.PRNGKey(0), scenes)
@@ -103,7 +148,7 @@ def bench_precision(tasks=("block", "door"), scenes: int = 8, size: int = 64, st
       old = _util.GEOMETRY_PRECISION
       _util.GEOMETRY_PRECISION = guard
       try:
-        with (jax.default_matmul_precision(default) if default else contextlib.nullcontext()):
+        with jax.default_matmul_precision(default) if default else contextlib.nullcontext():
           rc = Raycaster(env.mj_model, RenderConfig())  # fresh: nothing traced under another mode
 
           @jax.jit
@@ -120,15 +165,20 @@ def bench_precision(tasks=("block", "door"), scenes: int = 8, size: int = 64, st
     ref = got["highest"]
     for mode in ("default", "unguarded"):
       q, rgb, seg = got[mode]
-      row = {"task": task, "mode": mode,
-             "rgb_pixels_differing": float(np.mean(np.any(rgb != ref[1], axis=-1))),
-             "rgb_max_abs_diff": int(np.max(np.abs(rgb.astype(np.int32) - ref[1]))),
-             "seg_pixels_differing": float(np.mean(seg != ref[2])),
-             "qpos_max_abs_diff": float(np.max(np.abs(q - ref[0])))}
+      row = {
+        "task": task,
+        "mode": mode,
+        "rgb_pixels_differing": float(np.mean(np.any(rgb != ref[1], axis=-1))),
+        "rgb_max_abs_diff": int(np.max(np.abs(rgb.astype(np.int32) - ref[1]))),
+        "seg_pixels_differing": float(np.mean(seg != ref[2])),
+        "qpos_max_abs_diff": float(np.max(np.abs(q - ref[0]))),
+      }
       results["rows"].append(row)
-      log(f"precision {task:5s} {mode:9s} vs highest: {100 * row['rgb_pixels_differing']:6.2f}% pixels differ "
-          f"(max {row['rgb_max_abs_diff']} levels), seg {100 * row['seg_pixels_differing']:.2f}%, "
-          f"qpos {row['qpos_max_abs_diff']:.2e}")
+      log(
+        f"precision {task:5s} {mode:9s} vs highest: {100 * row['rgb_pixels_differing']:6.2f}% pixels differ "
+        f"(max {row['rgb_max_abs_diff']} levels), seg {100 * row['seg_pixels_differing']:.2f}%, "
+        f"qpos {row['qpos_max_abs_diff']:.2e}"
+      )
   return results
 
 
@@ -139,7 +189,7 @@ def matmul_rate(dtype: str, n: int | None = None, repeats: int = 5) -> float:
   a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.dtype(dtype))
   b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.dtype(dtype))
   f = jax.jit(lambda x, y: x @ y)
-  return 2 * n ** 3 / _time(lambda: f(a, b), repeats)
+  return 2 * n**3 / _time(lambda: f(a, b), repeats)
 
 
 def _synthetic_render_data(size: int, n: int = 64):
@@ -149,13 +199,21 @@ def _synthetic_render_data(size: int, n: int = 64):
   from kpnerf_jax.train import render as tr
 
   cam_pos = jnp.array([0.0, -0.55, 0.5])
-  fixed = Camera(pos=cam_pos, xmat=look_at(cam_pos, jnp.array([0.0, 0.0, 0.05])), fovy=jnp.asarray(45.0))
+  fixed = Camera(
+    pos=cam_pos, xmat=look_at(cam_pos, jnp.array([0.0, 0.0, 0.05])), fovy=jnp.asarray(45.0)
+  )
   moving = moving_cameras(CameraConfig(), jax.random.PRNGKey(3), n)
   K = intrinsics(45.0, size, size)
   imgs = jax.random.randint(jax.random.PRNGKey(4), (2, n, size, size, 3), 0, 256).astype(jnp.uint8)
-  return tr.RenderData(fixed_rgb=imgs[0], fixed_change=jnp.zeros(imgs.shape[1:4], bool), moving_rgb=imgs[1],
-                       moving_c2w=jax.vmap(camera_to_world)(moving), K_fixed=K, c2w_fixed=camera_to_world(fixed),
-                       K_moving=K)
+  return tr.RenderData(
+    fixed_rgb=imgs[0],
+    fixed_change=jnp.zeros(imgs.shape[1:4], bool),
+    moving_rgb=imgs[1],
+    moving_c2w=jax.vmap(camera_to_world)(moving),
+    K_fixed=K,
+    c2w_fixed=camera_to_world(fixed),
+    K_moving=K,
+  )
 
 
 def _seconds_per_step(step_fn: Callable, state: Any, data: Any, steps: int, repeats: int) -> float:
@@ -172,8 +230,15 @@ def _seconds_per_step(step_fn: Callable, state: Any, data: Any, steps: int, repe
   return _time(run, repeats) / steps
 
 
-def bench_scaling(preset: str = "paper", models=("kpnerf",), device_counts=(1, 2, 4, 8), steps: int = 20,
-                  repeats: int = 3, bf16: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
+def bench_scaling(
+  preset: str = "paper",
+  models=("kpnerf",),
+  device_counts=(1, 2, 4, 8),
+  steps: int = 20,
+  repeats: int = 3,
+  bf16: bool = False,
+  log: Callable[[str], None] = print,
+) -> dict[str, Any]:
   """Data-parallel train-render rays/s on the first n local devices for each n: weak scaling
   (frames per step = the preset's x n, the per-device batch fixed) and strong scaling (the
   preset's batch split n ways). Speed-up and efficiency are against the smallest device count
@@ -188,9 +253,16 @@ def bench_scaling(preset: str = "paper", models=("kpnerf",), device_counts=(1, 2
   counts = [n for n in device_counts if n <= have]
   size = 128 if preset == "paper" else 32
   data = _synthetic_render_data(size)
-  results: dict[str, Any] = {"device": device_info(), "devices_available": have, "preset": preset,
-                             "models": list(models), "bf16": bf16, "image_size": size, "rows": [],
-                             "skipped_device_counts": [n for n in device_counts if n > have]}
+  results: dict[str, Any] = {
+    "device": device_info(),
+    "devices_available": have,
+    "preset": preset,
+    "models": list(models),
+    "bf16": bf16,
+    "image_size": size,
+    "rows": [],
+    "skipped_device_counts": [n for n in device_counts if n > have],
+  }
   for model, mode in [(m, mode) for m in models for mode in ("weak", "strong")]:
     base = render_config(model, preset)
     one = first = None
@@ -198,30 +270,51 @@ def bench_scaling(preset: str = "paper", models=("kpnerf",), device_counts=(1, 2
       frames = base.frames_per_step * n if mode == "weak" else base.frames_per_step
       if frames % n:
         continue
-      cfg = render_config(model, preset, steps=10 ** 6, frames_per_step=frames, field_bf16=bf16)
+      cfg = render_config(model, preset, steps=10**6, frames_per_step=frames, field_bf16=bf16)
       mesh = Mesh(np.array(jax.devices()[:n]), ("data",))
       sm = SceneModel(cfg.field)
       tx = tr.make_optimizer(cfg)
-      state = jax.device_put(tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed),
-                             NamedSharding(mesh, P()))
+      state = jax.device_put(
+        tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed), NamedSharding(mesh, P())
+      )
       dev_data = jax.device_put(data, NamedSharding(mesh, P()))
-      sec = _seconds_per_step(tr.make_train_step(sm, cfg, tx, mesh), state, dev_data, steps, repeats)
+      sec = _seconds_per_step(
+        tr.make_train_step(sm, cfg, tx, mesh), state, dev_data, steps, repeats
+      )
       rays_s = frames * cfg.rays_per_frame / sec
       if one is None:
         one, first = rays_s, n
-      eff = rays_s / (one * n / first)  # against perfect linear scaling from the first count measured
-      row = {"model": model, "mode": mode, "devices": n, "frames_per_step": frames, "rays_per_step": frames * cfg.rays_per_frame,
-             "step_seconds": sec, "rays_per_s": rays_s, "speedup": rays_s / one * first,
-             "efficiency": eff}
+      eff = rays_s / (
+        one * n / first
+      )  # against perfect linear scaling from the first count measured
+      row = {
+        "model": model,
+        "mode": mode,
+        "devices": n,
+        "frames_per_step": frames,
+        "rays_per_step": frames * cfg.rays_per_frame,
+        "step_seconds": sec,
+        "rays_per_s": rays_s,
+        "speedup": rays_s / one * first,
+        "efficiency": eff,
+      }
       results["rows"].append(row)
-      log(f"{model} {mode:6s} {n} device(s): {rays_s:14,.0f} rays/s, speed-up {row['speedup']:.2f}, "
-          f"efficiency {100 * eff:5.1f}%")
+      log(
+        f"{model} {mode:6s} {n} device(s): {rays_s:14,.0f} rays/s, speed-up {row['speedup']:.2f}, "
+        f"efficiency {100 * eff:5.1f}%"
+      )
   return results
 
 
-def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 20, repeats: int = 3,
-                 dtypes=("float32", "bfloat16"), size: int | None = None,
-                 log: Callable[[str], None] = print) -> dict[str, Any]:
+def bench_render(
+  preset: str = "tiny",
+  models=("kpnerf", "nerf"),
+  steps: int = 20,
+  repeats: int = 3,
+  dtypes=("float32", "bfloat16"),
+  size: int | None = None,
+  log: Callable[[str], None] = print,
+) -> dict[str, Any]:
   """Training rays/s and field evaluations/s of train-render's jitted step on synthetic frames,
   with the trunk's FLOPs per step and the fraction of the measured matmul rate they reach."""
   from jax.sharding import Mesh
@@ -234,13 +327,18 @@ def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 2
   size = size or (128 if preset == "paper" else 32)
   data = _synthetic_render_data(size)
   mesh = Mesh(np.array(jax.devices()), ("data",))
-  results: dict[str, Any] = {"device": device_info(), "preset": preset, "image_size": size, "rows": []}
+  results: dict[str, Any] = {
+    "device": device_info(),
+    "preset": preset,
+    "image_size": size,
+    "rows": [],
+  }
   for dtype in dtypes:
     rate = matmul_rate(dtype)
     results.setdefault("matmul_flops_per_s", {})[dtype] = rate
     log(f"matmul {dtype}: {rate / 1e12:.2f} TFLOP/s measured")
     for name in models:
-      cfg = render_config(name, preset, steps=10 ** 6, field_bf16=(dtype == "bfloat16"))
+      cfg = render_config(name, preset, steps=10**6, field_bf16=(dtype == "bfloat16"))
       model = SceneModel(cfg.field)
       tx = tr.make_optimizer(cfg)
       state = tr.initial_state(model, cfg, tx, size, data.K_fixed, data.c2w_fixed)
@@ -249,26 +347,48 @@ def bench_render(preset: str = "tiny", models=("kpnerf", "nerf"), steps: int = 2
       f = cfg.field
       points = rays * (f.n_samples + (f.n_samples + f.n_fine if f.n_fine else 0))
       dim = f.embed_dim if name == "nerf" else f.lowdim_embed
-      per_point = Field(kind=name, width=f.width, depth=f.depth, pos_freqs=f.pos_freqs, kp_freqs=f.kp_freqs,
-                        view_freqs=f.view_freqs, use_position=f.use_position).trunk_flops(f.num_keypoints, dim)
+      per_point = Field(
+        kind=name,
+        width=f.width,
+        depth=f.depth,
+        pos_freqs=f.pos_freqs,
+        kp_freqs=f.kp_freqs,
+        view_freqs=f.view_freqs,
+        use_position=f.use_position,
+      ).trunk_flops(f.num_keypoints, dim)
       flops = 3 * per_point * points  # forward + backward (about twice the forward)
-      row = {"model": name, "dtype": dtype, "rays_per_step": rays, "points_per_step": points,
-             "step_seconds": sec, "rays_per_s": rays / sec, "field_evals_per_s": points / sec,
-             "field_flops_per_step": flops, "field_flops_per_s": flops / sec,
-             "fraction_of_matmul_rate": flops / sec / rate}
+      row = {
+        "model": name,
+        "dtype": dtype,
+        "rays_per_step": rays,
+        "points_per_step": points,
+        "step_seconds": sec,
+        "rays_per_s": rays / sec,
+        "field_evals_per_s": points / sec,
+        "field_flops_per_step": flops,
+        "field_flops_per_s": flops / sec,
+        "fraction_of_matmul_rate": flops / sec / rate,
+      }
       results["rows"].append(row)
-      log(f"train  {name:14s} {dtype:8s}: {row['rays_per_s']:12,.0f} rays/s, {row['field_evals_per_s']:14,.0f} "
-          f"field evals/s, {flops / 1e9:8.2f} GFLOP/step = {100 * row['fraction_of_matmul_rate']:5.1f}% of matmul rate")
+      log(
+        f"train  {name:14s} {dtype:8s}: {row['rays_per_s']:12,.0f} rays/s, {row['field_evals_per_s']:14,.0f} "
+        f"field evals/s, {flops / 1e9:8.2f} GFLOP/step = {100 * row['fraction_of_matmul_rate']:5.1f}% of matmul rate"
+      )
   return results
 
 
 # Kinds of work in a train-render step, from the name scopes of an HLO op (its metadata op_name):
 # the first pattern that matches names the kind.
-PROFILE_KINDS = (("optimiser", ("optimizer",)), ("ray and pixel sampling", ("sample_batch",)),
-                 ("encoder", ("/encoder/",)), ("positional encoding", ("positional_encoding",)),
-                 ("samples and sorting", ("sample_pdf", "stratified_samples", "sort_samples")),
-                 ("compositing", ("composite",)), ("field matmuls", ("/field/|dot_general",)),
-                 ("field elementwise", ("/field/",)))
+PROFILE_KINDS = (
+  ("optimiser", ("optimizer",)),
+  ("ray and pixel sampling", ("sample_batch",)),
+  ("encoder", ("/encoder/",)),
+  ("positional encoding", ("positional_encoding",)),
+  ("samples and sorting", ("sample_pdf", "stratified_samples", "sort_samples")),
+  ("compositing", ("composite",)),
+  ("field matmuls", ("/field/|dot_general",)),
+  ("field elementwise", ("/field/",)),
+)
 
 
 def op_kind(op_name: str, kernel: str = "") -> str:
@@ -289,8 +409,11 @@ def hlo_op_names(hlo_text: str) -> dict[str, str]:
   import re
 
   out = {}
-  for m in re.finditer(r"^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?metadata=\{[^}]*?op_name=\"([^\"]*)\"", hlo_text,
-                       re.MULTILINE):
+  for m in re.finditer(
+    r"^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?metadata=\{[^}]*?op_name=\"([^\"]*)\"",
+    hlo_text,
+    re.MULTILINE,
+  ):
     out.setdefault(m.group(1), m.group(2))
   return out
 
@@ -299,8 +422,11 @@ def summarise_trace(trace: dict, hlo_text: str, steps: int) -> dict[str, Any]:
   """Device time per step by kind (op_kind) and the top kernels, from a profiler trace
   (Chrome trace JSON: `*.trace.json.gz`) of `steps` train steps and the step's optimised HLO."""
   names = hlo_op_names(hlo_text)
-  procs = {e["pid"]: e["args"]["name"] for e in trace["traceEvents"]
-           if e.get("ph") == "M" and e.get("name") == "process_name"}
+  procs = {
+    e["pid"]: e["args"]["name"]
+    for e in trace["traceEvents"]
+    if e.get("ph") == "M" and e.get("name") == "process_name"
+  }
   gpu = {pid for pid, n in procs.items() if "/device:GPU" in n}
   by_kind: dict[str, float] = {}
   by_op: dict[str, list] = {}
@@ -317,15 +443,35 @@ def summarise_trace(trace: dict, hlo_text: str, steps: int) -> dict[str, Any]:
     rec[1] += 1
   total = sum(by_kind.values())
   top = sorted(by_op.items(), key=lambda kv: -kv[1][0])[:40]
-  return {"device_us_per_step": total / steps,
-          "by_kind_us_per_step": {k: v / steps for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])},
-          "by_kind_fraction": {k: v / max(total, 1e-9) for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])},
-          "top_ops": [{"op": op, "us_per_step": r[0] / steps, "calls_per_step": r[1] / steps, "kind": r[2],
-                       "op_name": r[3]} for op, r in top]}
+  return {
+    "device_us_per_step": total / steps,
+    "by_kind_us_per_step": {
+      k: v / steps for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])
+    },
+    "by_kind_fraction": {
+      k: v / max(total, 1e-9) for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])
+    },
+    "top_ops": [
+      {
+        "op": op,
+        "us_per_step": r[0] / steps,
+        "calls_per_step": r[1] / steps,
+        "kind": r[2],
+        "op_name": r[3],
+      }
+      for op, r in top
+    ],
+  }
 
 
-def bench_profile(preset: str = "paper", model: str = "kpnerf", bf16: bool = True, steps: int = 5,
-                  out_dir: str | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+def bench_profile(
+  preset: str = "paper",
+  model: str = "kpnerf",
+  bf16: bool = True,
+  steps: int = 5,
+  out_dir: str | None = None,
+  log: Callable[[str], None] = print,
+) -> dict[str, Any]:
   """One train-render step of `model` at `preset` profiled: wall time per step, XLA's cost analysis
   (FLOPs, bytes) beside `Field.trunk_flops`, and, from a `jax.profiler` trace of `steps` steps,
   device time by kind of work (`summarise_trace`). `out_dir` keeps the raw trace and the
@@ -345,7 +491,7 @@ def bench_profile(preset: str = "paper", model: str = "kpnerf", bf16: bool = Tru
   size = 128 if preset == "paper" else 32
   data = _synthetic_render_data(size)
   mesh = Mesh(np.array(jax.devices()), ("data",))
-  cfg = render_config(model, preset, steps=10 ** 6, field_bf16=bf16)
+  cfg = render_config(model, preset, steps=10**6, field_bf16=bf16)
   sm = SceneModel(cfg.field)
   tx = tr.make_optimizer(cfg)
   state = tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed)
@@ -372,19 +518,40 @@ def bench_profile(preset: str = "paper", model: str = "kpnerf", bf16: bool = Tru
     with gzip.open(tmp / "hlo.txt.gz", "wt") as f:
       f.write(hlo)
   f = cfg.field
-  points = cfg.frames_per_step * cfg.rays_per_frame * (f.n_samples + (f.n_samples + f.n_fine if f.n_fine else 0))
+  points = (
+    cfg.frames_per_step
+    * cfg.rays_per_frame
+    * (f.n_samples + (f.n_samples + f.n_fine if f.n_fine else 0))
+  )
   dim = f.embed_dim if model == "nerf" else f.lowdim_embed
-  per_point = Field(kind=model, width=f.width, depth=f.depth, pos_freqs=f.pos_freqs, kp_freqs=f.kp_freqs,
-                    view_freqs=f.view_freqs, use_position=f.use_position).trunk_flops(f.num_keypoints, dim)
-  res = {"device": device_info(), "preset": preset, "model": model, "bf16": bf16, "step_seconds": sec,
-         "rays_per_s": cfg.frames_per_step * cfg.rays_per_frame / sec,
-         "xla_flops_per_step": float(cost.get("flops", float("nan"))),
-         "xla_bytes_accessed_per_step": float(cost.get("bytes accessed", float("nan"))),
-         "analytic_field_flops_per_step": float(3 * per_point * points), "points_per_step": points,
-         "trace": summary, "trace_file": str(trace_file) if out_dir else None}
-  log(f"profile {model} {preset} bf16={bf16}: {1e3 * sec:.2f} ms/step wall, "
-      f"{summary['device_us_per_step'] / 1e3:.2f} ms/step on the device; XLA {res['xla_flops_per_step'] / 1e9:.1f} "
-      f"GFLOP, {res['xla_bytes_accessed_per_step'] / 1e9:.2f} GB; analytic field {res['analytic_field_flops_per_step'] / 1e9:.1f} GFLOP")
+  per_point = Field(
+    kind=model,
+    width=f.width,
+    depth=f.depth,
+    pos_freqs=f.pos_freqs,
+    kp_freqs=f.kp_freqs,
+    view_freqs=f.view_freqs,
+    use_position=f.use_position,
+  ).trunk_flops(f.num_keypoints, dim)
+  res = {
+    "device": device_info(),
+    "preset": preset,
+    "model": model,
+    "bf16": bf16,
+    "step_seconds": sec,
+    "rays_per_s": cfg.frames_per_step * cfg.rays_per_frame / sec,
+    "xla_flops_per_step": float(cost.get("flops", float("nan"))),
+    "xla_bytes_accessed_per_step": float(cost.get("bytes accessed", float("nan"))),
+    "analytic_field_flops_per_step": float(3 * per_point * points),
+    "points_per_step": points,
+    "trace": summary,
+    "trace_file": str(trace_file) if out_dir else None,
+  }
+  log(
+    f"profile {model} {preset} bf16={bf16}: {1e3 * sec:.2f} ms/step wall, "
+    f"{summary['device_us_per_step'] / 1e3:.2f} ms/step on the device; XLA {res['xla_flops_per_step'] / 1e9:.1f} "
+    f"GFLOP, {res['xla_bytes_accessed_per_step'] / 1e9:.2f} GB; analytic field {res['analytic_field_flops_per_step'] / 1e9:.1f} GFLOP"
+  )
   for k, v in summary["by_kind_us_per_step"].items():
     log(f"  {k:24s} {v / 1e3:8.3f} ms  {100 * summary['by_kind_fraction'][k]:5.1f}%")
   return res

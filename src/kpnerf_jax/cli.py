@@ -24,25 +24,47 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
   """The train-render options shared by `train-render` and the multi-model drivers (`reproduce`,
   experiments/table1.py and experiments/train_length.py, which apply them to every field alike);
   `render_overrides` reads them back."""
-  p.add_argument("--warmup", type=int, help=f"{prefix}learning-rate warm-up steps (default: the preset's)")
-  p.add_argument("--change-ray-fraction", type=float,
-                 help=f"{prefix}share of fixed-camera rays drawn where the frame changes (default: the preset's)")
-  p.add_argument("--change-reference", choices=list(CHANGE_REFERENCES),
-                 help=f"{prefix}the median image that change rays are drawn against (default episode)")
-  p.add_argument("--keypoint-concentration", type=float,
-                 help=f"{prefix}weight of the squared-heatmap-spread loss, keypoint models only (default 0: off)")
-  p.add_argument("--num-keypoints", type=int,
-                 help=f"{prefix}keypoints k of the keypoint models (the paper's: 6); nerf_lowdim gets a 3k-d embedding")
+  p.add_argument(
+    "--warmup", type=int, help=f"{prefix}learning-rate warm-up steps (default: the preset's)"
+  )
+  p.add_argument(
+    "--change-ray-fraction",
+    type=float,
+    help=f"{prefix}share of fixed-camera rays drawn where the frame changes (default: the preset's)",
+  )
+  p.add_argument(
+    "--change-reference",
+    choices=list(CHANGE_REFERENCES),
+    help=f"{prefix}the median image that change rays are drawn against (default episode)",
+  )
+  p.add_argument(
+    "--keypoint-concentration",
+    type=float,
+    help=f"{prefix}weight of the squared-heatmap-spread loss, keypoint models only (default 0: off)",
+  )
+  p.add_argument(
+    "--num-keypoints",
+    type=int,
+    help=f"{prefix}keypoints k of the keypoint models (the paper's: 6); nerf_lowdim gets a 3k-d embedding",
+  )
   p.add_argument("--bf16", action="store_true", help=f"{prefix}bfloat16 matmuls in the fields")
   if seed:
-    p.add_argument("--seed", type=int, help=f"{prefix}training seed of every model (default: the preset's)")
+    p.add_argument(
+      "--seed", type=int, help=f"{prefix}training seed of every model (default: the preset's)"
+    )
 
 
 def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
   """`RenderTrainConfig` overrides from the options of `add_render_options` (the ones given) and `steps`."""
-  over = dict(steps=steps, warmup=args.warmup, change_ray_fraction=args.change_ray_fraction,
-              change_reference=args.change_reference, keypoint_concentration=args.keypoint_concentration,
-              field_num_keypoints=args.num_keypoints, seed=getattr(args, "seed", None))
+  over = dict(
+    steps=steps,
+    warmup=args.warmup,
+    change_ray_fraction=args.change_ray_fraction,
+    change_reference=args.change_reference,
+    keypoint_concentration=args.keypoint_concentration,
+    field_num_keypoints=args.num_keypoints,
+    seed=getattr(args, "seed", None),
+  )
   over = {k: v for k, v in over.items() if v is not None}
   if args.bf16:
     over["field_bf16"] = True
@@ -53,14 +75,24 @@ def cmd_data(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.data.generate import generate
 
-  cfg = config.data_config(args.env, args.preset, args.views, episodes=args.episodes,
-                           steps=args.steps, size=args.size, seed=args.seed, hide=args.hide)
+  cfg = config.data_config(
+    args.env,
+    args.preset,
+    args.views,
+    episodes=args.episodes,
+    steps=args.steps,
+    size=args.size,
+    seed=args.seed,
+    hide=args.hide,
+  )
   out = pathlib.Path(args.out or f"data/{cfg.env}_{args.preset}_{cfg.views}")
   meta = generate(cfg, out, overwrite=args.overwrite, progress=not args.quiet)
   s = meta["run_stats"]
-  print(f"wrote {out}: {meta['counts']['frames']} frames ({cfg.episodes} episodes x {cfg.steps} "
-        f"steps, {cfg.views}-view, {cfg.size}px); objects moved in {100 * s['moving_fraction']:.1f}% "
-        f"of frames; simulation {s['sim_seconds']:.1f} s, rendering {s['frames_per_second']:.1f} frames/s")
+  print(
+    f"wrote {out}: {meta['counts']['frames']} frames ({cfg.episodes} episodes x {cfg.steps} "
+    f"steps, {cfg.views}-view, {cfg.size}px); objects moved in {100 * s['moving_fraction']:.1f}% "
+    f"of frames; simulation {s['sim_seconds']:.1f} s, rendering {s['frames_per_second']:.1f} frames/s"
+  )
   return 0
 
 
@@ -69,8 +101,12 @@ def cmd_show_data(args) -> int:
   from kpnerf_jax.eval.figures import contact_sheet
 
   ds = load(args.dir, verify=not args.no_verify)
-  out = contact_sheet(ds, args.out or pathlib.Path(args.dir) / "contact_sheet.png",
-                      episodes=args.episodes, columns=args.columns)
+  out = contact_sheet(
+    ds,
+    args.out or pathlib.Path(args.dir) / "contact_sheet.png",
+    episodes=args.episodes,
+    columns=args.columns,
+  )
   print(f"wrote {out}")
   return 0
 
@@ -88,25 +124,48 @@ def cmd_bench(args) -> int:
     if any(n <= 0 for n in args.devices):
       raise KpnerfError("--devices values must be positive")
     from kpnerf_jax.bench import bench_scaling
-    results = bench_scaling(args.preset, tuple(args.models), tuple(args.devices), steps=args.steps,
-                            repeats=args.repeats, bf16=args.bf16)
+
+    results = bench_scaling(
+      args.preset,
+      tuple(args.models),
+      tuple(args.devices),
+      steps=args.steps,
+      repeats=args.repeats,
+      bf16=args.bf16,
+    )
   elif args.what == "profile":
     for m in args.models:
       config.render_config(m, args.preset)
     from kpnerf_jax.bench import bench_profile
-    results = {m: bench_profile(args.preset, m, bf16=args.bf16, steps=args.steps,
-                                out_dir=None if args.trace_dir is None else str(pathlib.Path(args.trace_dir) / m))
-               for m in args.models}
+
+    results = {
+      m: bench_profile(
+        args.preset,
+        m,
+        bf16=args.bf16,
+        steps=args.steps,
+        out_dir=None if args.trace_dir is None else str(pathlib.Path(args.trace_dir) / m),
+      )
+      for m in args.models
+    }
   elif args.what == "precision":
     from kpnerf_jax.bench import bench_precision
+
     results = bench_precision(size=args.sizes[0], steps=args.steps)
   elif args.what == "sim":
-    results = bench_sim(batches=tuple(args.batch), render_batches=tuple(args.render_batch),
-                        sizes=tuple(args.sizes), steps=args.steps, repeats=args.repeats)
+    results = bench_sim(
+      batches=tuple(args.batch),
+      render_batches=tuple(args.render_batch),
+      sizes=tuple(args.sizes),
+      steps=args.steps,
+      repeats=args.repeats,
+    )
   else:
     for m in args.models:
       config.render_config(m, args.preset)  # validates model and preset names
-    results = bench_render(args.preset, models=tuple(args.models), steps=args.steps, repeats=args.repeats)
+    results = bench_render(
+      args.preset, models=tuple(args.models), steps=args.steps, repeats=args.repeats
+    )
   if args.out:
     write_json(pathlib.Path(args.out), results)
     print(f"wrote {args.out}")
@@ -119,8 +178,11 @@ def cmd_train_render(args) -> int:
   from kpnerf_jax.train.render import train_render
 
   over = render_overrides(args, args.steps) | dict(
-      frames_per_step=args.frames, rays_per_frame=args.rays, fixed_ray_fraction=args.fixed_ray_fraction,
-      keypoint_separation=args.keypoint_separation)
+    frames_per_step=args.frames,
+    rays_per_frame=args.rays,
+    fixed_ray_fraction=args.fixed_ray_fraction,
+    keypoint_separation=args.keypoint_separation,
+  )
   over = {k: v for k, v in over.items() if v is not None}
   if args.distributed:  # several hosts: coordinator and process ids from the environment
     import jax
@@ -132,9 +194,11 @@ def cmd_train_render(args) -> int:
     raise KpnerfError(f"--env {args.env} but {args.data} holds the {ds.meta['config']['env']} task")
   out = pathlib.Path(args.out or f"runs/{ds.meta['config']['env']}_{args.model}_{args.preset}")
   row = train_render(cfg, args.data, out, resume=args.resume, progress=not args.quiet)
-  print(f"trained {out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.5f}, "
-        f"train PSNR {row.get('train/psnr', float('nan')):.2f} dB, "
-        f"{row.get('perf/rays_per_s', 0):,.0f} rays/s")
+  print(
+    f"trained {out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.5f}, "
+    f"train PSNR {row.get('train/psnr', float('nan')):.2f} dB, "
+    f"{row.get('perf/rays_per_s', 0):,.0f} rays/s"
+  )
   return 0
 
 
@@ -143,16 +207,21 @@ def cmd_eval_render(args) -> int:
 
   out = pathlib.Path(args.out or pathlib.Path(args.run) / f"eval_{args.split}.json")
   grid = out.with_suffix(".png")
-  res = evaluate_render(args.run, args.data, args.split, max_frames=args.max_frames, grid=grid,
-                        progress=not args.quiet)
+  res = evaluate_render(
+    args.run, args.data, args.split, max_frames=args.max_frames, grid=grid, progress=not args.quiet
+  )
   write_json(out, res)
-  line = (f"{res['task']} {res['model']} ({res['frames']} {args.split} frames): PSNR {res['psnr']:.2f} dB, "
-          f"MSE {res['mse']:.4f}, SSIM {res['ssim']:.3f}; object pixels PSNR {res['object_psnr']:.2f} dB; "
-          f"static-scene floor {res['static_floor_psnr']:.2f} dB")
+  line = (
+    f"{res['task']} {res['model']} ({res['frames']} {args.split} frames): PSNR {res['psnr']:.2f} dB, "
+    f"MSE {res['mse']:.4f}, SSIM {res['ssim']:.3f}; object pixels PSNR {res['object_psnr']:.2f} dB; "
+    f"static-scene floor {res['static_floor_psnr']:.2f} dB"
+  )
   if "keypoint_binding" in res:
     kb = res["keypoint_binding"]
-    line += (f"; keypoints follow {', '.join(kb['bodies_followed']) or 'nothing'}"
-             f" ({kb['collapsed']} of {len(kb['keypoints'])} collapsed)")
+    line += (
+      f"; keypoints follow {', '.join(kb['bodies_followed']) or 'nothing'}"
+      f" ({kb['collapsed']} of {len(kb['keypoints'])} collapsed)"
+    )
   print(line)
   print(f"wrote {out} and {grid}")
   return 0
@@ -169,7 +238,9 @@ def cmd_encode(args) -> int:
   enc = encode_dataset(args.run, args.data, batch=args.batch, progress=not args.quiet)
   save_encoding(out, enc)
   m = enc["meta"]
-  print(f"wrote {out}: {len(enc['z'])} frames of {m['env']} as {m['model']} representations (dim {m['dim']})")
+  print(
+    f"wrote {out}: {len(enc['z'])} frames of {m['env']} as {m['model']} representations (dim {m['dim']})"
+  )
   return 0
 
 
@@ -187,13 +258,31 @@ def cmd_train_dyn(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.train.dynamics import best_step, train_dyn
 
-  cfg = config.dyn_config(args.preset, steps=args.steps, horizon=args.horizon, batch=args.batch,
-                          width=args.width, depth=args.depth, lr=args.lr, seed=args.seed, select=args.select)
-  row = train_dyn(cfg, args.run, args.data, args.out, resume=args.resume, progress=not args.quiet,
-                  encoding=args.encoding)
-  print(f"trained {args.out}: step {row.get('step')}, eq. (8) loss {row.get('train/loss', float('nan')):.4f} "
-        f"(val {row.get('val/loss', float('nan')):.4f}, H={cfg.horizon}), "
-        f"{row.get('perf/windows_per_s', 0):,.0f} windows/s")
+  cfg = config.dyn_config(
+    args.preset,
+    steps=args.steps,
+    horizon=args.horizon,
+    batch=args.batch,
+    width=args.width,
+    depth=args.depth,
+    lr=args.lr,
+    seed=args.seed,
+    select=args.select,
+  )
+  row = train_dyn(
+    cfg,
+    args.run,
+    args.data,
+    args.out,
+    resume=args.resume,
+    progress=not args.quiet,
+    encoding=args.encoding,
+  )
+  print(
+    f"trained {args.out}: step {row.get('step')}, eq. (8) loss {row.get('train/loss', float('nan')):.4f} "
+    f"(val {row.get('val/loss', float('nan')):.4f}, H={cfg.horizon}), "
+    f"{row.get('perf/windows_per_s', 0):,.0f} windows/s"
+  )
   if cfg.select == "best_val":
     _print_selected(args.out, best_step(args.out), ".4f")
   return 0
@@ -204,14 +293,24 @@ def cmd_eval_video(args) -> int:
 
   out = pathlib.Path(args.out or pathlib.Path(args.dyn) / f"video_{args.split}.json")
   strip = out.with_suffix(".png")
-  res = evaluate_video(args.run, args.dyn, args.data, horizon=args.horizon, split=args.split,
-                       max_episodes=args.max_episodes, strip=strip, progress=not args.quiet)
+  res = evaluate_video(
+    args.run,
+    args.dyn,
+    args.data,
+    horizon=args.horizon,
+    split=args.split,
+    max_episodes=args.max_episodes,
+    strip=strip,
+    progress=not args.quiet,
+  )
   write_json(out, res)
   ps = res["per_step"]
-  print(f"{res['task']} {res['model']} ({res['episodes']} {args.split} episodes, {res['horizon']} steps): "
-        f"predicted PSNR {ps['pred_psnr'][1]:.2f} dB at t+1 -> {ps['pred_psnr'][-1]:.2f} dB at t+{res['horizon']} "
-        f"(mean {res['mean_pred_psnr']:.2f}; encoded truth {res['mean_encoded_psnr']:.2f}, "
-        f"no-motion hold {res['mean_hold_psnr']:.2f})")
+  print(
+    f"{res['task']} {res['model']} ({res['episodes']} {args.split} episodes, {res['horizon']} steps): "
+    f"predicted PSNR {ps['pred_psnr'][1]:.2f} dB at t+1 -> {ps['pred_psnr'][-1]:.2f} dB at t+{res['horizon']} "
+    f"(mean {res['mean_pred_psnr']:.2f}; encoded truth {res['mean_encoded_psnr']:.2f}, "
+    f"no-motion hold {res['mean_hold_psnr']:.2f})"
+  )
   print(f"wrote {out} and {strip}")
   return 0
 
@@ -220,13 +319,21 @@ def cmd_train_vae(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.train.vae import best_step, train_vae
 
-  cfg = config.vae_config(args.preset, steps=args.steps, latent=args.latent, batch=args.batch, seed=args.seed,
-                          select=args.select)
+  cfg = config.vae_config(
+    args.preset,
+    steps=args.steps,
+    latent=args.latent,
+    batch=args.batch,
+    seed=args.seed,
+    select=args.select,
+  )
   row = train_vae(cfg, args.data, args.out, resume=args.resume, progress=not args.quiet)
-  print(f"trained {args.out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.1f} "
-        f"(val {row.get('val/loss', float('nan')):.1f}), "
-        f"reconstruction MSE {row.get('train/recon_mse', float('nan')):.5f}, "
-        f"{row.get('perf/images_per_s', 0):,.0f} images/s")
+  print(
+    f"trained {args.out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.1f} "
+    f"(val {row.get('val/loss', float('nan')):.1f}), "
+    f"reconstruction MSE {row.get('train/recon_mse', float('nan')):.5f}, "
+    f"{row.get('perf/images_per_s', 0):,.0f} images/s"
+  )
   if cfg.select == "best_val":
     _print_selected(args.out, best_step(args.out), ".1f")
   return 0
@@ -237,25 +344,43 @@ def cmd_eval_mpc(args) -> int:
   from kpnerf_jax.control.mpc import ORACLES, evaluate_mpc
 
   oracle = args.method in ORACLES  # the oracles have their own (smaller) sample budget
-  cfg = config.mpc_config(args.preset, trials=args.trials, steps=args.steps, seed=args.seed,
-                          cem_population=None if oracle else args.population,
-                          cem_iterations=None if oracle else args.iterations,
-                          oracle_population=args.population if oracle else None,
-                          oracle_iterations=args.iterations if oracle else None,
-                          cem_horizon=args.horizon, cem_cost=args.cost, goal_hand=args.goal_hand,
-                          oracle_bodies=args.oracle_bodies)
+  cfg = config.mpc_config(
+    args.preset,
+    trials=args.trials,
+    steps=args.steps,
+    seed=args.seed,
+    cem_population=None if oracle else args.population,
+    cem_iterations=None if oracle else args.iterations,
+    oracle_population=args.population if oracle else None,
+    oracle_iterations=args.iterations if oracle else None,
+    cem_horizon=args.horizon,
+    cem_cost=args.cost,
+    goal_hand=args.goal_hand,
+    oracle_bodies=args.oracle_bodies,
+  )
   out = pathlib.Path(args.out)
-  res = evaluate_mpc(args.env, args.method, cfg, args.data, run=args.run, dyn=args.dyn,
-                     gif=None if args.no_gif else out.with_suffix(".gif"))
+  res = evaluate_mpc(
+    args.env,
+    args.method,
+    cfg,
+    args.data,
+    run=args.run,
+    dyn=args.dyn,
+    gif=None if args.no_gif else out.with_suffix(".gif"),
+  )
   res["config"] = config.to_dict(cfg)
   write_json(out, res)
-  line = (f"{args.env} {args.method}: success {100 * res['success_rate']:.0f}% of {res['trials']} trials "
-          f"(95% CI {100 * res['success_ci95'][0]:.0f}-{100 * res['success_ci95'][1]:.0f}%)")
+  line = (
+    f"{args.env} {args.method}: success {100 * res['success_rate']:.0f}% of {res['trials']} trials "
+    f"(95% CI {100 * res['success_ci95'][0]:.0f}-{100 * res['success_ci95'][1]:.0f}%)"
+  )
   if "success_rate_strict" in res:
     line += f", {100 * res['success_rate_strict']:.0f}% within 5 cm"
-  line += (f"; final error {res['final_error_mean']:.3f} {res['error_unit'].split()[0]} (from "
-           f"{res['initial_error_mean']:.3f}); {1000 * res['s_per_control_step']:.1f} ms per control step "
-           f"for all trials")
+  line += (
+    f"; final error {res['final_error_mean']:.3f} {res['error_unit'].split()[0]} (from "
+    f"{res['initial_error_mean']:.3f}); {1000 * res['s_per_control_step']:.1f} ms per control step "
+    f"for all trials"
+  )
   print(line)
   print(f"wrote {out}" + ("" if args.no_gif else f" and {out.with_suffix('.gif')}"))
   return 0
@@ -266,18 +391,36 @@ def cmd_reproduce(args) -> int:
 
   pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
   render = render_overrides(args, args.render_steps)
-  rep = Reproduction(args.out, args.preset, tasks=args.tasks, budget_s=args.budget_s, render_over=render,
-                     dyn_over=pick(steps=args.dyn_steps), vae_over=pick(steps=args.vae_steps),
-                     mpc_over=pick(trials=args.trials, steps=args.mpc_steps, cem_population=args.population,
-                                   goal_hand=args.goal_hand),
-                     data_over=pick(episodes=args.episodes), single_over=pick(episodes=args.single_episodes),
-                     max_eval_frames=args.max_eval_frames, video_episodes=args.video_episodes,
-                     horizon=args.horizon, models=args.models, methods=args.methods, progress=not args.quiet)
+  rep = Reproduction(
+    args.out,
+    args.preset,
+    tasks=args.tasks,
+    budget_s=args.budget_s,
+    render_over=render,
+    dyn_over=pick(steps=args.dyn_steps),
+    vae_over=pick(steps=args.vae_steps),
+    mpc_over=pick(
+      trials=args.trials,
+      steps=args.mpc_steps,
+      cem_population=args.population,
+      goal_hand=args.goal_hand,
+    ),
+    data_over=pick(episodes=args.episodes),
+    single_over=pick(episodes=args.single_episodes),
+    max_eval_frames=args.max_eval_frames,
+    video_episodes=args.video_episodes,
+    horizon=args.horizon,
+    models=args.models,
+    methods=args.methods,
+    progress=not args.quiet,
+  )
   status = rep.run(args.stages)
   if status["complete"]:
     print(f"reproduce: all stages done in {status['seconds']:.0f} s; results in {rep.results}")
   else:
-    print(f"reproduce: stopped before {status['stopped_before']} (budget); run the same command to go on")
+    print(
+      f"reproduce: stopped before {status['stopped_before']} (budget); run the same command to go on"
+    )
   return 0
 
 
@@ -285,25 +428,39 @@ def build_parser() -> argparse.ArgumentParser:
   p = _Parser(prog="kpnerf", description="Keypoint-conditioned NeRF, dynamics and MPC in JAX.")
   sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
 
-  d = sub.add_parser("data", help="generate a dataset of exploration rollouts",
-                     description="Batched MJX rollouts of the exploration policy, rendered from the "
-                     "fixed camera (and a moving camera for --views multi), written atomically.")
+  d = sub.add_parser(
+    "data",
+    help="generate a dataset of exploration rollouts",
+    description="Batched MJX rollouts of the exploration policy, rendered from the "
+    "fixed camera (and a moving camera for --views multi), written atomically.",
+  )
   d.add_argument("--env", default="block", help="task: block or door (default block)")
   d.add_argument("--preset", default="tiny", help="tiny (CPU, seconds) or paper (200x50, 128px)")
   d.add_argument("--views", default="multi", help="multi (fixed + moving camera) or single")
   d.add_argument("--episodes", type=int, help="number of episodes (default: the preset's)")
   d.add_argument("--steps", type=int, help="control steps per episode (default: the preset's)")
   d.add_argument("--size", type=int, help="image side in pixels, a multiple of 8 in [16, 512]")
-  d.add_argument("--seed", type=int, help="random seed (default 0 multi-view, 1 single-view); same seed, same bytes")
-  d.add_argument("--hide", nargs="+", metavar="GEOM",
-                 help="geoms drawn as absent while their bodies still act (an ablation; e.g. arm hand finger)")
+  d.add_argument(
+    "--seed",
+    type=int,
+    help="random seed (default 0 multi-view, 1 single-view); same seed, same bytes",
+  )
+  d.add_argument(
+    "--hide",
+    nargs="+",
+    metavar="GEOM",
+    help="geoms drawn as absent while their bodies still act (an ablation; e.g. arm hand finger)",
+  )
   d.add_argument("--out", help="output folder (default data/<env>_<preset>_<views>)")
   d.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
   d.add_argument("--quiet", action="store_true", help="no progress bar")
   d.set_defaults(fn=cmd_data)
 
-  s = sub.add_parser("show-data", help="write a PNG contact sheet of a dataset",
-                     description="Fixed and moving views across episodes of a dataset, as a PNG.")
+  s = sub.add_parser(
+    "show-data",
+    help="write a PNG contact sheet of a dataset",
+    description="Fixed and moving views across episodes of a dataset, as a PNG.",
+  )
   s.add_argument("dir", help="dataset folder")
   s.add_argument("--out", help="PNG path (default DIR/contact_sheet.png)")
   s.add_argument("--episodes", type=int, default=2, help="episodes to show (default 2)")
@@ -311,13 +468,20 @@ def build_parser() -> argparse.ArgumentParser:
   s.add_argument("--no-verify", action="store_true", help="skip the sha256 checks")
   s.set_defaults(fn=cmd_show_data)
 
-  t = sub.add_parser("train-render", help="train KP-NeRF or a baseline on a multi-view dataset",
-                     description="Fit a scene model (encoder + conditioned radiance field) with the "
-                     "L2 loss of eq. (5); orbax checkpoints, metrics.jsonl and config.json in --out.")
-  t.add_argument("--data", required=True, help="multi-view dataset folder (kpnerf data --views multi)")
+  t = sub.add_parser(
+    "train-render",
+    help="train KP-NeRF or a baseline on a multi-view dataset",
+    description="Fit a scene model (encoder + conditioned radiance field) with the "
+    "L2 loss of eq. (5); orbax checkpoints, metrics.jsonl and config.json in --out.",
+  )
+  t.add_argument(
+    "--data", required=True, help="multi-view dataset folder (kpnerf data --views multi)"
+  )
   t.add_argument("--env", help="task the dataset must hold (block or door; checked)")
   t.add_argument("--model", default="kpnerf", help="kpnerf | kpnerf_nolocal | nerf | nerf_lowdim")
-  t.add_argument("--preset", default="tiny", help="tiny (CPU) or paper (100,000 steps, 8x256 trunk)")
+  t.add_argument(
+    "--preset", default="tiny", help="tiny (CPU) or paper (100,000 steps, 8x256 trunk)"
+  )
   t.add_argument("--steps", type=int, help="training steps (default: the preset's)")
   t.add_argument("--frames", type=int, help="frames per step")
   t.add_argument("--rays", type=int, help="rays per frame")
@@ -325,16 +489,24 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
   add_render_options(t)
   t.add_argument("--out", help="run folder (default runs/<env>_<model>_<preset>)")
-  t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-  t.add_argument("--distributed", action="store_true",
-                 help="multi-host: call jax.distributed.initialize() first (every host runs the same "
-                 "command on the same dataset; the batch is sharded over all hosts' devices)")
+  t.add_argument(
+    "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
+  )
+  t.add_argument(
+    "--distributed",
+    action="store_true",
+    help="multi-host: call jax.distributed.initialize() first (every host runs the same "
+    "command on the same dataset; the batch is sharded over all hosts' devices)",
+  )
   t.add_argument("--quiet", action="store_true", help="no progress bar")
   t.set_defaults(fn=cmd_train_render)
 
-  e = sub.add_parser("eval-render", help="novel-view PSNR/MSE/SSIM and keypoint binding of a run",
-                     description="Render the moving-camera views of held-out episodes; write JSON and a "
-                     "Figure-3-style PNG grid beside it.")
+  e = sub.add_parser(
+    "eval-render",
+    help="novel-view PSNR/MSE/SSIM and keypoint binding of a run",
+    description="Render the moving-camera views of held-out episodes; write JSON and a "
+    "Figure-3-style PNG grid beside it.",
+  )
   e.add_argument("--run", required=True, help="train-render run folder")
   e.add_argument("--data", required=True, help="multi-view dataset folder")
   e.add_argument("--split", default="test", help="train | val | test (default test)")
@@ -343,11 +515,14 @@ def build_parser() -> argparse.ArgumentParser:
   e.add_argument("--quiet", action="store_true", help="no progress bar")
   e.set_defaults(fn=cmd_eval_render)
 
-  c = sub.add_parser("encode", help="the representation of every fixed-camera frame of a dataset",
-                     description="Run a train-render run's encoder over every fixed-camera frame of a "
-                     "dataset (single- or multi-view): keypoints for kpnerf/kpnerf_nolocal, the "
-                     "embedding for nerf/nerf_lowdim. Writes an .npz with z, actions, episodes and the "
-                     "ground truth.")
+  c = sub.add_parser(
+    "encode",
+    help="the representation of every fixed-camera frame of a dataset",
+    description="Run a train-render run's encoder over every fixed-camera frame of a "
+    "dataset (single- or multi-view): keypoints for kpnerf/kpnerf_nolocal, the "
+    "embedding for nerf/nerf_lowdim. Writes an .npz with z, actions, episodes and the "
+    "ground truth.",
+  )
   c.add_argument("--run", required=True, help="train-render run folder")
   c.add_argument("--data", required=True, help="dataset folder (kpnerf data --views single, say)")
   c.add_argument("--out", required=True, help="output .npz path")
@@ -356,13 +531,18 @@ def build_parser() -> argparse.ArgumentParser:
   c.add_argument("--quiet", action="store_true", help="no progress bar")
   c.set_defaults(fn=cmd_encode)
 
-  y = sub.add_parser("train-dyn", help="train the keypoint (or embedding) dynamics model F_dyn",
-                     description="Encode DATA with RUN's encoder (kept in OUT/encoded.npz), then fit "
-                     "F_dyn(z_t, a_t) -> z_{t+1} with the H-step loss of eq. (8). Checkpoints, "
-                     "metrics.jsonl and config.json in OUT; --resume continues exactly.")
+  y = sub.add_parser(
+    "train-dyn",
+    help="train the keypoint (or embedding) dynamics model F_dyn",
+    description="Encode DATA with RUN's encoder (kept in OUT/encoded.npz), then fit "
+    "F_dyn(z_t, a_t) -> z_{t+1} with the H-step loss of eq. (8). Checkpoints, "
+    "metrics.jsonl and config.json in OUT; --resume continues exactly.",
+  )
   y.add_argument("--run", help="train-render or train-vae run folder (its encoder defines z)")
   y.add_argument("--data", help="dataset to learn from (the single-view one, paper Sec. III-B)")
-  y.add_argument("--preset", default="tiny", help="tiny (CPU) or paper (4x512 MLP, H=10, 20,000 steps)")
+  y.add_argument(
+    "--preset", default="tiny", help="tiny (CPU) or paper (4x512 MLP, H=10, 20,000 steps)"
+  )
   y.add_argument("--out", required=True, help="run folder")
   y.add_argument("--encoding", help="use this kpnerf encode .npz instead of encoding DATA with RUN")
   y.add_argument("--steps", type=int, help="training steps (default: the preset's)")
@@ -372,120 +552,195 @@ def build_parser() -> argparse.ArgumentParser:
   y.add_argument("--depth", type=int, help="hidden layers")
   y.add_argument("--lr", type=float, help="peak learning rate")
   y.add_argument("--seed", type=int, help="random seed")
-  y.add_argument("--select", choices=["best_val", "last"],
-                 help="parameters that eval-video and eval-mpc use: lowest validation loss (default) or last")
-  y.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+  y.add_argument(
+    "--select",
+    choices=["best_val", "last"],
+    help="parameters that eval-video and eval-mpc use: lowest validation loss (default) or last",
+  )
+  y.add_argument(
+    "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
+  )
   y.add_argument("--quiet", action="store_true", help="no progress bar")
   y.set_defaults(fn=cmd_train_dyn)
 
-  v = sub.add_parser("eval-video", help="action-conditioned video prediction PSNR per step (Fig. 4)",
-                     description="From the first frame of each held-out episode, roll the dynamics with "
-                     "the recorded actions, render every predicted step from the fixed and that "
-                     "step's moving camera, and report PSNR per step against the true frames (with "
-                     "the encoded-truth ceiling and the no-motion floor). A Figure-5 strip goes beside.")
+  v = sub.add_parser(
+    "eval-video",
+    help="action-conditioned video prediction PSNR per step (Fig. 4)",
+    description="From the first frame of each held-out episode, roll the dynamics with "
+    "the recorded actions, render every predicted step from the fixed and that "
+    "step's moving camera, and report PSNR per step against the true frames (with "
+    "the encoded-truth ceiling and the no-motion floor). A Figure-5 strip goes beside.",
+  )
   v.add_argument("--run", required=True, help="train-render run folder")
   v.add_argument("--dyn", required=True, help="train-dyn run folder")
   v.add_argument("--data", required=True, help="multi-view dataset folder")
   v.add_argument("--horizon", type=int, default=20, help="prediction steps (default 20)")
   v.add_argument("--split", default="test", help="train | val | test (default test)")
   v.add_argument("--max-episodes", type=int, help="evaluate at most this many episodes")
-  v.add_argument("--out", help="JSON path (default DYN/video_<split>.json); the strip goes beside it")
+  v.add_argument(
+    "--out", help="JSON path (default DYN/video_<split>.json); the strip goes beside it"
+  )
   v.add_argument("--quiet", action="store_true", help="no progress bar")
   v.set_defaults(fn=cmd_eval_video)
 
-  a = sub.add_parser("train-vae", help="train the 2-D VAE baseline on fixed-camera frames",
-                      description="A variational autoencoder of a dataset's fixed-camera images (the "
-                      "paper's 2-D baseline); its mean latent is the representation for train-dyn and "
-                      "eval-mpc --method vae.")
+  a = sub.add_parser(
+    "train-vae",
+    help="train the 2-D VAE baseline on fixed-camera frames",
+    description="A variational autoencoder of a dataset's fixed-camera images (the "
+    "paper's 2-D baseline); its mean latent is the representation for train-dyn and "
+    "eval-mpc --method vae.",
+  )
   a.add_argument("--data", required=True, help="dataset folder (the single-view one, say)")
   a.add_argument("--out", required=True, help="run folder")
   a.add_argument("--preset", default="tiny", help="tiny (CPU) or paper")
   a.add_argument("--steps", type=int, help="training steps (default: the preset's)")
-  a.add_argument("--latent", type=int, help="latent size (default 18, as many numbers as 6 keypoints)")
+  a.add_argument(
+    "--latent", type=int, help="latent size (default 18, as many numbers as 6 keypoints)"
+  )
   a.add_argument("--batch", type=int, help="images per step")
   a.add_argument("--seed", type=int, help="random seed")
-  a.add_argument("--select", choices=["best_val", "last"],
-                 help="parameters used from here on: the lowest validation loss (default) or the last step")
-  a.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+  a.add_argument(
+    "--select",
+    choices=["best_val", "last"],
+    help="parameters used from here on: the lowest validation loss (default) or the last step",
+  )
+  a.add_argument(
+    "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
+  )
   a.add_argument("--quiet", action="store_true", help="no progress bar")
   a.set_defaults(fn=cmd_train_vae)
 
-  m = sub.add_parser("eval-mpc", help="image-goal MPC with CEM: success rates over batched trials (Fig. 7)",
-                     description="Closed-loop trials, all under one vmap: a random start and goal, the goal "
-                     "image's representation as target, each step render -> encode -> CEM on the learned "
-                     "dynamics with the cost of eq. (9) -> the first action in MJX. Writes JSON and a "
-                     "Figure-6 rollout GIF beside it.")
+  m = sub.add_parser(
+    "eval-mpc",
+    help="image-goal MPC with CEM: success rates over batched trials (Fig. 7)",
+    description="Closed-loop trials, all under one vmap: a random start and goal, the goal "
+    "image's representation as target, each step render -> encode -> CEM on the learned "
+    "dynamics with the cost of eq. (9) -> the first action in MJX. Writes JSON and a "
+    "Figure-6 rollout GIF beside it.",
+  )
   m.add_argument("--env", default="block", help="task: block or door")
-  m.add_argument("--method", default="kpnerf",
-                 help="kpnerf | nerf | vae | oracle | random | oracle_keypoints (CEM on MJX with eq. (9) on "
-                      "the true positions of the hand and objects: perfect keypoints under the image-goal protocol)")
+  m.add_argument(
+    "--method",
+    default="kpnerf",
+    help="kpnerf | nerf | vae | oracle | random | oracle_keypoints (CEM on MJX with eq. (9) on "
+    "the true positions of the hand and objects: perfect keypoints under the image-goal protocol)",
+  )
   m.add_argument("--run", help="train-render run (kpnerf, nerf) or train-vae run (vae)")
   m.add_argument("--dyn", help="train-dyn run on that run's representation")
-  m.add_argument("--data", required=True, help="a dataset of the task (sets image size and renderer)")
+  m.add_argument(
+    "--data", required=True, help="a dataset of the task (sets image size and renderer)"
+  )
   m.add_argument("--preset", default="tiny", help="tiny (4 trials x 10 steps) or paper (100 x 40)")
   m.add_argument("--trials", type=int, help="trials, all batched (default: the preset's)")
   m.add_argument("--steps", type=int, help="control steps per trial")
   m.add_argument("--seed", type=int, help="random seed; same seed, same result")
-  m.add_argument("--population", type=int, help="CEM population (for the oracles: their own, default 16/64)")
+  m.add_argument(
+    "--population", type=int, help="CEM population (for the oracles: their own, default 16/64)"
+  )
   m.add_argument("--iterations", type=int, help="CEM iterations (for the oracles: their own)")
   m.add_argument("--horizon", type=int, help="CEM planning horizon")
   m.add_argument("--cost", help="eq. (9) summed over the horizon (sum) or at its end (final)")
-  m.add_argument("--goal-hand", help="the hand in the goal image: home (default) or push_end (where a "
-                 "successful push leaves it)")
-  m.add_argument("--oracle-bodies", choices=list(ORACLE_BODIES),
-                 help="oracle_keypoints: its perfect keypoints on all tracked bodies (default: the hand and "
-                 "every object) or on the objects alone (keypoints that lost the hand)")
+  m.add_argument(
+    "--goal-hand",
+    help="the hand in the goal image: home (default) or push_end (where a "
+    "successful push leaves it)",
+  )
+  m.add_argument(
+    "--oracle-bodies",
+    choices=list(ORACLE_BODIES),
+    help="oracle_keypoints: its perfect keypoints on all tracked bodies (default: the hand and "
+    "every object) or on the objects alone (keypoints that lost the hand)",
+  )
   m.add_argument("--out", required=True, help="JSON path; the GIF goes beside it")
   m.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
   m.set_defaults(fn=cmd_eval_mpc)
 
-  r = sub.add_parser("reproduce", help="the paper's experiments in resumable stages (Table I, Figs. 4 and 7)",
-                     description="Stages data, table1, figure4, figure7 into OUT (data/, runs/, results/). "
-                     "Finished pieces are skipped and half-trained runs resume, so the same command "
-                     "continues an interrupted reproduction; --budget-s stops before new work.")
+  r = sub.add_parser(
+    "reproduce",
+    help="the paper's experiments in resumable stages (Table I, Figs. 4 and 7)",
+    description="Stages data, table1, figure4, figure7 into OUT (data/, runs/, results/). "
+    "Finished pieces are skipped and half-trained runs resume, so the same command "
+    "continues an interrupted reproduction; --budget-s stops before new work.",
+  )
   r.add_argument("--preset", default="paper", help="paper (GPU) or tiny (CPU, minutes)")
   r.add_argument("--out", default="runs/reproduce", help="output folder (default runs/reproduce)")
-  r.add_argument("--stages", nargs="+", default=["data", "table1", "figure4", "figure7"], help="stages to run")
+  r.add_argument(
+    "--stages", nargs="+", default=["data", "table1", "figure4", "figure7"], help="stages to run"
+  )
   r.add_argument("--tasks", nargs="+", default=["block", "door"], help="tasks")
-  r.add_argument("--models", nargs="+", default=["nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf"],
-                 help="table1: the fields to train and evaluate")
-  r.add_argument("--methods", nargs="+", default=list(FIGURE7_METHODS),
-                 help="figure7: the MPC methods, in this order (oracle_keypoints too, if named)")
-  r.add_argument("--budget-s", type=float, help="start no new piece of work after this many seconds")
-  r.add_argument("--episodes", type=int, help="multi-view episodes per task (default: the preset's)")
-  r.add_argument("--single-episodes", type=int, help="single-view episodes per task (default: the preset's)")
-  r.add_argument("--render-steps", type=int, help="train-render steps per field (default: the preset's)")
+  r.add_argument(
+    "--models",
+    nargs="+",
+    default=["nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf"],
+    help="table1: the fields to train and evaluate",
+  )
+  r.add_argument(
+    "--methods",
+    nargs="+",
+    default=list(FIGURE7_METHODS),
+    help="figure7: the MPC methods, in this order (oracle_keypoints too, if named)",
+  )
+  r.add_argument(
+    "--budget-s", type=float, help="start no new piece of work after this many seconds"
+  )
+  r.add_argument(
+    "--episodes", type=int, help="multi-view episodes per task (default: the preset's)"
+  )
+  r.add_argument(
+    "--single-episodes", type=int, help="single-view episodes per task (default: the preset's)"
+  )
+  r.add_argument(
+    "--render-steps", type=int, help="train-render steps per field (default: the preset's)"
+  )
   add_render_options(r, prefix="train-render: ", seed=False)
-  r.add_argument("--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)")
+  r.add_argument(
+    "--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)"
+  )
   r.add_argument("--dyn-steps", type=int, help="train-dyn steps")
-  r.add_argument("--horizon", type=int, help="eval-video horizon (default 20, or what the episodes hold)")
+  r.add_argument(
+    "--horizon", type=int, help="eval-video horizon (default 20, or what the episodes hold)"
+  )
   r.add_argument("--video-episodes", type=int, help="eval-video test episodes (default all)")
   r.add_argument("--vae-steps", type=int, help="train-vae steps")
   r.add_argument("--trials", type=int, help="MPC trials per method and task")
   r.add_argument("--mpc-steps", type=int, help="MPC control steps per trial")
   r.add_argument("--population", type=int, help="CEM population of the learned methods")
-  r.add_argument("--goal-hand", help="figure7: the hand in the goal images, home (default) or push_end")
+  r.add_argument(
+    "--goal-hand", help="figure7: the hand in the goal images, home (default) or push_end"
+  )
   r.add_argument("--quiet", action="store_true", help="no progress bars")
   r.set_defaults(fn=cmd_reproduce)
 
-  b = sub.add_parser("bench", help="benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
-                     description="sim: batched env-steps/s and rendered frames/s; render: train-render "
-                     "rays/s, field evaluations/s and the fraction of the measured matmul rate "
-                     "(float32 and bfloat16), on the default JAX device; scaling: data-parallel "
-                     "train-render rays/s on the first n local devices, weak and strong scaling; "
-                     "precision: whether frames and physics change with the default matmul precision "
-                     "(TensorFloat32 on recent NVIDIA GPUs), with and without the geometry guard.")
-  b.add_argument("what", choices=["sim", "render", "scaling", "precision", "profile"],
-                 help="what to measure (scaling: train-render rays/s on 1, 2, 4, 8 local devices; "
-                      "precision: frames at default against highest matmul precision, at the first --sizes; "
-                      "profile: one train-render step's device time by kind of work, from a jax.profiler trace)")
+  b = sub.add_parser(
+    "bench",
+    help="benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
+    description="sim: batched env-steps/s and rendered frames/s; render: train-render "
+    "rays/s, field evaluations/s and the fraction of the measured matmul rate "
+    "(float32 and bfloat16), on the default JAX device; scaling: data-parallel "
+    "train-render rays/s on the first n local devices, weak and strong scaling; "
+    "precision: whether frames and physics change with the default matmul precision "
+    "(TensorFloat32 on recent NVIDIA GPUs), with and without the geometry guard.",
+  )
+  b.add_argument(
+    "what",
+    choices=["sim", "render", "scaling", "precision", "profile"],
+    help="what to measure (scaling: train-render rays/s on 1, 2, 4, 8 local devices; "
+    "precision: frames at default against highest matmul precision, at the first --sizes; "
+    "profile: one train-render step's device time by kind of work, from a jax.profiler trace)",
+  )
   b.add_argument("--trace-dir", help="profile: keep the raw trace and the optimised HLO here")
-  b.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts")
-  b.add_argument("--bf16", action="store_true", help="scaling, profile: bfloat16 matmuls in the field")
+  b.add_argument(
+    "--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts"
+  )
+  b.add_argument(
+    "--bf16", action="store_true", help="scaling, profile: bfloat16 matmuls in the field"
+  )
   b.add_argument("--preset", default="tiny", help="render: the train-render preset to time")
   b.add_argument("--models", nargs="+", default=["kpnerf", "nerf"], help="render: fields to time")
   b.add_argument("--batch", type=int, nargs="+", default=[1, 16, 64], help="scenes stepped at once")
-  b.add_argument("--render-batch", type=int, nargs="+", default=[1, 16], help="frames rendered at once")
+  b.add_argument(
+    "--render-batch", type=int, nargs="+", default=[1, 16], help="frames rendered at once"
+  )
   b.add_argument("--sizes", type=int, nargs="+", default=[64, 128], help="image sizes")
   b.add_argument("--steps", type=int, default=20, help="control steps per timed call")
   b.add_argument("--repeats", type=int, default=3, help="timed calls (best is kept)")

@@ -97,9 +97,9 @@ class DataConfig:
 
 
 DATA_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(episodes=6, steps=12, size=32),
-    # 200 x 50 = 10,000 multi-view pairs (Sec. III-A); single-view: 1,000 x 50 = 50,000 frames.
-    "paper": dict(episodes=200, steps=50, size=128, render=RenderConfig(chunk=256)),
+  "tiny": dict(episodes=6, steps=12, size=32),
+  # 200 x 50 = 10,000 multi-view pairs (Sec. III-A); single-view: 1,000 x 50 = 50,000 frames.
+  "paper": dict(episodes=200, steps=50, size=128, render=RenderConfig(chunk=256)),
 }
 PAPER_SINGLE_VIEW_EPISODES = 1000
 
@@ -133,7 +133,9 @@ def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
   if cfg.warmup < 0:  # every trained config has one
     raise KpnerfError(f"--warmup must be non-negative, got {cfg.warmup}")
   if cfg.ckpt_every % cfg.log_every:
-    raise KpnerfError(f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})")
+    raise KpnerfError(
+      f"ckpt_every ({cfg.ckpt_every}) must be a multiple of log_every ({cfg.log_every})"
+    )
   _check_seed(cfg.seed)
 
 
@@ -161,12 +163,18 @@ def env_config(task: str, preset: str = "tiny", **overrides: Any) -> EnvConfig:
   cfg = EnvConfig(task=task)
   if task == "door":
     # The hand stays in front of the door frame (y = 0.16) and above the door's bottom edge.
-    cfg = dataclasses.replace(cfg, hand_high=(0.25, 0.1, 0.25), hand_low=(-0.25, -0.25, 0.03),
-                              hand_init_high=(0.2, 0.1, 0.2))
+    cfg = dataclasses.replace(
+      cfg,
+      hand_high=(0.25, 0.1, 0.25),
+      hand_low=(-0.25, -0.25, 0.03),
+      hand_init_high=(0.2, 0.1, 0.2),
+    )
   return replace(cfg, **overrides)
 
 
-def data_config(env: str, preset: str = "tiny", views: str = "multi", **overrides: Any) -> DataConfig:
+def data_config(
+  env: str, preset: str = "tiny", views: str = "multi", **overrides: Any
+) -> DataConfig:
   """The dataset config of `preset`, with overrides; validated."""
   check_task(env)
   _check_preset(preset)
@@ -186,7 +194,8 @@ def data_config(env: str, preset: str = "tiny", views: str = "multi", **override
       raise KpnerfError(f"--{name} must be positive, got {getattr(cfg, name)}")
   if not (MIN_SIZE <= cfg.size <= MAX_SIZE) or cfg.size % 8:
     raise KpnerfError(
-        f"unsupported image size {cfg.size}; use a multiple of 8 from {MIN_SIZE} to {MAX_SIZE}")
+      f"unsupported image size {cfg.size}; use a multiple of 8 from {MIN_SIZE} to {MAX_SIZE}"
+    )
   _check_seed(cfg.seed)
   if cfg.render.chunk <= 0:
     raise KpnerfError(f"render chunk must be positive, got {cfg.render.chunk}")
@@ -201,7 +210,9 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 def differences(a: Any, b: Any, prefix: str = "") -> list[str]:
   """The dotted paths (`field.bf16`) at which two nested dicts, such as saved configs, differ."""
   if isinstance(a, dict) and isinstance(b, dict):
-    return [d for k in sorted(set(a) | set(b)) for d in differences(a.get(k), b.get(k), f"{prefix}{k}.")]
+    return [
+      d for k in sorted(set(a) | set(b)) for d in differences(a.get(k), b.get(k), f"{prefix}{k}.")
+    ]
   return [] if a == b else [prefix[:-1]]
 
 
@@ -209,6 +220,7 @@ def fill_defaults(cls: type, saved: dict[str, Any]) -> dict[str, Any]:
   """A saved `to_dict` output (as read back from JSON) with the fields it lacks, nested configs
   included, at `cls`'s defaults: a config saved before those fields existed. Keys `cls` no longer
   has are kept, so they still differ from a fresh config."""
+
   def fill(s: Any, d: Any) -> Any:
     if isinstance(s, dict) and isinstance(d, dict):
       return {**d, **{k: fill(v, d.get(k)) for k, v in s.items()}}
@@ -274,11 +286,21 @@ class RenderTrainConfig:
 
 
 RENDER_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(),
-    "paper": dict(steps=100_000, frames_per_step=32, rays_per_frame=128, lr=5e-4, encoder_lr=5e-4,
-                  warmup=2000, log_every=500, ckpt_every=5000, eval_chunk=16384,
-                  field=FieldConfig(width=256, depth=8, pos_freqs=10, kp_freqs=6, view_freqs=4,
-                                    n_samples=64, n_fine=64)),
+  "tiny": dict(),
+  "paper": dict(
+    steps=100_000,
+    frames_per_step=32,
+    rays_per_frame=128,
+    lr=5e-4,
+    encoder_lr=5e-4,
+    warmup=2000,
+    log_every=500,
+    ckpt_every=5000,
+    eval_chunk=16384,
+    field=FieldConfig(
+      width=256, depth=8, pos_freqs=10, kp_freqs=6, view_freqs=4, n_samples=64, n_fine=64
+    ),
+  ),
 }
 
 
@@ -300,7 +322,9 @@ def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
   18 for the paper's k = 6), so a k given to every model sets it to 3k unless it is set itself."""
   from kpnerf_jax.models.scene import KEYPOINT_MODELS
 
-  out = {k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_SETTINGS}
+  out = {
+    k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_SETTINGS
+  }
   k = overrides.get("field_num_keypoints")
   if model == "nerf_lowdim" and _is_keypoint_count(k):
     out.setdefault("field_lowdim_embed", 3 * k)
@@ -327,12 +351,16 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
   if model not in MODELS:
     raise KpnerfError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
   base = RenderTrainConfig(**RENDER_PRESETS[preset])
-  field_over = {k[len("field_"):]: overrides.pop(k) for k in list(overrides) if k.startswith("field_")}
+  field_over = {
+    k[len("field_") :]: overrides.pop(k) for k in list(overrides) if k.startswith("field_")
+  }
   k = field_over.get("num_keypoints")
   if k is not None:
     if model not in KEYPOINT_MODELS:
-      raise KpnerfError(f"--num-keypoints counts keypoints; model {model} has none "
-                        f"(keypoint models: {', '.join(KEYPOINT_MODELS)})")
+      raise KpnerfError(
+        f"--num-keypoints counts keypoints; model {model} has none "
+        f"(keypoint models: {', '.join(KEYPOINT_MODELS)})"
+      )
     if not _is_keypoint_count(k):
       raise KpnerfError(f"--num-keypoints must be a positive integer, got {k!r}")
   cfg = replace(base, **overrides)
@@ -343,17 +371,25 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
       raise KpnerfError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(cfg, name)}")
   f = cfg.field
   if len(f.encoder_features) != len(f.encoder_strides) or not f.encoder_features:
-    raise KpnerfError(f"the encoder needs one stride per conv layer: features {f.encoder_features}, "
-                      f"strides {f.encoder_strides}")
+    raise KpnerfError(
+      f"the encoder needs one stride per conv layer: features {f.encoder_features}, "
+      f"strides {f.encoder_strides}"
+    )
   for name in KEYPOINT_LOSSES:
     if not getattr(cfg, name) >= 0.0:
-      raise KpnerfError(f"--{name.replace('_', '-')} must be non-negative, got {getattr(cfg, name)}")
+      raise KpnerfError(
+        f"--{name.replace('_', '-')} must be non-negative, got {getattr(cfg, name)}"
+      )
     if getattr(cfg, name) and model not in KEYPOINT_MODELS:
-      raise KpnerfError(f"--{name.replace('_', '-')} acts on keypoints; model {model} has none "
-                        f"(keypoint models: {', '.join(KEYPOINT_MODELS)})")
+      raise KpnerfError(
+        f"--{name.replace('_', '-')} acts on keypoints; model {model} has none "
+        f"(keypoint models: {', '.join(KEYPOINT_MODELS)})"
+      )
   if cfg.change_reference not in CHANGE_REFERENCES:
-    raise KpnerfError(f"unknown --change-reference {cfg.change_reference!r}; "
-                      f"choose {' or '.join(CHANGE_REFERENCES)}")
+    raise KpnerfError(
+      f"unknown --change-reference {cfg.change_reference!r}; "
+      f"choose {' or '.join(CHANGE_REFERENCES)}"
+    )
   return cfg
 
 
@@ -402,11 +438,21 @@ class DynConfig:
 
 
 DYN_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(),
-    # The paper's MLP (4 hidden layers of 512). H = 10: the planning horizon of the MPC preset, so
-    # the model is trained on rollouts as long as the ones the planner asks of it.
-    "paper": dict(width=512, depth=4, horizon=10, batch=512, steps=20_000, lr=1e-3, warmup=500,
-                  log_every=500, ckpt_every=5000, encode_batch=512),
+  "tiny": dict(),
+  # The paper's MLP (4 hidden layers of 512). H = 10: the planning horizon of the MPC preset, so
+  # the model is trained on rollouts as long as the ones the planner asks of it.
+  "paper": dict(
+    width=512,
+    depth=4,
+    horizon=10,
+    batch=512,
+    steps=20_000,
+    lr=1e-3,
+    warmup=500,
+    log_every=500,
+    ckpt_every=5000,
+    encode_batch=512,
+  ),
 }
 
 
@@ -439,8 +485,8 @@ class VAEConfig:
 
 
 VAE_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(),
-    "paper": dict(batch=64, steps=10_000, lr=5e-4, warmup=500, log_every=500, ckpt_every=5000),
+  "tiny": dict(),
+  "paper": dict(batch=64, steps=10_000, lr=5e-4, warmup=500, log_every=500, ckpt_every=5000),
 }
 
 
@@ -490,10 +536,15 @@ class MPCConfig:
 
 
 MPC_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(),
-    # Fig. 7: 100 trials x 40 control steps.
-    "paper": dict(trials=100, steps=40, oracle_population=64, oracle_iterations=3,
-                  cem=CEMConfig(population=256, elites=25, iterations=4, horizon=10)),
+  "tiny": dict(),
+  # Fig. 7: 100 trials x 40 control steps.
+  "paper": dict(
+    trials=100,
+    steps=40,
+    oracle_population=64,
+    oracle_iterations=3,
+    cem=CEMConfig(population=256, elites=25, iterations=4, horizon=10),
+  ),
 }
 MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random", "oracle_keypoints")
 # Figure 7: the paper's methods and our two bounds (not the oracle_keypoints diagnostic).
@@ -505,24 +556,35 @@ ORACLE_BODIES = ("all", "objects")  # MPCConfig.oracle_bodies
 def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
   _check_preset(preset)
   base = MPCConfig(**MPC_PRESETS[preset])
-  cem_over = {k[len("cem_"):]: overrides.pop(k) for k in list(overrides) if k.startswith("cem_")}
+  cem_over = {k[len("cem_") :]: overrides.pop(k) for k in list(overrides) if k.startswith("cem_")}
   cfg = replace(base, **overrides)
   cfg = dataclasses.replace(cfg, cem=replace(cfg.cem, **cem_over))
   c = cfg.cem
-  for name, v in (("trials", cfg.trials), ("steps", cfg.steps), ("population", c.population),
-                  ("elites", c.elites), ("iterations", c.iterations), ("horizon", c.horizon),
-                  ("oracle-population", cfg.oracle_population), ("oracle-iterations", cfg.oracle_iterations)):
+  for name, v in (
+    ("trials", cfg.trials),
+    ("steps", cfg.steps),
+    ("population", c.population),
+    ("elites", c.elites),
+    ("iterations", c.iterations),
+    ("horizon", c.horizon),
+    ("oracle-population", cfg.oracle_population),
+    ("oracle-iterations", cfg.oracle_iterations),
+  ):
     if v <= 0:
       raise KpnerfError(f"--{name} must be positive, got {v}")
   if c.elites > c.population or c.elites > cfg.oracle_population:
-    raise KpnerfError(f"the CEM's {c.elites} elites must not exceed the population ({c.population}; "
-                      f"oracle {cfg.oracle_population})")
+    raise KpnerfError(
+      f"the CEM's {c.elites} elites must not exceed the population ({c.population}; "
+      f"oracle {cfg.oracle_population})"
+    )
   if c.cost not in ("sum", "final"):
     raise KpnerfError(f"unknown CEM cost {c.cost!r}; choose sum or final")
   if cfg.goal_hand not in GOAL_HANDS:
     raise KpnerfError(f"unknown goal hand {cfg.goal_hand!r}; choose {' or '.join(GOAL_HANDS)}")
   if cfg.oracle_bodies not in ORACLE_BODIES:
-    raise KpnerfError(f"unknown --oracle-bodies {cfg.oracle_bodies!r}; choose {' or '.join(ORACLE_BODIES)}")
+    raise KpnerfError(
+      f"unknown --oracle-bodies {cfg.oracle_bodies!r}; choose {' or '.join(ORACLE_BODIES)}"
+    )
   if not c.low < c.high:
     raise KpnerfError(f"action bounds must satisfy low < high, got [{c.low}, {c.high}]")
   _check_seed(cfg.seed)

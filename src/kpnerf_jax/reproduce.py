@@ -28,12 +28,19 @@ from kpnerf_jax.errors import KpnerfError
 
 STAGES = ("data", "table1", "figure4", "figure7")
 MODELS = ("nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf")
-LABELS = {"nerf_lowdim": "NeRF low dim", "nerf": "NeRF", "kpnerf_nolocal": "KP-NeRF w/o local encoding",
-          "kpnerf": "KP-NeRF (ours)"}
+LABELS = {
+  "nerf_lowdim": "NeRF low dim",
+  "nerf": "NeRF",
+  "kpnerf_nolocal": "KP-NeRF w/o local encoding",
+  "kpnerf": "KP-NeRF (ours)",
+}
 # Table I of the paper: (PSNR, MSE) for block, door.
 PAPER_TABLE1 = {
-    "nerf_lowdim": ((18.30, 0.0154), (23.00, 0.0050)), "nerf": ((20.42, 0.0095), (23.19, 0.0050)),
-    "kpnerf_nolocal": ((12.86, 0.0524), (12.99, 0.0512)), "kpnerf": ((22.85, 0.0054), (23.65, 0.0045))}
+  "nerf_lowdim": ((18.30, 0.0154), (23.00, 0.0050)),
+  "nerf": ((20.42, 0.0095), (23.19, 0.0050)),
+  "kpnerf_nolocal": ((12.86, 0.0524), (12.99, 0.0512)),
+  "kpnerf": ((22.85, 0.0054), (23.65, 0.0045)),
+}
 VIDEO_REPS = ("kpnerf", "nerf")
 MPC_METHODS, FIGURE7_METHODS = config.MPC_METHODS, config.FIGURE7_METHODS
 
@@ -45,19 +52,31 @@ class OutOfBudget(Exception):
 def table1_markdown(rows: dict) -> str:
   """Table I in the paper's layout, ours beside the paper's, with the static-scene floor."""
   tasks = [t for t in ("block", "door") if t in rows]
-  head = "| | " + " | ".join(f"{t} PSNR | {t} MSE | {t} object PSNR | paper {t} PSNR | paper {t} MSE"
-                             for t in tasks) + " |"
+  head = (
+    "| | "
+    + " | ".join(
+      f"{t} PSNR | {t} MSE | {t} object PSNR | paper {t} PSNR | paper {t} MSE" for t in tasks
+    )
+    + " |"
+  )
   lines = [head, "|---" * (1 + 5 * len(tasks)) + "|"]
   for m in MODELS:
     cells = [LABELS[m]]
     for t in tasks:
       r = rows[t].get(m)
       p = PAPER_TABLE1[m][("block", "door").index(t)]
-      cells += ([f"{r['psnr']:.2f}", f"{r['mse']:.4f}", f"{r['object_psnr']:.2f}"] if r else ["-"] * 3)
+      cells += (
+        [f"{r['psnr']:.2f}", f"{r['mse']:.4f}", f"{r['object_psnr']:.2f}"] if r else ["-"] * 3
+      )
       cells += [f"{p[0]:.2f}", f"{p[1]:.4f}"]
     lines.append("| " + " | ".join(cells) + " |")
-  floors = [f"{t}: {next(iter(rows[t].values()))['static_floor_psnr']:.2f} dB" for t in tasks if rows[t]]
-  lines += ["", "Static-scene floor (the scene rendered with every moving body removed): " + ", ".join(floors)]
+  floors = [
+    f"{t}: {next(iter(rows[t].values()))['static_floor_psnr']:.2f} dB" for t in tasks if rows[t]
+  ]
+  lines += [
+    "",
+    "Static-scene floor (the scene rendered with every moving body removed): " + ", ".join(floors),
+  ]
   return "\n".join(lines) + "\n"
 
 
@@ -65,9 +84,14 @@ def figure4_curves(results: dict) -> dict:
   """figure4.json's results -> video_curves' lines: per task and representation, the predicted,
   encoded (ceiling) and hold (its own field rendering the first frame's z: the floor) PSNR per
   step."""
-  return {task: {f"{r} ({name})": v["per_step"][f"{key}_psnr"] for r, v in reps.items()
-                 for name, key in (("predicted", "pred"), ("encoded", "encoded"), ("hold", "hold"))}
-          for task, reps in results.items()}
+  return {
+    task: {
+      f"{r} ({name})": v["per_step"][f"{key}_psnr"]
+      for r, v in reps.items()
+      for name, key in (("predicted", "pred"), ("encoded", "encoded"), ("hold", "hold"))
+    }
+    for task, reps in results.items()
+  }
 
 
 def _finished(run: pathlib.Path, cfg: Any, steps: int) -> bool:
@@ -79,15 +103,23 @@ def _finished(run: pathlib.Path, cfg: Any, steps: int) -> bool:
   saved = json.loads((run / ckpt.CONFIG).read_text())
   if not isinstance(saved.get("config"), dict):
     return False
-  if config.fill_defaults(type(cfg), saved["config"]) != json.loads(json.dumps(config.to_dict(cfg))):
+  if config.fill_defaults(type(cfg), saved["config"]) != json.loads(
+    json.dumps(config.to_dict(cfg))
+  ):
     return False
   rows = ckpt.read_metrics(run)
   return bool(rows) and rows[-1]["step"] >= steps and (run / "checkpoints" / str(steps)).exists()
 
 
-def train_and_evaluate(cfg: Any, data: pathlib.Path, run: pathlib.Path, grid: pathlib.Path,
-                       max_frames: int | None, progress: bool = True,
-                       reuse_finished: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
+def train_and_evaluate(
+  cfg: Any,
+  data: pathlib.Path,
+  run: pathlib.Path,
+  grid: pathlib.Path,
+  max_frames: int | None,
+  progress: bool = True,
+  reuse_finished: bool = False,
+) -> tuple[dict[str, Any], dict[str, Any]]:
   """Trains (or resumes) a train-render run and evaluates it on the test split: (eval-render
   result, {config, train_s, eval_s, last_metrics}). `reuse_finished` evaluates a run that already
   holds the last checkpoint of this config without the resume checks (a run trained elsewhere,
@@ -103,22 +135,52 @@ def train_and_evaluate(cfg: Any, data: pathlib.Path, run: pathlib.Path, grid: pa
     last = train_render(cfg, data, run, resume=(run / ckpt.CONFIG).exists(), progress=progress)
   t1 = time.time()
   res = evaluate_render(run, data, "test", max_frames=max_frames, grid=grid, progress=progress)
-  return res, {"config": config.to_dict(cfg), "train_s": round(t1 - t0, 1), "eval_s": round(time.time() - t1, 1),
-               "last_metrics": last}
+  return res, {
+    "config": config.to_dict(cfg),
+    "train_s": round(t1 - t0, 1),
+    "eval_s": round(time.time() - t1, 1),
+    "last_metrics": last,
+  }
 
 
 class Reproduction:
-  def __init__(self, out: str | pathlib.Path, preset: str = "paper", tasks=("block", "door"),
-               budget_s: float | None = None, render_over: dict | None = None, dyn_over: dict | None = None,
-               vae_over: dict | None = None, mpc_over: dict | None = None, data_over: dict | None = None,
-               single_over: dict | None = None, max_eval_frames: int | None = 200, video_episodes: int | None = None,
-               horizon: int | None = None, models=MODELS, methods=FIGURE7_METHODS, progress: bool = True):
+  def __init__(
+    self,
+    out: str | pathlib.Path,
+    preset: str = "paper",
+    tasks=("block", "door"),
+    budget_s: float | None = None,
+    render_over: dict | None = None,
+    dyn_over: dict | None = None,
+    vae_over: dict | None = None,
+    mpc_over: dict | None = None,
+    data_over: dict | None = None,
+    single_over: dict | None = None,
+    max_eval_frames: int | None = 200,
+    video_episodes: int | None = None,
+    horizon: int | None = None,
+    models=MODELS,
+    methods=FIGURE7_METHODS,
+    progress: bool = True,
+  ):
     self.out = pathlib.Path(out)
     self.preset, self.tasks, self.budget_s = preset, tuple(tasks), budget_s
-    self.render_over, self.dyn_over, self.vae_over = render_over or {}, dyn_over or {}, vae_over or {}
-    self.mpc_over, self.data_over, self.single_over = mpc_over or {}, data_over or {}, single_over or {}
+    self.render_over, self.dyn_over, self.vae_over = (
+      render_over or {},
+      dyn_over or {},
+      vae_over or {},
+    )
+    self.mpc_over, self.data_over, self.single_over = (
+      mpc_over or {},
+      data_over or {},
+      single_over or {},
+    )
     self.max_eval_frames, self.video_episodes, self.horizon, self.progress = (
-        max_eval_frames, video_episodes, horizon, progress)
+      max_eval_frames,
+      video_episodes,
+      horizon,
+      progress,
+    )
     self.models, self.methods = tuple(models), tuple(methods)
     bad = sorted(set(self.models) - set(MODELS)) + sorted(set(self.methods) - set(MPC_METHODS))
     if bad:
@@ -134,15 +196,29 @@ class Reproduction:
     self.stages_path = self.results / "stages.json"
     self.stages = json.loads(self.stages_path.read_text()) if self.stages_path.exists() else {}
     # Finished pieces are reused by name, so one OUT holds one set of settings.
-    settings = json.loads(json.dumps({"preset": preset, "render": self.render_over, "dyn": self.dyn_over,
-                                      "vae": self.vae_over, "mpc": self.mpc_over, "data": self.data_over,
-                                      "single": self.single_over, "max_eval_frames": max_eval_frames,
-                                      "video_episodes": video_episodes, "horizon": horizon}))
+    settings = json.loads(
+      json.dumps(
+        {
+          "preset": preset,
+          "render": self.render_over,
+          "dyn": self.dyn_over,
+          "vae": self.vae_over,
+          "mpc": self.mpc_over,
+          "data": self.data_over,
+          "single": self.single_over,
+          "max_eval_frames": max_eval_frames,
+          "video_episodes": video_episodes,
+          "horizon": horizon,
+        }
+      )
+    )
     old = self.stages.get("settings")
     if old is not None and old != settings:
       changed = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
-      raise KpnerfError(f"{self.out} holds a reproduction with other settings ({', '.join(changed)}); "
-                        f"repeat its command or choose another --out")
+      raise KpnerfError(
+        f"{self.out} holds a reproduction with other settings ({', '.join(changed)}); "
+        f"repeat its command or choose another --out"
+      )
     self.stages["settings"] = settings
     for t in self.tasks:
       config.check_task(t)
@@ -173,9 +249,18 @@ class Reproduction:
     return self.out / "runs" / f"{task}_{model}"
 
   def _meta(self) -> dict[str, Any]:
-    return {"preset": self.preset, "provenance": provenance(),
-            "overrides": {"render": self.render_over, "dyn": self.dyn_over, "vae": self.vae_over,
-                          "mpc": self.mpc_over, "data": self.data_over, "single": self.single_over}}
+    return {
+      "preset": self.preset,
+      "provenance": provenance(),
+      "overrides": {
+        "render": self.render_over,
+        "dyn": self.dyn_over,
+        "vae": self.vae_over,
+        "mpc": self.mpc_over,
+        "data": self.data_over,
+        "single": self.single_over,
+      },
+    }
 
   # -- stages -----------------------------------------------------------------------------
   def stage_data(self) -> None:
@@ -188,7 +273,12 @@ class Reproduction:
         if not (d / store.META).exists():
           self._check_budget(f"data {task} {views}")
         # A folder left by a call with other data settings is refused, not reused.
-        ensure(config.data_config(task, self.preset, views, **over), d, progress=self.progress, verify=False)
+        ensure(
+          config.data_config(task, self.preset, views, **over),
+          d,
+          progress=self.progress,
+          verify=False,
+        )
 
   def stage_table1(self) -> None:
     path = self.results / "table1.json"
@@ -200,9 +290,15 @@ class Reproduction:
         self._check_budget(f"table1 {task} {model}")
         run = self.render_run(task, model)
         cfg = self.render_config(model)
-        res, info = train_and_evaluate(cfg, self.data_dir(task, "multi"), run,
-                                       self.results / f"table1_{task}_{model}.png", self.max_eval_frames,
-                                       self.progress, reuse_finished=True)
+        res, info = train_and_evaluate(
+          cfg,
+          self.data_dir(task, "multi"),
+          run,
+          self.results / f"table1_{task}_{model}.png",
+          self.max_eval_frames,
+          self.progress,
+          reuse_finished=True,
+        )
         table["results"].setdefault(task, {})[model] = res
         table["runs"].setdefault(task, {})[model] = info
         table.update(self._meta(), paper=PAPER_TABLE1)
@@ -227,16 +323,32 @@ class Reproduction:
         if not (run / ckpt.CONFIG).exists():
           raise KpnerfError(f"figure4 needs the table1 run {run}; run the table1 stage first")
         t0 = time.time()
-        last = train_dyn(dcfg, run, self.data_dir(task, "single"), dyn, resume=(dyn / ckpt.CONFIG).exists(),
-                         progress=self.progress)
+        last = train_dyn(
+          dcfg,
+          run,
+          self.data_dir(task, "single"),
+          dyn,
+          resume=(dyn / ckpt.CONFIG).exists(),
+          progress=self.progress,
+        )
         t1 = time.time()
         T = int(config.data_config(task, self.preset, "multi", **self.data_over).steps)
         horizon = self.horizon or min(20, T - 1)  # the paper's 20 steps, or what tiny episodes hold
-        res = evaluate_video(run, dyn, self.data_dir(task, "multi"), horizon=horizon,
-                             max_episodes=self.video_episodes, strip=self.results / f"figure5_{task}_{rep}.png",
-                             progress=self.progress)
-        res.update(train_dyn_s=round(t1 - t0, 1), eval_s=round(time.time() - t1, 1), last_metrics=last,
-                   dyn_config=config.to_dict(dcfg))
+        res = evaluate_video(
+          run,
+          dyn,
+          self.data_dir(task, "multi"),
+          horizon=horizon,
+          max_episodes=self.video_episodes,
+          strip=self.results / f"figure5_{task}_{rep}.png",
+          progress=self.progress,
+        )
+        res.update(
+          train_dyn_s=round(t1 - t0, 1),
+          eval_s=round(time.time() - t1, 1),
+          last_metrics=last,
+          dyn_config=config.to_dict(dcfg),
+        )
         fig["results"].setdefault(task, {})[rep] = res
         fig.update(self._meta())
         write_json(path, fig)
@@ -259,25 +371,47 @@ class Reproduction:
         if method in fig["results"].get(task, {}):
           continue
         if method in VIDEO_REPS and method not in self.models:
-          print(f"reproduce: figure7 {task} {method} skipped ({method} is not among --models, so it has no "
-                f"render run)", file=sys.stderr, flush=True)
+          print(
+            f"reproduce: figure7 {task} {method} skipped ({method} is not among --models, so it has no "
+            f"render run)",
+            file=sys.stderr,
+            flush=True,
+          )
           continue
         self._check_budget(f"figure7 {task} {method}")
         run = dyn = None
         t0 = time.time()
         if method == "vae":
           run, dyn = self.out / "runs" / f"{task}_vae", self.out / "runs" / f"{task}_vae_dyn"
-          train_vae(config.vae_config(self.preset, **self.vae_over), single, run,
-                    resume=(run / ckpt.CONFIG).exists(), progress=self.progress)
-          train_dyn(dcfg, run, single, dyn, resume=(dyn / ckpt.CONFIG).exists(), progress=self.progress)
+          train_vae(
+            config.vae_config(self.preset, **self.vae_over),
+            single,
+            run,
+            resume=(run / ckpt.CONFIG).exists(),
+            progress=self.progress,
+          )
+          train_dyn(
+            dcfg, run, single, dyn, resume=(dyn / ckpt.CONFIG).exists(), progress=self.progress
+          )
         elif method in ("kpnerf", "nerf"):
           run, dyn = self.render_run(task, method), self.out / "runs" / f"{task}_{method}_dyn"
           if not (dyn / ckpt.CONFIG).exists():
-            raise KpnerfError(f"figure7 needs the figure4 dynamics run {dyn}; run the figure4 stage first")
+            raise KpnerfError(
+              f"figure7 needs the figure4 dynamics run {dyn}; run the figure4 stage first"
+            )
         t1 = time.time()
-        res = evaluate_mpc(task, method, mcfg, single, run=None if run is None else str(run),
-                           dyn=None if dyn is None else str(dyn), gif=self.results / f"figure6_{task}_{method}.gif")
-        res.update(train_s=round(t1 - t0, 1), eval_s=round(time.time() - t1, 1), config=config.to_dict(mcfg))
+        res = evaluate_mpc(
+          task,
+          method,
+          mcfg,
+          single,
+          run=None if run is None else str(run),
+          dyn=None if dyn is None else str(dyn),
+          gif=self.results / f"figure6_{task}_{method}.gif",
+        )
+        res.update(
+          train_s=round(t1 - t0, 1), eval_s=round(time.time() - t1, 1), config=config.to_dict(mcfg)
+        )
         fig["results"].setdefault(task, {})[method] = res
         fig.update(self._meta())
         write_json(path, fig)
@@ -303,4 +437,8 @@ class Reproduction:
         entry = self.stages.setdefault(stage, {"seconds": 0.0, "calls": 0})
         entry["calls"] = entry.get("calls", 0) + 1
         write_json(self.stages_path, self.stages)
-    return {"complete": stopped is None, "stopped_before": stopped, "seconds": round(time.time() - self.t0, 1)}
+    return {
+      "complete": stopped is None,
+      "stopped_before": stopped,
+      "seconds": round(time.time() - self.t0, 1),
+    }

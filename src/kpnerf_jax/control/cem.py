@@ -30,8 +30,14 @@ class Plan:
   mean_cost: jax.Array  # () the cost of the final mean (the plan MPC executes)
 
 
-def cem(cost: Callable[[jax.Array], jax.Array], key: jax.Array, mean: jax.Array, cfg: CEMConfig,
-        population: int | None = None, iterations: int | None = None) -> Plan:
+def cem(
+  cost: Callable[[jax.Array], jax.Array],
+  key: jax.Array,
+  mean: jax.Array,
+  cfg: CEMConfig,
+  population: int | None = None,
+  iterations: int | None = None,
+) -> Plan:
   """Minimises `cost(actions (H, A)) -> ()` from the sampling mean `mean` (H, A)."""
   P = population or cfg.population
   n_iter = iterations or cfg.iterations

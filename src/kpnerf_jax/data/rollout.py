@@ -51,16 +51,24 @@ def _new_segment(env: Env, cfg: ExploreConfig, key: jax.Array, state: State) -> 
   length = jax.random.randint(k_len, (), cfg.segment[0], cfg.segment[1] + 1)
   directed = jax.random.bernoulli(k_mode, cfg.directed_prob)
   # A directed push needs time to approach, so it lasts twice as long.
-  return PolicyState(directed=directed, phase=jnp.zeros((), jnp.int32), pre=pre, aim=aim,
-                     action=action, left=jnp.where(directed, 2 * length, length))
+  return PolicyState(
+    directed=directed,
+    phase=jnp.zeros((), jnp.int32),
+    pre=pre,
+    aim=aim,
+    action=action,
+    left=jnp.where(directed, 2 * length, length),
+  )
 
 
-def explore_action(env: Env, cfg: ExploreConfig, key: jax.Array, ps: PolicyState,
-                   state: State) -> tuple[jax.Array, PolicyState]:
+def explore_action(
+  env: Env, cfg: ExploreConfig, key: jax.Array, ps: PolicyState, state: State
+) -> tuple[jax.Array, PolicyState]:
   """The exploration policy: an action in [-1, 1]^3 and the next policy state."""
   k_seg, k_noise = jax.random.split(key)
-  ps = jax.tree.map(lambda new, old: jnp.where(ps.left <= 0, new, old),
-                    _new_segment(env, cfg, k_seg, state), ps)
+  ps = jax.tree.map(
+    lambda new, old: jnp.where(ps.left <= 0, new, old), _new_segment(env, cfg, k_seg, state), ps
+  )
   hand = state.truth["hand_pos"]
   reached = jnp.linalg.norm(hand - ps.pre) < 0.02
   phase = jnp.where(ps.directed & reached, 1, ps.phase)
@@ -81,15 +89,22 @@ def rollout(env: Env, cfg: ExploreConfig, key: jax.Array, steps: int) -> Frame:
     state, ps = carry
     action, ps = explore_action(env, cfg, k, ps, state)
     nxt = env.step(state, action)
-    frame = Frame(poses=GeomPoses.of(state.data), qpos=state.data.qpos, truth=state.truth,
-                  action=action, moved=env.moved(state.truth, nxt.truth))
+    frame = Frame(
+      poses=GeomPoses.of(state.data),
+      qpos=state.data.qpos,
+      truth=state.truth,
+      action=action,
+      moved=env.moved(state.truth, nxt.truth),
+    )
     return (nxt, ps), frame
 
   _, frames = jax.lax.scan(body, (state, ps), jax.random.split(k_steps, steps))
   return frames
 
 
-def batched_rollout(env: Env, cfg: ExploreConfig, key: jax.Array, episodes: int, steps: int) -> Frame:
+def batched_rollout(
+  env: Env, cfg: ExploreConfig, key: jax.Array, episodes: int, steps: int
+) -> Frame:
   """Frames (episodes, steps, ...) of `episodes` independent rollouts, one jitted call."""
   return _batched_rollout_fn(env, cfg, steps)(jax.random.split(key, episodes))
 

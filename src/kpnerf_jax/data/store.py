@@ -73,7 +73,9 @@ class Writer:
     self.arrays: dict[str, np.ndarray] = {}
 
   def allocate(self, name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
-    arr = np.lib.format.open_memmap(self.folder / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+    arr = np.lib.format.open_memmap(
+      self.folder / f"{name}.npy", mode="w+", dtype=dtype, shape=shape
+    )
     self.arrays[name] = arr
     return arr
 
@@ -86,8 +88,12 @@ class Writer:
     for name, arr in self.arrays.items():
       arr.flush()
       path = self.folder / f"{name}.npy"
-      entries[name] = {"file": path.name, "shape": list(arr.shape), "dtype": str(arr.dtype),
-                       "sha256": sha256(path)}
+      entries[name] = {
+        "file": path.name,
+        "shape": list(arr.shape),
+        "dtype": str(arr.dtype),
+        "sha256": sha256(path),
+      }
     self.arrays.clear()
     meta = dict(meta, format=FORMAT, schema_version=SCHEMA_VERSION, arrays=entries)
     (self.folder / META).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
@@ -113,7 +119,9 @@ class Dataset:
   def split(self, name: str) -> np.ndarray:
     """Indices of the frames of the episodes in split `name` ('train', 'val' or 'test')."""
     if name not in self.meta["splits"]:
-      raise KpnerfError(f"unknown split {name!r}; this dataset has {', '.join(self.meta['splits'])}")
+      raise KpnerfError(
+        f"unknown split {name!r}; this dataset has {', '.join(self.meta['splits'])}"
+      )
     return np.nonzero(np.isin(self.arrays["episode"], self.meta["splits"][name]))[0]
 
   def camera_matrices(self, camera: str, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -140,8 +148,10 @@ def load(path: str | os.PathLike, verify: bool = True) -> Dataset:
   if not isinstance(meta, dict) or meta.get("format") != FORMAT:
     raise KpnerfError(f"{path} is not a kpnerf dataset: {META} has no format {FORMAT!r}")
   if meta.get("schema_version") != SCHEMA_VERSION:
-    raise KpnerfError(f"{path} has schema version {meta.get('schema_version')}; "
-                      f"this kpnerf_jax reads version {SCHEMA_VERSION}")
+    raise KpnerfError(
+      f"{path} has schema version {meta.get('schema_version')}; "
+      f"this kpnerf_jax reads version {SCHEMA_VERSION}"
+    )
   arrays = {}
   for name, entry in meta["arrays"].items():
     file = path / entry["file"]
@@ -152,8 +162,10 @@ def load(path: str | os.PathLike, verify: bool = True) -> Dataset:
     except (ValueError, OSError, EOFError) as e:
       raise KpnerfError(f"{path}: array {entry['file']} is truncated or unreadable ({e})") from None
     if list(arr.shape) != entry["shape"] or str(arr.dtype) != entry["dtype"]:
-      raise KpnerfError(f"{path}: array {entry['file']} has shape {list(arr.shape)} {arr.dtype}, "
-                        f"meta.json says {entry['shape']} {entry['dtype']}")
+      raise KpnerfError(
+        f"{path}: array {entry['file']} has shape {list(arr.shape)} {arr.dtype}, "
+        f"meta.json says {entry['shape']} {entry['dtype']}"
+      )
     if verify and sha256(file) != entry["sha256"]:
       raise KpnerfError(f"{path}: checksum mismatch in {entry['file']} (the file was modified)")
     arrays[name] = arr

@@ -6,5 +6,15 @@ from kpnerf_jax.envs.base import Env, State, make_env
 from kpnerf_jax.envs.camera import Camera, camera_matrices, sample_moving_pose
 from kpnerf_jax.envs.raycast import GeomPoses, Image, Raycaster, raycaster
 
-__all__ = ["Camera", "Env", "GeomPoses", "Image", "Raycaster", "State", "camera_matrices", "raycaster",
-           "make_env", "sample_moving_pose"]
+__all__ = [
+  "Camera",
+  "Env",
+  "GeomPoses",
+  "Image",
+  "Raycaster",
+  "State",
+  "camera_matrices",
+  "raycaster",
+  "make_env",
+  "sample_moving_pose",
+]

@@ -31,8 +31,12 @@ def full_precision_methods(cls: type) -> type:
   matmul precision (`_util.full_precision`): its physics and geometry stay exact on GPUs that
   default to TensorFloat32."""
   for name, fn in list(vars(cls).items()):
-    if (callable(fn) and not isinstance(fn, type) and not name.startswith("__")
-        and not getattr(fn, "__isabstractmethod__", False)):
+    if (
+      callable(fn)
+      and not isinstance(fn, type)
+      and not name.startswith("__")
+      and not getattr(fn, "__isabstractmethod__", False)
+    ):
       setattr(cls, name, full_precision(fn))
   return cls
 
@@ -67,8 +71,12 @@ class Env(abc.ABC):
     self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
     self._data0 = mjx.make_data(self.mjx_model, impl="jax")
     self.qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
-    self.hand_qadr = np.array([self.mj_model.joint(n).qposadr[0] for n in ("hand_x", "hand_y", "hand_z")])
-    self.hand_dofadr = np.array([self.mj_model.joint(n).dofadr[0] for n in ("hand_x", "hand_y", "hand_z")])
+    self.hand_qadr = np.array(
+      [self.mj_model.joint(n).qposadr[0] for n in ("hand_x", "hand_y", "hand_z")]
+    )
+    self.hand_dofadr = np.array(
+      [self.mj_model.joint(n).dofadr[0] for n in ("hand_x", "hand_y", "hand_z")]
+    )
     self.hand_low = jnp.asarray(cfg.hand_low, jnp.float32)
     self.hand_high = jnp.asarray(cfg.hand_high, jnp.float32)
     self.tracked_geoms = np.array([self.mj_model.geom(n).id for n in self.tracked], np.int32)
@@ -82,8 +90,12 @@ class Env(abc.ABC):
   def reset(self, key: jax.Array) -> State:
     """A random initial configuration (objects by the task, the hand in `hand_init_*`)."""
     k_hand, k_task = jax.random.split(key)
-    hand = jax.random.uniform(k_hand, (3,), minval=jnp.asarray(self.cfg.hand_init_low),
-                              maxval=jnp.asarray(self.cfg.hand_init_high))
+    hand = jax.random.uniform(
+      k_hand,
+      (3,),
+      minval=jnp.asarray(self.cfg.hand_init_low),
+      maxval=jnp.asarray(self.cfg.hand_init_high),
+    )
     hand = jnp.clip(hand, self.hand_low, self.hand_high)  # starts inside the workspace
     qpos = self.initial_qpos(k_task).at[self.hand_qadr].set(hand)
     return self._make_state(qpos, hand)

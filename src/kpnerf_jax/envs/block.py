@@ -46,12 +46,15 @@ class BlockEnv(Env):
     for i, xy in enumerate((a, b)):
       adr = int(self.block_qadr[i])
       quat = jnp.stack([jnp.cos(yaw[i] / 2), 0.0, 0.0, jnp.sin(yaw[i] / 2)])
-      qpos = qpos.at[adr:adr + 7].set(jnp.concatenate([xy, jnp.array([HALF]), quat]))
+      qpos = qpos.at[adr : adr + 7].set(jnp.concatenate([xy, jnp.array([HALF]), quat]))
     return qpos
 
   def truth(self, data: Any) -> dict[str, jax.Array]:
-    return {"hand_pos": self.hand_pos(data), "block_pos": data.xpos[self.block_body],
-            "block_quat": data.xquat[self.block_body]}
+    return {
+      "hand_pos": self.hand_pos(data),
+      "block_pos": data.xpos[self.block_body],
+      "block_quat": data.xquat[self.block_body],
+    }
 
   def sample_goal(self, key: jax.Array, state: State) -> jax.Array:
     """A target-block position `goal_dist` from where it is (further than the success radius,
@@ -59,17 +62,21 @@ class BlockEnv(Env):
     k_ang, k_dist = jax.random.split(key)
     pos = state.truth["block_pos"]
     ang = jax.random.uniform(k_ang, (16,), minval=-jnp.pi, maxval=jnp.pi)
-    dist = jax.random.uniform(k_dist, (16,), minval=self.cfg.goal_dist[0], maxval=self.cfg.goal_dist[1])
+    dist = jax.random.uniform(
+      k_dist, (16,), minval=self.cfg.goal_dist[0], maxval=self.cfg.goal_dist[1]
+    )
     g = self.cfg.goal_range
     cand = jnp.clip(pos[0, :2] + dist[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1), -g, g)
     clear = jnp.linalg.norm(cand - pos[1, :2], axis=-1) >= self.cfg.block_gap
-    far = jnp.linalg.norm(cand - pos[0, :2], axis=-1) >= self.cfg.goal_dist[0] - 1e-6  # not clipped short
+    far = (
+      jnp.linalg.norm(cand - pos[0, :2], axis=-1) >= self.cfg.goal_dist[0] - 1e-6
+    )  # not clipped short
     score = 2 * (clear & far) + clear  # clear and far, else clear, else the first
     return jnp.concatenate([cand[jnp.argmax(score)], jnp.array([HALF])])
 
   def goal_state(self, state: State, goal: jax.Array, hand: jax.Array | None = None) -> State:
     adr = int(self.block_qadr[0])
-    qpos = state.data.qpos.at[adr:adr + 3].set(goal)
+    qpos = state.data.qpos.at[adr : adr + 3].set(goal)
     qpos = qpos.at[self.hand_qadr].set(jnp.asarray(self.cfg.home) if hand is None else hand)
     return self.set_configuration(state, qpos)
 
@@ -82,8 +89,11 @@ class BlockEnv(Env):
 
   def success(self, state: State, goal: jax.Array) -> dict[str, jax.Array]:
     error = jnp.linalg.norm(state.truth["block_pos"][0] - goal)
-    return {"success": error < self.cfg.success_radius,
-            "success_strict": error < self.cfg.success_radius_strict, "error": error}
+    return {
+      "success": error < self.cfg.success_radius,
+      "success_strict": error < self.cfg.success_radius_strict,
+      "error": error,
+    }
 
   def reach_point(self, state: State) -> jax.Array:
     return state.truth["block_pos"][0]

@@ -50,11 +50,13 @@ def intrinsics(fovy_deg: Any, width: int, height: int, xp: Any = jnp) -> Any:
   f = focal(fovy_deg, height, xp)
   zero = xp.zeros_like(f)
   one = xp.ones_like(f)
-  return xp.stack([
+  return xp.stack(
+    [
       xp.stack([f, zero, zero + width / 2.0]),
       xp.stack([zero, f, zero + height / 2.0]),
       xp.stack([zero, zero, one]),
-  ])
+    ]
+  )
 
 
 def camera_to_world(cam: Camera, xp: Any = jnp) -> Any:
@@ -82,8 +84,12 @@ def look_at(pos: Any, target: Any, up: Any = (0.0, 0.0, 1.0), xp: Any = jnp) -> 
 def sample_moving_pose(key: jax.Array, cfg: CameraConfig) -> Camera:
   """A random camera on a spherical cap around `cfg.center`, looking at it."""
   k_az, k_el, k_r = jax.random.split(key, 3)
-  az = jnp.deg2rad(jax.random.uniform(k_az, (), minval=cfg.azimuth_deg[0], maxval=cfg.azimuth_deg[1]))
-  el = jnp.deg2rad(jax.random.uniform(k_el, (), minval=cfg.elevation_deg[0], maxval=cfg.elevation_deg[1]))
+  az = jnp.deg2rad(
+    jax.random.uniform(k_az, (), minval=cfg.azimuth_deg[0], maxval=cfg.azimuth_deg[1])
+  )
+  el = jnp.deg2rad(
+    jax.random.uniform(k_el, (), minval=cfg.elevation_deg[0], maxval=cfg.elevation_deg[1])
+  )
   r = jax.random.uniform(k_r, (), minval=cfg.radius[0], maxval=cfg.radius[1])
   center = jnp.asarray(cfg.center)
   pos = center + r * jnp.stack([jnp.cos(el) * jnp.cos(az), jnp.cos(el) * jnp.sin(az), jnp.sin(el)])
@@ -111,8 +117,9 @@ def project(points: Any, K: Any, c2w: Any, xp: Any = jnp) -> tuple[Any, Any]:
   rot, pos = c2w[:3, :3], c2w[:3, 3]
   local = _matmul(points - pos, rot, xp)  # world -> camera frame (x right, y up, -z forward)
   depth = -local[..., 2]
-  uv = xp.stack([K[0, 0] * local[..., 0] / depth + K[0, 2],
-                 -K[1, 1] * local[..., 1] / depth + K[1, 2]], axis=-1)
+  uv = xp.stack(
+    [K[0, 0] * local[..., 0] / depth + K[0, 2], -K[1, 1] * local[..., 1] / depth + K[1, 2]], axis=-1
+  )
   return uv, depth
 
 
@@ -131,6 +138,8 @@ def named_camera(mj_model: Any, mj_data: Any, name: str) -> Camera:
   cam_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name)
   if cam_id < 0:
     raise KeyError(f"no camera named {name!r}")
-  return Camera(pos=np.asarray(mj_data.cam_xpos[cam_id], np.float32),
-                xmat=np.asarray(mj_data.cam_xmat[cam_id], np.float32).reshape(3, 3),
-                fovy=np.float32(mj_model.cam_fovy[cam_id]))
+  return Camera(
+    pos=np.asarray(mj_data.cam_xpos[cam_id], np.float32),
+    xmat=np.asarray(mj_data.cam_xmat[cam_id], np.float32).reshape(3, 3),
+    fovy=np.float32(mj_model.cam_fovy[cam_id]),
+  )

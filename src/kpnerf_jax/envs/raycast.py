@@ -87,11 +87,15 @@ class Raycaster:
     names = [mj_model.geom(i).name for i in range(mj_model.ngeom)]
     unknown = [n for n in cfg.hidden if not n or n not in names]  # '' would pick any unnamed geom
     if unknown:
-      raise KpnerfError(f"cannot hide unknown geom(s) {', '.join(map(repr, unknown))}; this scene's geoms: "
-                        f"{', '.join(n for n in names if n)}")
+      raise KpnerfError(
+        f"cannot hide unknown geom(s) {', '.join(map(repr, unknown))}; this scene's geoms: "
+        f"{', '.join(n for n in names if n)}"
+      )
     self.hidden = np.array(sorted(names.index(n) for n in set(cfg.hidden)), np.int32)
 
-  def cast(self, poses: GeomPoses, origin: jax.Array, direction: jax.Array) -> tuple[jax.Array, jax.Array]:
+  def cast(
+    self, poses: GeomPoses, origin: jax.Array, direction: jax.Array
+  ) -> tuple[jax.Array, jax.Array]:
     """(distance, geom id) of the first hit along a unit ray; (-1, -1) for none."""
     xpos = poses.xpos
     if self.hidden.size:  # far below the scene: no ray from above reaches them
@@ -110,14 +114,21 @@ class Raycaster:
     face = jnp.argmax(jnp.abs(p) / jnp.maximum(size, 1e-9))
     box = jax.nn.one_hot(face, 3) * jnp.sign(p[face])
     t = self.geom_type[g]
-    n = jnp.where(t == int(mujoco.mjtGeom.mjGEOM_PLANE), plane,
-                  jnp.where(t == int(mujoco.mjtGeom.mjGEOM_BOX), box,
-                            jnp.where(t == int(mujoco.mjtGeom.mjGEOM_CAPSULE), capsule, sphere)))
+    n = jnp.where(
+      t == int(mujoco.mjtGeom.mjGEOM_PLANE),
+      plane,
+      jnp.where(
+        t == int(mujoco.mjtGeom.mjGEOM_BOX),
+        box,
+        jnp.where(t == int(mujoco.mjtGeom.mjGEOM_CAPSULE), capsule, sphere),
+      ),
+    )
     n = rot @ n
     return n / jnp.maximum(jnp.linalg.norm(n), 1e-9)
 
-  def shade_ray(self, poses: GeomPoses, origin: jax.Array, direction: jax.Array,
-                forward: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+  def shade_ray(
+    self, poses: GeomPoses, origin: jax.Array, direction: jax.Array, forward: jax.Array
+  ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(rgb (3,), depth (), geom id ()) of one camera ray; `forward` is the viewing axis."""
     dist, geom = self.cast(poses, origin, direction)
     hit = geom >= 0
@@ -140,9 +151,13 @@ class Raycaster:
     forward = -camera.xmat[:, 2]
     flat = lambda a: a.reshape(-1, 3)
     rgb, depth, seg = jax.vmap(self.shade_ray, in_axes=(None, 0, 0, None))(
-        poses, flat(origins), flat(dirs), forward)
-    return Image(rgb=rgb.reshape(height, width, 3), depth=depth.reshape(height, width),
-                 seg=seg.reshape(height, width))
+      poses, flat(origins), flat(dirs), forward
+    )
+    return Image(
+      rgb=rgb.reshape(height, width, 3),
+      depth=depth.reshape(height, width),
+      seg=seg.reshape(height, width),
+    )
 
 
 def to_uint8(rgb: jax.Array) -> jax.Array:

@@ -31,7 +31,9 @@ def save_figure(fig, out: str | os.PathLike) -> pathlib.Path:
   return out
 
 
-def contact_sheet(ds: Dataset, out: str | os.PathLike, episodes: int = 2, columns: int = 8) -> pathlib.Path:
+def contact_sheet(
+  ds: Dataset, out: str | os.PathLike, episodes: int = 2, columns: int = 8
+) -> pathlib.Path:
   """Fixed (and moving) views across the first `episodes` test episodes, one row per view."""
   eps = (list(ds.meta["splits"]["test"]) + list(ds.meta["splits"]["train"]))[:episodes]
   if not eps:
@@ -40,8 +42,9 @@ def contact_sheet(ds: Dataset, out: str | os.PathLike, episodes: int = 2, column
   steps = ds.meta["counts"]["steps"]
   cols = np.unique(np.linspace(0, steps - 1, min(columns, steps)).round().astype(int))
   rows = [(e, v) for e in eps for v in views]
-  fig, axes = plt.subplots(len(rows), len(cols), figsize=(1.5 * len(cols), 1.6 * len(rows)),
-                           squeeze=False)
+  fig, axes = plt.subplots(
+    len(rows), len(cols), figsize=(1.5 * len(cols), 1.6 * len(rows)), squeeze=False
+  )
   episode, step = np.asarray(ds["episode"]), np.asarray(ds["step"])
   moved = np.asarray(ds["moved"])
   for r, (e, view) in enumerate(rows):
@@ -56,9 +59,12 @@ def contact_sheet(ds: Dataset, out: str | os.PathLike, episodes: int = 2, column
       if c == 0:
         ax.set_ylabel(f"ep {e}\n{view}", fontsize=7)
   cfg = ds.meta["config"]
-  fig.suptitle(f"{cfg['env']}: {ds.meta['counts']['frames']} frames, {cfg['size']}px; "
-               f"objects move in {100 * ds.meta['stats']['moving_fraction']:.0f}% of frames "
-               "(* = moved this step)", fontsize=8)
+  fig.suptitle(
+    f"{cfg['env']}: {ds.meta['counts']['frames']} frames, {cfg['size']}px; "
+    f"objects move in {100 * ds.meta['stats']['moving_fraction']:.0f}% of frames "
+    "(* = moved this step)",
+    fontsize=8,
+  )
   return save_figure(fig, out)
 
 
@@ -70,21 +76,36 @@ def _overlay(ax, uv, size):
     return
   for j, (u, v) in enumerate(uv):
     if 0 <= u <= size and 0 <= v <= size:
-      ax.scatter([u - 0.5], [v - 0.5], s=18, color=KP_COLOURS[j % 10], edgecolors="white", linewidths=0.6)
+      ax.scatter(
+        [u - 0.5], [v - 0.5], s=18, color=KP_COLOURS[j % 10], edgecolors="white", linewidths=0.6
+      )
 
 
-def render_grid(fixed, truth, pred, kp_fixed=None, kp_moving=None, title: str = "",
-                out: str | os.PathLike = "grid.png") -> pathlib.Path:
+def render_grid(
+  fixed,
+  truth,
+  pred,
+  kp_fixed=None,
+  kp_moving=None,
+  title: str = "",
+  out: str | os.PathLike = "grid.png",
+) -> pathlib.Path:
   """Figure-3-style grid: fixed input (with keypoints), moving-view truth, render (with the
   keypoints projected into the moving view); one column per frame."""
   n = len(truth)
   size = truth.shape[1]
-  rows = [("fixed input", fixed, kp_fixed), ("moving: truth", truth, None), ("moving: render", pred, kp_moving)]
+  rows = [
+    ("fixed input", fixed, kp_fixed),
+    ("moving: truth", truth, None),
+    ("moving: render", pred, kp_moving),
+  ]
   fig, axes = plt.subplots(len(rows), n, figsize=(1.7 * n, 1.8 * len(rows)), squeeze=False)
   for r, (label, imgs, kps) in enumerate(rows):
     for c in range(n):
       ax = axes[r, c]
-      ax.imshow(np.clip(imgs[c], 0, 1) if imgs.dtype != np.uint8 else imgs[c], interpolation="nearest")
+      ax.imshow(
+        np.clip(imgs[c], 0, 1) if imgs.dtype != np.uint8 else imgs[c], interpolation="nearest"
+      )
       _overlay(ax, None if kps is None else kps[c], size)
       ax.set_xlim(-0.5, size - 0.5)
       ax.set_ylim(size - 0.5, -0.5)
@@ -96,13 +117,16 @@ def render_grid(fixed, truth, pred, kp_fixed=None, kp_moving=None, title: str = 
   return save_figure(fig, out)
 
 
-def video_strip(frames: dict, columns: list[int], title: str = "",
-                out: str | os.PathLike = "strip.png") -> pathlib.Path:
+def video_strip(
+  frames: dict, columns: list[int], title: str = "", out: str | os.PathLike = "strip.png"
+) -> pathlib.Path:
   """Figure-5-style strip: {(view, step): (truth, prediction)} -> per view a truth row above a
   prediction row, one column per step in `columns`."""
   views = sorted({v for v, _ in frames}, key=("fixed", "moving").index)
   rows = [(v, i) for v in views for i in (0, 1)]
-  fig, axes = plt.subplots(len(rows), len(columns), figsize=(1.6 * len(columns), 1.7 * len(rows)), squeeze=False)
+  fig, axes = plt.subplots(
+    len(rows), len(columns), figsize=(1.6 * len(columns), 1.7 * len(rows)), squeeze=False
+  )
   for r, (v, i) in enumerate(rows):
     for c, h in enumerate(columns):
       ax = axes[r, c]
@@ -117,8 +141,11 @@ def video_strip(frames: dict, columns: list[int], title: str = "",
   return save_figure(fig, out)
 
 
-def video_curves(curves: dict[str, dict[str, list[float]]], out: str | os.PathLike = "figure4.png",
-                 title: str = "Action-conditioned video prediction") -> pathlib.Path:
+def video_curves(
+  curves: dict[str, dict[str, list[float]]],
+  out: str | os.PathLike = "figure4.png",
+  title: str = "Action-conditioned video prediction",
+) -> pathlib.Path:
   """Figure-4-style plot: PSNR against prediction step, one panel per task and one solid line
   per representation (dashed: the same model's `encoded` ceiling; dotted: a `hold` floor).
   `curves[task][label]` is a list of PSNRs; labels ending in ' (encoded)' draw dashed, in
@@ -130,8 +157,14 @@ def video_curves(curves: dict[str, dict[str, list[float]]], out: str | os.PathLi
       dashed = label.endswith("(encoded)") or label.endswith("(hold)")
       base = label.split(" (")[0]
       colour = plt.cm.tab10(sorted({l.split(" (")[0] for l in curves[task]}).index(base) % 10)
-      ax.plot(np.arange(len(ys)), ys, ("--" if label.endswith("(encoded)") else ":" if dashed else "-"),
-              color=colour, label=label, lw=1.6)
+      ax.plot(
+        np.arange(len(ys)),
+        ys,
+        ("--" if label.endswith("(encoded)") else ":" if dashed else "-"),
+        color=colour,
+        label=label,
+        lw=1.6,
+      )
     ax.set_title(task)
     ax.set_xlabel("prediction step")
     ax.set_ylabel("PSNR (dB)")
@@ -153,13 +186,24 @@ def _mark(img: np.ndarray, uv: np.ndarray, k: int) -> np.ndarray:
   for j, (u, v) in enumerate(np.asarray(uv)):
     x, y = int(u * k), int(v * k)
     if 0 <= x < S and 0 <= y < S:
-      out[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1] = (KP_COLOURS[j % 10] * 255).astype(np.uint8)
+      out[max(0, y - r) : y + r + 1, max(0, x - r) : x + r + 1] = (KP_COLOURS[j % 10] * 255).astype(
+        np.uint8
+      )
   return out
 
 
-def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str | os.PathLike,
-                    title: str = "", trial: int = 0,
-                    side_offset: tuple[float, float, float] = (0.5, -0.4, 0.45)) -> pathlib.Path:
+def mpc_rollout_gif(
+  env,
+  method,
+  out: dict,
+  size: int,
+  render_cfg,
+  ds,
+  path: str | os.PathLike,
+  title: str = "",
+  trial: int = 0,
+  side_offset: tuple[float, float, float] = (0.5, -0.4, 0.45),
+) -> pathlib.Path:
   """Figure-6-style rollout of one trial as a GIF: the fixed-camera observation at each step,
   beside a view from another camera (the field's render with the keypoints projected for
   KP-NeRF and NeRF, the simulator's picture otherwise), and the goal image at the end. For
@@ -183,28 +227,38 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
   cam_cfg = from_dict(CameraConfig, ds.meta["config"]["camera"])
   centre = np.asarray(cam_cfg.center, np.float32)
   side_pos = jnp.asarray(centre + np.asarray(side_offset, np.float32))[None]  # front right, above
-  cam_side = Camera(pos=side_pos, xmat=look_at(side_pos[0], jnp.asarray(centre))[None],
-                    fovy=jnp.full((1,), cam_cfg.fovy_deg, jnp.float32))
+  cam_side = Camera(
+    pos=side_pos,
+    xmat=look_at(side_pos[0], jnp.asarray(centre))[None],
+    fovy=jnp.full((1,), cam_cfg.fovy_deg, jnp.float32),
+  )
   batch = lambda cam, n: jax.tree.map(lambda a: jnp.broadcast_to(a[0], (n,) + a.shape[1:]), cam)
   T = len(qpos)
   poses = GeomPoses(xpos=jnp.asarray(xpos), xmat=jnp.asarray(xmat))
-  fixed = np.asarray(draw(poses, jax.tree.map(lambda a: jnp.broadcast_to(a, (T,) + a.shape), cam_f))[0])
+  fixed = np.asarray(
+    draw(poses, jax.tree.map(lambda a: jnp.broadcast_to(a, (T,) + a.shape), cam_f))[0]
+  )
   side = np.asarray(draw(poses, batch(cam_side, T))[0])
   k = max(1, 128 // size)
   enc = getattr(method, "encoder", None)
   scene = getattr(enc, "scene", None)
   frames = []
   goal = _upscale((np.clip(out["goal_image"][trial], 0, 1) * 255).astype(np.uint8), k)
-  K_m = jnp.asarray(intrinsics(float(ds.meta["config"]["camera"]["fovy_deg"]), size, size, np), jnp.float32)
+  K_m = jnp.asarray(
+    intrinsics(float(ds.meta["config"]["camera"]["fovy_deg"]), size, size, np), jnp.float32
+  )
   c2w = camera_to_world(jax.tree.map(lambda a: a[0], cam_side))
   zs = np.asarray(out["traj"]["z"][trial])
   true_marks = method.name == "oracle_keypoints"  # z is the tracked geoms' world positions
   if true_marks:
     K_f = jnp.asarray(intrinsics(float(cam_f.fovy), size, size, np), jnp.float32)
-    uv_goal, _ = project(jnp.asarray(np.asarray(out["z_goal"][trial]).reshape(-1, 3)), K_f, camera_to_world(cam_f))
+    uv_goal, _ = project(
+      jnp.asarray(np.asarray(out["z_goal"][trial]).reshape(-1, 3)), K_f, camera_to_world(cam_f)
+    )
     goal = _mark(goal, np.asarray(uv_goal), k)
   if scene is not None:
     from kpnerf_jax.train.dynamics import condition
+
     chunk = make_chunk_renderer(scene)
   for t in range(T):
     obs = _upscale(fixed[t], k)
@@ -230,32 +284,52 @@ def mpc_rollout_gif(env, method, out: dict, size: int, render_cfg, ds, path: str
   return path
 
 
-def success_bars(results: dict[str, dict[str, dict]], out: str | os.PathLike = "figure7.png",
-                 paper: dict[str, dict[str, float]] | None = None) -> pathlib.Path:
+def success_bars(
+  results: dict[str, dict[str, dict]],
+  out: str | os.PathLike = "figure7.png",
+  paper: dict[str, dict[str, float]] | None = None,
+) -> pathlib.Path:
   """Figure-7-style bar chart: success rate per method per task with 95% intervals (and the
   paper's bars, hatched, where it reports the method). `results[task][method]` holds
   success_rate and success_ci95."""
   tasks = list(results)
-  methods = sorted({m for t in tasks for m in results[t]},
-                   key=lambda m: MPC_METHODS.index(m) if m in MPC_METHODS else 99)
+  methods = sorted(
+    {m for t in tasks for m in results[t]},
+    key=lambda m: MPC_METHODS.index(m) if m in MPC_METHODS else 99,
+  )
   fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
   for ax, task in zip(axes[0], tasks):
     x = np.arange(len(methods))
     rates = [results[task].get(m, {}).get("success_rate", np.nan) for m in methods]
     ci = np.array([results[task].get(m, {}).get("success_ci95", (np.nan, np.nan)) for m in methods])
     err = np.stack([np.array(rates) - ci[:, 0], ci[:, 1] - np.array(rates)])
-    ax.bar(x - 0.18 if paper else x, rates, 0.36 if paper else 0.6, yerr=err, capsize=3, label="kpnerf-jax",
-           color=[plt.cm.tab10(i) for i in range(len(methods))])
+    ax.bar(
+      x - 0.18 if paper else x,
+      rates,
+      0.36 if paper else 0.6,
+      yerr=err,
+      capsize=3,
+      label="kpnerf-jax",
+      color=[plt.cm.tab10(i) for i in range(len(methods))],
+    )
     if paper:
       pr = [paper.get(task, {}).get(m, np.nan) for m in methods]
       ax.bar(x + 0.18, pr, 0.36, color="white", edgecolor="grey", hatch="//", label="paper")
       ax.legend(fontsize=7)
     for i, m in enumerate(methods):  # a method evaluated on another task only: say so, not 0
       if m not in results[task]:
-        ax.text(x[i], 0.02, "not run", ha="center", va="bottom", fontsize=7, color="grey", rotation=90)
+        ax.text(
+          x[i], 0.02, "not run", ha="center", va="bottom", fontsize=7, color="grey", rotation=90
+        )
       else:
-        ax.text(x[i], rates[i] + 0.02 + (err[1, i] if np.isfinite(err[1, i]) else 0), f"{rates[i]:.2f}",
-                ha="center", va="bottom", fontsize=7)
+        ax.text(
+          x[i],
+          rates[i] + 0.02 + (err[1, i] if np.isfinite(err[1, i]) else 0),
+          f"{rates[i]:.2f}",
+          ha="center",
+          va="bottom",
+          fontsize=7,
+        )
     ax.set_xticks(x, methods, fontsize=8)
     ax.set_xlim(-0.6, len(methods) - 0.4)
     ax.set_ylim(0, 1.08)

@@ -23,12 +23,13 @@ def psnr(err: jax.Array) -> jax.Array:
 
 def _gaussian(size: int = 11, sigma: float = 1.5) -> jax.Array:
   x = jnp.arange(size) - (size - 1) / 2
-  g = jnp.exp(-(x ** 2) / (2 * sigma ** 2))
+  g = jnp.exp(-(x**2) / (2 * sigma**2))
   return g / g.sum()
 
 
-def ssim(a: jax.Array, b: jax.Array, size: int = 11, sigma: float = 1.5, k1: float = 0.01,
-         k2: float = 0.03) -> jax.Array:
+def ssim(
+  a: jax.Array, b: jax.Array, size: int = 11, sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03
+) -> jax.Array:
   """Structural similarity (Wang et al. 2004) of (..., H, W, C) images in [0, 1], averaged over
   the valid pixels and channels; a separable Gaussian window (11, 1.5) as in the paper."""
   g = _gaussian(min(size, a.shape[-3], a.shape[-2]), sigma)
@@ -43,17 +44,19 @@ def ssim(a: jax.Array, b: jax.Array, size: int = 11, sigma: float = 1.5, k1: flo
     out = jnp.moveaxis(out.reshape(-1, C, H - n + 1, W - n + 1), 1, -1)
     return out.reshape(lead + out.shape[1:])
 
-  c1, c2 = (k1 ** 2), (k2 ** 2)
+  c1, c2 = (k1**2), (k2**2)
   mu_a, mu_b = blur(a), blur(b)
-  saa = blur(a * a) - mu_a ** 2
-  sbb = blur(b * b) - mu_b ** 2
+  saa = blur(a * a) - mu_a**2
+  sbb = blur(b * b) - mu_b**2
   sab = blur(a * b) - mu_a * mu_b
   num = (2 * mu_a * mu_b + c1) * (2 * sab + c2)
-  den = (mu_a ** 2 + mu_b ** 2 + c1) * (saa + sbb + c2)
+  den = (mu_a**2 + mu_b**2 + c1) * (saa + sbb + c2)
   return jnp.mean(num / den, axis=(-1, -2, -3))
 
 
-def keypoint_binding(kp: np.ndarray, bodies: np.ndarray, episode: np.ndarray, names: list[str]) -> dict:
+def keypoint_binding(
+  kp: np.ndarray, bodies: np.ndarray, episode: np.ndarray, names: list[str]
+) -> dict:
   """How well each keypoint follows a moving body.
 
   kp (N, k, 3) and bodies (N, B, 3) world positions over frames, `episode` (N,) ids. For each
@@ -72,18 +75,33 @@ def keypoint_binding(kp: np.ndarray, bodies: np.ndarray, episode: np.ndarray, na
   rows = []
   for j in range(kp.shape[1]):
     b = int(np.argmax(corr[j]))
-    rows.append({"keypoint": j, "spread_cm": float(100 * spread[j]), "follows": names[b],
-                 "displacement_corr": float(corr[j, b]), "distance_cm": float(100 * dist[j, b]),
-                 "corr": {n: float(corr[j, i]) for i, n in enumerate(names)},
-                 "distance_cm_to": {n: float(100 * dist[j, i]) for i, n in enumerate(names)}})
+    rows.append(
+      {
+        "keypoint": j,
+        "spread_cm": float(100 * spread[j]),
+        "follows": names[b],
+        "displacement_corr": float(corr[j, b]),
+        "distance_cm": float(100 * dist[j, b]),
+        "corr": {n: float(corr[j, i]) for i, n in enumerate(names)},
+        "distance_cm_to": {n: float(100 * dist[j, i]) for i, n in enumerate(names)},
+      }
+    )
   best = {n: float(corr[:, i].max()) for i, n in enumerate(names)}
-  return {"keypoints": rows, "best_corr_per_body": best,
-          "bodies_followed": sorted({r["follows"] for r in rows if r["displacement_corr"] > 0.5}),
-          "collapsed": int(np.sum(spread < 0.01))}
+  return {
+    "keypoints": rows,
+    "best_corr_per_body": best,
+    "bodies_followed": sorted({r["follows"] for r in rows if r["displacement_corr"] > 0.5}),
+    "collapsed": int(np.sum(spread < 0.01)),
+  }
 
 
-def linear_probe_r2(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray,
-                    ridge: float = 1e-3) -> float:
+def linear_probe_r2(
+  x_train: np.ndarray,
+  y_train: np.ndarray,
+  x_test: np.ndarray,
+  y_test: np.ndarray,
+  ridge: float = 1e-3,
+) -> float:
   """R^2 on test frames of a ridge regression from representations x (N, D) to targets y (N, T)."""
   mu_x, mu_y = x_train.mean(0), y_train.mean(0)
   sd = x_train.std(0) + 1e-8

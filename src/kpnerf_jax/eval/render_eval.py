@@ -33,6 +33,7 @@ from kpnerf_jax.render.rays import make_rays
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train.render import load_run
 
+
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """World geom positions (N, G, 3) and rotations (N, G, 3, 3) by MuJoCo C kinematics."""
   m = env.mj_model
@@ -47,11 +48,17 @@ def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 def make_encoder_fn(model: SceneModel):
-  return jax.jit(jax.vmap(lambda p, im, K, c2w: model.apply(p, im, K, c2w, method=SceneModel.encode),
-                          in_axes=(None, 0, None, None)))
+  return jax.jit(
+    jax.vmap(
+      lambda p, im, K, c2w: model.apply(p, im, K, c2w, method=SceneModel.encode),
+      in_axes=(None, 0, None, None),
+    )
+  )
 
 
-def encode_frames(model: SceneModel, params, images: np.ndarray, K, c2w, batch: int = 64) -> dict[str, np.ndarray]:
+def encode_frames(
+  model: SceneModel, params, images: np.ndarray, K, c2w, batch: int = 64
+) -> dict[str, np.ndarray]:
   """Encodes uint8 images (N, S, S, 3) in fixed-size batches (the last one padded)."""
   fn = make_encoder_fn(model)
   outs = []
@@ -79,7 +86,7 @@ def render_image(render_chunk, params, cond, K, c2w, size: int, chunk: int) -> n
   out = np.empty((len(uv), 3), np.float32)
   for start, count, idx in padded_chunks(len(uv), chunk):
     rgb = render_chunk(params, cond, jnp.asarray(uv[idx]), K, c2w)
-    out[start:start + count] = np.asarray(rgb)[:count]
+    out[start : start + count] = np.asarray(rgb)[:count]
   return out.reshape(size, size, 3)
 
 
@@ -89,14 +96,23 @@ def binding_summary(result: dict) -> dict:
   kb = result.get("keypoint_binding")
   if kb is None:
     return {}
-  return {"bodies_followed": kb.get("bodies_followed"), "collapsed": kb.get("collapsed"),
-          "best_corr_per_body": kb.get("best_corr_per_body"), "linear_probe_r2": result.get("linear_probe_r2"),
-          "heatmap_spread": result.get("heatmap_spread")}
+  return {
+    "bodies_followed": kb.get("bodies_followed"),
+    "collapsed": kb.get("collapsed"),
+    "best_corr_per_body": kb.get("best_corr_per_body"),
+    "linear_probe_r2": result.get("linear_probe_r2"),
+    "heatmap_spread": result.get("heatmap_spread"),
+  }
 
 
-def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split: str = "test",
-                    max_frames: int | None = None, grid: str | pathlib.Path | None = None,
-                    progress: bool = True) -> dict[str, Any]:
+def evaluate_render(
+  run: str | pathlib.Path,
+  data_dir: str | pathlib.Path,
+  split: str = "test",
+  max_frames: int | None = None,
+  grid: str | pathlib.Path | None = None,
+  progress: bool = True,
+) -> dict[str, Any]:
   ds = store.load(data_dir)
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; eval-render needs --views multi")
@@ -117,9 +133,20 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   enc = encode_frames(model, params, ds["fixed_rgb"][idx], K_f, c2w_f)
   render_chunk = make_chunk_renderer(model)
   t0 = time.perf_counter()
-  preds = np.stack([render_image(render_chunk, params, jnp.asarray(enc["cond"][i]), K_m,
-                                 jnp.asarray(ds["moving_c2w"][f]), S, cfg.eval_chunk)
-                    for i, f in enumerate(idx)])
+  preds = np.stack(
+    [
+      render_image(
+        render_chunk,
+        params,
+        jnp.asarray(enc["cond"][i]),
+        K_m,
+        jnp.asarray(ds["moving_c2w"][f]),
+        S,
+        cfg.eval_chunk,
+      )
+      for i, f in enumerate(idx)
+    ]
+  )
   render_s = time.perf_counter() - t0
   truth = ds["moving_rgb"][idx].astype(np.float32) / 255.0
 
@@ -129,16 +156,21 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   obj_mask = np.isin(ds["moving_seg"][idx], dynamic)
   geom_xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
   render_cfg = from_dict(RenderConfig, ds.meta["config"]["render"])
-  hidden = tuple(dict.fromkeys(render_cfg.hidden + tuple(env.mj_model.geom(int(g)).name for g in dynamic)))
+  hidden = tuple(
+    dict.fromkeys(render_cfg.hidden + tuple(env.mj_model.geom(int(g)).name for g in dynamic))
+  )
   draw = make_frame_renderer(raycaster(env, dataclasses.replace(render_cfg, hidden=hidden)), S)
   c2w_m = np.asarray(ds["moving_c2w"][idx])
   fovy = np.float32(ds.meta["cameras"]["moving"]["fovy"])
   static = np.empty(truth.shape, np.float32)
   for start, count, sel in padded_chunks(len(idx), render_cfg.chunk):
-    cams = Camera(pos=jnp.asarray(c2w_m[sel, :3, 3]), xmat=jnp.asarray(c2w_m[sel, :3, :3]),
-                  fovy=jnp.full((len(sel),), fovy))
+    cams = Camera(
+      pos=jnp.asarray(c2w_m[sel, :3, 3]),
+      xmat=jnp.asarray(c2w_m[sel, :3, :3]),
+      fovy=jnp.full((len(sel),), fovy),
+    )
     rgb, _ = draw(GeomPoses(xpos=jnp.asarray(geom_xpos[sel]), xmat=jnp.asarray(xmat[sel])), cams)
-    static[start:start + count] = np.asarray(rgb)[:count] / 255.0
+    static[start : start + count] = np.asarray(rgb)[:count] / 255.0
 
   err = np.asarray(metrics.mse(jnp.asarray(preds), jnp.asarray(truth)))
   floor = np.asarray(metrics.mse(jnp.asarray(static), jnp.asarray(truth)))
@@ -148,46 +180,78 @@ def evaluate_render(run: str | pathlib.Path, data_dir: str | pathlib.Path, split
   obj_err = float(np.sum(np.mean((preds - truth) ** 2, -1) * obj_mask) / n_obj)
   floor_obj = float(np.sum(np.mean((static - truth) ** 2, -1) * obj_mask) / n_obj)
   result: dict[str, Any] = {
-      "provenance": provenance(),
-      "run": str(run), "data": str(data_dir), "split": split, "step": step, "model": cfg.field.model,
-      "task": task, "frames": int(idx.size), "image_size": S,
-      "psnr": float(np.mean(metrics.psnr(err))), "mse": float(np.mean(err)),
-      "ssim": float(np.mean(np.asarray(metrics.ssim(jnp.asarray(preds), jnp.asarray(truth))))),
-      "object_mse": obj_err, "object_psnr": float(metrics.psnr(obj_err)),
-      "object_pixel_fraction": float(obj_mask.mean()),
-      "frames_with_objects": int(obj_mask.any(axis=(1, 2)).sum()),
-      "static_floor_psnr": float(np.mean(metrics.psnr(floor))), "static_floor_mse": float(np.mean(floor)),
-      "static_floor_object_mse": floor_obj, "static_floor_object_psnr": float(metrics.psnr(floor_obj)),
-      "render_seconds": render_s, "rays_per_s": idx.size * S * S / max(render_s, 1e-9)}
+    "provenance": provenance(),
+    "run": str(run),
+    "data": str(data_dir),
+    "split": split,
+    "step": step,
+    "model": cfg.field.model,
+    "task": task,
+    "frames": int(idx.size),
+    "image_size": S,
+    "psnr": float(np.mean(metrics.psnr(err))),
+    "mse": float(np.mean(err)),
+    "ssim": float(np.mean(np.asarray(metrics.ssim(jnp.asarray(preds), jnp.asarray(truth))))),
+    "object_mse": obj_err,
+    "object_psnr": float(metrics.psnr(obj_err)),
+    "object_pixel_fraction": float(obj_mask.mean()),
+    "frames_with_objects": int(obj_mask.any(axis=(1, 2)).sum()),
+    "static_floor_psnr": float(np.mean(metrics.psnr(floor))),
+    "static_floor_mse": float(np.mean(floor)),
+    "static_floor_object_mse": floor_obj,
+    "static_floor_object_psnr": float(metrics.psnr(floor_obj)),
+    "render_seconds": render_s,
+    "rays_per_s": idx.size * S * S / max(render_s, 1e-9),
+  }
 
   if cfg.field.model in KEYPOINT_MODELS:
     names, gid = list(env.tracked), env.tracked_geoms
     bodies = geom_xpos[:, gid]
-    result["keypoint_binding"] = metrics.keypoint_binding(enc["keypoints"], bodies, ds["episode"][idx], names)
+    result["keypoint_binding"] = metrics.keypoint_binding(
+      enc["keypoints"], bodies, ds["episode"][idx], names
+    )
     # Heatmap spread (0 for a delta, 0.408 uniform): a large one means the keypoint is the mean of
     # mass spread over several places, e.g. between the objects rather than on one.
     spread = enc["spread"].mean(axis=0)
-    result["heatmap_spread"] = {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())}
+    result["heatmap_spread"] = {
+      "per_keypoint": [float(x) for x in spread],
+      "mean": float(spread.mean()),
+    }
     train_idx = ds.split("train")
-    train_idx = train_idx[np.linspace(0, len(train_idx) - 1, min(2000, len(train_idx))).round().astype(int)]
+    train_idx = train_idx[
+      np.linspace(0, len(train_idx) - 1, min(2000, len(train_idx))).round().astype(int)
+    ]
     enc_train = encode_frames(model, params, ds["fixed_rgb"][train_idx], K_f, c2w_f)
     geo_train, _ = geom_poses_from_qpos(env, ds["qpos"][train_idx])
     flat = lambda a: a.reshape(len(a), -1)
     result["linear_probe_r2"] = {
-        n: metrics.linear_probe_r2(flat(enc_train["keypoints"]), geo_train[:, g], flat(enc["keypoints"]), bodies[:, b])
-        for b, (n, g) in enumerate(zip(names, gid))}
+      n: metrics.linear_probe_r2(
+        flat(enc_train["keypoints"]), geo_train[:, g], flat(enc["keypoints"]), bodies[:, b]
+      )
+      for b, (n, g) in enumerate(zip(names, gid))
+    }
   if grid:
     from kpnerf_jax.eval.figures import render_grid
+
     pick = np.linspace(0, len(idx) - 1, min(6, len(idx))).round().astype(int)
     kp_uv_moving = None
     kp_uv_fixed = enc.get("uv")
     if "keypoints" in enc:
-      kp_uv_moving = np.stack([np.asarray(project(jnp.asarray(enc["keypoints"][i]), K_m, jnp.asarray(c2w_m[i]))[0])
-                               for i in range(len(idx))])
-    render_grid(ds["fixed_rgb"][idx][pick], truth[pick], preds[pick],
-                None if kp_uv_fixed is None else kp_uv_fixed[pick],
-                None if kp_uv_moving is None else kp_uv_moving[pick],
-                title=f"{task} {cfg.field.model} step {step}: PSNR {result['psnr']:.2f} dB "
-                      f"(static floor {result['static_floor_psnr']:.2f})", out=grid)
+      kp_uv_moving = np.stack(
+        [
+          np.asarray(project(jnp.asarray(enc["keypoints"][i]), K_m, jnp.asarray(c2w_m[i]))[0])
+          for i in range(len(idx))
+        ]
+      )
+    render_grid(
+      ds["fixed_rgb"][idx][pick],
+      truth[pick],
+      preds[pick],
+      None if kp_uv_fixed is None else kp_uv_fixed[pick],
+      None if kp_uv_moving is None else kp_uv_moving[pick],
+      title=f"{task} {cfg.field.model} step {step}: PSNR {result['psnr']:.2f} dB "
+      f"(static floor {result['static_floor_psnr']:.2f})",
+      out=grid,
+    )
     result["grid"] = str(grid)
   return result

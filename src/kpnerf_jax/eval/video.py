@@ -27,23 +27,40 @@ from kpnerf_jax.eval import metrics
 from kpnerf_jax.eval.render_eval import make_chunk_renderer, render_image
 from kpnerf_jax.models.dynamics import rollout
 from kpnerf_jax.models.scene import KEYPOINT_MODELS
-from kpnerf_jax.train.dynamics import check_dyn_matches, condition, encode_images, load_dyn, load_encoder
+from kpnerf_jax.train.dynamics import (
+  check_dyn_matches,
+  condition,
+  encode_images,
+  load_dyn,
+  load_encoder,
+)
 
 
-def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: str | pathlib.Path,
-                   horizon: int = 20, split: str = "test", max_episodes: int | None = None,
-                   strip: str | pathlib.Path | None = None, progress: bool = True) -> dict[str, Any]:
+def evaluate_video(
+  run: str | pathlib.Path,
+  dyn: str | pathlib.Path,
+  data_dir: str | pathlib.Path,
+  horizon: int = 20,
+  split: str = "test",
+  max_episodes: int | None = None,
+  strip: str | pathlib.Path | None = None,
+  progress: bool = True,
+) -> dict[str, Any]:
   ds = store.load(data_dir)
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; eval-video needs --views multi")
   T = int(ds.meta["config"]["steps"])
   if not 1 <= horizon <= T - 1:
-    raise KpnerfError(f"--horizon must be in [1, {T - 1}] for episodes of {T} frames, got {horizon}")
+    raise KpnerfError(
+      f"--horizon must be in [1, {T - 1}] for episodes of {T} frames, got {horizon}"
+    )
   if max_episodes is not None and max_episodes < 1:
     raise KpnerfError(f"--max-episodes must be positive, got {max_episodes}")
   enc = load_encoder(run, ds)
   if enc.scene is None:
-    raise KpnerfError(f"{run} is a {enc.kind} run; eval-video renders, so it needs a train-render run")
+    raise KpnerfError(
+      f"{run} is a {enc.kind} run; eval-video renders, so it needs a train-render run"
+    )
   cfg, model, params, step = enc.cfg, enc.scene, enc.params, enc.step
   dcfg, dmodel, dparams, norm, saved = load_dyn(dyn)
   check_dyn_matches(saved, enc, run, ds.meta["config"]["env"])
@@ -58,34 +75,63 @@ def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: s
   K_f, c2w_f = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
 
-  z_true = encode_images(enc, ds["fixed_rgb"][frames.reshape(-1)]).reshape(len(episodes), horizon + 1, -1)
+  z_true = encode_images(enc, ds["fixed_rgb"][frames.reshape(-1)]).reshape(
+    len(episodes), horizon + 1, -1
+  )
   actions = jnp.asarray(ds["action"][frames[:, :-1]])
   roll = jax.jit(jax.vmap(lambda z0, a: rollout(dmodel, dparams, norm, z0, a)))
-  z_pred = np.concatenate([z_true[:, :1], np.asarray(roll(jnp.asarray(z_true[:, 0]), actions))], axis=1)
+  z_pred = np.concatenate(
+    [z_true[:, :1], np.asarray(roll(jnp.asarray(z_true[:, 0]), actions))], axis=1
+  )
 
   render_chunk = make_chunk_renderer(model)
   cond = jax.jit(lambda z: condition(model, z))
-  views = {"fixed": lambda e, h: c2w_f, "moving": lambda e, h: jnp.asarray(ds["moving_c2w"][frames[e, h]])}
+  views = {
+    "fixed": lambda e, h: c2w_f,
+    "moving": lambda e, h: jnp.asarray(ds["moving_c2w"][frames[e, h]]),
+  }
   Ks = {"fixed": K_f, "moving": K_m}
   truth_key = {"fixed": "fixed_rgb", "moving": "moving_rgb"}
-  err = {(kind, v): np.zeros((len(episodes), horizon + 1)) for kind in ("pred", "encoded", "hold") for v in views}
+  err = {
+    (kind, v): np.zeros((len(episodes), horizon + 1))
+    for kind in ("pred", "encoded", "hold")
+    for v in views
+  }
   keep = {}  # the first episode's images, for the strip
-  bar = tqdm(total=len(episodes) * (horizon + 1) * 2, desc=f"eval-video {cfg.field.model}", unit="step",
-             disable=not progress, file=sys.stderr, dynamic_ncols=True)
+  bar = tqdm(
+    total=len(episodes) * (horizon + 1) * 2,
+    desc=f"eval-video {cfg.field.model}",
+    unit="step",
+    disable=not progress,
+    file=sys.stderr,
+    dynamic_ncols=True,
+  )
   for e in range(len(episodes)):
     held = {}
     for h in range(horizon + 1):
       for v in views:
         truth = ds[truth_key[v]][frames[e, h]].astype(np.float32) / 255.0
         c2w = views[v](e, h)
-        pred = render_image(render_chunk, params, cond(jnp.asarray(z_pred[e, h])), Ks[v], c2w, S, cfg.eval_chunk)
-        enc = pred if h == 0 else render_image(render_chunk, params, cond(jnp.asarray(z_true[e, h])), Ks[v],
-                                               c2w, S, cfg.eval_chunk)
+        pred = render_image(
+          render_chunk, params, cond(jnp.asarray(z_pred[e, h])), Ks[v], c2w, S, cfg.eval_chunk
+        )
+        enc = (
+          pred
+          if h == 0
+          else render_image(
+            render_chunk, params, cond(jnp.asarray(z_true[e, h])), Ks[v], c2w, S, cfg.eval_chunk
+          )
+        )
         if v == "fixed":
           hold = held.setdefault(v, pred) if h == 0 else held[v]
         else:  # the held z seen from this step's moving camera
-          hold = pred if h == 0 else render_image(render_chunk, params, cond(jnp.asarray(z_true[e, 0])), Ks[v],
-                                                  c2w, S, cfg.eval_chunk)
+          hold = (
+            pred
+            if h == 0
+            else render_image(
+              render_chunk, params, cond(jnp.asarray(z_true[e, 0])), Ks[v], c2w, S, cfg.eval_chunk
+            )
+          )
         for kind, img in (("pred", pred), ("encoded", enc), ("hold", hold)):
           err[(kind, v)][e, h] = float(np.mean((img - truth) ** 2))
         if e == 0:
@@ -96,27 +142,50 @@ def evaluate_video(run: str | pathlib.Path, dyn: str | pathlib.Path, data_dir: s
   def curve(kind, v):
     return [float(x) for x in np.asarray(metrics.psnr(jnp.asarray(err[(kind, v)].mean(0))))]
 
-  per_step = {f"{kind}_{v}_psnr": curve(kind, v) for kind in ("pred", "encoded", "hold") for v in views}
+  per_step = {
+    f"{kind}_{v}_psnr": curve(kind, v) for kind in ("pred", "encoded", "hold") for v in views
+  }
   for kind in ("pred", "encoded", "hold"):  # both views pooled
     both = (err[(kind, "fixed")] + err[(kind, "moving")]).mean(0) / 2
     per_step[f"{kind}_psnr"] = [float(x) for x in np.asarray(metrics.psnr(jnp.asarray(both)))]
   zerr = np.linalg.norm(z_pred - z_true, axis=-1).mean(0)  # (H+1,)
   result: dict[str, Any] = {
-      "provenance": provenance(), "run": str(run), "dyn": str(dyn), "dyn_step": int(saved["selected_step"]),
-      "dyn_selected_by": saved["selected_by"], "data": str(data_dir), "split": split, "model": cfg.field.model,
-      "task": ds.meta["config"]["env"], "render_step": step, "horizon": horizon, "episodes": int(len(episodes)),
-      "image_size": S, "per_step": per_step,
-      "representation_error": [float(x) for x in zerr],
-      "mean_pred_psnr": float(np.mean(per_step["pred_psnr"][1:])),
-      "mean_hold_psnr": float(np.mean(per_step["hold_psnr"][1:])),
-      "mean_encoded_psnr": float(np.mean(per_step["encoded_psnr"][1:]))}
+    "provenance": provenance(),
+    "run": str(run),
+    "dyn": str(dyn),
+    "dyn_step": int(saved["selected_step"]),
+    "dyn_selected_by": saved["selected_by"],
+    "data": str(data_dir),
+    "split": split,
+    "model": cfg.field.model,
+    "task": ds.meta["config"]["env"],
+    "render_step": step,
+    "horizon": horizon,
+    "episodes": int(len(episodes)),
+    "image_size": S,
+    "per_step": per_step,
+    "representation_error": [float(x) for x in zerr],
+    "mean_pred_psnr": float(np.mean(per_step["pred_psnr"][1:])),
+    "mean_hold_psnr": float(np.mean(per_step["hold_psnr"][1:])),
+    "mean_encoded_psnr": float(np.mean(per_step["encoded_psnr"][1:])),
+  }
   if cfg.field.model in KEYPOINT_MODELS:
-    result["keypoint_error_cm"] = [100 * float(x) for x in
-                                   np.linalg.norm((z_pred - z_true).reshape(*z_pred.shape[:2], -1, 3), axis=-1).mean((0, 2))]
+    result["keypoint_error_cm"] = [
+      100 * float(x)
+      for x in np.linalg.norm((z_pred - z_true).reshape(*z_pred.shape[:2], -1, 3), axis=-1).mean(
+        (0, 2)
+      )
+    ]
   if strip:
     from kpnerf_jax.eval.figures import video_strip
+
     cols = sorted(set(np.linspace(0, horizon, min(6, horizon + 1)).round().astype(int).tolist()))
-    video_strip(keep, cols, title=f"{result['task']} {cfg.field.model}: truth above, prediction below "
-                                  f"(episode {int(episodes[0])})", out=strip)
+    video_strip(
+      keep,
+      cols,
+      title=f"{result['task']} {cfg.field.model}: truth above, prediction below "
+      f"(episode {int(episodes[0])})",
+      out=strip,
+    )
     result["strip"] = str(strip)
   return result

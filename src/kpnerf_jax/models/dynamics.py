@@ -51,11 +51,13 @@ class Normaliser:
   dz_std: jax.Array
 
   @classmethod
-  def fit(cls, z: np.ndarray, a: np.ndarray, dz: np.ndarray, eps: float = 1e-6,
-          rel: float = 1e-2) -> "Normaliser":
+  def fit(
+    cls, z: np.ndarray, a: np.ndarray, dz: np.ndarray, eps: float = 1e-6, rel: float = 1e-2
+  ) -> "Normaliser":
     """From arrays of states (N, D), actions (N, A) and changes (N, D). Each spread is floored at
     `rel` x the mean spread of its array (and `eps`), so a coordinate that barely moves (a
     keypoint that stands still, a dead latent) is not blown up by its jitter."""
+
     def f(x):
       std = x.std(0)
       floor = max(eps, rel * float(std.mean())) if std.size else eps
@@ -65,13 +67,17 @@ class Normaliser:
     return cls(z_mean=zm, z_std=zs, a_mean=am, a_std=as_, dz_mean=dm, dz_std=ds)
 
 
-def predict(model: Dynamics, params: Any, norm: Normaliser, z: jax.Array, a: jax.Array) -> jax.Array:
+def predict(
+  model: Dynamics, params: Any, norm: Normaliser, z: jax.Array, a: jax.Array
+) -> jax.Array:
   """One step: z (D,), a (A,) -> z_{t+1} (D,)."""
   out = model.apply(params, (z - norm.z_mean) / norm.z_std, (a - norm.a_mean) / norm.a_std)
   return z + out * norm.dz_std + norm.dz_mean
 
 
-def rollout(model: Dynamics, params: Any, norm: Normaliser, z0: jax.Array, actions: jax.Array) -> jax.Array:
+def rollout(
+  model: Dynamics, params: Any, norm: Normaliser, z0: jax.Array, actions: jax.Array
+) -> jax.Array:
   """z0 (D,), actions (H, A) -> predictions (H, D): zhat_{t+1..t+H}, each from the last."""
 
   def body(z, a):
@@ -81,8 +87,14 @@ def rollout(model: Dynamics, params: Any, norm: Normaliser, z0: jax.Array, actio
   return jax.lax.scan(body, z0, actions)[1]
 
 
-def multistep_loss(model: Dynamics, params: Any, norm: Normaliser, z0: jax.Array, actions: jax.Array,
-                   targets: jax.Array) -> tuple[jax.Array, jax.Array]:
+def multistep_loss(
+  model: Dynamics,
+  params: Any,
+  norm: Normaliser,
+  z0: jax.Array,
+  actions: jax.Array,
+  targets: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
   """Eq. (8) for one window: (loss, per-step squared error (H,)), both whitened by std(z)."""
   pred = rollout(model, params, norm, z0, actions)
   per_step = jnp.sum(jnp.square((pred - targets) / norm.z_std), axis=-1)

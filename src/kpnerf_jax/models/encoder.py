@@ -17,7 +17,9 @@ import jax.numpy as jnp
 from kpnerf_jax.envs.camera import unproject
 
 
-def spatial_softmax(logits: jax.Array, temperature: float | jax.Array = 1.0) -> tuple[jax.Array, jax.Array]:
+def spatial_softmax(
+  logits: jax.Array, temperature: float | jax.Array = 1.0
+) -> tuple[jax.Array, jax.Array]:
   """Heatmaps and their expected pixel positions.
 
   logits (..., h, w, k) -> heatmaps (..., h, w, k) summing to 1 over (h, w), and uv (..., k, 2)
@@ -85,14 +87,23 @@ class KeypointEncoder(nn.Module):
     H, W = image.shape[-3], image.shape[-2]
     feat = Backbone(self.features, self.strides)(image * 2.0 - 1.0)
     logits = nn.Conv(self.num_keypoints, (1, 1), name="heat")(feat)
-    depth_map = nn.Conv(self.num_keypoints, (1, 1), name="depth",
-                        kernel_init=nn.initializers.zeros)(feat)
+    depth_map = nn.Conv(
+      self.num_keypoints, (1, 1), name="depth", kernel_init=nn.initializers.zeros
+    )(feat)
     heat, uv_map = spatial_softmax(logits, self.temperature)
     h, w = logits.shape[-3], logits.shape[-2]
     uv = uv_map * jnp.array([W / w, H / h])  # map pixels -> image pixels
-    depth = self.depth_center + self.depth_scale * jnp.einsum("...hwk,...hwk->...k", heat, depth_map)
+    depth = self.depth_center + self.depth_scale * jnp.einsum(
+      "...hwk,...hwk->...k", heat, depth_map
+    )
     keypoints = unproject(uv, depth, K, c2w)
-    return {"keypoints": keypoints, "uv": uv, "depth": depth, "heatmaps": heat, "spread": heatmap_spread(heat)}
+    return {
+      "keypoints": keypoints,
+      "uv": uv,
+      "depth": depth,
+      "heatmaps": heat,
+      "spread": heatmap_spread(heat),
+    }
 
 
 class GlobalEncoder(nn.Module):
@@ -104,7 +115,9 @@ class GlobalEncoder(nn.Module):
   strides: Sequence[int] = (1, 2, 1, 1)
 
   @nn.compact
-  def __call__(self, image: jax.Array, K: jax.Array | None = None, c2w: jax.Array | None = None) -> dict[str, jax.Array]:
+  def __call__(
+    self, image: jax.Array, K: jax.Array | None = None, c2w: jax.Array | None = None
+  ) -> dict[str, jax.Array]:
     feat = Backbone(self.features, self.strides)(image * 2.0 - 1.0)
     feat = nn.relu(nn.Conv(self.features[-1], (3, 3), strides=(2, 2))(feat))
     flat = feat.reshape(feat.shape[:-3] + (-1,))

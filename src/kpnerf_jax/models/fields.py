@@ -23,8 +23,9 @@ from kpnerf_jax.render.rays import positional_encoding
 MODELS = ("kpnerf", "kpnerf_nolocal", "nerf", "nerf_lowdim")
 
 
-def field_inputs(kind: str, x: jax.Array, cond: jax.Array, pos_freqs: int, kp_freqs: int,
-                 use_position: bool = True) -> jax.Array:
+def field_inputs(
+  kind: str, x: jax.Array, cond: jax.Array, pos_freqs: int, kp_freqs: int, use_position: bool = True
+) -> jax.Array:
   """The trunk's input for points x (P, 3) and the scene's condition.
 
   cond: keypoints (k, 3) for kpnerf and kpnerf_nolocal, an embedding (E,) for the nerfs.
@@ -75,10 +76,11 @@ class Field(nn.Module):
 
   def trunk_flops(self, num_keypoints: int, embed_dim: int) -> int:
     """Multiply-adds x 2 of one point through the network (for benchmark reports)."""
-    d_in = {"kpnerf": (3 * (2 * self.pos_freqs + 1) if self.use_position else 0)
-            + num_keypoints * 3 * (2 * self.kp_freqs + 1),
-            "kpnerf_nolocal": 3 * (2 * self.pos_freqs + 1) + num_keypoints * 3 * (2 * self.kp_freqs + 1),
-            }.get(self.kind, 3 * (2 * self.pos_freqs + 1) + embed_dim)
+    d_in = {
+      "kpnerf": (3 * (2 * self.pos_freqs + 1) if self.use_position else 0)
+      + num_keypoints * 3 * (2 * self.kp_freqs + 1),
+      "kpnerf_nolocal": 3 * (2 * self.pos_freqs + 1) + num_keypoints * 3 * (2 * self.kp_freqs + 1),
+    }.get(self.kind, 3 * (2 * self.pos_freqs + 1) + embed_dim)
     flops, n_in = 0, d_in
     for i in range(self.depth):
       if i == self.depth // 2 and i > 0:
@@ -86,5 +88,7 @@ class Field(nn.Module):
       flops += n_in * self.width
       n_in = self.width
     flops += self.width * 1 + self.width * self.width
-    flops += (self.width + 3 * (2 * self.view_freqs + 1)) * (self.width // 2) + (self.width // 2) * 3
+    flops += (self.width + 3 * (2 * self.view_freqs + 1)) * (self.width // 2) + (
+      self.width // 2
+    ) * 3
     return 2 * flops

@@ -31,15 +31,27 @@ class SceneModel(nn.Module):
   def setup(self):
     c = self.cfg
     if c.model in KEYPOINT_MODELS:
-      self.encoder = KeypointEncoder(num_keypoints=c.num_keypoints, features=c.encoder_features,
-                                     strides=c.encoder_strides, temperature=c.softmax_temperature,
-                                     depth_center=self.depth_center, depth_scale=c.depth_scale)
+      self.encoder = KeypointEncoder(
+        num_keypoints=c.num_keypoints,
+        features=c.encoder_features,
+        strides=c.encoder_strides,
+        temperature=c.softmax_temperature,
+        depth_center=self.depth_center,
+        depth_scale=c.depth_scale,
+      )
     else:
       dim = c.embed_dim if c.model == "nerf" else c.lowdim_embed
       self.encoder = GlobalEncoder(dim=dim, features=c.encoder_features, strides=c.encoder_strides)
-    self.field = Field(kind=c.model, width=c.width, depth=c.depth, pos_freqs=c.pos_freqs,
-                       kp_freqs=c.kp_freqs, view_freqs=c.view_freqs, use_position=c.use_position,
-                       dtype=jnp.bfloat16 if c.bf16 else jnp.float32)
+    self.field = Field(
+      kind=c.model,
+      width=c.width,
+      depth=c.depth,
+      pos_freqs=c.pos_freqs,
+      kp_freqs=c.kp_freqs,
+      view_freqs=c.view_freqs,
+      use_position=c.use_position,
+      dtype=jnp.bfloat16 if c.bf16 else jnp.float32,
+    )
 
   def normalise(self, x: jax.Array) -> jax.Array:
     """World points -> the scene box mapped to [-1, 1]^3."""

@@ -29,8 +29,9 @@ def pixel_directions(uv: jax.Array, K: jax.Array, c2w: jax.Array) -> jax.Array:
   return d / jnp.linalg.norm(d, axis=-1, keepdims=True)
 
 
-def box_bounds(origins: jax.Array, directions: jax.Array, lo: jax.Array, hi: jax.Array,
-               min_near: float = 1e-3) -> tuple[jax.Array, jax.Array, jax.Array]:
+def box_bounds(
+  origins: jax.Array, directions: jax.Array, lo: jax.Array, hi: jax.Array, min_near: float = 1e-3
+) -> tuple[jax.Array, jax.Array, jax.Array]:
   """(near, far, hit) of rays against the axis-aligned box [lo, hi] (slab method)."""
   safe = jnp.where(jnp.abs(directions) < 1e-9, jnp.where(directions < 0, -1e-9, 1e-9), directions)
   inv = 1.0 / safe
@@ -83,14 +84,17 @@ def sample_pdf(key: jax.Array | None, bins: jax.Array, weights: jax.Array, n: in
   intervals of `bins` (..., B + 1): hierarchical (coarse-to-fine) sampling of NeRF."""
   w = weights + 1e-5
   pdf = w / jnp.sum(w, axis=-1, keepdims=True)
-  cdf = jnp.concatenate([jnp.zeros_like(pdf[..., :1]), jnp.minimum(1.0, jnp.cumsum(pdf, axis=-1))], -1)
+  cdf = jnp.concatenate(
+    [jnp.zeros_like(pdf[..., :1]), jnp.minimum(1.0, jnp.cumsum(pdf, axis=-1))], -1
+  )
   shape = weights.shape[:-1] + (n,)
   if key is None:
     u = jnp.broadcast_to(jnp.linspace(0.0, 1.0, n + 2)[1:-1], shape)
   else:
     u = jax.random.uniform(key, shape)
-  idx = jax.vmap(lambda c, v: jnp.searchsorted(c, v, side="right"),
-                 in_axes=(0, 0))(cdf.reshape(-1, cdf.shape[-1]), u.reshape(-1, n)).reshape(shape)
+  idx = jax.vmap(lambda c, v: jnp.searchsorted(c, v, side="right"), in_axes=(0, 0))(
+    cdf.reshape(-1, cdf.shape[-1]), u.reshape(-1, n)
+  ).reshape(shape)
   below = jnp.clip(idx - 1, 0, cdf.shape[-1] - 1)
   above = jnp.clip(idx, 0, cdf.shape[-1] - 1)
   c0 = jnp.take_along_axis(cdf, below, -1)

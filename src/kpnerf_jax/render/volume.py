@@ -15,7 +15,9 @@ class Composite:
   weights: jax.Array  # (..., N) T_i alpha_i
 
 
-def alpha_and_transmittance(sigma: jax.Array, s: jax.Array, far: jax.Array) -> tuple[jax.Array, jax.Array]:
+def alpha_and_transmittance(
+  sigma: jax.Array, s: jax.Array, far: jax.Array
+) -> tuple[jax.Array, jax.Array]:
   """alpha_i = 1 - exp(-sigma_i delta_i) (eq. 4) and T_i = exp(-sum_{j<i} sigma_j delta_j)
   (eq. 3), with delta_i = s_{i+1} - s_i and the last interval ending at `far`.
 
@@ -31,8 +33,9 @@ def alpha_and_transmittance(sigma: jax.Array, s: jax.Array, far: jax.Array) -> t
 
 
 @jax.named_scope("composite")
-def composite(sigma: jax.Array, rgb: jax.Array, s: jax.Array, far: jax.Array,
-              background: jax.Array) -> Composite:
+def composite(
+  sigma: jax.Array, rgb: jax.Array, s: jax.Array, far: jax.Array, background: jax.Array
+) -> Composite:
   """C_hat(r) = sum_i T_i alpha_i c_i + (1 - sum_i T_i alpha_i) * background (eqs. 2-4).
 
   sigma (..., N), rgb (..., N, 3), s (..., N), far (...,), background (3,).
@@ -45,7 +48,9 @@ def composite(sigma: jax.Array, rgb: jax.Array, s: jax.Array, far: jax.Array,
   return Composite(rgb=colour, depth=depth, opacity=opacity, weights=w)
 
 
-def photometric_loss(pred: jax.Array, target: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+def photometric_loss(
+  pred: jax.Array, target: jax.Array, mask: jax.Array | None = None
+) -> jax.Array:
   """Eq. (5), sum_r ||C(r) - C_hat(r)||^2, as the mean over rays (and channels)."""
   err = jnp.sum((pred - target) ** 2, axis=-1) / pred.shape[-1]
   if mask is None:

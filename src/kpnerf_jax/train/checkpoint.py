@@ -30,7 +30,9 @@ def read_json(path: pathlib.Path, what: str) -> Any:
     raise KpnerfError(f"{path} is not valid JSON ({e})") from None
 
 
-def manager(run: pathlib.Path, max_to_keep: int = 2, folder: str = "checkpoints") -> ocp.CheckpointManager:
+def manager(
+  run: pathlib.Path, max_to_keep: int = 2, folder: str = "checkpoints"
+) -> ocp.CheckpointManager:
   opts = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
   return ocp.CheckpointManager((run / folder).absolute(), options=opts)
 
@@ -40,7 +42,9 @@ def save(mgr: ocp.CheckpointManager, step: int, state: Any) -> None:
   mgr.wait_until_finished()
 
 
-def restore(mgr: ocp.CheckpointManager, abstract_state: Any, step: int | None = None) -> tuple[Any, int]:
+def restore(
+  mgr: ocp.CheckpointManager, abstract_state: Any, step: int | None = None
+) -> tuple[Any, int]:
   step = mgr.latest_step() if step is None else step
   if step is None:
     raise KpnerfError(f"{mgr.directory} holds no checkpoint")
@@ -120,7 +124,9 @@ class BestKeeper:
   and the best value so far is read from the metric rows that remain, so a resumed run keeps what
   the uninterrupted one would."""
 
-  def __init__(self, out: pathlib.Path, start: int, pick, metric: str = "val/loss", folder: str = "best"):
+  def __init__(
+    self, out: pathlib.Path, start: int, pick, metric: str = "val/loss", folder: str = "best"
+  ):
     self.pick, self.metric = pick, metric
     self.mgr = manager(out, max_to_keep=1, folder=folder)
     for s in self.mgr.all_steps():
@@ -152,7 +158,9 @@ def latest_step(run: str | os.PathLike, folder: str = "checkpoints") -> int | No
     mgr.close()
 
 
-def restore_best(run: str | os.PathLike, abstract: Any, folder: str = "best") -> tuple[Any, int] | None:
+def restore_best(
+  run: str | os.PathLike, abstract: Any, folder: str = "best"
+) -> tuple[Any, int] | None:
   """(tree, step) of RUN/`folder`, or None if the run kept none."""
   run = pathlib.Path(run)
   if not (run / folder).is_dir():

@@ -47,6 +47,7 @@ TRUTH_KEYS = ("hand_pos", "block_pos", "block_quat", "door_angle")
 
 # --------------------------------------------------------------------------- representation
 
+
 def representation(kind: str, enc: dict[str, Any]) -> Any:
   """The flat z (..., D) of an encoder output: keypoints (..., k, 3) flattened, or the embedding."""
   if kind in KEYPOINT_MODELS:
@@ -67,7 +68,8 @@ def encode_fn(model: SceneModel) -> Callable:
   """(params, image (S, S, 3) float, K, c2w) -> z (D,), unbatched."""
   kind = model.cfg.model
   return lambda params, image, K, c2w: representation(
-      kind, model.apply(params, image, K, c2w, method=SceneModel.encode))
+    kind, model.apply(params, image, K, c2w, method=SceneModel.encode)
+  )
 
 
 def make_encode_fn(model: SceneModel) -> Callable:
@@ -83,8 +85,10 @@ def check_compatible(run: str | os.PathLike, ds: store.Dataset) -> None:
   if not (src / store.META).exists():
     return
   trained = store.load(src, verify=False).meta
-  for what, a, b in (("task", trained["config"]["env"], ds.meta["config"]["env"]),
-                     ("image size", trained["image_size"], ds.meta["image_size"])):
+  for what, a, b in (
+    ("task", trained["config"]["env"], ds.meta["config"]["env"]),
+    ("image size", trained["image_size"], ds.meta["image_size"]),
+  ):
     if a != b:
       raise KpnerfError(f"{ds.path} does not match the run's training data: {what} {b} vs {a}")
   if trained["cameras"]["fixed"] != ds.meta["cameras"]["fixed"]:
@@ -114,14 +118,29 @@ def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
     from kpnerf_jax.train.vae import load_vae
 
     vcfg, vae, params, step, _ = load_vae(run)
-    return Encoder("vae", lambda p, im: vae.apply(p, im, method=type(vae).encode)[0], params, step, size, vae=vae,
-                   cfg=vcfg)
+    return Encoder(
+      "vae",
+      lambda p, im: vae.apply(p, im, method=type(vae).encode)[0],
+      params,
+      step,
+      size,
+      vae=vae,
+      cfg=vcfg,
+    )
   from kpnerf_jax.train.render import load_run
 
   cfg, model, params, step = load_run(run, ds)
   K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   one = encode_fn(model)
-  return Encoder(cfg.field.model, lambda p, image: one(p, image, K, c2w), params, step, size, scene=model, cfg=cfg)
+  return Encoder(
+    cfg.field.model,
+    lambda p, image: one(p, image, K, c2w),
+    params,
+    step,
+    size,
+    scene=model,
+    cfg=cfg,
+  )
 
 
 def encode_images(enc: Encoder, images: Any, batch: int = 64, progress: bool = False) -> np.ndarray:
@@ -129,33 +148,51 @@ def encode_images(enc: Encoder, images: Any, batch: int = 64, progress: bool = F
   per chunk of `batch` images (the last one padded, so any N compiles once)."""
   fn = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0)))
   z = None
-  bar = tqdm(total=len(images), desc=f"encode {enc.kind}", unit="frame", disable=not progress,
-             file=sys.stderr, dynamic_ncols=True)
+  bar = tqdm(
+    total=len(images),
+    desc=f"encode {enc.kind}",
+    unit="frame",
+    disable=not progress,
+    file=sys.stderr,
+    dynamic_ncols=True,
+  )
   for start, count, idx in padded_chunks(len(images), batch):
     out = np.asarray(fn(enc.params, jnp.asarray(images[idx], jnp.float32) / 255.0))[:count]
     if z is None:
       z = np.empty((len(images), out.shape[-1]), np.float32)
-    z[start:start + count] = out
+    z[start : start + count] = out
     bar.update(count)
   bar.close()
   return z
 
 
-def encode_dataset(run: str | os.PathLike, data_dir: str | os.PathLike, batch: int = 64,
-                   progress: bool = True) -> dict[str, Any]:
+def encode_dataset(
+  run: str | os.PathLike, data_dir: str | os.PathLike, batch: int = 64, progress: bool = True
+) -> dict[str, Any]:
   """z of every fixed-camera frame of `data_dir` under the encoder of `run` (train-render or
   train-vae). Returns {'z' (N, D), 'action', 'episode', 'step', 'moved', truth arrays..., 'meta'}."""
   ds = store.load(data_dir)
   enc_ = load_encoder(run, ds)
   z = encode_images(enc_, ds["fixed_rgb"], batch, progress)
-  enc = {"z": z, "action": np.asarray(ds["action"]), "episode": np.asarray(ds["episode"]),
-         "step": np.asarray(ds["step"]), "moved": np.asarray(ds["moved"])}
+  enc = {
+    "z": z,
+    "action": np.asarray(ds["action"]),
+    "episode": np.asarray(ds["episode"]),
+    "step": np.asarray(ds["step"]),
+    "moved": np.asarray(ds["moved"]),
+  }
   enc.update({k: np.asarray(ds[k]) for k in TRUTH_KEYS if k in ds.arrays})
-  enc["meta"] = {"run": str(pathlib.Path(run).resolve()), "run_step": enc_.step, "model": enc_.kind,
-                 "data": str(pathlib.Path(data_dir).resolve()), "env": ds.meta["config"]["env"],
-                 "dim": int(z.shape[-1]), "splits": ds.meta["splits"],
-                 "episode_steps": int(ds.meta["config"]["steps"]),
-                 "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}
+  enc["meta"] = {
+    "run": str(pathlib.Path(run).resolve()),
+    "run_step": enc_.step,
+    "model": enc_.kind,
+    "data": str(pathlib.Path(data_dir).resolve()),
+    "env": ds.meta["config"]["env"],
+    "dim": int(z.shape[-1]),
+    "splits": ds.meta["splits"],
+    "episode_steps": int(ds.meta["config"]["steps"]),
+    "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()},
+  }
   return enc
 
 
@@ -187,12 +224,15 @@ def load_encoding(path: str | os.PathLike) -> dict[str, Any]:
     raise KpnerfError(f"{path} is not an encoding file: its meta is not JSON") from None
   need = {"run", "run_step", "model", "data", "env", "dim", "splits", "episode_steps", "data_sha"}
   if not isinstance(enc["meta"], dict) or need - set(enc["meta"]):
-    raise KpnerfError(f"{path} is not an encoding file: its meta lacks "
-                      f"{', '.join(sorted(need - set(enc['meta'] if isinstance(enc['meta'], dict) else ())))}")
+    raise KpnerfError(
+      f"{path} is not an encoding file: its meta lacks "
+      f"{', '.join(sorted(need - set(enc['meta'] if isinstance(enc['meta'], dict) else ())))}"
+    )
   return enc
 
 
 # --------------------------------------------------------------------------- windows
+
 
 def window_starts(enc: dict[str, Any], split: str, horizon: int) -> np.ndarray:
   """Frame indices t of `split` whose t+1..t+horizon lie in the same episode."""
@@ -201,8 +241,9 @@ def window_starts(enc: dict[str, Any], split: str, horizon: int) -> np.ndarray:
     raise KpnerfError(f"unknown split {split!r}; the encoding has {', '.join(splits)}")
   T = enc["meta"]["episode_steps"]
   if horizon > T - 1:
-    raise KpnerfError(f"horizon {horizon} needs episodes of at least {horizon + 1} frames; this "
-                      f"dataset's have {T}")
+    raise KpnerfError(
+      f"horizon {horizon} needs episodes of at least {horizon + 1} frames; this dataset's have {T}"
+    )
   ok = np.isin(enc["episode"], splits[split]) & (enc["step"] <= T - 1 - horizon)
   return np.nonzero(ok)[0].astype(np.int32)
 
@@ -221,6 +262,7 @@ def gather_windows(z: jax.Array, action: jax.Array, starts: jax.Array, horizon: 
 
 # --------------------------------------------------------------------------- training
 
+
 @struct.dataclass
 class DynState:
   step: jax.Array
@@ -238,8 +280,13 @@ class DynData:
 
 
 def make_optimizer(cfg: DynConfig) -> optax.GradientTransformation:
-  sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
-                                             end_value=cfg.lr * cfg.final_lr_fraction)
+  sched = optax.warmup_cosine_decay_schedule(
+    0.0,
+    cfg.lr,
+    max(cfg.warmup, 1),
+    max(cfg.steps, cfg.warmup + 1),
+    end_value=cfg.lr * cfg.final_lr_fraction,
+  )
   tx = optax.adam(sched)
   return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
 
@@ -248,15 +295,26 @@ def build_dynamics(cfg: DynConfig, dim: int) -> Dynamics:
   return Dynamics(dim=dim, width=cfg.width, depth=cfg.depth)
 
 
-def initial_state(model: Dynamics, cfg: DynConfig, tx: optax.GradientTransformation, norm: Normaliser,
-                  action_dim: int = 3) -> DynState:
-  params = model.init(jax.random.PRNGKey(cfg.seed), jnp.zeros((model.dim,)), jnp.zeros((action_dim,)))
-  return DynState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), norm=norm)
+def initial_state(
+  model: Dynamics,
+  cfg: DynConfig,
+  tx: optax.GradientTransformation,
+  norm: Normaliser,
+  action_dim: int = 3,
+) -> DynState:
+  params = model.init(
+    jax.random.PRNGKey(cfg.seed), jnp.zeros((model.dim,)), jnp.zeros((action_dim,))
+  )
+  return DynState(
+    step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), norm=norm
+  )
 
 
 def batch_loss(model: Dynamics, params: Any, norm: Normaliser, z0, actions, targets):
   """Mean over windows of eq. (8); and the mean per-step error (H,)."""
-  loss, per_step = jax.vmap(lambda z, a, t: multistep_loss(model, params, norm, z, a, t))(z0, actions, targets)
+  loss, per_step = jax.vmap(lambda z, a, t: multistep_loss(model, params, norm, z, a, t))(
+    z0, actions, targets
+  )
   return jnp.mean(loss), jnp.mean(per_step, axis=0)
 
 
@@ -268,7 +326,8 @@ def make_train_step(model: Dynamics, cfg: DynConfig, tx: optax.GradientTransform
     pick = jax.random.randint(key, (cfg.batch,), 0, data.train_starts.shape[0])
     z0, actions, targets = gather_windows(data.z, data.action, data.train_starts[pick], cfg.horizon)
     (loss, per_step), grads = jax.value_and_grad(
-        lambda p: batch_loss(model, p, state.norm, z0, actions, targets), has_aux=True)(state.params)
+      lambda p: batch_loss(model, p, state.norm, z0, actions, targets), has_aux=True
+    )(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     stats = {"train/loss": loss, "train/grad_norm": tree_norm(grads)}
@@ -282,7 +341,11 @@ def make_val_fn(model: Dynamics) -> Callable:
 
   def val(state: DynState, data: DynData):
     loss, per_step = batch_loss(model, state.params, state.norm, *data.val)
-    return {"val/loss": loss, "val/first_step_error": per_step[0], "val/last_step_error": per_step[-1]}
+    return {
+      "val/loss": loss,
+      "val/first_step_error": per_step[0],
+      "val/last_step_error": per_step[-1],
+    }
 
   return jax.jit(val)
 
@@ -296,22 +359,44 @@ def _dyn_data(enc: dict[str, Any], cfg: DynConfig, max_val: int = 512) -> DynDat
     val = train  # tiny datasets may have no val episode
   val = val[np.linspace(0, len(val) - 1, min(max_val, len(val))).astype(int)]
   z, action = jnp.asarray(enc["z"]), jnp.asarray(enc["action"])
-  return DynData(z=z, action=action, train_starts=jnp.asarray(train),
-                 val=gather_windows(z, action, jnp.asarray(val), cfg.horizon))
+  return DynData(
+    z=z,
+    action=action,
+    train_starts=jnp.asarray(train),
+    val=gather_windows(z, action, jnp.asarray(val), cfg.horizon),
+  )
 
 
 def _resolved(cfg: DynConfig, enc: dict[str, Any]) -> dict[str, Any]:
   m = enc["meta"]
-  return json.loads(json.dumps({"kind": "train-dyn", "config": config_lib.to_dict(cfg), "run": m["run"],
-                                "run_step": m["run_step"], "model": m["model"], "env": m["env"], "dim": m["dim"],
-                                "action_dim": int(enc["action"].shape[-1]),
-                                "data": m["data"], "data_sha": m["data_sha"]}))
+  return json.loads(
+    json.dumps(
+      {
+        "kind": "train-dyn",
+        "config": config_lib.to_dict(cfg),
+        "run": m["run"],
+        "run_step": m["run_step"],
+        "model": m["model"],
+        "env": m["env"],
+        "dim": m["dim"],
+        "action_dim": int(enc["action"].shape[-1]),
+        "data": m["data"],
+        "data_sha": m["data_sha"],
+      }
+    )
+  )
 
 
-def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.PathLike | None,
-              out: str | os.PathLike,
-              resume: bool = False, progress: bool = True, stop_after: int | None = None,
-              encoding: str | os.PathLike | None = None) -> dict[str, Any]:
+def train_dyn(
+  cfg: DynConfig,
+  run: str | os.PathLike | None,
+  data_dir: str | os.PathLike | None,
+  out: str | os.PathLike,
+  resume: bool = False,
+  progress: bool = True,
+  stop_after: int | None = None,
+  encoding: str | os.PathLike | None = None,
+) -> dict[str, Any]:
   """Trains (or resumes) F_dyn in folder `out` on the representation of train-render `run` over
   `data_dir`; returns the last metrics row. The encoding is computed once and kept in
   `out/encoded.npz` (or read from `encoding`)."""
@@ -319,7 +404,10 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   check_run_folder(out, resume)  # before the encoding, which can take long; the config after it
   if encoding is not None:
     enc = load_encoding(encoding)
-    for what, given, recorded in (("run", run, enc["meta"]["run"]), ("data", data_dir, enc["meta"]["data"])):
+    for what, given, recorded in (
+      ("run", run, enc["meta"]["run"]),
+      ("data", data_dir, enc["meta"]["data"]),
+    ):
       if given is not None and str(pathlib.Path(given).resolve()) != recorded:
         raise KpnerfError(f"--encoding {encoding} was made from {what} {recorded}, not {given}")
   elif resume and (out / ENCODING).exists():
@@ -337,43 +425,77 @@ def train_dyn(cfg: DynConfig, run: str | os.PathLike | None, data_dir: str | os.
   state = initial_state(model, cfg, tx, norm, enc["action"].shape[-1])
   out.mkdir(parents=True, exist_ok=True)
   mgr, state, start = ckpt.open_run(out, resolved, state, resume)  # config first: a kill after it
-  if not (out / ENCODING).exists():                                  # leaves a resumable folder
+  if not (out / ENCODING).exists():  # leaves a resumable folder
     save_encoding(out / ENCODING, enc)
   step_fn = make_train_step(model, cfg, tx)
   val_fn = make_val_fn(model)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  keeper = (ckpt.BestKeeper(out, start, lambda st: {"params": st.params, "norm": st.norm}, folder=BEST)
-            if cfg.select == "best_val" else None)
+  keeper = (
+    ckpt.BestKeeper(out, start, lambda st: {"params": st.params, "norm": st.norm}, folder=BEST)
+    if cfg.select == "best_val"
+    else None
+  )
   try:
-    return run_steps(step_fn, state, data, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
-                     log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc=f"train-dyn {enc['meta']['model']}",
-                     progress=progress, per_step={"windows": cfg.batch}, extra=lambda st: val_fn(st, data),
-                     on_log=keeper, postfix=lambda r: dict(loss=f"{r['train/loss']:.4f}", val=f"{r['val/loss']:.4f}",
-                                                          steps_s=f"{r['perf/steps_per_s']:,.0f}"))
+    return run_steps(
+      step_fn,
+      state,
+      data,
+      out=out,
+      mgr=mgr,
+      start=start,
+      end=end,
+      total=cfg.steps,
+      log_every=cfg.log_every,
+      ckpt_every=cfg.ckpt_every,
+      desc=f"train-dyn {enc['meta']['model']}",
+      progress=progress,
+      per_step={"windows": cfg.batch},
+      extra=lambda st: val_fn(st, data),
+      on_log=keeper,
+      postfix=lambda r: dict(
+        loss=f"{r['train/loss']:.4f}",
+        val=f"{r['val/loss']:.4f}",
+        steps_s=f"{r['perf/steps_per_s']:,.0f}",
+      ),
+    )
   finally:
     if keeper is not None:
       keeper.close()
 
 
-def check_dyn_matches(dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.PathLike, env: str) -> None:
+def check_dyn_matches(
+  dyn_saved: dict[str, Any], enc: "Encoder", run: str | os.PathLike, env: str
+) -> None:
   """A train-dyn model must have been trained on this run's representation: the same kind and
   size, the same task, and (when the run it recorded is still where it was) the same run at the
   same checkpoint step."""
-  dim = int(jax.eval_shape(lambda im: enc.encode(enc.params, im),
-                           jax.ShapeDtypeStruct((enc.size, enc.size, 3), jnp.float32)).shape[-1])
+  dim = int(
+    jax.eval_shape(
+      lambda im: enc.encode(enc.params, im),
+      jax.ShapeDtypeStruct((enc.size, enc.size, 3), jnp.float32),
+    ).shape[-1]
+  )
   if dyn_saved["model"] != enc.kind:
-    raise KpnerfError(f"the dynamics model was trained on {dyn_saved['model']} representations, not {enc.kind}")
+    raise KpnerfError(
+      f"the dynamics model was trained on {dyn_saved['model']} representations, not {enc.kind}"
+    )
   if dyn_saved["dim"] != dim:
-    raise KpnerfError(f"the dynamics model predicts {dyn_saved['dim']}-number representations but {run} gives {dim}")
+    raise KpnerfError(
+      f"the dynamics model predicts {dyn_saved['dim']}-number representations but {run} gives {dim}"
+    )
   if dyn_saved.get("env", env) != env:
     raise KpnerfError(f"the dynamics model was trained on the {dyn_saved['env']} task, not {env}")
   trained_on = pathlib.Path(dyn_saved.get("run", ""))
   here = pathlib.Path(run).resolve()
   if (trained_on / ckpt.CONFIG).exists() and trained_on != here:
-    raise KpnerfError(f"the dynamics model was trained on the representation of {trained_on}, not {here}")
+    raise KpnerfError(
+      f"the dynamics model was trained on the representation of {trained_on}, not {here}"
+    )
   if dyn_saved.get("run_step", enc.step) != enc.step:
-    raise KpnerfError(f"the dynamics model was trained on {trained_on.name} at step {dyn_saved['run_step']}, "
-                      f"but {run} is at step {enc.step}")
+    raise KpnerfError(
+      f"the dynamics model was trained on {trained_on.name} at step {dyn_saved['run_step']}, "
+      f"but {run} is at step {enc.step}"
+    )
 
 
 def best_step(dyn: str | os.PathLike) -> int | None:
@@ -398,8 +520,22 @@ def load_dyn(dyn: str | os.PathLike, step: int | None = None):
     got = ckpt.restore_best(dyn, {"params": abstract.params, "norm": abstract.norm}, BEST)
     if got is not None:
       tree, best = got
-      return cfg, model, tree["params"], tree["norm"], {**saved, "selected_step": best,
-                                                        "selected_by": "lowest validation loss"}
+      return (
+        cfg,
+        model,
+        tree["params"],
+        tree["norm"],
+        {**saved, "selected_step": best, "selected_by": "lowest validation loss"},
+      )
   state, got = ckpt.restore_run(dyn, abstract, step)
-  return cfg, model, state.params, state.norm, {**saved, "selected_step": got,
-                                                 "selected_by": "last step" if step is None else "requested step"}
+  return (
+    cfg,
+    model,
+    state.params,
+    state.norm,
+    {
+      **saved,
+      "selected_step": got,
+      "selected_by": "last step" if step is None else "requested step",
+    },
+  )

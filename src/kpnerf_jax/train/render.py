@@ -54,22 +54,33 @@ class RenderData:
   K_moving: jax.Array
 
 
-def change_masks(images: np.ndarray, episode: np.ndarray, threshold: float, reference: str = "episode",
-                 max_reference_frames: int = 512) -> np.ndarray:
+def change_masks(
+  images: np.ndarray,
+  episode: np.ndarray,
+  threshold: float,
+  reference: str = "episode",
+  max_reference_frames: int = 512,
+) -> np.ndarray:
   """(N, S, S) bool: where a fixed-camera frame differs by more than `threshold` in some channel
   from a median image: its episode's ("episode": what moved within the episode, mostly the hand)
   or the whole split's, from up to `max_reference_frames` evenly spaced frames ("dataset": every
   body away from its usual place, so also blocks that stand still within an episode)."""
   if reference not in config_lib.CHANGE_REFERENCES:
-    raise KpnerfError(f"unknown change reference {reference!r}; choose one of "
-                      f"{', '.join(config_lib.CHANGE_REFERENCES)}")
+    raise KpnerfError(
+      f"unknown change reference {reference!r}; choose one of "
+      f"{', '.join(config_lib.CHANGE_REFERENCES)}"
+    )
   out = np.zeros(images.shape[:3], bool)
   if reference == "dataset":
-    pick = np.linspace(0, len(images) - 1, min(max_reference_frames, len(images))).round().astype(int)
+    pick = (
+      np.linspace(0, len(images) - 1, min(max_reference_frames, len(images))).round().astype(int)
+    )
     median = np.median(images[pick].astype(np.float32) / 255.0, axis=0)
-    for start in range(0, len(images), 256):  # in chunks: float copies of a 10,000-frame split are large
-      frames = images[start:start + 256].astype(np.float32) / 255.0
-      out[start:start + 256] = np.abs(frames - median).max(axis=-1) > threshold
+    for start in range(
+      0, len(images), 256
+    ):  # in chunks: float copies of a 10,000-frame split are large
+      frames = images[start : start + 256].astype(np.float32) / 255.0
+      out[start : start + 256] = np.abs(frames - median).max(axis=-1) > threshold
     return out
   for e in np.unique(episode):
     sel = episode == e
@@ -78,8 +89,9 @@ def change_masks(images: np.ndarray, episode: np.ndarray, threshold: float, refe
   return out
 
 
-def render_data(ds: store.Dataset, split: str, change_threshold: float = 0.05,
-                change_reference: str = "episode") -> RenderData:
+def render_data(
+  ds: store.Dataset, split: str, change_threshold: float = 0.05, change_reference: str = "episode"
+) -> RenderData:
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; train-render needs --views multi")
   idx = ds.split(split)
@@ -87,29 +99,47 @@ def render_data(ds: store.Dataset, split: str, change_threshold: float = 0.05,
     raise KpnerfError(f"{ds.path} has no frames in split {split!r}")
   K_f, c2w_f = ds.camera_matrices("fixed")
   fixed = np.asarray(ds["fixed_rgb"][idx])
-  return RenderData(fixed_rgb=jnp.asarray(fixed),
-                    fixed_change=jnp.asarray(change_masks(fixed, np.asarray(ds["episode"][idx]), change_threshold,
-                                                          change_reference)),
-                    moving_rgb=jnp.asarray(ds["moving_rgb"][idx]),
-                    moving_c2w=jnp.asarray(ds["moving_c2w"][idx]), K_fixed=jnp.asarray(K_f),
-                    c2w_fixed=jnp.asarray(c2w_f),
-                    K_moving=jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32)))
+  return RenderData(
+    fixed_rgb=jnp.asarray(fixed),
+    fixed_change=jnp.asarray(
+      change_masks(fixed, np.asarray(ds["episode"][idx]), change_threshold, change_reference)
+    ),
+    moving_rgb=jnp.asarray(ds["moving_rgb"][idx]),
+    moving_c2w=jnp.asarray(ds["moving_c2w"][idx]),
+    K_fixed=jnp.asarray(K_f),
+    c2w_fixed=jnp.asarray(c2w_f),
+    K_moving=jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32)),
+  )
 
 
 def build_model(cfg: RenderTrainConfig, meta: dict[str, Any]) -> SceneModel:
   """The scene model for a dataset: background colour and fixed-camera distance from its meta."""
   c2w = np.asarray(meta["cameras"]["fixed"]["c2w"])
   center = np.asarray(meta["config"]["camera"]["center"])
-  return SceneModel(cfg.field, background=tuple(meta["config"]["render"]["background"]),
-                    depth_center=float(np.linalg.norm(c2w[:3, 3] - center)))
+  return SceneModel(
+    cfg.field,
+    background=tuple(meta["config"]["render"]["background"]),
+    depth_center=float(np.linalg.norm(c2w[:3, 3] - center)),
+  )
 
 
-def initial_state(model: SceneModel, cfg: RenderTrainConfig, tx: optax.GradientTransformation,
-                  size: int, K_fixed: jax.Array, c2w_fixed: jax.Array) -> TrainState:
+def initial_state(
+  model: SceneModel,
+  cfg: RenderTrainConfig,
+  tx: optax.GradientTransformation,
+  size: int,
+  K_fixed: jax.Array,
+  c2w_fixed: jax.Array,
+) -> TrainState:
   """Step 0: fresh parameters for fixed images of side `size`, and the optimiser state."""
   image = jnp.zeros((size, size, 3))
-  rays = Rays(origins=jnp.zeros((2, 3)), directions=jnp.ones((2, 3)) / jnp.sqrt(3.0),
-              near=jnp.full((2,), 0.1), far=jnp.ones((2,)), hit=jnp.ones((2,), bool))
+  rays = Rays(
+    origins=jnp.zeros((2, 3)),
+    directions=jnp.ones((2, 3)) / jnp.sqrt(3.0),
+    near=jnp.full((2,), 0.1),
+    far=jnp.ones((2,)),
+    hit=jnp.ones((2,), bool),
+  )
   params = model.init(jax.random.PRNGKey(cfg.seed), image, K_fixed, c2w_fixed, rays, None)
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
@@ -118,12 +148,20 @@ def make_optimizer(cfg: RenderTrainConfig) -> optax.GradientTransformation:
   """Adam with linear warm-up and cosine decay; the encoder has its own rate."""
 
   def schedule(peak):
-    return optax.warmup_cosine_decay_schedule(0.0, peak, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
-                                              end_value=peak * cfg.final_lr_fraction)
+    return optax.warmup_cosine_decay_schedule(
+      0.0,
+      peak,
+      max(cfg.warmup, 1),
+      max(cfg.steps, cfg.warmup + 1),
+      end_value=peak * cfg.final_lr_fraction,
+    )
 
-  labels = lambda params: {"params": {k: ("encoder" if k == "encoder" else "field") for k in params["params"]}}
-  tx = optax.multi_transform({"encoder": optax.adam(schedule(cfg.encoder_lr)),
-                              "field": optax.adam(schedule(cfg.lr))}, labels)
+  labels = lambda params: {
+    "params": {k: ("encoder" if k == "encoder" else "field") for k in params["params"]}
+  }
+  tx = optax.multi_transform(
+    {"encoder": optax.adam(schedule(cfg.encoder_lr)), "field": optax.adam(schedule(cfg.lr))}, labels
+  )
   return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
 
 
@@ -151,7 +189,9 @@ def sample_batch(key: jax.Array, data: RenderData, cfg: RenderTrainConfig):
     target = jnp.where(use_fixed[:, None], tf, tm).astype(jnp.float32) / 255.0
     rf = make_rays(uv_f, data.K_fixed, data.c2w_fixed, lo, hi)
     rm = make_rays(uv_f, data.K_moving, data.moving_c2w[i], lo, hi)
-    rays = jax.tree.map(lambda a, b: jnp.where(use_fixed.reshape((R,) + (1,) * (a.ndim - 1)), a, b), rf, rm)
+    rays = jax.tree.map(
+      lambda a, b: jnp.where(use_fixed.reshape((R,) + (1,) * (a.ndim - 1)), a, b), rf, rm
+    )
     return fixed_img.astype(jnp.float32) / 255.0, rays, target
 
   return jax.vmap(one)(idx, pix, uv)
@@ -162,14 +202,18 @@ def keypoint_separation(kp: jax.Array, scale: float = 0.1) -> jax.Array:
   d2 = jnp.sum((kp[..., :, None, :] - kp[..., None, :, :]) ** 2, axis=-1)
   k = kp.shape[-2]
   off = 1.0 - jnp.eye(k)
-  return jnp.sum(jnp.exp(-d2 / (2 * scale ** 2)) * off, axis=(-1, -2)).mean() / (k * (k - 1))
+  return jnp.sum(jnp.exp(-d2 / (2 * scale**2)) * off, axis=(-1, -2)).mean() / (k * (k - 1))
 
 
 def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
   def loss_fn(params, images, rays, targets, key, K_fixed, c2w_fixed):
-    enc = jax.vmap(lambda im: model.apply(params, im, K_fixed, c2w_fixed, method=SceneModel.encode))(images)
+    enc = jax.vmap(
+      lambda im: model.apply(params, im, K_fixed, c2w_fixed, method=SceneModel.encode)
+    )(images)
     keys = jax.random.split(key, images.shape[0])
-    outs = jax.vmap(lambda c, r, k: model.apply(params, c, r, k, method=SceneModel.render))(enc["cond"], rays, keys)
+    outs = jax.vmap(lambda c, r, k: model.apply(params, c, r, k, method=SceneModel.render))(
+      enc["cond"], rays, keys
+    )
     pred = final(outs).rgb
     mse = photometric_loss(pred, targets)
     loss = mse
@@ -194,8 +238,9 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
   return loss_fn
 
 
-def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.GradientTransformation,
-                    mesh: Mesh) -> Callable[[TrainState, RenderData], tuple[TrainState, dict]]:
+def make_train_step(
+  model: SceneModel, cfg: RenderTrainConfig, tx: optax.GradientTransformation, mesh: Mesh
+) -> Callable[[TrainState, RenderData], tuple[TrainState, dict]]:
   loss_fn = make_loss(model, cfg)
   batch_sharding = NamedSharding(mesh, P("data"))
   base_key = jax.random.PRNGKey(cfg.seed + 1)
@@ -205,9 +250,12 @@ def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.Gradien
     k_batch, k_render = jax.random.split(key)
     with jax.named_scope("sample_batch"):
       images, rays, targets = sample_batch(k_batch, data, cfg)
-    images, rays, targets = jax.lax.with_sharding_constraint((images, rays, targets), batch_sharding)
+    images, rays, targets = jax.lax.with_sharding_constraint(
+      (images, rays, targets), batch_sharding
+    )
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state.params, images, rays, targets, k_render, data.K_fixed, data.c2w_fixed)
+      state.params, images, rays, targets, k_render, data.K_fixed, data.c2w_fixed
+    )
     with jax.named_scope("optimizer"):
       updates, opt_state = tx.update(grads, state.opt_state, state.params)
       params = optax.apply_updates(state.params, updates)
@@ -220,21 +268,36 @@ def make_train_step(model: SceneModel, cfg: RenderTrainConfig, tx: optax.Gradien
 _tree_norm = tree_norm
 
 
-def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str | pathlib.Path,
-                 resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict[str, Any]:
+def train_render(
+  cfg: RenderTrainConfig,
+  data_dir: str | pathlib.Path,
+  out: str | pathlib.Path,
+  resume: bool = False,
+  progress: bool = True,
+  stop_after: int | None = None,
+) -> dict[str, Any]:
   """Trains (or resumes) a run in folder `out`; returns the last metrics row.
 
   `stop_after` ends the loop early after that many steps in this call (used to test resume).
   """
   out = pathlib.Path(out)
   ds = store.load(data_dir)
-  resolved = json.loads(json.dumps({  # as it reads back from config.json
-      "kind": "train-render", "config": config_lib.to_dict(cfg), "data": str(pathlib.Path(data_dir).resolve()),
-      "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}))
+  resolved = json.loads(
+    json.dumps(
+      {  # as it reads back from config.json
+        "kind": "train-render",
+        "config": config_lib.to_dict(cfg),
+        "data": str(pathlib.Path(data_dir).resolve()),
+        "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()},
+      }
+    )
+  )
   check_run_folder(out, resume, resolved, RenderTrainConfig)
   n_dev = jax.device_count()
   if cfg.frames_per_step % n_dev:
-    raise KpnerfError(f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices")
+    raise KpnerfError(
+      f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices"
+    )
   data = render_data(ds, "train", cfg.change_threshold, cfg.change_reference)
   model = build_model(cfg, ds.meta)
   tx = make_optimizer(cfg)
@@ -247,11 +310,27 @@ def train_render(cfg: RenderTrainConfig, data_dir: str | pathlib.Path, out: str 
   step_fn = make_train_step(model, cfg, tx, mesh)
   rays_per_step = cfg.frames_per_step * cfg.rays_per_frame
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  return run_steps(step_fn, state, data, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
-                   log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc=f"train {cfg.field.model}",
-                   progress=progress, per_step={"rays": rays_per_step},
-                   postfix=lambda r: dict(loss=f"{r['train/loss']:.4f}", psnr=f"{r['train/psnr']:.1f}",
-                                          rays_s=f"{r['perf/rays_per_s']:,.0f}"))
+  return run_steps(
+    step_fn,
+    state,
+    data,
+    out=out,
+    mgr=mgr,
+    start=start,
+    end=end,
+    total=cfg.steps,
+    log_every=cfg.log_every,
+    ckpt_every=cfg.ckpt_every,
+    desc=f"train {cfg.field.model}",
+    progress=progress,
+    per_step={"rays": rays_per_step},
+    postfix=lambda r: dict(
+      loss=f"{r['train/loss']:.4f}",
+      psnr=f"{r['train/psnr']:.1f}",
+      rays_s=f"{r['perf/rays_per_s']:,.0f}",
+    ),
+  )
+
 
 def load_run(run: str | pathlib.Path, ds: store.Dataset | None = None, step: int | None = None):
   """(cfg, model, params, step) of a train-render run folder (the latest checkpoint by default)."""

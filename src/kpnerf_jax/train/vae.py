@@ -45,8 +45,13 @@ def build_vae(cfg: VAEConfig, size: int) -> VAE:
 
 
 def make_optimizer(cfg: VAEConfig) -> optax.GradientTransformation:
-  sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
-                                             end_value=cfg.lr * cfg.final_lr_fraction)
+  sched = optax.warmup_cosine_decay_schedule(
+    0.0,
+    cfg.lr,
+    max(cfg.warmup, 1),
+    max(cfg.steps, cfg.warmup + 1),
+    end_value=cfg.lr * cfg.final_lr_fraction,
+  )
   tx = optax.adam(sched)
   return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
 
@@ -59,7 +64,7 @@ def initial_state(model: VAE, cfg: VAEConfig, tx: optax.GradientTransformation) 
 
 def elbo_loss(model: VAE, cfg: VAEConfig, params: Any, images: jax.Array, key: jax.Array):
   out = model.apply(params, images, key)
-  rec = jnp.sum((out["recon"] - images) ** 2, axis=(-1, -2, -3)) / (2 * cfg.sigma ** 2)
+  rec = jnp.sum((out["recon"] - images) ** 2, axis=(-1, -2, -3)) / (2 * cfg.sigma**2)
   kl = kl_divergence(out["mu"], out["logvar"])
   mse = jnp.mean((out["recon"] - images) ** 2)
   return jnp.mean(rec + cfg.beta * kl), {"train/recon_mse": mse, "train/kl": jnp.mean(kl)}
@@ -72,12 +77,14 @@ def make_train_step(model: VAE, cfg: VAEConfig, tx: optax.GradientTransformation
     k_pick, k_z = jax.random.split(jax.random.fold_in(base_key, state.step))
     pick = jax.random.randint(k_pick, (cfg.batch,), 0, images_u8.shape[0])
     images = images_u8[pick].astype(jnp.float32) / 255.0
-    (loss, stats), grads = jax.value_and_grad(lambda p: elbo_loss(model, cfg, p, images, k_z), has_aux=True)(
-        state.params)
+    (loss, stats), grads = jax.value_and_grad(
+      lambda p: elbo_loss(model, cfg, p, images, k_z), has_aux=True
+    )(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     stats.update({"train/loss": loss, "train/grad_norm": tree_norm(grads)})
-    return state.replace(step=state.step + 1, params=optax.apply_updates(state.params, updates),
-                         opt_state=opt_state), stats
+    return state.replace(
+      step=state.step + 1, params=optax.apply_updates(state.params, updates), opt_state=opt_state
+    ), stats
 
   return jax.jit(step, donate_argnums=0)
 
@@ -91,7 +98,9 @@ def val_images(ds: store.Dataset, max_val: int = 256) -> np.ndarray:
   idx = ds.split("val")
   if idx.size == 0:
     idx = ds.split("train")
-  return ds["fixed_rgb"][idx[np.linspace(0, len(idx) - 1, min(max_val, len(idx))).round().astype(int)]]
+  return ds["fixed_rgb"][
+    idx[np.linspace(0, len(idx) - 1, min(max_val, len(idx))).round().astype(int)]
+  ]
 
 
 def make_val_fn(model: VAE, cfg: VAEConfig) -> Callable:
@@ -106,15 +115,29 @@ def make_val_fn(model: VAE, cfg: VAEConfig) -> Callable:
   return jax.jit(val)
 
 
-def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLike, resume: bool = False,
-              progress: bool = True, stop_after: int | None = None) -> dict[str, Any]:
+def train_vae(
+  cfg: VAEConfig,
+  data_dir: str | os.PathLike,
+  out: str | os.PathLike,
+  resume: bool = False,
+  progress: bool = True,
+  stop_after: int | None = None,
+) -> dict[str, Any]:
   """Trains (or resumes) a VAE run in folder `out`; returns the last metrics row."""
   out = pathlib.Path(out)
   ds = store.load(data_dir)
-  resolved = json.loads(json.dumps({"kind": "train-vae", "config": config_lib.to_dict(cfg),
-                                    "data": str(pathlib.Path(data_dir).resolve()),
-                                    "image_size": ds.meta["image_size"], "env": ds.meta["config"]["env"],
-                                    "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()}}))
+  resolved = json.loads(
+    json.dumps(
+      {
+        "kind": "train-vae",
+        "config": config_lib.to_dict(cfg),
+        "data": str(pathlib.Path(data_dir).resolve()),
+        "image_size": ds.meta["image_size"],
+        "env": ds.meta["config"]["env"],
+        "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()},
+      }
+    )
+  )
   check_run_folder(out, resume, resolved, VAEConfig)
   model = build_vae(cfg, ds.meta["image_size"])
   tx = make_optimizer(cfg)
@@ -125,15 +148,35 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
   step_fn = make_train_step(model, cfg, tx)
   val_fn = make_val_fn(model, cfg)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-  keeper = ckpt.BestKeeper(out, start, lambda st: {"params": st.params}, folder=BEST) \
-      if cfg.select == "best_val" else None
+  keeper = (
+    ckpt.BestKeeper(out, start, lambda st: {"params": st.params}, folder=BEST)
+    if cfg.select == "best_val"
+    else None
+  )
   try:
-    return run_steps(step_fn, state, images, out=out, mgr=mgr, start=start, end=end, total=cfg.steps,
-                     log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, desc="train-vae", progress=progress,
-                     per_step={"images": cfg.batch}, extra=lambda st: val_fn(st, val), on_log=keeper,
-                     postfix=lambda r: dict(loss=f"{r['train/loss']:.1f}", val=f"{r['val/loss']:.1f}",
-                                            mse=f"{r['train/recon_mse']:.4f}",
-                                            img_s=f"{r['perf/images_per_s']:,.0f}"))
+    return run_steps(
+      step_fn,
+      state,
+      images,
+      out=out,
+      mgr=mgr,
+      start=start,
+      end=end,
+      total=cfg.steps,
+      log_every=cfg.log_every,
+      ckpt_every=cfg.ckpt_every,
+      desc="train-vae",
+      progress=progress,
+      per_step={"images": cfg.batch},
+      extra=lambda st: val_fn(st, val),
+      on_log=keeper,
+      postfix=lambda r: dict(
+        loss=f"{r['train/loss']:.1f}",
+        val=f"{r['val/loss']:.1f}",
+        mse=f"{r['train/recon_mse']:.4f}",
+        img_s=f"{r['perf/images_per_s']:,.0f}",
+      ),
+    )
   finally:
     if keeper is not None:
       keeper.close()
@@ -142,6 +185,7 @@ def train_vae(cfg: VAEConfig, data_dir: str | os.PathLike, out: str | os.PathLik
 def best_step(run: str | os.PathLike) -> int | None:
   """The step whose parameters RUN/best holds (what load_vae gives under select="best_val")."""
   return ckpt.latest_step(run, BEST)
+
 
 def load_vae(run: str | os.PathLike, step: int | None = None):
   """(cfg, model, params, step, saved config dict) of a train-vae run folder.
@@ -157,6 +201,18 @@ def load_vae(run: str | os.PathLike, step: int | None = None):
   if step is None and cfg.select == "best_val":
     got = ckpt.restore_best(run, {"params": abstract.params}, BEST)
     if got is not None:
-      return cfg, model, got[0]["params"], got[1], {**saved, "selected_by": "lowest validation loss"}
+      return (
+        cfg,
+        model,
+        got[0]["params"],
+        got[1],
+        {**saved, "selected_by": "lowest validation loss"},
+      )
   state, got = ckpt.restore_run(run, abstract, step)
-  return cfg, model, state.params, got, {**saved, "selected_by": "last step" if step is None else "requested step"}
+  return (
+    cfg,
+    model,
+    state.params,
+    got,
+    {**saved, "selected_by": "last step" if step is None else "requested step"},
+  )
