@@ -149,10 +149,11 @@ def test_scene_model_renders_and_has_finite_gradients(model, n_fine):
   image = jax.random.uniform(jax.random.PRNGKey(0), (16, 16, 3))
   uv = jax.random.uniform(jax.random.PRNGKey(1), (20, 2), minval=0, maxval=16)
   rays = make_rays(uv, K, c2w, jnp.asarray(cfg.box_lo), jnp.asarray(cfg.box_hi))
-  params = sm.init(jax.random.PRNGKey(2), image, K, c2w, rays, None)
+  robot = jnp.array([0.05, -0.02, 0.1])  # the fingertip: read by kpnerf_robot, ignored by others
+  params = sm.init(jax.random.PRNGKey(2), image, K, c2w, rays, None, robot)
 
   def loss(p):
-    out = sm.apply(p, image, K, c2w, rays, jax.random.PRNGKey(3))
+    out = sm.apply(p, image, K, c2w, rays, jax.random.PRNGKey(3), robot)
     return sum(jnp.mean(o.rgb) for o in out.values())
 
   val, grads = jax.value_and_grad(loss)(params)
@@ -160,6 +161,72 @@ def test_scene_model_renders_and_has_finite_gradients(model, n_fine):
   assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
   enc_grads = grads["params"]["encoder"]
   assert max(float(jnp.abs(g).max()) for g in jax.tree.leaves(enc_grads)) > 0  # the encoder learns
-  out = sm.apply(params, image, K, c2w, rays, None)
+  out = sm.apply(params, image, K, c2w, rays, None, robot)
   assert set(out) == ({"coarse", "fine"} if n_fine else {"coarse"})
   assert out["coarse"].rgb.shape == (20, 3)
+
+
+def test_robot_model_conditions_on_learned_keypoints_and_the_robot_points():
+  """kpnerf_robot's condition: the k learned keypoints, then the fingertip plus each robot offset,
+  all normalised to the scene box; the dynamics' flat z (learned keypoints, then the fingertip)
+  gives the same condition back (`train.dynamics.condition`)."""
+  from kpnerf_jax.models.scene import robot_points
+  from kpnerf_jax.train import dynamics as dyn_lib
+
+  cfg = FieldConfig(
+    model="kpnerf_robot", width=16, depth=2, encoder_features=(8,), encoder_strides=(2,)
+  )
+  sm = SceneModel(cfg)
+  K, c2w = _camera(16)
+  image = jax.random.uniform(jax.random.PRNGKey(0), (16, 16, 3))
+  hand = jnp.array([0.1, -0.05, 0.12])
+  params = sm.init(jax.random.PRNGKey(1), image, K, c2w, method=SceneModel.encode, robot=hand)
+  out = sm.apply(params, image, K, c2w, hand, method=SceneModel.encode)
+  want_robot = np.asarray(hand)[None] + np.asarray(cfg.robot_offsets)
+  np.testing.assert_allclose(np.asarray(out["robot_points"]), want_robot, atol=1e-6)
+  np.testing.assert_allclose(
+    np.asarray(robot_points(hand, cfg.robot_offsets)), want_robot, atol=1e-6
+  )
+  lo, hi = np.asarray(cfg.box_lo), np.asarray(cfg.box_hi)
+  pts = np.concatenate([np.asarray(out["keypoints"]), want_robot])
+  np.testing.assert_allclose(
+    np.asarray(out["cond"]), (pts - (lo + hi) / 2) / ((hi - lo) / 2), atol=1e-5
+  )
+  assert out["keypoints"].shape == (cfg.num_keypoints, 3)
+  z = dyn_lib.encode_fn(sm)(params, image, K, c2w, hand)
+  assert z.shape == (3 * cfg.num_keypoints + 3,)
+  np.testing.assert_allclose(np.asarray(z[-3:]), np.asarray(hand))
+  np.testing.assert_allclose(
+    np.asarray(dyn_lib.condition(sm, z)), np.asarray(out["cond"]), atol=1e-5
+  )
+  with pytest.raises(ValueError, match="robot"):
+    sm.apply(params, image, K, c2w, method=SceneModel.encode)
+
+
+@pytest.mark.parametrize("radius", [0.0, 0.1, 0.4])
+def test_locality_scales_each_keypoints_local_encoding_by_a_gaussian(radius):
+  """field_inputs with locality r: keypoint i's positionally encoded offset times
+  exp(-|x - kp_i|^2 / (2 r^2)) (a numpy re-derivation); r = 0 is the paper's eq. (6) input."""
+  from kpnerf_jax.models.fields import field_inputs
+
+  rng = np.random.default_rng(0)
+  x = rng.uniform(-1, 1, (5, 3)).astype(np.float32)
+  kp = rng.uniform(-1, 1, (4, 3)).astype(np.float32)
+  got = np.asarray(field_inputs("kpnerf", jnp.asarray(x), jnp.asarray(kp), 2, 3, True, radius))
+  local = 0.5 * (x[:, None] - kp[None])  # (P, k, 3), halved as in field_inputs
+  freqs = 2.0 ** np.arange(3) * np.pi
+  # positional_encoding's layout: [x, sin(every frequency x dim), cos(every frequency x dim)]
+  sin = np.concatenate([np.sin(local * f) for f in freqs], -1)
+  cos = np.concatenate([np.cos(local * f) for f in freqs], -1)
+  enc = np.concatenate([local, sin, cos], -1)  # (P, k, 21)
+  if radius:
+    w = np.exp(-np.sum((x[:, None] - kp[None]) ** 2, -1) / (2 * radius**2))
+    enc = enc * w[..., None]
+  xs = np.concatenate(
+    [x]
+    + [np.sin(x * f) for f in 2.0 ** np.arange(2) * np.pi]
+    + [np.cos(x * f) for f in 2.0 ** np.arange(2) * np.pi],
+    -1,
+  )
+  np.testing.assert_allclose(got[:, : xs.shape[1]], xs, atol=1e-5)
+  np.testing.assert_allclose(got[:, xs.shape[1] :], enc.reshape(5, -1), atol=1e-5)

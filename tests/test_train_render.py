@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -219,8 +221,9 @@ def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_da
   state = train_lib.initial_state(
     model, cfg, train_lib.make_optimizer(cfg), ds.meta["image_size"], data.K_fixed, data.c2w_fixed
   )
-  images, rays, targets = train_lib.sample_batch(jax.random.PRNGKey(0), data, cfg)
-  args = (state.params, images, rays, targets, jax.random.PRNGKey(1), data.K_fixed, data.c2w_fixed)
+  batch = train_lib.sample_batch(jax.random.PRNGKey(0), data, cfg)
+  images = batch.images
+  args = (state.params, batch, jax.random.PRNGKey(1), data)
   base, stats = train_lib.make_loss(model, cfg)(*args)
   w = 0.5
   with_term, _ = train_lib.make_loss(model, small(keypoint_concentration=w))(*args)
@@ -369,9 +372,7 @@ def test_change_rays_land_on_changed_pixels(tiny_dataset):
   data = train_lib.render_data(load(path), "train", cfg.change_threshold)
   assert 0 < float(data.fixed_change.mean()) < 0.5  # the real masks mark a small moving part
   only = jnp.zeros_like(data.fixed_change).at[:, 3, 5].set(True)  # one changed pixel: (u 5, v 3)
-  _, rays, targets = train_lib.sample_batch(
-    jax.random.PRNGKey(0), data.replace(fixed_change=only), cfg
-  )
+  rays = train_lib.sample_batch(jax.random.PRNGKey(0), data.replace(fixed_change=only), cfg).rays
   uv, _ = project(rays.origins + rays.directions, data.K_fixed, data.c2w_fixed)
   pix = np.floor(np.asarray(uv)).astype(int)
   assert np.all(pix[:, :8] == [5, 3])  # every change ray
@@ -387,3 +388,90 @@ def test_bench_render_runs_and_counts_flops():
   (row,) = res["rows"]
   assert row["rays_per_step"] == 8 * 64 and row["points_per_step"] == 8 * 64 * 32
   assert row["rays_per_s"] > 0 and 0 < row["fraction_of_matmul_rate"]
+
+
+def _temporal_separation_numpy(kp, window, sigma):
+  """Minderer et al.'s separation loss, one run and pair at a time."""
+  F, k, _ = kp.shape
+  total, count = 0.0, 0
+  for r in range(F // window):
+    traj = kp[r * window : (r + 1) * window]
+    c = traj - traj.mean(axis=0)
+    for i in range(k):
+      for j in range(k):
+        if i != j:
+          d2 = np.mean(np.sum((c[:, i] - c[:, j]) ** 2, axis=-1))
+          total += np.exp(-d2 / (2 * sigma**2))
+          count += 1
+  return total / count
+
+
+def test_temporal_separation_matches_numpy_and_ignores_where_keypoints_sit():
+  rng = np.random.default_rng(0)
+  kp = rng.normal(scale=0.03, size=(8, 5, 3)).astype(np.float32)
+  got = float(train_lib.temporal_separation(jnp.asarray(kp), 4, 0.02))
+  np.testing.assert_allclose(got, _temporal_separation_numpy(kp, 4, 0.02), rtol=1e-5)
+  # Keypoints that move together (one trajectory, different fixed offsets) score 1, whatever
+  # their distance; motions far apart score about 0.
+  path = rng.normal(scale=0.05, size=(4, 1, 3))
+  together = path + rng.uniform(-0.3, 0.3, size=(1, 3, 3))
+  assert float(train_lib.temporal_separation(jnp.asarray(together), 4, 0.02)) == pytest.approx(1.0)
+  apart = rng.normal(scale=0.5, size=(4, 3, 3))
+  assert float(train_lib.temporal_separation(jnp.asarray(apart), 4, 0.02)) < 1e-3
+
+
+def test_windows_draw_consecutive_frames_of_one_episode(tiny_dataset):
+  from kpnerf_jax.data import store
+
+  path, _ = tiny_dataset
+  ds = store.load(path)
+  cfg = small(window=4, frames_per_step=8, temporal_separation=0.1)
+  data = train_lib.render_data(ds, "train", window=4)
+  idx = ds.split("train")
+  ep, st = np.asarray(ds["episode"][idx]), np.asarray(ds["step"][idx])
+  starts = np.asarray(data.window_starts)
+  assert (
+    len(starts) > 0
+    and np.all(ep[starts + 3] == ep[starts])
+    and np.all(st[starts + 3] == st[starts] + 3)
+  )
+  batch = train_lib.sample_batch(jax.random.PRNGKey(0), data, cfg)
+  # Each run of 4 images is 4 consecutive frames: their robot states are the recorded ones.
+  hand = np.asarray(ds["hand_pos"][idx])
+  for r in range(2):
+    got = np.asarray(batch.robot[4 * r : 4 * r + 4])
+    i = int(np.argmin(np.abs(hand[:, None] - got[0]).sum(-1).sum(-1)))
+    np.testing.assert_allclose(got, hand[i : i + 4], atol=1e-6)
+  with pytest.raises(KpnerfError, match="--window"):
+    train_lib.render_data(ds, "train", window=10**4)
+
+
+def test_temporal_and_multiview_losses_add_their_weight_times_their_value(tiny_dataset):
+  """loss(w) = loss(0) + w * term on one batch, for the two keypoint losses of the binding levers."""
+  from kpnerf_jax.data import store
+
+  path, _ = tiny_dataset
+  ds = store.load(path)
+  # A tiny multi-view weight in both configs puts the moving images in the batch.
+  base_cfg = small("kpnerf_robot", window=2, multiview_consistency=1e-9)
+  data = train_lib.render_data(ds, "train", window=2)
+  model = train_lib.build_model(base_cfg, ds.meta)
+  state = train_lib.initial_state(
+    model,
+    base_cfg,
+    train_lib.make_optimizer(base_cfg),
+    ds.meta["image_size"],
+    data.K_fixed,
+    data.c2w_fixed,
+  )
+  batch = train_lib.sample_batch(jax.random.PRNGKey(0), data, base_cfg)
+  args = (state.params, batch, jax.random.PRNGKey(1), data)
+  base, _ = train_lib.make_loss(model, base_cfg)(*args)
+  for field, stat in (
+    ("temporal_separation", "train/temporal_separation"),
+    ("multiview_consistency", "train/multiview_gap"),
+  ):
+    cfg = small("kpnerf_robot", **{"window": 2, "multiview_consistency": 1e-9, field: 0.5})
+    loss, stats = train_lib.make_loss(model, cfg)(*args)
+    assert float(stats[stat]) > 0
+    np.testing.assert_allclose(float(loss - base), 0.5 * float(stats[stat]), rtol=1e-4, atol=1e-7)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -53,13 +54,25 @@ def full_precision(fn: Any) -> Any:
   return wrapped
 
 
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-  """JSON through a temporary file and a rename: never half-written."""
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[pathlib.Path]:
+  """A temporary path beside `path` (same suffix, so writers that go by it still work) that is
+  renamed to `path` when the block ends, and removed if it raises: every file the package writes
+  goes through here, so a crash never leaves one half-written."""
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
-  tmp.replace(path)
+  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}{path.suffix}")
+  try:
+    yield tmp
+    tmp.replace(path)
+  finally:
+    tmp.unlink(missing_ok=True)
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+  """JSON through a temporary file and a rename: never half-written."""
+  with atomic_path(path) as tmp:
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
 
 
 def tree_norm(tree: Any) -> Any:
@@ -79,13 +92,26 @@ def padded_chunks(n: int, chunk: int) -> Iterator[tuple[int, int, np.ndarray]]:
     yield start, min(chunk, n - start), np.minimum(np.arange(start, start + chunk), n - 1)
 
 
+def map_in_chunks(fn: Any, n: int, chunk: int, inputs: Any, progress: Any = None) -> Any:
+  """`fn` over the first axis of the arrays `inputs` (a pytree of host arrays of length n) in
+  chunks of exactly `chunk` rows (the last padded, `padded_chunks`), so one jitted `fn` of a fixed
+  shape serves any n; the outputs (a pytree) come back as host arrays of length n. `progress`: a
+  tqdm-like bar to update by the rows done."""
+  import jax
+
+  parts = []
+  for _, count, idx in padded_chunks(n, chunk):
+    out = fn(jax.tree.map(lambda a: a[idx], inputs))
+    parts.append(jax.tree.map(lambda a: np.asarray(a)[:count], out))
+    if progress is not None:
+      progress.update(count)
+  return jax.tree.map(lambda *a: np.concatenate(a), *parts)
+
+
 def write_text(path: str | os.PathLike, text: str) -> None:
   """A text file through a temporary file and a rename."""
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text(text)
-  tmp.replace(path)
+  with atomic_path(path) as tmp:
+    tmp.write_text(text)
 
 
 def provenance() -> dict[str, Any]:

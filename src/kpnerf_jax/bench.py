@@ -213,6 +213,8 @@ def _synthetic_render_data(size: int, n: int = 64):
     K_fixed=K,
     c2w_fixed=camera_to_world(fixed),
     K_moving=K,
+    hand_pos=jax.random.uniform(jax.random.PRNGKey(5), (n, 3), minval=-0.2, maxval=0.2),
+    window_starts=jnp.arange(n - 3, dtype=jnp.int32),  # 4 frames of one run each
   )
 
 
@@ -321,7 +323,7 @@ def bench_render(
 
   from kpnerf_jax.config import render_config
   from kpnerf_jax.models.fields import Field
-  from kpnerf_jax.models.scene import SceneModel
+  from kpnerf_jax.models.scene import SceneModel, condition_points
   from kpnerf_jax.train import render as tr
 
   size = size or (128 if preset == "paper" else 32)
@@ -355,7 +357,7 @@ def bench_render(
         kp_freqs=f.kp_freqs,
         view_freqs=f.view_freqs,
         use_position=f.use_position,
-      ).trunk_flops(f.num_keypoints, dim)
+      ).trunk_flops(condition_points(f), dim)
       flops = 3 * per_point * points  # forward + backward (about twice the forward)
       row = {
         "model": name,
@@ -485,7 +487,7 @@ def bench_profile(
 
   from kpnerf_jax.config import render_config
   from kpnerf_jax.models.fields import Field
-  from kpnerf_jax.models.scene import SceneModel
+  from kpnerf_jax.models.scene import SceneModel, condition_points
   from kpnerf_jax.train import render as tr
 
   size = 128 if preset == "paper" else 32
@@ -532,7 +534,7 @@ def bench_profile(
     kp_freqs=f.kp_freqs,
     view_freqs=f.view_freqs,
     use_position=f.use_position,
-  ).trunk_flops(f.num_keypoints, dim)
+  ).trunk_flops(condition_points(f), dim)
   res = {
     "device": device_info(),
     "preset": preset,

@@ -47,6 +47,32 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     type=int,
     help=f"{prefix}keypoints k of the keypoint models (the paper's: 6); nerf_lowdim gets a 3k-d embedding",
   )
+  p.add_argument(
+    "--locality-radius",
+    type=float,
+    help=f"{prefix}metres: each keypoint speaks for points within about this radius "
+    "(kpnerf, kpnerf_robot; default 0: off, the paper's)",
+  )
+  p.add_argument(
+    "--temporal-separation",
+    type=float,
+    help=f"{prefix}weight of the temporal separation loss on keypoint trajectories (Minderer et "
+    "al. 2019), needs --window >= 2 (default 0: off)",
+  )
+  p.add_argument(
+    "--temporal-sigma", type=float, help=f"{prefix}its length scale in metres (default 0.02)"
+  )
+  p.add_argument(
+    "--window",
+    type=int,
+    help=f"{prefix}frames of one episode drawn together, consecutive (keypoint models; default 1)",
+  )
+  p.add_argument(
+    "--multiview-consistency",
+    type=float,
+    help=f"{prefix}weight of the loss pulling the moving camera's keypoints onto the fixed "
+    "camera's (Chen et al. 2021; default 0: off)",
+  )
   p.add_argument("--bf16", action="store_true", help=f"{prefix}bfloat16 matmuls in the fields")
   if seed:
     p.add_argument(
@@ -63,6 +89,11 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     change_reference=args.change_reference,
     keypoint_concentration=args.keypoint_concentration,
     field_num_keypoints=args.num_keypoints,
+    field_locality_radius=args.locality_radius,
+    temporal_separation=args.temporal_separation,
+    temporal_sigma=args.temporal_sigma,
+    window=args.window,
+    multiview_consistency=args.multiview_consistency,
     seed=getattr(args, "seed", None),
   )
   over = {k: v for k, v in over.items() if v is not None}
@@ -478,7 +509,12 @@ def build_parser() -> argparse.ArgumentParser:
     "--data", required=True, help="multi-view dataset folder (kpnerf data --views multi)"
   )
   t.add_argument("--env", help="task the dataset must hold (block or door; checked)")
-  t.add_argument("--model", default="kpnerf", help="kpnerf | kpnerf_nolocal | nerf | nerf_lowdim")
+  t.add_argument(
+    "--model",
+    default="kpnerf",
+    help="kpnerf | kpnerf_nolocal | nerf | nerf_lowdim (the paper's) | kpnerf_robot (KP-NeRF with "
+    "the robot's known points in its local encoding)",
+  )
   t.add_argument(
     "--preset", default="tiny", help="tiny (CPU) or paper (100,000 steps, 8x256 trunk)"
   )

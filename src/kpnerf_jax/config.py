@@ -16,6 +16,13 @@ from kpnerf_jax.errors import KpnerfError
 
 PRESETS = ("tiny", "paper")
 TASKS = ("block", "door")
+# The scene models (models/fields.py builds their inputs): the paper's four of Table I, and
+# `kpnerf_robot`, KP-NeRF whose local encoding also takes the robot's known points (not in the
+# paper); those with keypoints; those given the robot's state (its fingertip, `hand_pos`).
+PAPER_MODELS = ("kpnerf", "kpnerf_nolocal", "nerf", "nerf_lowdim")
+MODELS = PAPER_MODELS + ("kpnerf_robot",)
+KEYPOINT_MODELS = ("kpnerf", "kpnerf_nolocal", "kpnerf_robot")
+ROBOT_MODELS = ("kpnerf_robot",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,7 +240,7 @@ def fill_defaults(cls: type, saved: dict[str, Any]) -> dict[str, Any]:
 class FieldConfig:
   """A scene model: an encoder of the fixed image and a conditioned radiance field."""
 
-  model: str = "kpnerf"  # kpnerf | kpnerf_nolocal | nerf | nerf_lowdim
+  model: str = "kpnerf"  # kpnerf | kpnerf_nolocal | nerf | nerf_lowdim | kpnerf_robot
   num_keypoints: int = 6
   embed_dim: int = 128  # nerf; nerf_lowdim uses lowdim_embed
   lowdim_embed: int = 18
@@ -253,6 +260,17 @@ class FieldConfig:
   # Scene box (world metres) that bounds the rays and maps to [-1, 1]^3.
   box_lo: tuple[float, float, float] = (-0.5, -0.5, -0.02)
   box_hi: tuple[float, float, float] = (0.5, 0.5, 1.0)
+  # kpnerf_robot: the robot's known points beside the k learned keypoints, as offsets (metres)
+  # from its fingertip (`hand_pos`, the slide joints' position): the fingertip, the hand's centre
+  # and a point on the arm (envs/scenes/common.xml).
+  robot_offsets: tuple[tuple[float, float, float], ...] = (
+    (0.0, 0.0, 0.0),
+    (0.0, 0.0, 0.09),
+    (0.0, 0.0, 0.35),
+  )
+  # Locality (kpnerf, kpnerf_robot; not in the paper): each keypoint's part of the local encoding
+  # is scaled by a Gaussian of its distance to the point, of this radius in metres (0: off).
+  locality_radius: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -279,6 +297,17 @@ class RenderTrainConfig:
   # Weight of an auxiliary loss on the squared heatmap spread (encoder.heatmap_spread): it pulls
   # each heatmap's mass to one place, so a keypoint cannot sit between two objects it splits over.
   keypoint_concentration: float = 0.0
+  # Temporal separation (Minderer et al. 2019; not in the paper): weight of a loss on pairs of
+  # learned keypoints whose mean-centred trajectories over a window of `window` consecutive
+  # frames of one episode coincide, exp(-d^2 / (2 temporal_sigma^2)) with d in metres. Batches
+  # then hold frames_per_step / window such windows.
+  temporal_separation: float = 0.0
+  temporal_sigma: float = 0.02
+  window: int = 1
+  # Multi-view consistency (Chen, Abbeel, Pathak 2021; not in the paper): weight of the squared
+  # distance (scene units) between the keypoints encoded from the moving camera's image and those
+  # from the fixed camera's.
+  multiview_consistency: float = 0.0
   seed: int = 0
   log_every: int = 50
   ckpt_every: int = 500
@@ -305,9 +334,19 @@ RENDER_PRESETS: dict[str, dict[str, Any]] = {
 
 
 # Auxiliary losses on keypoints: they act on the keypoint models only.
-KEYPOINT_LOSSES = ("keypoint_separation", "keypoint_concentration")
+KEYPOINT_LOSSES = (
+  "keypoint_separation",
+  "keypoint_concentration",
+  "temporal_separation",
+  "multiview_consistency",
+)
 # Overrides that only a model with keypoints has a use for: its losses and the keypoint count k.
-KEYPOINT_SETTINGS = KEYPOINT_LOSSES + ("field_num_keypoints",)
+KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
+  "field_num_keypoints",
+  "field_locality_radius",
+  "window",
+  "temporal_sigma",
+)
 
 
 def _is_keypoint_count(k: Any) -> bool:
@@ -320,8 +359,6 @@ def model_overrides(model: str, overrides: dict[str, Any]) -> dict[str, Any]:
   has no keypoints, so a NeRF run's config is the same with or without them. One exception keeps
   the baselines comparable: `nerf_lowdim`'s embedding is as many numbers as the keypoints (3k;
   18 for the paper's k = 6), so a k given to every model sets it to 3k unless it is set itself."""
-  from kpnerf_jax.models.scene import KEYPOINT_MODELS
-
   out = {
     k: v for k, v in overrides.items() if model in KEYPOINT_MODELS or k not in KEYPOINT_SETTINGS
   }
@@ -335,8 +372,6 @@ def shared_render_config(model: str, preset: str, overrides: dict[str, Any]) -> 
   """`render_config` of `model` under `overrides` given to several models at once (reproduce,
   table1.py, train_length.py): the keypoint settings reach the keypoint models only, and are
   checked even where they are dropped."""
-  from kpnerf_jax.models.scene import KEYPOINT_MODELS
-
   if model not in KEYPOINT_MODELS and any(overrides.get(k) is not None for k in KEYPOINT_SETTINGS):
     render_config(KEYPOINT_MODELS[0], preset, **overrides)
   return render_config(model, preset, **model_overrides(model, overrides))
@@ -344,9 +379,6 @@ def shared_render_config(model: str, preset: str, overrides: dict[str, Any]) -> 
 
 def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderTrainConfig:
   """The train-render config of `preset` for field `model`, with overrides; validated."""
-  from kpnerf_jax.models.fields import MODELS
-  from kpnerf_jax.models.scene import KEYPOINT_MODELS
-
   _check_preset(preset)
   if model not in MODELS:
     raise KpnerfError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
@@ -390,7 +422,30 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
       f"unknown --change-reference {cfg.change_reference!r}; "
       f"choose {' or '.join(CHANGE_REFERENCES)}"
     )
+  if not f.locality_radius >= 0.0:
+    raise KpnerfError(f"--locality-radius must be non-negative, got {f.locality_radius}")
+  if f.locality_radius and model not in ("kpnerf", "kpnerf_robot"):
+    raise KpnerfError(
+      f"--locality-radius acts on the local encoding; model {model} has none "
+      "(local-encoding models: kpnerf, kpnerf_robot)"
+    )
+  if model in ROBOT_MODELS and not f.robot_offsets:
+    raise KpnerfError(f"model {model} needs at least one robot point (robot_offsets)")
+  if cfg.window < 1 or cfg.frames_per_step % cfg.window:
+    raise KpnerfError(
+      f"--window must be a positive divisor of the {cfg.frames_per_step} frames per step, "
+      f"got {cfg.window}"
+    )
+  if cfg.temporal_separation and cfg.window < 2:
+    raise KpnerfError("--temporal-separation needs --window of at least 2 consecutive frames")
+  if not cfg.temporal_sigma > 0:
+    raise KpnerfError(f"--temporal-sigma must be positive, got {cfg.temporal_sigma}")
   return cfg
+
+
+def _tuples(v: Any) -> Any:
+  """JSON lists back to the (nested) tuples of a config field."""
+  return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
 
 
 def from_dict(cls: type[T], d: dict[str, Any]) -> T:
@@ -403,7 +458,7 @@ def from_dict(cls: type[T], d: dict[str, Any]) -> T:
     if dataclasses.is_dataclass(f.default):
       v = from_dict(type(f.default), v)
     elif isinstance(v, list):
-      v = tuple(v)
+      v = _tuples(v)
     kwargs[f.name] = v
   return cls(**kwargs)
 

@@ -14,20 +14,18 @@ import numpy as np  # noqa: E402
 
 from kpnerf_jax.data.store import Dataset  # noqa: E402
 from kpnerf_jax.config import MPC_METHODS  # noqa: E402
+from kpnerf_jax._util import atomic_path  # noqa: E402
 from kpnerf_jax.errors import KpnerfError  # noqa: E402
 
 
 def save_figure(fig, out: str | os.PathLike) -> pathlib.Path:
   """Saves `fig` as PNG through a temporary file, so a crash leaves no half-written picture."""
   out = pathlib.Path(out)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
   try:
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    tmp.replace(out)
+    with atomic_path(out) as tmp:
+      fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
   finally:
     plt.close(fig)
-    tmp.unlink(missing_ok=True)
   return out
 
 

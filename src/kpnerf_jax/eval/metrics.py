@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import jax
-import jax.scipy.signal
 import jax.numpy as jnp
 import numpy as np
 
@@ -21,37 +20,21 @@ def psnr(err: jax.Array) -> jax.Array:
   return -10.0 * jnp.log10(jnp.maximum(err, 1e-10))
 
 
-def _gaussian(size: int = 11, sigma: float = 1.5) -> jax.Array:
-  x = jnp.arange(size) - (size - 1) / 2
-  g = jnp.exp(-(x**2) / (2 * sigma**2))
-  return g / g.sum()
-
-
 def ssim(
-  a: jax.Array, b: jax.Array, size: int = 11, sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03
+  a: jax.Array,
+  b: jax.Array,
+  size: int = 11,
+  sigma: float = 1.5,
+  k1: float = 0.01,
+  k2: float = 0.03,
 ) -> jax.Array:
   """Structural similarity (Wang et al. 2004) of (..., H, W, C) images in [0, 1], averaged over
-  the valid pixels and channels; a separable Gaussian window (11, 1.5) as in the paper."""
-  g = _gaussian(min(size, a.shape[-3], a.shape[-2]), sigma)
-  n = g.shape[0]
+  the valid pixels and channels: dm-pix's, with its Gaussian window (11 pixels, sigma 1.5) cut to
+  the image where the image is smaller."""
+  import dm_pix
 
-  window = jnp.outer(g, g)
-
-  def blur(x):  # (..., H, W, C) -> (..., H - n + 1, W - n + 1, C), 'valid' filtering
-    lead, (H, W, C) = x.shape[:-3], x.shape[-3:]
-    planes = jnp.moveaxis(x.reshape((-1, H, W, C)), -1, 1).reshape(-1, H, W)
-    out = jax.vmap(lambda im: jax.scipy.signal.convolve2d(im, window, mode="valid"))(planes)
-    out = jnp.moveaxis(out.reshape(-1, C, H - n + 1, W - n + 1), 1, -1)
-    return out.reshape(lead + out.shape[1:])
-
-  c1, c2 = (k1**2), (k2**2)
-  mu_a, mu_b = blur(a), blur(b)
-  saa = blur(a * a) - mu_a**2
-  sbb = blur(b * b) - mu_b**2
-  sab = blur(a * b) - mu_a * mu_b
-  num = (2 * mu_a * mu_b + c1) * (2 * sab + c2)
-  den = (mu_a**2 + mu_b**2 + c1) * (saa + sbb + c2)
-  return jnp.mean(num / den, axis=(-1, -2, -3))
+  size = min(size, a.shape[-3], a.shape[-2])
+  return dm_pix.ssim(a, b, max_val=1.0, filter_size=size, filter_sigma=sigma, k1=k1, k2=k2)
 
 
 def keypoint_binding(

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kpnerf_jax._mjx import mujoco
-from kpnerf_jax._util import padded_chunks, provenance
+from kpnerf_jax._util import map_in_chunks, padded_chunks, provenance
 from kpnerf_jax.config import RenderConfig, from_dict
 from kpnerf_jax.data import store
 from kpnerf_jax.envs.base import make_env
@@ -28,7 +28,8 @@ from kpnerf_jax.envs.camera import Camera, project
 from kpnerf_jax.data.rollout import make_frame_renderer
 from kpnerf_jax.envs.raycast import GeomPoses, raycaster
 from kpnerf_jax.eval import metrics
-from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel, final
+from kpnerf_jax.config import KEYPOINT_MODELS
+from kpnerf_jax.models.scene import SceneModel, final
 from kpnerf_jax.render.rays import make_rays
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train.render import load_run
@@ -47,25 +48,24 @@ def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]
   return np.asarray(xpos, np.float32), np.asarray(xmat, np.float32)
 
 
-def make_encoder_fn(model: SceneModel):
-  return jax.jit(
+def encode_frames(
+  model: SceneModel, params, images: np.ndarray, K, c2w, robot: np.ndarray, batch: int = 64
+) -> dict[str, np.ndarray]:
+  """`SceneModel.encode` of uint8 images (N, S, S, 3) with the robot's fingertip positions
+  (N, 3) of those frames (read by kpnerf_robot only) in fixed-size batches (the last one padded),
+  all its outputs but the heatmaps."""
+  fn = jax.jit(
     jax.vmap(
-      lambda p, im, K, c2w: model.apply(p, im, K, c2w, method=SceneModel.encode),
-      in_axes=(None, 0, None, None),
+      lambda p, im, r: model.apply(p, im, K, c2w, r, method=SceneModel.encode),
+      in_axes=(None, 0, 0),
     )
   )
 
+  def chunk(x):
+    out = fn(params, jnp.asarray(x[0], jnp.float32) / 255.0, jnp.asarray(x[1]))
+    return {k: v for k, v in out.items() if k != "heatmaps"}
 
-def encode_frames(
-  model: SceneModel, params, images: np.ndarray, K, c2w, batch: int = 64
-) -> dict[str, np.ndarray]:
-  """Encodes uint8 images (N, S, S, 3) in fixed-size batches (the last one padded)."""
-  fn = make_encoder_fn(model)
-  outs = []
-  for _, count, idx in padded_chunks(len(images), batch):
-    res = fn(params, jnp.asarray(images[idx], jnp.float32) / 255.0, K, c2w)
-    outs.append({k: np.asarray(v)[:count] for k, v in res.items() if k != "heatmaps"})
-  return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+  return map_in_chunks(chunk, len(images), batch, (images, np.asarray(robot, np.float32)))
 
 
 def make_chunk_renderer(model: SceneModel):
@@ -105,6 +105,114 @@ def binding_summary(result: dict) -> dict:
   }
 
 
+def render_views(
+  render_chunk, params, conds: np.ndarray, K, c2ws: np.ndarray, size: int, chunk: int
+) -> np.ndarray:
+  """Full images (N, size, size, 3) of N scenes' conditions `conds`, each seen by its camera
+  `c2ws[i]` with intrinsics K (a host loop over `render_image`)."""
+  return np.stack(
+    [
+      render_image(render_chunk, params, jnp.asarray(c), K, jnp.asarray(c2w), size, chunk)
+      for c, c2w in zip(conds, c2ws)
+    ]
+  )
+
+
+def static_floor(env, ds: store.Dataset, idx: np.ndarray) -> np.ndarray:
+  """The moving-camera views (N, S, S, 3) in [0, 1] of frames `idx` with every moving body
+  removed: the dataset writer's renderer with every moving geom hidden too, what a field that
+  models only the static scene reaches."""
+  S = ds.meta["image_size"]
+  dynamic = np.nonzero(env.mj_model.geom_bodyid != 0)[0]
+  geom_xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
+  render_cfg = from_dict(RenderConfig, ds.meta["config"]["render"])
+  hidden = tuple(
+    dict.fromkeys(render_cfg.hidden + tuple(env.mj_model.geom(int(g)).name for g in dynamic))
+  )
+  draw = make_frame_renderer(raycaster(env, dataclasses.replace(render_cfg, hidden=hidden)), S)
+  c2w_m = np.asarray(ds["moving_c2w"][idx])
+  fovy = np.float32(ds.meta["cameras"]["moving"]["fovy"])
+  static = np.empty((len(idx), S, S, 3), np.float32)
+  for start, count, sel in padded_chunks(len(idx), render_cfg.chunk):
+    cams = Camera(
+      pos=jnp.asarray(c2w_m[sel, :3, 3]),
+      xmat=jnp.asarray(c2w_m[sel, :3, :3]),
+      fovy=jnp.full((len(sel),), fovy),
+    )
+    rgb, _ = draw(GeomPoses(xpos=jnp.asarray(geom_xpos[sel]), xmat=jnp.asarray(xmat[sel])), cams)
+    static[start : start + count] = np.asarray(rgb)[:count] / 255.0
+  return static
+
+
+def image_scores(
+  preds: np.ndarray, truth: np.ndarray, static: np.ndarray, obj_mask: np.ndarray
+) -> dict[str, float]:
+  """PSNR, MSE, SSIM of predictions against the truth (N, S, S, 3), the same on the pixels of
+  moving bodies `obj_mask` (N, S, S), and the static floor's. Object-pixel errors pool the squared
+  error over every masked pixel of the split, so frames that show no moving body do not count as
+  perfect."""
+  err = np.asarray(metrics.mse(jnp.asarray(preds), jnp.asarray(truth)))
+  floor = np.asarray(metrics.mse(jnp.asarray(static), jnp.asarray(truth)))
+  n_obj = max(int(obj_mask.sum()), 1)
+  obj_err = float(np.sum(np.mean((preds - truth) ** 2, -1) * obj_mask) / n_obj)
+  floor_obj = float(np.sum(np.mean((static - truth) ** 2, -1) * obj_mask) / n_obj)
+  return {
+    "psnr": float(np.mean(metrics.psnr(err))),
+    "mse": float(np.mean(err)),
+    "ssim": float(np.mean(np.asarray(metrics.ssim(jnp.asarray(preds), jnp.asarray(truth))))),
+    "object_mse": obj_err,
+    "object_psnr": float(metrics.psnr(obj_err)),
+    "object_pixel_fraction": float(obj_mask.mean()),
+    "frames_with_objects": int(obj_mask.any(axis=(1, 2)).sum()),
+    "static_floor_psnr": float(np.mean(metrics.psnr(floor))),
+    "static_floor_mse": float(np.mean(floor)),
+    "static_floor_object_mse": floor_obj,
+    "static_floor_object_psnr": float(metrics.psnr(floor_obj)),
+  }
+
+
+def binding_scores(
+  env,
+  model: SceneModel,
+  params,
+  ds: store.Dataset,
+  idx: np.ndarray,
+  enc: dict,
+  K,
+  c2w,
+  max_train: int = 2000,
+) -> dict[str, Any]:
+  """How the learned keypoints `enc['keypoints']` of frames `idx` follow the task's moving bodies
+  (`metrics.keypoint_binding`: per keypoint, the body whose displacements it follows best), each
+  heatmap's spread, and a ridge probe's R^2 from the learned keypoints to each body's position,
+  fitted on up to `max_train` train frames. A robot model's known points are not among them: what
+  the learned keypoints hold is measured."""
+  names, gid = list(env.tracked), env.tracked_geoms
+  bodies = geom_poses_from_qpos(env, ds["qpos"][idx])[0][:, gid]
+  spread = enc["spread"].mean(axis=0)  # 0 for a delta, 0.408 uniform: mass split over places
+  train_idx = ds.split("train")
+  train_idx = train_idx[
+    np.linspace(0, len(train_idx) - 1, min(max_train, len(train_idx))).round().astype(int)
+  ]
+  enc_train = encode_frames(
+    model, params, ds["fixed_rgb"][train_idx], K, c2w, ds["hand_pos"][train_idx]
+  )
+  geo_train = geom_poses_from_qpos(env, ds["qpos"][train_idx])[0]
+  flat = lambda a: a.reshape(len(a), -1)
+  return {
+    "keypoint_binding": metrics.keypoint_binding(
+      enc["keypoints"], bodies, ds["episode"][idx], names
+    ),
+    "heatmap_spread": {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())},
+    "linear_probe_r2": {
+      n: metrics.linear_probe_r2(
+        flat(enc_train["keypoints"]), geo_train[:, g], flat(enc["keypoints"]), bodies[:, b]
+      )
+      for b, (n, g) in enumerate(zip(names, gid))
+    },
+  }
+
+
 def evaluate_render(
   run: str | pathlib.Path,
   data_dir: str | pathlib.Path,
@@ -113,6 +221,9 @@ def evaluate_render(
   grid: str | pathlib.Path | None = None,
   progress: bool = True,
 ) -> dict[str, Any]:
+  """Novel-view synthesis of a train-render run on a split of a multi-view dataset: the image
+  scores of `image_scores`, and for keypoint models `binding_scores`; `grid` draws six frames
+  (fixed input, truth, render, keypoints)."""
   ds = store.load(data_dir)
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; eval-render needs --views multi")
@@ -129,56 +240,16 @@ def evaluate_render(
   S = ds.meta["image_size"]
   K_f, c2w_f = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
+  c2w_m = np.asarray(ds["moving_c2w"][idx])
 
-  enc = encode_frames(model, params, ds["fixed_rgb"][idx], K_f, c2w_f)
-  render_chunk = make_chunk_renderer(model)
+  enc = encode_frames(model, params, ds["fixed_rgb"][idx], K_f, c2w_f, ds["hand_pos"][idx])
   t0 = time.perf_counter()
-  preds = np.stack(
-    [
-      render_image(
-        render_chunk,
-        params,
-        jnp.asarray(enc["cond"][i]),
-        K_m,
-        jnp.asarray(ds["moving_c2w"][f]),
-        S,
-        cfg.eval_chunk,
-      )
-      for i, f in enumerate(idx)
-    ]
+  preds = render_views(
+    make_chunk_renderer(model), params, enc["cond"], K_m, c2w_m, S, cfg.eval_chunk
   )
   render_s = time.perf_counter() - t0
   truth = ds["moving_rgb"][idx].astype(np.float32) / 255.0
-
-  # Pixels of moving bodies, and the static-scene floor: the dataset writer's renderer with every
-  # moving geom hidden too.
-  dynamic = np.nonzero(env.mj_model.geom_bodyid != 0)[0]
-  obj_mask = np.isin(ds["moving_seg"][idx], dynamic)
-  geom_xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][idx])
-  render_cfg = from_dict(RenderConfig, ds.meta["config"]["render"])
-  hidden = tuple(
-    dict.fromkeys(render_cfg.hidden + tuple(env.mj_model.geom(int(g)).name for g in dynamic))
-  )
-  draw = make_frame_renderer(raycaster(env, dataclasses.replace(render_cfg, hidden=hidden)), S)
-  c2w_m = np.asarray(ds["moving_c2w"][idx])
-  fovy = np.float32(ds.meta["cameras"]["moving"]["fovy"])
-  static = np.empty(truth.shape, np.float32)
-  for start, count, sel in padded_chunks(len(idx), render_cfg.chunk):
-    cams = Camera(
-      pos=jnp.asarray(c2w_m[sel, :3, 3]),
-      xmat=jnp.asarray(c2w_m[sel, :3, :3]),
-      fovy=jnp.full((len(sel),), fovy),
-    )
-    rgb, _ = draw(GeomPoses(xpos=jnp.asarray(geom_xpos[sel]), xmat=jnp.asarray(xmat[sel])), cams)
-    static[start : start + count] = np.asarray(rgb)[:count] / 255.0
-
-  err = np.asarray(metrics.mse(jnp.asarray(preds), jnp.asarray(truth)))
-  floor = np.asarray(metrics.mse(jnp.asarray(static), jnp.asarray(truth)))
-  # Object-pixel errors pool the squared error over every masked pixel of the split, so frames
-  # that show no moving body do not count as perfect.
-  n_obj = max(int(obj_mask.sum()), 1)
-  obj_err = float(np.sum(np.mean((preds - truth) ** 2, -1) * obj_mask) / n_obj)
-  floor_obj = float(np.sum(np.mean((static - truth) ** 2, -1) * obj_mask) / n_obj)
+  obj_mask = np.isin(ds["moving_seg"][idx], np.nonzero(env.mj_model.geom_bodyid != 0)[0])
   result: dict[str, Any] = {
     "provenance": provenance(),
     "run": str(run),
@@ -189,47 +260,12 @@ def evaluate_render(
     "task": task,
     "frames": int(idx.size),
     "image_size": S,
-    "psnr": float(np.mean(metrics.psnr(err))),
-    "mse": float(np.mean(err)),
-    "ssim": float(np.mean(np.asarray(metrics.ssim(jnp.asarray(preds), jnp.asarray(truth))))),
-    "object_mse": obj_err,
-    "object_psnr": float(metrics.psnr(obj_err)),
-    "object_pixel_fraction": float(obj_mask.mean()),
-    "frames_with_objects": int(obj_mask.any(axis=(1, 2)).sum()),
-    "static_floor_psnr": float(np.mean(metrics.psnr(floor))),
-    "static_floor_mse": float(np.mean(floor)),
-    "static_floor_object_mse": floor_obj,
-    "static_floor_object_psnr": float(metrics.psnr(floor_obj)),
+    **image_scores(preds, truth, static_floor(env, ds, idx), obj_mask),
     "render_seconds": render_s,
     "rays_per_s": idx.size * S * S / max(render_s, 1e-9),
   }
-
   if cfg.field.model in KEYPOINT_MODELS:
-    names, gid = list(env.tracked), env.tracked_geoms
-    bodies = geom_xpos[:, gid]
-    result["keypoint_binding"] = metrics.keypoint_binding(
-      enc["keypoints"], bodies, ds["episode"][idx], names
-    )
-    # Heatmap spread (0 for a delta, 0.408 uniform): a large one means the keypoint is the mean of
-    # mass spread over several places, e.g. between the objects rather than on one.
-    spread = enc["spread"].mean(axis=0)
-    result["heatmap_spread"] = {
-      "per_keypoint": [float(x) for x in spread],
-      "mean": float(spread.mean()),
-    }
-    train_idx = ds.split("train")
-    train_idx = train_idx[
-      np.linspace(0, len(train_idx) - 1, min(2000, len(train_idx))).round().astype(int)
-    ]
-    enc_train = encode_frames(model, params, ds["fixed_rgb"][train_idx], K_f, c2w_f)
-    geo_train, _ = geom_poses_from_qpos(env, ds["qpos"][train_idx])
-    flat = lambda a: a.reshape(len(a), -1)
-    result["linear_probe_r2"] = {
-      n: metrics.linear_probe_r2(
-        flat(enc_train["keypoints"]), geo_train[:, g], flat(enc["keypoints"]), bodies[:, b]
-      )
-      for b, (n, g) in enumerate(zip(names, gid))
-    }
+    result.update(binding_scores(env, model, params, ds, idx, enc, K_f, c2w_f))
   if grid:
     from kpnerf_jax.eval.figures import render_grid
 

@@ -26,7 +26,7 @@ from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.eval import metrics
 from kpnerf_jax.eval.render_eval import make_chunk_renderer, render_image
 from kpnerf_jax.models.dynamics import rollout
-from kpnerf_jax.models.scene import KEYPOINT_MODELS
+from kpnerf_jax.config import KEYPOINT_MODELS
 from kpnerf_jax.train.dynamics import (
   check_dyn_matches,
   condition,
@@ -34,6 +34,86 @@ from kpnerf_jax.train.dynamics import (
   load_dyn,
   load_encoder,
 )
+
+
+def predict(enc, dmodel, dparams, norm, ds: store.Dataset, frames: np.ndarray):
+  """(z_true, z_pred), each (E, H + 1, D): every frame of the windows `frames` (E, H + 1) encoded,
+  and F_dyn rolled from each window's first z with the recorded actions (one jitted vmap of a
+  `lax.scan`), the first step being the encoded one."""
+  E, H1 = frames.shape
+  flat = frames.reshape(-1)
+  z_true = encode_images(enc, ds["fixed_rgb"][flat], ds["hand_pos"][flat]).reshape(E, H1, -1)
+  actions = jnp.asarray(ds["action"][frames[:, :-1]])
+  roll = jax.jit(jax.vmap(lambda z0, a: rollout(dmodel, dparams, norm, z0, a)))
+  z_pred = np.concatenate(
+    [z_true[:, :1], np.asarray(roll(jnp.asarray(z_true[:, 0]), actions))], axis=1
+  )
+  return z_true, z_pred
+
+
+KINDS = ("pred", "encoded", "hold")  # the prediction and its two references (module docstring)
+
+
+def frame_errors(enc, ds: store.Dataset, frames: np.ndarray, z_true, z_pred, progress: bool):
+  """The mean squared error of every rendered frame against the truth, per kind (KINDS) and view
+  ("fixed", "moving"): {(kind, view): (E, H + 1)}; and the first episode's (truth, prediction)
+  images per (view, step), for the strip. A host loop over full renders (`render_image`)."""
+  model, params, cfg = enc.scene, enc.params, enc.cfg
+  E, H1 = frames.shape
+  S = ds.meta["image_size"]
+  K_f, c2w_f = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
+  render_chunk = make_chunk_renderer(model)
+  cond = jax.jit(lambda z: condition(model, z))
+  draw = lambda z, K, c2w: render_image(
+    render_chunk, params, cond(jnp.asarray(z)), K, c2w, S, cfg.eval_chunk
+  )
+  views = {
+    "fixed": lambda e, h: c2w_f,
+    "moving": lambda e, h: jnp.asarray(ds["moving_c2w"][frames[e, h]]),
+  }
+  Ks = {"fixed": K_f, "moving": K_m}
+  truth_key = {"fixed": "fixed_rgb", "moving": "moving_rgb"}
+  err = {(kind, v): np.zeros((E, H1)) for kind in KINDS for v in views}
+  keep = {}
+  bar = tqdm(
+    total=E * H1 * 2,
+    desc=f"eval-video {cfg.field.model}",
+    unit="step",
+    disable=not progress,
+    file=sys.stderr,
+    dynamic_ncols=True,
+  )
+  for e in range(E):
+    held = {}
+    for h in range(H1):
+      for v in views:
+        truth = ds[truth_key[v]][frames[e, h]].astype(np.float32) / 255.0
+        c2w = views[v](e, h)
+        pred = draw(z_pred[e, h], Ks[v], c2w)
+        encoded = pred if h == 0 else draw(z_true[e, h], Ks[v], c2w)
+        if v == "fixed":
+          hold = held.setdefault(v, pred) if h == 0 else held[v]
+        else:  # the held z seen from this step's moving camera
+          hold = pred if h == 0 else draw(z_true[e, 0], Ks[v], c2w)
+        for kind, img in (("pred", pred), ("encoded", encoded), ("hold", hold)):
+          err[(kind, v)][e, h] = float(np.mean((img - truth) ** 2))
+        if e == 0:
+          keep[(v, h)] = (truth, pred)
+        bar.update(1)
+  bar.close()
+  return err, keep
+
+
+def psnr_curves(err: dict) -> dict[str, list[float]]:
+  """Per-step PSNR of the episode-mean error: per kind and view, and per kind with both views
+  pooled (`{kind}_psnr`)."""
+  psnr = lambda e: [float(x) for x in np.asarray(metrics.psnr(jnp.asarray(e)))]
+  views = sorted({v for _, v in err})
+  per_step = {f"{kind}_{v}_psnr": psnr(err[(kind, v)].mean(0)) for kind in KINDS for v in views}
+  for kind in KINDS:
+    per_step[f"{kind}_psnr"] = psnr(sum(err[(kind, v)] for v in views).mean(0) / len(views))
+  return per_step
 
 
 def evaluate_video(
@@ -46,6 +126,9 @@ def evaluate_video(
   strip: str | pathlib.Path | None = None,
   progress: bool = True,
 ) -> dict[str, Any]:
+  """Video prediction of a train-render run and its train-dyn model from the first frame of
+  each episode of `split`: per-step PSNR of the prediction and its references (`psnr_curves`),
+  the representation's error, and `strip`, a picture of the first episode."""
   ds = store.load(data_dir)
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; eval-video needs --views multi")
@@ -61,7 +144,6 @@ def evaluate_video(
     raise KpnerfError(
       f"{run} is a {enc.kind} run; eval-video renders, so it needs a train-render run"
     )
-  cfg, model, params, step = enc.cfg, enc.scene, enc.params, enc.step
   dcfg, dmodel, dparams, norm, saved = load_dyn(dyn)
   check_dyn_matches(saved, enc, run, ds.meta["config"]["env"])
   episodes = np.asarray(ds.meta["splits"].get(split, []))
@@ -71,83 +153,10 @@ def evaluate_video(
     episodes = episodes[:max_episodes]
   first = np.array([np.nonzero((ds["episode"] == e) & (ds["step"] == 0))[0][0] for e in episodes])
   frames = first[:, None] + np.arange(horizon + 1)  # (E, H+1) frame indices
-  S = ds.meta["image_size"]
-  K_f, c2w_f = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
-  K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
 
-  z_true = encode_images(enc, ds["fixed_rgb"][frames.reshape(-1)]).reshape(
-    len(episodes), horizon + 1, -1
-  )
-  actions = jnp.asarray(ds["action"][frames[:, :-1]])
-  roll = jax.jit(jax.vmap(lambda z0, a: rollout(dmodel, dparams, norm, z0, a)))
-  z_pred = np.concatenate(
-    [z_true[:, :1], np.asarray(roll(jnp.asarray(z_true[:, 0]), actions))], axis=1
-  )
-
-  render_chunk = make_chunk_renderer(model)
-  cond = jax.jit(lambda z: condition(model, z))
-  views = {
-    "fixed": lambda e, h: c2w_f,
-    "moving": lambda e, h: jnp.asarray(ds["moving_c2w"][frames[e, h]]),
-  }
-  Ks = {"fixed": K_f, "moving": K_m}
-  truth_key = {"fixed": "fixed_rgb", "moving": "moving_rgb"}
-  err = {
-    (kind, v): np.zeros((len(episodes), horizon + 1))
-    for kind in ("pred", "encoded", "hold")
-    for v in views
-  }
-  keep = {}  # the first episode's images, for the strip
-  bar = tqdm(
-    total=len(episodes) * (horizon + 1) * 2,
-    desc=f"eval-video {cfg.field.model}",
-    unit="step",
-    disable=not progress,
-    file=sys.stderr,
-    dynamic_ncols=True,
-  )
-  for e in range(len(episodes)):
-    held = {}
-    for h in range(horizon + 1):
-      for v in views:
-        truth = ds[truth_key[v]][frames[e, h]].astype(np.float32) / 255.0
-        c2w = views[v](e, h)
-        pred = render_image(
-          render_chunk, params, cond(jnp.asarray(z_pred[e, h])), Ks[v], c2w, S, cfg.eval_chunk
-        )
-        enc = (
-          pred
-          if h == 0
-          else render_image(
-            render_chunk, params, cond(jnp.asarray(z_true[e, h])), Ks[v], c2w, S, cfg.eval_chunk
-          )
-        )
-        if v == "fixed":
-          hold = held.setdefault(v, pred) if h == 0 else held[v]
-        else:  # the held z seen from this step's moving camera
-          hold = (
-            pred
-            if h == 0
-            else render_image(
-              render_chunk, params, cond(jnp.asarray(z_true[e, 0])), Ks[v], c2w, S, cfg.eval_chunk
-            )
-          )
-        for kind, img in (("pred", pred), ("encoded", enc), ("hold", hold)):
-          err[(kind, v)][e, h] = float(np.mean((img - truth) ** 2))
-        if e == 0:
-          keep[(v, h)] = (truth, pred)
-        bar.update(1)
-  bar.close()
-
-  def curve(kind, v):
-    return [float(x) for x in np.asarray(metrics.psnr(jnp.asarray(err[(kind, v)].mean(0))))]
-
-  per_step = {
-    f"{kind}_{v}_psnr": curve(kind, v) for kind in ("pred", "encoded", "hold") for v in views
-  }
-  for kind in ("pred", "encoded", "hold"):  # both views pooled
-    both = (err[(kind, "fixed")] + err[(kind, "moving")]).mean(0) / 2
-    per_step[f"{kind}_psnr"] = [float(x) for x in np.asarray(metrics.psnr(jnp.asarray(both)))]
+  z_true, z_pred = predict(enc, dmodel, dparams, norm, ds, frames)
+  err, keep = frame_errors(enc, ds, frames, z_true, z_pred, progress)
+  per_step = psnr_curves(err)
   zerr = np.linalg.norm(z_pred - z_true, axis=-1).mean(0)  # (H+1,)
   result: dict[str, Any] = {
     "provenance": provenance(),
@@ -157,24 +166,23 @@ def evaluate_video(
     "dyn_selected_by": saved["selected_by"],
     "data": str(data_dir),
     "split": split,
-    "model": cfg.field.model,
+    "model": enc.kind,
     "task": ds.meta["config"]["env"],
-    "render_step": step,
+    "render_step": enc.step,
     "horizon": horizon,
     "episodes": int(len(episodes)),
-    "image_size": S,
+    "image_size": ds.meta["image_size"],
     "per_step": per_step,
     "representation_error": [float(x) for x in zerr],
     "mean_pred_psnr": float(np.mean(per_step["pred_psnr"][1:])),
     "mean_hold_psnr": float(np.mean(per_step["hold_psnr"][1:])),
     "mean_encoded_psnr": float(np.mean(per_step["encoded_psnr"][1:])),
   }
-  if cfg.field.model in KEYPOINT_MODELS:
+  if enc.kind in KEYPOINT_MODELS:  # the learned keypoints (not a robot model's known state)
+    D = z_true.shape[-1] - enc.robot_dims
+    gap = (z_pred - z_true)[..., :D].reshape(*z_pred.shape[:2], -1, 3)
     result["keypoint_error_cm"] = [
-      100 * float(x)
-      for x in np.linalg.norm((z_pred - z_true).reshape(*z_pred.shape[:2], -1, 3), axis=-1).mean(
-        (0, 2)
-      )
+      100 * float(x) for x in np.linalg.norm(gap, axis=-1).mean((0, 2))
     ]
   if strip:
     from kpnerf_jax.eval.figures import video_strip
@@ -183,7 +191,7 @@ def evaluate_video(
     video_strip(
       keep,
       cols,
-      title=f"{result['task']} {cfg.field.model}: truth above, prediction below "
+      title=f"{result['task']} {enc.kind}: truth above, prediction below "
       f"(episode {int(episodes[0])})",
       out=strip,
     )

@@ -18,24 +18,41 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from kpnerf_jax.config import MODELS  # noqa: F401  (the names this module builds inputs for)
 from kpnerf_jax.render.rays import positional_encoding
 
-MODELS = ("kpnerf", "kpnerf_nolocal", "nerf", "nerf_lowdim")
+
+# The fields whose input holds the local encoding {x - kp_i} of eq. (6): KP-NeRF, and KP-NeRF
+# whose points are the learned keypoints and the robot's known points.
+LOCAL_MODELS = ("kpnerf", "kpnerf_robot")
 
 
 def field_inputs(
-  kind: str, x: jax.Array, cond: jax.Array, pos_freqs: int, kp_freqs: int, use_position: bool = True
+  kind: str,
+  x: jax.Array,
+  cond: jax.Array,
+  pos_freqs: int,
+  kp_freqs: int,
+  use_position: bool = True,
+  locality: float = 0.0,
 ) -> jax.Array:
   """The trunk's input for points x (P, 3) and the scene's condition.
 
-  cond: keypoints (k, 3) for kpnerf and kpnerf_nolocal, an embedding (E,) for the nerfs.
-  `use_position=False` drops x itself from kpnerf's input, leaving only the local encoding.
+  cond: keypoints (k, 3) for kpnerf and kpnerf_nolocal (for kpnerf_robot the learned keypoints
+  and the robot's points, (k + m, 3)), an embedding (E,) for the nerfs. `use_position=False` drops
+  x itself from the local-encoding fields' input. `locality` > 0 scales keypoint i's part of the
+  local encoding by exp(-|x - kp_i|^2 / (2 locality^2)) (scene units), so a keypoint speaks only
+  for points near it.
   """
-  parts = [positional_encoding(x, pos_freqs)] if (use_position or kind != "kpnerf") else []
-  if kind == "kpnerf":
+  local_kind = kind in LOCAL_MODELS
+  parts = [positional_encoding(x, pos_freqs)] if (use_position or not local_kind) else []
+  if local_kind:
     local = x[:, None, :] - cond[None, :, :]  # (P, k, 3): eq. (6)
     # Offsets span [-2, 2]; halved, the lowest frequency (period 2) does not alias d with d +- 2.
-    parts.append(positional_encoding(0.5 * local, kp_freqs).reshape(x.shape[0], -1))
+    enc = positional_encoding(0.5 * local, kp_freqs)  # (P, k, D)
+    if locality > 0:
+      enc = enc * jnp.exp(-jnp.sum(local**2, axis=-1) / (2 * locality**2))[..., None]
+    parts.append(enc.reshape(x.shape[0], -1))
   elif kind == "kpnerf_nolocal":
     enc = positional_encoding(cond, kp_freqs).reshape(-1)  # eq. (7)
     parts.append(jnp.broadcast_to(enc, (x.shape[0], enc.shape[0])))
@@ -56,11 +73,14 @@ class Field(nn.Module):
   kp_freqs: int = 4
   view_freqs: int = 2
   use_position: bool = True
+  locality: float = 0.0  # scene units; see field_inputs
   dtype: Any = jnp.float32  # matmul dtype; bfloat16 halves the trunk's cost on a GPU
 
   @nn.compact
   def __call__(self, x: jax.Array, d: jax.Array, cond: jax.Array) -> tuple[jax.Array, jax.Array]:
-    inp = field_inputs(self.kind, x, cond, self.pos_freqs, self.kp_freqs, self.use_position)
+    inp = field_inputs(
+      self.kind, x, cond, self.pos_freqs, self.kp_freqs, self.use_position, self.locality
+    )
     dense = lambda n, name: nn.Dense(n, dtype=self.dtype, param_dtype=jnp.float32, name=name)
     h = inp
     for i in range(self.depth):
@@ -75,12 +95,16 @@ class Field(nn.Module):
     return sigma, rgb
 
   def trunk_flops(self, num_keypoints: int, embed_dim: int) -> int:
-    """Multiply-adds x 2 of one point through the network (for benchmark reports)."""
-    d_in = {
-      "kpnerf": (3 * (2 * self.pos_freqs + 1) if self.use_position else 0)
-      + num_keypoints * 3 * (2 * self.kp_freqs + 1),
-      "kpnerf_nolocal": 3 * (2 * self.pos_freqs + 1) + num_keypoints * 3 * (2 * self.kp_freqs + 1),
-    }.get(self.kind, 3 * (2 * self.pos_freqs + 1) + embed_dim)
+    """Multiply-adds x 2 of one point through the network (for benchmark reports);
+    `num_keypoints`: the points of the condition (k, or k + m for kpnerf_robot)."""
+    kp_in = num_keypoints * 3 * (2 * self.kp_freqs + 1)
+    pos_in = 3 * (2 * self.pos_freqs + 1)
+    if self.kind in LOCAL_MODELS:
+      d_in = (pos_in if self.use_position else 0) + kp_in
+    elif self.kind == "kpnerf_nolocal":
+      d_in = pos_in + kp_in
+    else:
+      d_in = pos_in + embed_dim
     flops, n_in = 0, d_in
     for i in range(self.depth):
       if i == self.depth // 2 and i > 0:

@@ -1,7 +1,9 @@
 """A scene model: encoder of the fixed image + conditioned field + volume rendering.
 
-`SceneModel.encode(image, K, c2w)` gives the condition (keypoints in normalised scene
+`SceneModel.encode(image, K, c2w, robot)` gives the condition (keypoints in normalised scene
 coordinates, or an embedding) and what to report (world keypoints, their pixels and depths);
+`kpnerf_robot` adds the robot's known points, from its fingertip position `robot` (3,), to the
+learned keypoints of the condition;
 `SceneModel.render(cond, rays, key)` renders rays with stratified (and optionally
 hierarchical) samples. Params are explicit: `model.apply(params, ..., method=...)`.
 """
@@ -13,14 +15,27 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from kpnerf_jax.config import FieldConfig
+from kpnerf_jax.config import KEYPOINT_MODELS, ROBOT_MODELS, FieldConfig
 from kpnerf_jax.models.encoder import GlobalEncoder, KeypointEncoder
 from kpnerf_jax.models.fields import Field
 from kpnerf_jax.render.rays import Rays, sample_pdf, stratified_samples
 from kpnerf_jax.render.volume import Composite, composite
 
-KEYPOINT_MODELS = ("kpnerf", "kpnerf_nolocal")
+
+def robot_points(hand_pos: jax.Array, offsets: Any) -> jax.Array:
+  """The robot's known points (..., m, 3) in world metres: its fingertip `hand_pos` (..., 3) plus
+  each offset (m, 3) (the robot is a gantry: every point moves with the fingertip)."""
+  return hand_pos[..., None, :] + jnp.asarray(offsets, jnp.float32)
+
+
+def condition_points(cfg: FieldConfig) -> int:
+  """How many points a keypoint model's condition holds: k learned, plus the robot's for
+  kpnerf_robot (0 for the embedding models)."""
+  if cfg.model not in KEYPOINT_MODELS:
+    return 0
+  return cfg.num_keypoints + (len(cfg.robot_offsets) if cfg.model in ROBOT_MODELS else 0)
 
 
 class SceneModel(nn.Module):
@@ -50,6 +65,9 @@ class SceneModel(nn.Module):
       kp_freqs=c.kp_freqs,
       view_freqs=c.view_freqs,
       use_position=c.use_position,
+      # metres -> scene units (the box is nearly a cube: its mean half-extent)
+      locality=c.locality_radius
+      / float(np.mean((np.asarray(c.box_hi) - np.asarray(c.box_lo)) / 2)),
       dtype=jnp.bfloat16 if c.bf16 else jnp.float32,
     )
 
@@ -58,10 +76,19 @@ class SceneModel(nn.Module):
     lo, hi = jnp.asarray(self.cfg.box_lo), jnp.asarray(self.cfg.box_hi)
     return (x - (lo + hi) / 2) / ((hi - lo) / 2)
 
-  def encode(self, image: jax.Array, K: jax.Array, c2w: jax.Array) -> dict[str, jax.Array]:
-    """image (H, W, 3) in [0, 1] -> {'cond', and 'keypoints', 'uv', 'depth' or 'embedding'}."""
+  def encode(
+    self, image: jax.Array, K: jax.Array, c2w: jax.Array, robot: jax.Array | None = None
+  ) -> dict[str, jax.Array]:
+    """image (H, W, 3) in [0, 1] -> {'cond', and 'keypoints', 'uv', 'depth' or 'embedding'};
+    kpnerf_robot also takes the fingertip position `robot` (3,) and adds 'robot_points' (m, 3),
+    which follow the learned keypoints in 'cond'. Other models ignore `robot`."""
     out = self.encoder(image, K, c2w)
-    if self.cfg.model in KEYPOINT_MODELS:
+    if self.cfg.model in ROBOT_MODELS:
+      if robot is None:
+        raise ValueError(f"{self.cfg.model} encodes an image with the robot's state: pass `robot`")
+      out["robot_points"] = robot_points(robot, self.cfg.robot_offsets)
+      out["cond"] = self.normalise(jnp.concatenate([out["keypoints"], out["robot_points"]], -2))
+    elif self.cfg.model in KEYPOINT_MODELS:
       out["cond"] = self.normalise(out["keypoints"])
     else:
       out["cond"] = out["embedding"]
@@ -89,8 +116,10 @@ class SceneModel(nn.Module):
       out["fine"] = self._shade(cond, rays, s_all)
     return out
 
-  def __call__(self, image, K, c2w, rays: Rays, key: jax.Array | None) -> dict[str, Any]:
-    enc = self.encode(image, K, c2w)
+  def __call__(
+    self, image, K, c2w, rays: Rays, key: jax.Array | None, robot: jax.Array | None = None
+  ) -> dict[str, Any]:
+    enc = self.encode(image, K, c2w, robot)
     return self.render(enc["cond"], rays, key)
 
 

@@ -31,12 +31,14 @@ from flax import struct
 from tqdm.auto import tqdm
 
 from kpnerf_jax import config as config_lib
-from kpnerf_jax._util import padded_chunks, tree_norm
+from kpnerf_jax._util import atomic_path, map_in_chunks, tree_norm
 from kpnerf_jax.config import DynConfig
 from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.models.dynamics import Dynamics, Normaliser, multistep_loss
-from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel
+from kpnerf_jax.config import KEYPOINT_MODELS
+from kpnerf_jax.config import ROBOT_MODELS
+from kpnerf_jax.models.scene import SceneModel, robot_points
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train.loop import check_run_folder, run_steps
 
@@ -48,33 +50,50 @@ TRUTH_KEYS = ("hand_pos", "block_pos", "block_quat", "door_angle")
 # --------------------------------------------------------------------------- representation
 
 
-def representation(kind: str, enc: dict[str, Any]) -> Any:
-  """The flat z (..., D) of an encoder output: keypoints (..., k, 3) flattened, or the embedding."""
+def representation(kind: str, enc: dict[str, Any], robot: Any = None) -> Any:
+  """The flat z (..., D) of an encoder output: keypoints (..., k, 3) flattened, or the embedding;
+  for kpnerf_robot, the learned keypoints then the robot's fingertip `robot` (..., 3), the known
+  state that the dynamics predict and the planner reads (its last ROBOT_DIMS numbers)."""
   if kind in KEYPOINT_MODELS:
     kp = enc["keypoints"]
-    return kp.reshape(*kp.shape[:-2], -1)
+    z = kp.reshape(*kp.shape[:-2], -1)
+    return jnp.concatenate([z, robot], axis=-1) if kind in ROBOT_MODELS else z
   return enc["embedding"]
 
 
+ROBOT_DIMS = 3  # kpnerf_robot's z ends with the fingertip position (x, y, z)
+
+
+def robot_dims(kind: str) -> int:
+  """How many trailing numbers of a `kind` representation are the robot's known state."""
+  return ROBOT_DIMS if kind in ROBOT_MODELS else 0
+
+
 def condition(model: SceneModel, z: jax.Array) -> jax.Array:
-  """What the field is conditioned on for a flat z (D,): the normalised keypoints or z itself."""
+  """What the field is conditioned on for a flat z (D,): the normalised keypoints (for
+  kpnerf_robot, the learned ones and the robot's points from the fingertip at z's end), or z."""
   if model.cfg.model in KEYPOINT_MODELS:
     lo, hi = jnp.asarray(model.cfg.box_lo), jnp.asarray(model.cfg.box_hi)
-    return (z.reshape(-1, 3) - (lo + hi) / 2) / ((hi - lo) / 2)
+    pts = z.reshape(-1, 3)
+    if model.cfg.model in ROBOT_MODELS:
+      learned, hand = z[:-ROBOT_DIMS].reshape(-1, 3), z[-ROBOT_DIMS:]
+      pts = jnp.concatenate([learned, robot_points(hand, model.cfg.robot_offsets)], axis=0)
+    return (pts - (lo + hi) / 2) / ((hi - lo) / 2)
   return z
 
 
 def encode_fn(model: SceneModel) -> Callable:
-  """(params, image (S, S, 3) float, K, c2w) -> z (D,), unbatched."""
+  """(params, image (S, S, 3) float, K, c2w, robot (3,) or None) -> z (D,), unbatched; `robot`,
+  the fingertip position, is read by kpnerf_robot only."""
   kind = model.cfg.model
-  return lambda params, image, K, c2w: representation(
-    kind, model.apply(params, image, K, c2w, method=SceneModel.encode)
+  return lambda params, image, K, c2w, robot=None: representation(
+    kind, model.apply(params, image, K, c2w, robot, method=SceneModel.encode), robot
   )
 
 
 def make_encode_fn(model: SceneModel) -> Callable:
-  """jit(vmap) of image batch (B, S, S, 3) float -> z (B, D)."""
-  return jax.jit(jax.vmap(encode_fn(model), in_axes=(None, 0, None, None)))
+  """jit(vmap) of image batch (B, S, S, 3) float and robot states (B, 3) -> z (B, D)."""
+  return jax.jit(jax.vmap(encode_fn(model), in_axes=(None, 0, None, None, 0)))
 
 
 def check_compatible(run: str | os.PathLike, ds: store.Dataset) -> None:
@@ -97,7 +116,9 @@ def check_compatible(run: str | os.PathLike, ds: store.Dataset) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class Encoder:
-  """A run's image -> z map: `encode(params, image (S, S, 3) in [0, 1]) -> z (D,)`, pure."""
+  """A run's image -> z map: `encode(params, image (S, S, 3) in [0, 1], robot (3,)) -> z (D,)`,
+  pure; `robot` (the fingertip position) is read by kpnerf_robot only and may be None for the
+  others. `robot_dims`: the trailing numbers of z that are that known robot state."""
 
   kind: str  # kpnerf | kpnerf_nolocal | nerf | nerf_lowdim | vae
   encode: Callable
@@ -107,6 +128,10 @@ class Encoder:
   scene: SceneModel | None = None  # the render model (None for the VAE)
   vae: Any = None
   cfg: Any = None  # the run's RenderTrainConfig or VAEConfig
+
+  @property
+  def robot_dims(self) -> int:
+    return robot_dims(self.kind)
 
 
 def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
@@ -120,7 +145,7 @@ def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
     vcfg, vae, params, step, _ = load_vae(run)
     return Encoder(
       "vae",
-      lambda p, im: vae.apply(p, im, method=type(vae).encode)[0],
+      lambda p, im, robot=None: vae.apply(p, im, method=type(vae).encode)[0],
       params,
       step,
       size,
@@ -134,7 +159,7 @@ def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
   one = encode_fn(model)
   return Encoder(
     cfg.field.model,
-    lambda p, image: one(p, image, K, c2w),
+    lambda p, image, robot=None: one(p, image, K, c2w, robot),
     params,
     step,
     size,
@@ -143,27 +168,28 @@ def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
   )
 
 
-def encode_images(enc: Encoder, images: Any, batch: int = 64, progress: bool = False) -> np.ndarray:
-  """z (N, D) of uint8 fixed-camera images (N, S, S, 3) under `enc`: one jitted, vmapped call
-  per chunk of `batch` images (the last one padded, so any N compiles once)."""
-  fn = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0)))
-  z = None
-  bar = tqdm(
+def encode_images(
+  enc: Encoder, images: Any, robot: Any, batch: int = 64, progress: bool = False
+) -> np.ndarray:
+  """z (N, D) of uint8 fixed-camera images (N, S, S, 3) and the robot's fingertip positions
+  (N, 3) of those frames under `enc`: one jitted, vmapped call per chunk of `batch` images (the
+  last one padded, so any N compiles once)."""
+  fn = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0, 0)))
+  with tqdm(
     total=len(images),
     desc=f"encode {enc.kind}",
     unit="frame",
     disable=not progress,
     file=sys.stderr,
     dynamic_ncols=True,
-  )
-  for start, count, idx in padded_chunks(len(images), batch):
-    out = np.asarray(fn(enc.params, jnp.asarray(images[idx], jnp.float32) / 255.0))[:count]
-    if z is None:
-      z = np.empty((len(images), out.shape[-1]), np.float32)
-    z[start : start + count] = out
-    bar.update(count)
-  bar.close()
-  return z
+  ) as bar:
+    return map_in_chunks(
+      lambda x: fn(enc.params, jnp.asarray(x[0], jnp.float32) / 255.0, jnp.asarray(x[1])),
+      len(images),
+      batch,
+      (images, np.asarray(robot, np.float32)),
+      bar,
+    ).astype(np.float32)
 
 
 def encode_dataset(
@@ -173,7 +199,7 @@ def encode_dataset(
   train-vae). Returns {'z' (N, D), 'action', 'episode', 'step', 'moved', truth arrays..., 'meta'}."""
   ds = store.load(data_dir)
   enc_ = load_encoder(run, ds)
-  z = encode_images(enc_, ds["fixed_rgb"], batch, progress)
+  z = encode_images(enc_, ds["fixed_rgb"], ds["hand_pos"], batch, progress)
   enc = {
     "z": z,
     "action": np.asarray(ds["action"]),
@@ -189,6 +215,7 @@ def encode_dataset(
     "data": str(pathlib.Path(data_dir).resolve()),
     "env": ds.meta["config"]["env"],
     "dim": int(z.shape[-1]),
+    "robot_dims": enc_.robot_dims,
     "splits": ds.meta["splits"],
     "episode_steps": int(ds.meta["config"]["steps"]),
     "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()},
@@ -198,12 +225,9 @@ def encode_dataset(
 
 def save_encoding(path: str | os.PathLike, enc: dict[str, Any]) -> None:
   """An .npz through a temporary file and a rename; meta as a JSON string inside."""
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
   arrays = {k: v for k, v in enc.items() if k != "meta"}
-  np.savez(tmp, meta=np.asarray(json.dumps(enc["meta"])), **arrays)
-  tmp.replace(path)
+  with atomic_path(path) as tmp, open(tmp, "wb") as f:  # a file object: savez adds no suffix
+    np.savez(f, meta=np.asarray(json.dumps(enc["meta"])), **arrays)
 
 
 def load_encoding(path: str | os.PathLike) -> dict[str, Any]:
@@ -471,8 +495,9 @@ def check_dyn_matches(
   same checkpoint step."""
   dim = int(
     jax.eval_shape(
-      lambda im: enc.encode(enc.params, im),
+      lambda im, robot: enc.encode(enc.params, im, robot),
       jax.ShapeDtypeStruct((enc.size, enc.size, 3), jnp.float32),
+      jax.ShapeDtypeStruct((3,), jnp.float32),
     ).shape[-1]
   )
   if dyn_saved["model"] != enc.kind:

@@ -27,7 +27,8 @@ from kpnerf_jax._util import tree_norm
 from kpnerf_jax.config import RenderTrainConfig
 from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
-from kpnerf_jax.models.scene import KEYPOINT_MODELS, SceneModel, final
+from kpnerf_jax.config import KEYPOINT_MODELS
+from kpnerf_jax.models.scene import SceneModel, final
 from kpnerf_jax.render.rays import Rays, make_rays
 from kpnerf_jax.render.volume import photometric_loss
 from kpnerf_jax.train import checkpoint as ckpt
@@ -52,6 +53,32 @@ class RenderData:
   K_fixed: jax.Array
   c2w_fixed: jax.Array
   K_moving: jax.Array
+  hand_pos: jax.Array  # (N, 3) the robot's fingertip (kpnerf_robot's known state)
+  window_starts: jax.Array  # (M,) frames whose next `window - 1` frames are of their episode
+
+
+@struct.dataclass
+class Batch:
+  """One training step's draw: F frames' fixed images, R rays each, their target colours, the
+  frames' robot state and (for multi-view consistency) their moving-camera images and poses."""
+
+  images: jax.Array  # (F, S, S, 3) float in [0, 1]
+  rays: Rays  # (F, R)
+  targets: jax.Array  # (F, R, 3)
+  robot: jax.Array  # (F, 3)
+  moving_images: jax.Array | None = None  # (F, S, S, 3) float
+  moving_c2w: jax.Array | None = None  # (F, 4, 4)
+
+
+def window_starts(episode: np.ndarray, step: np.ndarray, window: int) -> np.ndarray:
+  """Positions i (in the given frame order) where frames i..i+window-1 are consecutive steps of
+  one episode."""
+  n = len(episode) - window + 1
+  if n <= 0:
+    return np.zeros((0,), np.int32)
+  i = np.arange(n)
+  ok = (episode[i + window - 1] == episode[i]) & (step[i + window - 1] == step[i] + window - 1)
+  return i[ok].astype(np.int32)
 
 
 def change_masks(
@@ -90,7 +117,11 @@ def change_masks(
 
 
 def render_data(
-  ds: store.Dataset, split: str, change_threshold: float = 0.05, change_reference: str = "episode"
+  ds: store.Dataset,
+  split: str,
+  change_threshold: float = 0.05,
+  change_reference: str = "episode",
+  window: int = 1,
 ) -> RenderData:
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; train-render needs --views multi")
@@ -99,6 +130,9 @@ def render_data(
     raise KpnerfError(f"{ds.path} has no frames in split {split!r}")
   K_f, c2w_f = ds.camera_matrices("fixed")
   fixed = np.asarray(ds["fixed_rgb"][idx])
+  starts = window_starts(np.asarray(ds["episode"][idx]), np.asarray(ds["step"][idx]), window)
+  if starts.size == 0:
+    raise KpnerfError(f"{ds.path} has no {window} consecutive frames of one episode for --window")
   return RenderData(
     fixed_rgb=jnp.asarray(fixed),
     fixed_change=jnp.asarray(
@@ -109,6 +143,8 @@ def render_data(
     K_fixed=jnp.asarray(K_f),
     c2w_fixed=jnp.asarray(c2w_f),
     K_moving=jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32)),
+    hand_pos=jnp.asarray(ds["hand_pos"][idx], jnp.float32),
+    window_starts=jnp.asarray(starts),
   )
 
 
@@ -140,7 +176,9 @@ def initial_state(
     far=jnp.ones((2,)),
     hit=jnp.ones((2,), bool),
   )
-  params = model.init(jax.random.PRNGKey(cfg.seed), image, K_fixed, c2w_fixed, rays, None)
+  params = model.init(
+    jax.random.PRNGKey(cfg.seed), image, K_fixed, c2w_fixed, rays, None, jnp.zeros((3,))
+  )
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
 
@@ -165,14 +203,20 @@ def make_optimizer(cfg: RenderTrainConfig) -> optax.GradientTransformation:
   return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
 
 
-def sample_batch(key: jax.Array, data: RenderData, cfg: RenderTrainConfig):
-  """(fixed images (F, S, S, 3) float, rays (F, R), target colours (F, R, 3))."""
+def sample_batch(key: jax.Array, data: RenderData, cfg: RenderTrainConfig) -> Batch:
+  """F = frames_per_step frames (uniformly, or as frames_per_step / window runs of `window`
+  consecutive frames of one episode), R = rays_per_frame rays of each."""
   F, R = cfg.frames_per_step, cfg.rays_per_frame
   n_fixed = int(round(R * cfg.fixed_ray_fraction))
   N, S = data.fixed_rgb.shape[0], data.fixed_rgb.shape[1]
   n_change = int(round(n_fixed * cfg.change_ray_fraction))
   k_idx, k_pix, k_change = jax.random.split(key, 3)
-  idx = jax.random.randint(k_idx, (F,), 0, N)
+  if cfg.window == 1:
+    idx = jax.random.randint(k_idx, (F,), 0, N)
+  else:
+    W = cfg.window
+    pick = jax.random.randint(k_idx, (F // W,), 0, data.window_starts.shape[0])
+    idx = (data.window_starts[pick][:, None] + jnp.arange(W)).reshape(F)
   pix = jax.random.randint(k_pix, (F, R, 2), 0, S)
   if n_change:  # the first n_change fixed-camera rays land where the frame differs from its episode
     logits = jnp.log(data.fixed_change[idx].reshape(F, S * S).astype(jnp.float32) + 1e-6)
@@ -194,7 +238,14 @@ def sample_batch(key: jax.Array, data: RenderData, cfg: RenderTrainConfig):
     )
     return fixed_img.astype(jnp.float32) / 255.0, rays, target
 
-  return jax.vmap(one)(idx, pix, uv)
+  images, rays, targets = jax.vmap(one)(idx, pix, uv)
+  batch = Batch(images=images, rays=rays, targets=targets, robot=data.hand_pos[idx])
+  if cfg.multiview_consistency > 0:
+    batch = batch.replace(
+      moving_images=data.moving_rgb[idx].astype(jnp.float32) / 255.0,
+      moving_c2w=data.moving_c2w[idx],
+    )
+  return batch
 
 
 def keypoint_separation(kp: jax.Array, scale: float = 0.1) -> jax.Array:
@@ -205,16 +256,36 @@ def keypoint_separation(kp: jax.Array, scale: float = 0.1) -> jax.Array:
   return jnp.sum(jnp.exp(-d2 / (2 * scale**2)) * off, axis=(-1, -2)).mean() / (k * (k - 1))
 
 
+def temporal_separation(kp: jax.Array, window: int, sigma: float) -> jax.Array:
+  """Minderer et al. (2019)'s separation loss: keypoints (F, k, 3) in F / window runs of `window`
+  consecutive frames; per run, each keypoint's trajectory minus its mean over the run, and for
+  every pair i != j the mean squared distance d2_ij of their centred trajectories; the loss is the
+  mean over runs and pairs of exp(-d2_ij / (2 sigma^2)): 1 for keypoints that move together, 0
+  for keypoints whose motions differ by much more than sigma."""
+  F, k = kp.shape[0], kp.shape[1]
+  traj = kp.reshape(F // window, window, k, 3)
+  centred = traj - traj.mean(axis=1, keepdims=True)
+  d2 = jnp.mean(jnp.sum((centred[:, :, :, None] - centred[:, :, None]) ** 2, axis=-1), axis=1)
+  off = 1.0 - jnp.eye(k)
+  return jnp.sum(jnp.exp(-d2 / (2 * sigma**2)) * off, axis=(-1, -2)).mean() / (k * (k - 1))
+
+
 def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
-  def loss_fn(params, images, rays, targets, key, K_fixed, c2w_fixed):
-    enc = jax.vmap(
-      lambda im: model.apply(params, im, K_fixed, c2w_fixed, method=SceneModel.encode)
-    )(images)
-    keys = jax.random.split(key, images.shape[0])
+  def encode(params, images, robot, K, c2w):  # c2w (4, 4) or one per image (F, 4, 4)
+    c2w_axis = 0 if c2w.ndim == 3 else None
+    return jax.vmap(
+      lambda im, r, c: model.apply(params, im, K, c, r, method=SceneModel.encode),
+      in_axes=(0, 0, c2w_axis),
+    )(images, robot, c2w)
+
+  def loss_fn(params, batch: Batch, key, data: RenderData):
+    enc = encode(params, batch.images, batch.robot, data.K_fixed, data.c2w_fixed)
+    keys = jax.random.split(key, batch.images.shape[0])
     outs = jax.vmap(lambda c, r, k: model.apply(params, c, r, k, method=SceneModel.render))(
-      enc["cond"], rays, keys
+      enc["cond"], batch.rays, keys
     )
     pred = final(outs).rgb
+    targets = batch.targets
     mse = photometric_loss(pred, targets)
     loss = mse
     stats = {"train/mse": mse, "train/psnr": -10.0 * jnp.log10(jnp.maximum(mse, 1e-10))}
@@ -226,12 +297,23 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
       kp = enc["keypoints"]
       stats["train/kp_spread_cm"] = 100.0 * jnp.mean(jnp.std(kp, axis=0))
       if cfg.keypoint_separation > 0 and kp.shape[-2] > 1:
-        sep = keypoint_separation(enc["cond"])
+        sep = keypoint_separation(model.normalise(kp))  # the learned keypoints
         loss = loss + cfg.keypoint_separation * sep
         stats["train/kp_separation"] = sep
       stats["train/heat_spread"] = jnp.mean(enc["spread"])
       if cfg.keypoint_concentration > 0:
         loss = loss + cfg.keypoint_concentration * jnp.mean(enc["spread"] ** 2)
+      if cfg.temporal_separation > 0 and kp.shape[-2] > 1:
+        tsep = temporal_separation(kp, cfg.window, cfg.temporal_sigma)
+        loss = loss + cfg.temporal_separation * tsep
+        stats["train/temporal_separation"] = tsep
+      if cfg.multiview_consistency > 0:
+        moving = encode(params, batch.moving_images, batch.robot, data.K_moving, batch.moving_c2w)
+        gap = jnp.mean(
+          jnp.sum((model.normalise(moving["keypoints"]) - model.normalise(kp)) ** 2, axis=-1)
+        )
+        loss = loss + cfg.multiview_consistency * gap
+        stats["train/multiview_gap"] = gap
     stats["train/loss"] = loss
     return loss, stats
 
@@ -249,12 +331,10 @@ def make_train_step(
     key = jax.random.fold_in(base_key, state.step)
     k_batch, k_render = jax.random.split(key)
     with jax.named_scope("sample_batch"):
-      images, rays, targets = sample_batch(k_batch, data, cfg)
-    images, rays, targets = jax.lax.with_sharding_constraint(
-      (images, rays, targets), batch_sharding
-    )
+      batch = sample_batch(k_batch, data, cfg)
+    batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-      state.params, images, rays, targets, k_render, data.K_fixed, data.c2w_fixed
+      state.params, batch, k_render, data
     )
     with jax.named_scope("optimizer"):
       updates, opt_state = tx.update(grads, state.opt_state, state.params)
@@ -298,7 +378,7 @@ def train_render(
     raise KpnerfError(
       f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices"
     )
-  data = render_data(ds, "train", cfg.change_threshold, cfg.change_reference)
+  data = render_data(ds, "train", cfg.change_threshold, cfg.change_reference, cfg.window)
   model = build_model(cfg, ds.meta)
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, data.fixed_rgb.shape[1], data.K_fixed, data.c2w_fixed)

@@ -1,0 +1,63 @@
+"""Image metrics against independent numpy re-derivations."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from kpnerf_jax.eval import metrics
+
+
+def _ssim_numpy(a, b, size=11, sigma=1.5, k1=0.01, k2=0.03):
+  """Wang et al. (2004), eq. (13), on 'valid' Gaussian-window statistics, per channel, then the
+  mean over pixels and channels: a separable window of `size` taps by scipy."""
+  x = np.arange(size) - (size - 1) / 2
+  g = np.exp(-(x**2) / (2 * sigma**2))
+  g /= g.sum()
+  half = size // 2
+
+  def blur(im):  # (H, W) -> valid (H - size + 1, W - size + 1)
+    out = ndimage.correlate1d(
+      ndimage.correlate1d(im, g, axis=0, mode="constant"), g, axis=1, mode="constant"
+    )
+    return out[half : im.shape[0] - (size - 1 - half), half : im.shape[1] - (size - 1 - half)]
+
+  c1, c2 = k1**2, k2**2
+  vals = []
+  for c in range(a.shape[-1]):
+    p, q = a[..., c].astype(np.float64), b[..., c].astype(np.float64)
+    mp, mq = blur(p), blur(q)
+    spp, sqq, spq = blur(p * p) - mp**2, blur(q * q) - mq**2, blur(p * q) - mp * mq
+    vals.append((2 * mp * mq + c1) * (2 * spq + c2) / ((mp**2 + mq**2 + c1) * (spp + sqq + c2)))
+  return float(np.mean(vals))
+
+
+@pytest.mark.parametrize("size", [16, 32, 48])
+@pytest.mark.parametrize("noise", [0.02, 0.2])
+def test_ssim_matches_numpy_reference(size, noise):
+  rng = np.random.default_rng(size)
+  a = rng.uniform(size=(2, size, size, 3)).astype(np.float32)
+  b = np.clip(a + noise * rng.normal(size=a.shape), 0, 1).astype(np.float32)
+  got = np.asarray(metrics.ssim(jnp.asarray(a), jnp.asarray(b)))
+  want = [_ssim_numpy(a[i], b[i]) for i in range(2)]
+  np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_ssim_of_an_image_with_itself_is_one_and_falls_with_noise():
+  rng = np.random.default_rng(0)
+  a = jnp.asarray(rng.uniform(size=(24, 24, 3)), jnp.float32)
+  assert float(metrics.ssim(a, a)) == pytest.approx(1.0, abs=1e-6)
+  noisy = [
+    float(metrics.ssim(a, jnp.clip(a + s * jnp.asarray(rng.normal(size=a.shape)), 0, 1)))
+    for s in (0.05, 0.2, 0.5)
+  ]
+  assert noisy[0] > noisy[1] > noisy[2]
+
+
+def test_ssim_window_is_cut_to_small_images():
+  """An 8-pixel image takes an 8-tap window (the numpy reference with size 8)."""
+  rng = np.random.default_rng(1)
+  a = rng.uniform(size=(8, 8, 3)).astype(np.float32)
+  b = np.clip(a + 0.1 * rng.normal(size=a.shape), 0, 1).astype(np.float32)
+  got = float(metrics.ssim(jnp.asarray(a), jnp.asarray(b)))
+  assert got == pytest.approx(_ssim_numpy(a, b, size=8), abs=1e-5)
