@@ -1,0 +1,223 @@
+"""Do the keypoints follow the objects? KP-NeRF (the paper's) beside the robot-aware variant and
+its binding levers, trained on both tasks with several seeds, scored by the binding measure.
+
+Every variant trains on the same multi-view dataset of a task for the same steps and seed, and
+is evaluated on the test split: PSNR, object-pixel PSNR, and, per moving body, the best learned
+keypoint's displacement correlation and a linear probe's R^2 from the learned keypoints to that
+body's position (`eval.render_eval.binding_scores`). A body counts as followed when its best
+correlation is >= 0.8 and its probe R^2 >= 0.9 (issue 30's bar). One JSON (every run, resumable:
+finished runs are kept and skipped) and one markdown table beside it.
+
+  kpnerf data --env block --preset tiny --episodes 24 --steps 20 --size 64 --out data/bind_block64
+  kpnerf data --env door --preset tiny --episodes 24 --steps 20 --size 64 --out data/bind_door64
+  python experiments/binding.py --data block=data/bind_block64 door=data/bind_door64 \\
+      --seeds 0 1 --steps 6000 --out experiments/results/levers/binding.json
+
+`--variants` picks rows of VARIANTS; `--set NAME=MODEL:FIELD=VALUE,...` adds one for a trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+from typing import Any
+
+from kpnerf_jax import config
+from kpnerf_jax._util import enable_compilation_cache, provenance, write_json, write_text
+from kpnerf_jax.errors import KpnerfError, exit_status
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from levers import parse_setting  # noqa: E402
+
+# name: (model, render_config overrides, what it is). "paper" is the faithful row.
+VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
+  "paper": ("kpnerf", {}, "KP-NeRF as in the paper (eq. 6), k = 6"),
+  "robot": ("kpnerf_robot", {}, "KP-NeRF with the robot's 3 known points in the local encoding"),
+  "robot+locality": (
+    "kpnerf_robot",
+    {"field_locality_radius": 0.1},
+    "robot, each keypoint's encoding faded by a 10 cm Gaussian",
+  ),
+  "robot+temporal": (
+    "kpnerf_robot",
+    {"window": 4, "temporal_separation": 0.01},
+    "robot, temporal separation over 4-frame windows (weight 0.01, sigma 2 cm)",
+  ),
+  "robot+multiview": (
+    "kpnerf_robot",
+    {"multiview_consistency": 0.1},
+    "robot, moving-camera keypoints pulled onto the fixed camera's (weight 0.1)",
+  ),
+}
+FOLLOW_CORR, FOLLOW_R2 = 0.8, 0.9
+OBJECTS = {"block": ("block_target", "block_other"), "door": ("door_panel", "door_handle")}
+
+
+def score(res: dict, task: str) -> dict[str, Any]:
+  """The table's figures of an evaluate_render result."""
+  corr = res["keypoint_binding"]["best_corr_per_body"]
+  r2 = res["linear_probe_r2"]
+  followed = {b: bool(corr[b] >= FOLLOW_CORR and r2[b] >= FOLLOW_R2) for b in corr}
+  return {
+    "psnr": res["psnr"],
+    "object_psnr": res["object_psnr"],
+    "ssim": res["ssim"],
+    "static_floor_psnr": res["static_floor_psnr"],
+    "best_corr_per_body": corr,
+    "linear_probe_r2": r2,
+    "followed": followed,
+    "objects_followed": all(followed[b] for b in OBJECTS[task] if b in followed),
+    "keypoints": res["keypoint_binding"]["keypoints"],
+    "heatmap_spread": res["heatmap_spread"]["mean"],
+  }
+
+
+def markdown(results: dict, variants: dict) -> str:
+  lines = [
+    "| task | variant | seed | PSNR | object PSNR | best corr (R^2) per body | objects followed |",
+    "|---|---|---|---|---|---|---|",
+  ]
+  for key, r in sorted(
+    results.items(),
+    key=lambda kv: (
+      kv[1]["task"],
+      list(variants).index(kv[1]["variant"]) if kv[1]["variant"] in variants else 99,
+      kv[1]["seed"],
+    ),
+  ):
+    bodies = ", ".join(
+      f"{b} {r['best_corr_per_body'][b]:.2f} ({r['linear_probe_r2'][b]:.2f})"
+      for b in r["best_corr_per_body"]
+    )
+    name = r["variant"] + (" (paper)" if r["variant"] == "paper" else "")
+    lines.append(
+      f"| {r['task']} | {name} | {r['seed']} | {r['psnr']:.2f} | {r['object_psnr']:.2f} | "
+      f"{bodies} | {'yes' if r['objects_followed'] else 'no'} |"
+    )
+  return "\n".join(lines) + "\n"
+
+
+def _main(argv=None) -> None:
+  from kpnerf_jax.eval.render_eval import evaluate_render
+  from kpnerf_jax.train.render import train_render
+
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--data", nargs="+", required=True, help="TASK=DATASET multi-view folders")
+  p.add_argument("--variants", nargs="+", default=list(VARIANTS), help="rows of VARIANTS")
+  p.add_argument(
+    "--set",
+    dest="extra",
+    action="append",
+    default=[],
+    help="NAME=MODEL:FIELD=VALUE[,FIELD=VALUE...]: one more variant",
+  )
+  p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+  p.add_argument("--steps", type=int, default=6000)
+  p.add_argument("--max-frames", type=int, default=40, help="test frames evaluated per run")
+  p.add_argument("--preset", default="tiny")
+  p.add_argument("--runs", default="runs/binding", help="folder for the run folders")
+  p.add_argument("--out", required=True, help="results JSON (a .md table is written beside it)")
+  args = p.parse_args(argv)
+  data = {}
+  for item in args.data:
+    task, sep, path = item.partition("=")
+    if not sep or task not in config.TASKS:
+      raise KpnerfError(
+        f"--data wants TASK=FOLDER with TASK in {', '.join(config.TASKS)}, got {item!r}"
+      )
+    data[task] = path
+  variants = {k: VARIANTS[k] for k in args.variants if k in VARIANTS}
+  unknown = [k for k in args.variants if k not in VARIANTS]
+  if unknown:
+    raise KpnerfError(f"unknown --variants {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
+  for text in args.extra:
+    name, sep, rest = text.partition("=")
+    model, sep2, fields = rest.partition(":")
+    if not sep or not sep2 or model not in config.MODELS:
+      raise KpnerfError(f"--set wants NAME=MODEL:FIELD=VALUE,..., got {text!r}")
+    over = parse_setting(fields)[1] if fields else {}
+    variants[name] = (model, over, f"{model} {fields}")
+  cfgs = {
+    (task, seed, name): config.render_config(
+      model, args.preset, steps=args.steps, seed=seed, **over
+    )
+    for task in data
+    for seed in args.seeds
+    for name, (model, over, _) in variants.items()
+  }  # every config validated before any training
+  out = pathlib.Path(args.out)
+  doc = {}
+  if out.exists():
+    import json
+
+    doc = json.loads(out.read_text())
+  results = doc.get("results", {})
+  for (task, seed, name), cfg in cfgs.items():
+    key = f"{task}/{name}/seed{seed}"
+    if key in results and results[key].get("config") == config.to_dict(cfg):
+      continue
+    run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
+    t0 = time.time()
+    train_render(cfg, data[task], run, resume=(run / "config.json").exists(), progress=False)
+    train_s = time.time() - t0
+    res = evaluate_render(
+      run,
+      data[task],
+      "test",
+      max_frames=args.max_frames,
+      progress=False,
+      grid=run / "eval_test.png",
+    )
+    results[key] = {
+      "task": task,
+      "variant": name,
+      "seed": seed,
+      "run": str(run),
+      "train_s": round(train_s, 1),
+      "config": config.to_dict(cfg),
+      "describe": variants[name][2],
+      **score(res, task),
+    }
+    r = results[key]
+    print(
+      f"{key}: PSNR {r['psnr']:.2f} object {r['object_psnr']:.2f}; "
+      + ", ".join(
+        f"{b} {r['best_corr_per_body'][b]:.2f}/{r['linear_probe_r2'][b]:.2f}"
+        for b in r["best_corr_per_body"]
+      )
+      + f"; objects followed: {r['objects_followed']} ({train_s:.0f} s)",
+      flush=True,
+    )
+    calls = doc.get("calls", [])
+    doc = {
+      "what": __doc__.split("\n")[0],
+      "bar": {"corr": FOLLOW_CORR, "probe_r2": FOLLOW_R2},
+      "data": data,
+      "steps": args.steps,
+      "max_frames": args.max_frames,
+      "variants": {
+        k: {"model": m, "overrides": o, "describe": d} for k, (m, o, d) in variants.items()
+      },
+      "calls": calls,
+      "results": results,
+    }
+    write_json(out, doc)
+  doc.setdefault("calls", []).append(
+    {
+      "command": " ".join(["python", "experiments/binding.py", *(argv or sys.argv[1:])]),
+      "provenance": provenance(),
+    }
+  )
+  write_json(out, doc)
+  write_text(out.with_suffix(".md"), markdown(results, {**VARIANTS, **variants}))
+
+
+def main(argv=None) -> int:
+  enable_compilation_cache()
+  return exit_status("binding", _main, argv)
+
+
+if __name__ == "__main__":
+  sys.exit(main())
