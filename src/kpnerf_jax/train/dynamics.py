@@ -222,6 +222,9 @@ def load_encoding(path: str | os.PathLike) -> dict[str, Any]:
     enc["meta"] = json.loads(str(enc["meta"]))
   except json.JSONDecodeError:
     raise KpnerfError(f"{path} is not an encoding file: its meta is not JSON") from None
+  n = len(enc["z"])
+  if enc["z"].ndim != 2 or any(np.shape(enc[k])[:1] != (n,) for k in ("action", "episode", "step")):
+    raise KpnerfError(f"{path} is not an encoding file: z, action, episode and step do not match")
   need = {"run", "run_step", "model", "data", "env", "dim", "splits", "episode_steps", "data_sha"}
   if not isinstance(enc["meta"], dict) or need - set(enc["meta"]):
     raise KpnerfError(
@@ -511,7 +514,11 @@ def load_dyn(dyn: str | os.PathLike, step: int | None = None):
   `selected_by`, for the results that use the model."""
   dyn = pathlib.Path(dyn)
   saved = ckpt.read_run_config(dyn, "train-dyn")
-  cfg = config_lib.from_dict(DynConfig, saved["config"])
+  cfg = ckpt.rebuild_config(DynConfig, saved, dyn)
+  if not isinstance(saved.get("dim"), int) or not isinstance(saved.get("model"), str):
+    raise KpnerfError(
+      f"{dyn / ckpt.CONFIG} lacks the representation (dim, model) it was trained on"
+    )
   model = build_dynamics(cfg, saved["dim"])
   D, A = saved["dim"], saved.get("action_dim", 3)
   zero = Normaliser(*(jnp.zeros((n,)) for n in (D, D, A, A, D, D)))

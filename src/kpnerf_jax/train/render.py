@@ -336,7 +336,7 @@ def load_run(run: str | pathlib.Path, ds: store.Dataset | None = None, step: int
   """(cfg, model, params, step) of a train-render run folder (the latest checkpoint by default)."""
   run = pathlib.Path(run)
   saved = ckpt.read_run_config(run, "train-render")
-  cfg = config_lib.from_dict(RenderTrainConfig, saved["config"])
+  cfg = ckpt.rebuild_config(RenderTrainConfig, saved, run)
   ds = ds or store.load(saved["data"])
   model = build_model(cfg, ds.meta)
   K_fixed, c2w_fixed = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))

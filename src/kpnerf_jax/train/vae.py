@@ -195,7 +195,11 @@ def load_vae(run: str | os.PathLike, step: int | None = None):
   validation was logged (no `select` in their config) give their last checkpoint."""
   run = pathlib.Path(run)
   saved = ckpt.read_run_config(run, "train-vae")
-  cfg = config_lib.from_dict(VAEConfig, {"select": "last", **saved["config"]})
+  cfg = ckpt.rebuild_config(
+    VAEConfig, {**saved, "config": {"select": "last", **saved["config"]}}, run
+  )
+  if not isinstance(saved.get("image_size"), int):
+    raise KpnerfError(f"{run / ckpt.CONFIG} lacks the image_size the VAE was trained on")
   model = build_vae(cfg, saved["image_size"])
   abstract = initial_state(model, cfg, make_optimizer(cfg))
   if step is None and cfg.select == "best_val":
