@@ -1,4 +1,5 @@
-"""The one exception type that the CLI turns into a one-line message and exit status 2."""
+"""The exceptions that the CLI turns into one line: bad input (exit status 2) and a run stopped by
+a signal after saving its work (exit status 128 + the signal's number)."""
 
 from __future__ import annotations
 
@@ -10,11 +11,33 @@ class KpnerfError(ValueError):
   """Bad input or a broken artefact (dataset, checkpoint), described in one line."""
 
 
+class Interrupted(Exception):
+  """A run that a signal (SIGTERM, SIGINT) stopped at a step boundary after writing its
+  checkpoint; `status` is the shell's code for that signal (143 for SIGTERM, 130 for SIGINT)."""
+
+  def __init__(self, message: str, signum: int):
+    super().__init__(message)
+    self.signum = signum
+
+  @property
+  def status(self) -> int:
+    return 128 + int(self.signum)
+
+
+def one_line(message: Any) -> str:
+  """`message` with its line breaks and runs of spaces folded into single spaces."""
+  return " ".join(str(message).split())
+
+
 def exit_status(prog: str, fn: Callable[..., int | None], *args: Any) -> int:
   """fn(*args)'s status (None: 0); a KpnerfError becomes '<prog>: error: <message>' on stderr
-  and status 2. The CLI's verbs and the experiments/ scripts report bad input this way."""
+  and status 2, an Interrupted '<prog>: <message>' and 128 + its signal. The CLI's verbs and the
+  experiments/ scripts report bad input this way."""
   try:
     return fn(*args) or 0
   except KpnerfError as e:
-    print(f"{prog}: error: {e}", file=sys.stderr)
+    print(f"{prog}: error: {one_line(e)}", file=sys.stderr)
     return 2
+  except Interrupted as e:
+    print(f"{prog}: {one_line(e)}", file=sys.stderr)
+    return e.status
