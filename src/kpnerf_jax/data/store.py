@@ -24,6 +24,38 @@ from kpnerf_jax.errors import KpnerfError
 FORMAT = "kpnerf-dataset"
 SCHEMA_VERSION = 1
 META = "meta.json"
+# The arrays every dataset holds, and those of the moving camera that a multi-view one adds.
+ARRAYS = ("fixed_rgb", "fixed_seg", "action", "qpos", "moved", "episode", "step")
+MOVING_ARRAYS = ("moving_rgb", "moving_seg", "moving_c2w")
+SPLITS = ("train", "val", "test")
+
+_INT, _NUM, _STR = "an integer", "a number", "a string"
+# The fields of meta.json (schema version 1) that the readers use: dotted path -> what it is.
+META_FIELDS = {
+  "config": dict,
+  "config.env": _STR,
+  "config.views": _STR,
+  "config.episodes": _INT,
+  "config.steps": _INT,
+  "config.size": _INT,
+  "config.render": dict,
+  "config.render.background": list,
+  "config.camera": dict,
+  "config.camera.center": list,
+  "config.camera.fovy_deg": _NUM,
+  "counts": dict,
+  "counts.episodes": _INT,
+  "counts.steps": _INT,
+  "counts.frames": _INT,
+  "image_size": _INT,
+  "cameras": dict,
+  "cameras.fixed": dict,
+  "cameras.fixed.K": list,
+  "cameras.fixed.c2w": list,
+  "cameras.fixed.fovy": _NUM,
+  "splits": dict,
+  "arrays": dict,
+}
 
 
 def sha256(path: pathlib.Path) -> str:
@@ -133,6 +165,67 @@ class Dataset:
     return K, np.asarray(self.arrays["moving_c2w"][index])
 
 
+def _kind_ok(value: Any, kind: Any) -> bool:
+  if kind is _INT:
+    return isinstance(value, int) and not isinstance(value, bool)
+  if kind is _NUM:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+  if kind is _STR:
+    return isinstance(value, str)
+  return isinstance(value, kind)
+
+
+def check_meta(meta: dict[str, Any], path: pathlib.Path) -> None:
+  """The fields of a schema-1 meta.json that the readers use are there, of the right kind and
+  consistent (views, splits, the arrays each view needs, counts); a one-line KpnerfError
+  naming the first field that is not."""
+  where = f"{path}: {META}"
+  for field, kind in META_FIELDS.items():
+    value: Any = meta
+    for key in field.split("."):
+      if not isinstance(value, dict) or key not in value:
+        raise KpnerfError(f"{where} lacks {field} (an incomplete or hand-edited dataset)")
+      value = value[key]
+    if not _kind_ok(value, kind):
+      what = kind if isinstance(kind, str) else {dict: "an object", list: "a list"}[kind]
+      raise KpnerfError(f"{where}: {field} is {value!r:.40}, not {what}")
+  views = meta["config"]["views"]
+  if views not in ("multi", "single"):
+    raise KpnerfError(f"{where}: config.views is {views!r}, not multi or single")
+  if views == "multi":
+    for field in ("cameras.moving", "cameras.moving.K", "cameras.moving.fovy"):
+      value = meta
+      for key in field.split("."):
+        if not isinstance(value, dict) or key not in value:
+          raise KpnerfError(f"{where} lacks {field}, which a multi-view dataset has")
+        value = value[key]
+  for name in SPLITS:
+    split = meta["splits"].get(name)
+    if not isinstance(split, list) or not all(
+      isinstance(e, int) and 0 <= e < meta["counts"]["episodes"] for e in split
+    ):
+      raise KpnerfError(
+        f"{where}: splits.{name} is {'missing' if split is None else 'not a list of episodes'}"
+      )
+  for name in ARRAYS + (MOVING_ARRAYS if views == "multi" else ()):
+    if name not in meta["arrays"]:
+      raise KpnerfError(f"{where}: arrays.{name} is missing")
+  for name, entry in meta["arrays"].items():
+    need = {"file": str, "shape": list, "dtype": str, "sha256": str}
+    if not isinstance(entry, dict) or any(not isinstance(entry.get(k), t) for k, t in need.items()):
+      raise KpnerfError(f"{where}: arrays.{name} lacks one of file, shape, dtype, sha256")
+    if pathlib.Path(entry["file"]).name != entry["file"]:
+      raise KpnerfError(f"{where}: arrays.{name}.file {entry['file']!r} is not a file name")
+    if not entry["shape"] or entry["shape"][0] != meta["counts"]["frames"]:
+      raise KpnerfError(
+        f"{where}: arrays.{name} has {entry['shape'][:1] or 'no'} frames, "
+        f"counts.frames says {meta['counts']['frames']}"
+      )
+  S = meta["image_size"]
+  if meta["arrays"]["fixed_rgb"]["shape"][1:] != [S, S, 3]:
+    raise KpnerfError(f"{where}: arrays.fixed_rgb is not of image_size {S}")
+
+
 def load(path: str | os.PathLike, verify: bool = True) -> Dataset:
   """Opens the dataset at `path`; checks schema, shapes and (if `verify`) sha256 checksums."""
   path = pathlib.Path(path)
@@ -152,6 +245,7 @@ def load(path: str | os.PathLike, verify: bool = True) -> Dataset:
       f"{path} has schema version {meta.get('schema_version')}; "
       f"this kpnerf_jax reads version {SCHEMA_VERSION}"
     )
+  check_meta(meta, path)
   arrays = {}
   for name, entry in meta["arrays"].items():
     file = path / entry["file"]
