@@ -1,14 +1,26 @@
-"""`kpnerf <verb>`: parse the arguments, build the config, call one library function.
+"""`kpnerf <verb>`: parse the arguments, check them, build the config, call one library function.
 
-Bad input ends in one line, `kpnerf <verb>: error: ...`, and exit status 2.
+Bad input ends in one line, `kpnerf <verb>: error: ...`, and exit status 2, before any work:
+every verb first checks that its inputs exist and have the expected schema (datasets, run
+folders and their newest checkpoint, encodings), that its outputs can be created (the parent a
+writable folder, the path not a folder where a file goes or a file where a folder goes, nothing
+inside a dataset folder) and that its numbers are in range. Errors name the flag as typed:
+abbreviated flags are off (`allow_abbrev=False`: `--ray` is refused, not read as `--rays`), and
+config checks that name a config field (`--rays-per-frame`) are renamed to the verb's flag
+(`--rays`). A training run stopped by SIGTERM or SIGINT saves a checkpoint and ends in one line
+with exit status 143 or 130 (`train.loop.StopSignals`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+import os
 import pathlib
+import re
 import sys
-from typing import Sequence
+from typing import Iterator, Sequence
 
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
@@ -16,8 +28,130 @@ from kpnerf_jax.config import CHANGE_REFERENCES, FIGURE7_METHODS, ORACLE_BODIES
 
 
 class _Parser(argparse.ArgumentParser):
+  def __init__(self, *args, **kwargs):
+    kwargs.setdefault("allow_abbrev", False)  # a flag is named as typed, or refused
+    super().__init__(*args, **kwargs)
+
   def error(self, message: str):  # one line instead of usage + error
     self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+# --------------------------------------------------------------------------- up-front checks
+
+
+@contextlib.contextmanager
+def _as_typed(**flags: str) -> Iterator[None]:
+  """Config checks name config fields as flags (`--rays-per-frame`); inside this block their
+  one-line errors name the verb's flags instead (`rays_per_frame="--rays"`)."""
+  try:
+    yield
+  except KpnerfError as e:
+    message = str(e)
+    for field, flag in flags.items():
+      message = re.sub(rf"(?<![\w-])--{field.replace('_', '-')}(?![\w-])", flag, message)
+    raise KpnerfError(message) from None
+
+
+def _positive(args: argparse.Namespace, *names: str, allow_zero: tuple[str, ...] = ()) -> None:
+  """The given ones of these options (attribute names) are > 0 (>= 0 for `allow_zero`)."""
+  for name in names + allow_zero:
+    v = getattr(args, name, None)
+    if v is None:
+      continue
+    if not (v >= 0 if name in allow_zero else v > 0) or v != v:
+      what = "non-negative" if name in allow_zero else "positive"
+      raise KpnerfError(f"--{name.replace('_', '-')} must be {what}, got {v}")
+
+
+def _dataset_holding(path: pathlib.Path) -> pathlib.Path | None:
+  """The kpnerf dataset folder that is `path` or holds it, if any."""
+  from kpnerf_jax.data.store import FORMAT, META
+
+  for folder in [path, *path.parents]:
+    meta = folder / META
+    if meta.is_file():
+      try:
+        if json.loads(meta.read_text()).get("format") == FORMAT:
+          return folder
+      except (OSError, ValueError, AttributeError):
+        pass
+  return None
+
+
+def _creatable(path: pathlib.Path, flag: str) -> None:
+  """`path` (absent, or to be replaced) can be made: its nearest existing ancestor is a writable
+  folder (write_json and friends make the missing folders between)."""
+  parent = path.parent
+  while not parent.exists() and parent != parent.parent:
+    parent = parent.parent
+  if not parent.is_dir():
+    raise KpnerfError(f"{flag} {path} cannot be created: {parent} is a file, not a folder")
+  if not os.access(parent, os.W_OK | os.X_OK):
+    raise KpnerfError(f"{flag} {path} cannot be created: {parent} is not writable")
+
+
+def _output_file(
+  path: str | os.PathLike, flag: str, beside: tuple[str, ...] = (), in_dataset: bool = False
+) -> pathlib.Path:
+  """A file a verb writes at the end of its work (through a temporary file and a rename), and the
+  files with the suffixes `beside` it (a .png grid, a .gif): none is a folder, all can be created,
+  and none lands in a dataset folder (unless `in_dataset`)."""
+  out = pathlib.Path(path).absolute()
+  for p in (out, *(out.with_suffix(s) for s in beside)):
+    if p.is_dir():
+      raise KpnerfError(f"{flag} {path}: {p} is a folder, not a file")
+  for s in beside:
+    if out.with_suffix(s) == out:
+      raise KpnerfError(f"{flag} {path}: the {s} file written beside it would replace it")
+  _creatable(out, flag)
+  holder = None if in_dataset else _dataset_holding(out.parent)
+  if holder is not None:
+    raise KpnerfError(f"{flag} {path} is inside the dataset {holder}; write it elsewhere")
+  return pathlib.Path(path)
+
+
+def _output_folder(path: str | os.PathLike, flag: str, dataset: bool = False) -> pathlib.Path:
+  """A folder a verb fills (a run, a dataset, a reproduction): not a file, writable or creatable,
+  and not inside a dataset folder (nor one itself, unless `dataset`: `kpnerf data --overwrite`)."""
+  out = pathlib.Path(path).absolute()
+  if out.exists() and not out.is_dir():
+    raise KpnerfError(f"{flag} {path} is a file, not a folder")
+  if out.is_dir():
+    if not os.access(out, os.W_OK | os.X_OK):
+      raise KpnerfError(f"{flag} {path} is not writable")
+  else:
+    _creatable(out, flag)
+  holder = _dataset_holding(out.parent if dataset else out)
+  if holder is not None:
+    raise KpnerfError(f"{flag} {path} is inside the dataset {holder}; choose a folder outside it")
+  return pathlib.Path(path)
+
+
+def _dataset(path: str | os.PathLike, flag: str, multi: str | None = None):
+  """The dataset given as `flag`, its meta.json and arrays checked (not the checksums, which the
+  library checks where it reads the pixels); `multi` names a verb that needs moving views."""
+  from kpnerf_jax.data.store import load
+
+  try:
+    ds = load(path, verify=False)
+  except KpnerfError as e:
+    raise KpnerfError(f"{flag} {e}") from None
+  if multi and ds.views != "multi":
+    raise KpnerfError(f"{flag} {path} is a single-view dataset; {multi} needs --views multi")
+  return ds
+
+
+def _run(path: str | os.PathLike, flag: str, *kinds: str) -> dict:
+  """The saved config of the run folder given as `flag`, of one of `kinds`, whose newest
+  checkpoint (the one the verb restores) is intact."""
+  from kpnerf_jax.train.checkpoint import check_run
+
+  return check_run(path, kinds, flag)
+
+
+def _split(ds, split: str) -> None:
+  if split not in ds.meta["splits"]:
+    raise KpnerfError(f"unknown --split {split!r}; the dataset has {', '.join(ds.meta['splits'])}")
 
 
 def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool = True) -> None:
@@ -85,7 +219,9 @@ def cmd_data(args) -> int:
     seed=args.seed,
     hide=args.hide,
   )
-  out = pathlib.Path(args.out or f"data/{cfg.env}_{args.preset}_{cfg.views}")
+  out = _output_folder(
+    args.out or f"data/{cfg.env}_{args.preset}_{cfg.views}", "--out", dataset=True
+  )
   meta = generate(cfg, out, overwrite=args.overwrite, progress=not args.quiet)
   s = meta["run_stats"]
   print(
@@ -100,10 +236,14 @@ def cmd_show_data(args) -> int:
   from kpnerf_jax.data.store import load
   from kpnerf_jax.eval.figures import contact_sheet
 
+  _positive(args, "episodes", "columns")
   ds = load(args.dir, verify=not args.no_verify)
+  out = _output_file(
+    args.out or pathlib.Path(args.dir) / "contact_sheet.png", "--out", in_dataset=True
+  )
   out = contact_sheet(
     ds,
-    args.out or pathlib.Path(args.dir) / "contact_sheet.png",
+    out,
     episodes=args.episodes,
     columns=args.columns,
   )
@@ -118,6 +258,11 @@ def cmd_bench(args) -> int:
   for name in ("batch", "render_batch", "sizes"):
     if any(v <= 0 for v in getattr(args, name)):
       raise KpnerfError(f"--{name.replace('_', '-')} values must be positive")
+  _positive(args, "steps", "repeats")
+  if args.out:
+    _output_file(args.out, "--out")
+  if args.trace_dir:
+    _output_folder(args.trace_dir, "--trace-dir")
   if args.what == "scaling":
     for m in args.models:
       config.render_config(m, args.preset)
@@ -174,7 +319,6 @@ def cmd_bench(args) -> int:
 
 def cmd_train_render(args) -> int:
   from kpnerf_jax import config
-  from kpnerf_jax.data.store import load
   from kpnerf_jax.train.render import train_render
 
   over = render_overrides(args, args.steps) | dict(
@@ -184,15 +328,19 @@ def cmd_train_render(args) -> int:
     keypoint_separation=args.keypoint_separation,
   )
   over = {k: v for k, v in over.items() if v is not None}
+  with _as_typed(frames_per_step="--frames", rays_per_frame="--rays"):
+    cfg = config.render_config(args.model, args.preset, **over)
+  ds = _dataset(args.data, "--data", multi="train-render")
+  if args.env and ds.meta["config"]["env"] != args.env:
+    raise KpnerfError(f"--env {args.env} but {args.data} holds the {ds.meta['config']['env']} task")
+  out = _output_folder(
+    args.out or f"runs/{ds.meta['config']['env']}_{args.model}_{args.preset}", "--out"
+  )
+  out = pathlib.Path(out)
   if args.distributed:  # several hosts: coordinator and process ids from the environment
     import jax
 
     jax.distributed.initialize()
-  cfg = config.render_config(args.model, args.preset, **over)
-  ds = load(args.data)
-  if args.env and ds.meta["config"]["env"] != args.env:
-    raise KpnerfError(f"--env {args.env} but {args.data} holds the {ds.meta['config']['env']} task")
-  out = pathlib.Path(args.out or f"runs/{ds.meta['config']['env']}_{args.model}_{args.preset}")
   row = train_render(cfg, args.data, out, resume=args.resume, progress=not args.quiet)
   print(
     f"trained {out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.5f}, "
@@ -205,7 +353,12 @@ def cmd_train_render(args) -> int:
 def cmd_eval_render(args) -> int:
   from kpnerf_jax.eval.render_eval import evaluate_render
 
-  out = pathlib.Path(args.out or pathlib.Path(args.run) / f"eval_{args.split}.json")
+  _positive(args, "max_frames")
+  _run(args.run, "--run", "train-render")
+  _split(_dataset(args.data, "--data", multi="eval-render"), args.split)
+  out = _output_file(
+    args.out or pathlib.Path(args.run) / f"eval_{args.split}.json", "--out", beside=(".png",)
+  )
   grid = out.with_suffix(".png")
   res = evaluate_render(
     args.run, args.data, args.split, max_frames=args.max_frames, grid=grid, progress=not args.quiet
@@ -233,8 +386,11 @@ def cmd_encode(args) -> int:
   if args.batch <= 0:
     raise KpnerfError(f"--batch must be positive, got {args.batch}")
   out = pathlib.Path(args.out)
-  if out.exists() and not args.overwrite:
+  if out.exists() and not out.is_dir() and not args.overwrite:
     raise KpnerfError(f"{out} exists; pass --overwrite to replace it")
+  _run(args.run, "--run", "train-render", "train-vae")
+  _dataset(args.data, "--data")
+  _output_file(out, "--out")
   enc = encode_dataset(args.run, args.data, batch=args.batch, progress=not args.quiet)
   save_encoding(out, enc)
   m = enc["meta"]
@@ -258,6 +414,8 @@ def cmd_train_dyn(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.train.dynamics import best_step, train_dyn
 
+  if args.lr is not None and not args.lr > 0:
+    raise KpnerfError(f"--lr must be positive, got {args.lr}")
   cfg = config.dyn_config(
     args.preset,
     steps=args.steps,
@@ -269,6 +427,18 @@ def cmd_train_dyn(args) -> int:
     seed=args.seed,
     select=args.select,
   )
+  out = _output_folder(args.out, "--out")
+  if args.encoding is not None:
+    from kpnerf_jax.train.dynamics import load_encoding
+
+    load_encoding(args.encoding)
+  elif not (args.resume and (out / "encoded.npz").exists()):
+    if args.run is None or args.data is None:
+      raise KpnerfError("train-dyn needs --run and --data (or --encoding)")
+  if args.run is not None:
+    _run(args.run, "--run", "train-render", "train-vae")
+  if args.data is not None:
+    _dataset(args.data, "--data")
   row = train_dyn(
     cfg,
     args.run,
@@ -291,7 +461,13 @@ def cmd_train_dyn(args) -> int:
 def cmd_eval_video(args) -> int:
   from kpnerf_jax.eval.video import evaluate_video
 
-  out = pathlib.Path(args.out or pathlib.Path(args.dyn) / f"video_{args.split}.json")
+  _positive(args, "max_episodes")
+  _run(args.run, "--run", "train-render")
+  _run(args.dyn, "--dyn", "train-dyn")
+  _split(_dataset(args.data, "--data", multi="eval-video"), args.split)
+  out = _output_file(
+    args.out or pathlib.Path(args.dyn) / f"video_{args.split}.json", "--out", beside=(".png",)
+  )
   strip = out.with_suffix(".png")
   res = evaluate_video(
     args.run,
@@ -327,6 +503,8 @@ def cmd_train_vae(args) -> int:
     seed=args.seed,
     select=args.select,
   )
+  _dataset(args.data, "--data")
+  _output_folder(args.out, "--out")
   row = train_vae(cfg, args.data, args.out, resume=args.resume, progress=not args.quiet)
   print(
     f"trained {args.out}: step {row.get('step')}, loss {row.get('train/loss', float('nan')):.1f} "
@@ -344,21 +522,28 @@ def cmd_eval_mpc(args) -> int:
   from kpnerf_jax.control.mpc import ORACLES, evaluate_mpc
 
   oracle = args.method in ORACLES  # the oracles have their own (smaller) sample budget
-  cfg = config.mpc_config(
-    args.preset,
-    trials=args.trials,
-    steps=args.steps,
-    seed=args.seed,
-    cem_population=None if oracle else args.population,
-    cem_iterations=None if oracle else args.iterations,
-    oracle_population=args.population if oracle else None,
-    oracle_iterations=args.iterations if oracle else None,
-    cem_horizon=args.horizon,
-    cem_cost=args.cost,
-    goal_hand=args.goal_hand,
-    oracle_bodies=args.oracle_bodies,
-  )
-  out = pathlib.Path(args.out)
+  typed = dict(oracle_population="--population", oracle_iterations="--iterations")
+  with _as_typed(**(typed if oracle else {})):
+    cfg = config.mpc_config(
+      args.preset,
+      trials=args.trials,
+      steps=args.steps,
+      seed=args.seed,
+      cem_population=None if oracle else args.population,
+      cem_iterations=None if oracle else args.iterations,
+      oracle_population=args.population if oracle else None,
+      oracle_iterations=args.iterations if oracle else None,
+      cem_horizon=args.horizon,
+      cem_cost=args.cost,
+      goal_hand=args.goal_hand,
+      oracle_bodies=args.oracle_bodies,
+    )
+  _dataset(args.data, "--data")  # inputs and outputs before the trials (minutes)
+  if args.run:
+    _run(args.run, "--run", "train-render", "train-vae")
+  if args.dyn:
+    _run(args.dyn, "--dyn", "train-dyn")
+  out = _output_file(args.out, "--out", beside=() if args.no_gif else (".gif",))
   res = evaluate_mpc(
     args.env,
     args.method,
@@ -387,24 +572,51 @@ def cmd_eval_mpc(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-  from kpnerf_jax.reproduce import Reproduction
+  from kpnerf_jax import config
+  from kpnerf_jax.reproduce import MODELS, Reproduction
 
   pick = lambda **kw: {k: v for k, v in kw.items() if v is not None}
+  _positive(
+    args,
+    "episodes",
+    "single_episodes",
+    "max_eval_frames",
+    "horizon",
+    "video_episodes",
+    "trials",
+    "mpc_steps",
+    "population",
+    allow_zero=("budget_s",),
+  )
   render = render_overrides(args, args.render_steps)
+  dyn_over, vae_over = pick(steps=args.dyn_steps), pick(steps=args.vae_steps)
+  mpc_over = pick(
+    trials=args.trials,
+    steps=args.mpc_steps,
+    cem_population=args.population,
+    goal_hand=args.goal_hand,
+  )
+  # Reproduction checks these too, but every config calls its steps --steps.
+  with _as_typed(steps="--render-steps"):
+    for m in args.models:
+      if m in MODELS:
+        config.shared_render_config(m, args.preset, render)
+  with _as_typed(steps="--dyn-steps"):
+    config.dyn_config(args.preset, **dyn_over)
+  with _as_typed(steps="--vae-steps"):
+    config.vae_config(args.preset, **vae_over)
+  with _as_typed(steps="--mpc-steps"):
+    config.mpc_config(args.preset, **mpc_over)
+  _output_folder(args.out, "--out")
   rep = Reproduction(
     args.out,
     args.preset,
     tasks=args.tasks,
     budget_s=args.budget_s,
     render_over=render,
-    dyn_over=pick(steps=args.dyn_steps),
-    vae_over=pick(steps=args.vae_steps),
-    mpc_over=pick(
-      trials=args.trials,
-      steps=args.mpc_steps,
-      cem_population=args.population,
-      goal_hand=args.goal_hand,
-    ),
+    dyn_over=dyn_over,
+    vae_over=vae_over,
+    mpc_over=mpc_over,
     data_over=pick(episodes=args.episodes),
     single_over=pick(episodes=args.single_episodes),
     max_eval_frames=args.max_eval_frames,
