@@ -922,3 +922,40 @@ def test_sigterm_ends_a_real_process_with_143_and_a_resumable_run(world, tmp_pat
   rows = ckpt.read_metrics(out)
   assert [r["step"] for r in rows] == list(range(cfg.log_every, step + to_next + 1, cfg.log_every))
   assert not any("partial" in r for r in rows)
+
+
+def test_a_second_sigint_interrupts_at_once_and_ignored_signals_stay_ignored():
+  from kpnerf_jax.train.loop import StopSignals
+
+  before = signal.getsignal(signal.SIGINT)
+  with StopSignals() as stop:
+    os.kill(os.getpid(), signal.SIGINT)
+    assert stop.requested and stop.name == "SIGINT"
+    with pytest.raises(KeyboardInterrupt):
+      os.kill(os.getpid(), signal.SIGINT)
+      time.sleep(1)  # the handler runs at the next bytecode; never reached
+  assert signal.getsignal(signal.SIGINT) is before
+  old = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+  try:
+    with StopSignals() as stop:
+      assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+      os.kill(os.getpid(), signal.SIGTERM)
+      time.sleep(0.05)
+      assert not stop.requested
+  finally:
+    signal.signal(signal.SIGTERM, old)
+
+
+def test_reproduce_stopped_by_a_signal_says_to_run_it_again(tmp_path, capfd, monkeypatch):
+  from kpnerf_jax import reproduce
+
+  def stopped(self, stages):
+    raise Interrupted("stopped by SIGTERM after step 7 of 40; its checkpoint is in X", 15, "x")
+
+  monkeypatch.setattr(reproduce.Reproduction, "run", stopped)
+  rc, out, err = run_cli(["reproduce", "--preset", "tiny", "--out", tmp_path / "rep"], capfd)
+  assert rc == 143 and out == ""
+  assert err.strip() == (
+    "kpnerf reproduce: stopped by SIGTERM after step 7 of 40; its checkpoint is in X; "
+    "run the same command to go on"
+  )

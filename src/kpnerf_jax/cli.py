@@ -22,7 +22,7 @@ import re
 import sys
 from typing import Iterator, Sequence
 
-from kpnerf_jax.errors import KpnerfError, exit_status
+from kpnerf_jax.errors import Interrupted, KpnerfError, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
 from kpnerf_jax.config import CHANGE_REFERENCES, FIGURE7_METHODS, ORACLE_BODIES
 
@@ -626,7 +626,10 @@ def cmd_reproduce(args) -> int:
     methods=args.methods,
     progress=not args.quiet,
   )
-  status = rep.run(args.stages)
+  try:
+    status = rep.run(args.stages)
+  except Interrupted as e:  # a trainer stopped by a signal: its run resumes with the stage
+    raise Interrupted(e.detail, e.signum, "run the same command to go on") from None
   if status["complete"]:
     print(f"reproduce: all stages done in {status['seconds']:.0f} s; results in {rep.results}")
   else:

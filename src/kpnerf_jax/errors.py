@@ -13,11 +13,12 @@ class KpnerfError(ValueError):
 
 class Interrupted(Exception):
   """A run that a signal (SIGTERM, SIGINT) stopped at a step boundary after writing its
-  checkpoint; `status` is the shell's code for that signal (143 for SIGTERM, 130 for SIGINT)."""
+  checkpoint: `detail` what was saved, `hint` how to go on; `status` is the shell's code for that
+  signal (143 for SIGTERM, 130 for SIGINT)."""
 
-  def __init__(self, message: str, signum: int):
-    super().__init__(message)
-    self.signum = signum
+  def __init__(self, detail: str, signum: int, hint: str = ""):
+    super().__init__(f"{detail}; {hint}" if hint else detail)
+    self.detail, self.signum, self.hint = detail, signum, hint
 
   @property
   def status(self) -> int:

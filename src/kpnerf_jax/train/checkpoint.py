@@ -138,7 +138,8 @@ def check_step(folder: pathlib.Path, step: int) -> str | None:
     except (OSError, ValueError):
       return f"{name} is not valid JSON (truncated?)"
   manifest = item / "manifest.ocdbt"
-  if not manifest.is_file() or manifest.stat().st_size == 0:
+  ocdbt = json.loads((item / "_METADATA").read_text()).get("use_ocdbt", True)
+  if ocdbt and (not manifest.is_file() or manifest.stat().st_size == 0):
     return f"{ITEM}/manifest.ocdbt is {'empty' if manifest.is_file() else 'missing'}"
   for path in sorted(item.rglob("*")):
     if path.is_file() and path.stat().st_size == 0 and "/d/" in path.as_posix():

@@ -91,9 +91,9 @@ class StopSignals:
   def name(self) -> str:
     return signal.Signals(self.signum).name if self.signum is not None else ""
 
-  def interrupted(self, what: str) -> Interrupted:
-    """The exception to raise once the work is saved: 'stopped by SIGTERM <what>'."""
-    return Interrupted(f"stopped by {self.name} {what}", int(self.signum or 0))
+  def interrupted(self, what: str, hint: str = "") -> Interrupted:
+    """The exception to raise once the work is saved: 'stopped by SIGTERM <what>; <hint>'."""
+    return Interrupted(f"stopped by {self.name} {what}", int(self.signum or 0), hint)
 
 
 def check_run_folder(
@@ -223,8 +223,8 @@ def run_steps(
           last_good = step
         if stopping:
           raise stop.interrupted(
-            f"after step {step} of {total}; its checkpoint is in {out / 'checkpoints'}; "
-            f"the same command with --resume continues"
+            f"after step {step} of {total}; its checkpoint is in {out / 'checkpoints'}",
+            "the same command with --resume continues",
           )
   finally:
     bar.close()
