@@ -31,6 +31,8 @@ from kpnerf_jax.errors import KpnerfError, exit_status
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from levers import parse_setting  # noqa: E402
 
+# The levers of the earlier CPU runs (REPORT.md, Table I with the levers).
+LEVERS = {"change_ray_fraction": 0.5, "change_reference": "dataset", "keypoint_concentration": 0.1}
 # name: (model, render_config overrides, what it is). "paper" is the faithful row.
 VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   "paper": ("kpnerf", {}, "KP-NeRF as in the paper (eq. 6), k = 6"),
@@ -49,6 +51,23 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "kpnerf_robot",
     {"multiview_consistency": 0.1},
     "robot, moving-camera keypoints pulled onto the fixed camera's (weight 0.1)",
+  ),
+  "robot+levers": (
+    "kpnerf_robot",
+    LEVERS,
+    "robot, with the earlier CPU levers: half the fixed rays where the frame differs from the "
+    "dataset median, heatmap concentration 0.1",
+  ),
+  "robot+all": (
+    "kpnerf_robot",
+    {
+      **LEVERS,
+      "field_locality_radius": 0.1,
+      "window": 4,
+      "temporal_separation": 0.01,
+      "multiview_consistency": 0.1,
+    },
+    "robot, every lever above together",
   ),
 }
 FOLLOW_CORR, FOLLOW_R2 = 0.8, 0.9

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import orbax.checkpoint as ocp
 
-from kpnerf_jax._util import write_json
+from kpnerf_jax._util import write_json, write_text
 from kpnerf_jax.errors import KpnerfError, one_line
 
 CONFIG = "config.json"
@@ -368,9 +368,7 @@ def truncate_metrics(run: pathlib.Path, last_step: int, partial: bool = True) ->
     for r in _rows(path)
     if r["step"] <= last_step and (partial or "partial" not in r)
   ]
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  tmp.write_text("".join(l + "\n" for l in keep))
-  tmp.replace(path)
+  write_text(path, "".join(l + "\n" for l in keep))
 
 
 def append_metrics(run: pathlib.Path, row: dict[str, Any]) -> None:
