@@ -34,12 +34,12 @@ help:
 	@echo "make data ENV=block PRESET=tiny|paper VIEWS=multi|single [OVERWRITE=1]"
 	@echo "make train-render ENV=block MODEL=kpnerf|kpnerf_nolocal|nerf|nerf_lowdim PRESET=tiny|paper"
 	@echo "make eval-render ENV=block MODEL=kpnerf PRESET=tiny"
-	@echo "make table1 PRESET=tiny|paper [TABLE1_ARGS=...]   all four fields on both tasks -> experiments/results/table1.*"
+	@echo "make table1 PRESET=tiny|paper [TABLE1_ARGS=...]   all four fields on both tasks -> experiments/results/table1/"
 	@echo "make train-dyn ENV=block REP=kpnerf|nerf|vae PRESET=tiny|paper   F_dyn on the single-view data"
 	@echo "make eval-video ENV=block REP=kpnerf PRESET=tiny   video-prediction PSNR per step (Fig. 4-5)"
 	@echo "make train-vae ENV=block PRESET=tiny   the 2-D VAE baseline"
 	@echo "make eval-mpc ENV=block METHOD=kpnerf|nerf|vae|oracle|random|oracle_keypoints PRESET=tiny   image-goal MPC (Fig. 7)"
-	@echo "make figure4 / make figure7 PRESET=tiny|paper   -> experiments/results/figure4.*, figure7.*"
+	@echo "make figure4 / make figure7 PRESET=tiny|paper   -> experiments/results/figure4/, figure7/"
 	@echo "make reproduce       every stage of the paper on one GPU (resumable) -> runs/reproduce"
 	@echo "make wheelhouse PY_WHEELS=3.12   wheels an offline GPU host needs beyond its jax stack"
 	@echo "make bench           env-steps/s, rendered frames/s, frames at default vs highest matmul precision"
@@ -148,10 +148,12 @@ REPRO_OUT ?= runs/reproduce
 REPRO_DIR = $(if $(filter paper,$(PRESET)),$(REPRO_OUT),$(REPRO_OUT)_$(PRESET))
 figure4: STAGES = data table1 figure4
 figure7: STAGES = data table1 figure4 figure7
+figure4: PICTURES = figure5_*.png
+figure7: PICTURES = figure6_*.gif
 figure4 figure7: install
 	$(KPNERF) reproduce --preset $(PRESET) --out $(REPRO_DIR) --stages $(STAGES) $(REPRO_ARGS)
-	$(if $(filter paper,$(PRESET)),mkdir -p experiments/results && cp $(REPRO_DIR)/results/$@.json \
-	  $(REPRO_DIR)/results/$@.png experiments/results/,@echo "results in $(REPRO_DIR)/results")
+	$(if $(filter paper,$(PRESET)),mkdir -p experiments/results/$@ && cp $(addprefix $(REPRO_DIR)/results/,\
+	  $@.json $@.png $(PICTURES)) experiments/results/$@/,@echo "results in $(REPRO_DIR)/results")
 
 reproduce: install
 	$(KPNERF) reproduce --preset paper --out $(REPRO_OUT) $(REPRO_ARGS)

@@ -6,7 +6,7 @@ travels within an episode, how often it moves, and how much its position varies 
 frames. Issue 6 asks this of the data before blaming the model for keypoints that do not follow
 the blocks.
 
-  python experiments/data_motion.py --preset paper --out experiments/results/data_motion.json
+  python experiments/data_motion.py --preset paper --out experiments/results/data/data_motion.json
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ encoder learning rate are the ones the earlier CPU trials (`cpu_trial_block_tiny
 `cpu_levers_block_tiny.json`) left out.
 
   kpnerf data --env block --preset tiny --episodes 24 --steps 20 --out data/levers
-  python experiments/levers.py --data data/levers --out experiments/results/cpu_levers_encoder.json \
+  python experiments/levers.py --data data/levers \
+      --out experiments/results/cpu/cpu_levers_encoder.json \
       --set baseline= --set field_softmax_temperature=0.25 --set encoder_lr=3e-3
 
 A setting may combine overrides, trained together: `--set change_reference=dataset,field_num_keypoints=12`.
@@ -25,7 +26,13 @@ import time
 from typing import Any
 
 from kpnerf_jax import config
-from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
+from kpnerf_jax._util import (
+  command_line,
+  enable_compilation_cache,
+  provenance,
+  repo_relative,
+  write_json,
+)
 from kpnerf_jax.errors import KpnerfError, exit_status
 
 
@@ -148,11 +155,11 @@ def _main(argv=None) -> None:
       args.out,
       {
         "what": __doc__.split("\n")[0],
-        "data": args.data,
+        "data": repo_relative(args.data),
         "preset": args.preset,
         "steps": args.steps,
         "change_ray_fraction": args.change_ray_fraction,
-        "command": " ".join(["python", "experiments/levers.py", *(argv or sys.argv[1:])]),
+        "command": command_line("experiments/levers.py", argv or sys.argv[1:]),
         "provenance": provenance(),
         "results": results,
       },

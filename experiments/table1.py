@@ -1,6 +1,6 @@
 """Table I: novel-view synthesis of the four fields on both tasks (paper Section III-A).
 
-  python experiments/table1.py --preset tiny [--steps N] [--out experiments/results]
+  python experiments/table1.py --preset tiny [--steps N] [--out experiments/results/table1]
 
 For each task: the multi-view dataset of the preset (generated if missing, under data/; one found
 there must have been made with the preset's settings), then train-render and eval-render of
@@ -19,7 +19,7 @@ import sys
 import time
 
 from kpnerf_jax import config, ensure_dataset, reproduce
-from kpnerf_jax._util import enable_compilation_cache, provenance, write_text
+from kpnerf_jax._util import enable_compilation_cache, provenance, repo_relative_fields, write_text
 from kpnerf_jax.cli import add_render_options, render_overrides
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
@@ -64,7 +64,7 @@ def _main(argv=None) -> None:
   p.add_argument("--models", nargs="+", default=list(MODELS))
   p.add_argument("--max-frames", type=int, help="evaluate at most this many test frames")
   p.add_argument("--runs", default="runs/table1")
-  p.add_argument("--out", default="experiments/results")
+  p.add_argument("--out", default="experiments/results/table1")
   p.add_argument("--quiet", action="store_true", help="no progress bars")
   add_render_options(p)
   p.add_argument(
@@ -95,7 +95,7 @@ def _main(argv=None) -> None:
         cfgs[model], data, run, run / "eval_test.png", args.max_frames, progress=not args.quiet
       )
       ckpt.write_json(run / "eval_test.json", res)
-      rows[task][model] = res
+      rows[task][model] = repo_relative_fields(res)
       meta[task]["models"][model] = info | {"provenance": provenance()}
       print(
         f"{task} {model}: PSNR {res['psnr']:.2f} dB, object PSNR {res['object_psnr']:.2f} dB, "

@@ -13,7 +13,7 @@ at equal steps (and gives the training seconds for equal time).
   kpnerf data --env block --preset paper --out data/block_paper_multi      # or let the script
   python experiments/train_length.py --env block --preset paper --steps 16000 \\
       --eval-at 2000 4000 8000 16000 --bf16 --change-ray-fraction 0.5 --max-frames 100 \\
-      --out experiments/results/train_length_block.json
+      --out experiments/results/levers/train_length_block.json
 """
 
 from __future__ import annotations
@@ -27,7 +27,13 @@ import time
 from typing import Any
 
 from kpnerf_jax import config, ensure_dataset, load_dataset
-from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
+from kpnerf_jax._util import (
+  command_line,
+  enable_compilation_cache,
+  provenance,
+  repo_relative,
+  write_json,
+)
 from kpnerf_jax.cli import add_render_options, render_overrides
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
@@ -186,7 +192,7 @@ def _main(argv=None) -> None:
   settings = {
     "env": args.env,
     "preset": args.preset,
-    "data": str(data),
+    "data": repo_relative(data),
     "steps": args.steps,
     "eval_at": eval_at,
     "max_frames": args.max_frames,
@@ -205,7 +211,7 @@ def _main(argv=None) -> None:
     result = merge_settings(ckpt.read_json(out, "train-length results"), settings, out)
   result["calls"].append(
     {
-      "command": " ".join(["python", "experiments/train_length.py", *(argv or sys.argv[1:])]),
+      "command": command_line("experiments/train_length.py", argv or sys.argv[1:]),
       "provenance": provenance(),
     }
   )

@@ -128,3 +128,31 @@ def provenance() -> dict[str, Any]:
     "python": platform.python_version(),
     "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
   }
+
+
+def repo_relative(path: str | os.PathLike) -> str:
+  """`path` relative to the current directory when it lies under it, else as given (a str).
+
+  Results JSON that may be committed (under experiments/results) record their paths this way,
+  so they name `runs/reproduce/...` rather than the absolute path of the machine that made them.
+  Symbolic links are not resolved; `..` is."""
+  text = os.fspath(path)
+  here = pathlib.Path.cwd()
+  full = pathlib.Path(os.path.normpath(here / text))
+  try:
+    return full.relative_to(here).as_posix()
+  except ValueError:
+    return text
+
+
+def repo_relative_fields(
+  result: dict[str, Any], keys=("run", "dyn", "data", "grid", "strip", "gif")
+) -> dict[str, Any]:
+  """`result` with the path fields `keys` (where present and not None) made `repo_relative`."""
+  return result | {k: repo_relative(result[k]) for k in keys if result.get(k) is not None}
+
+
+def command_line(script: str, argv: list[str]) -> str:
+  """The command that ran `script` with `argv`, absolute paths under the current directory
+  written relative to it (for the `command` field of a results JSON)."""
+  return " ".join(["python", script, *(repo_relative(a) if a.startswith("/") else a for a in argv)])

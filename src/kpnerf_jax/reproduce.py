@@ -23,7 +23,7 @@ import time
 from typing import Any
 
 from kpnerf_jax import config
-from kpnerf_jax._util import provenance, write_json, write_text
+from kpnerf_jax._util import provenance, repo_relative_fields, write_json, write_text
 from kpnerf_jax.errors import KpnerfError
 
 STAGES = ("data", "table1", "figure4", "figure7")
@@ -299,7 +299,7 @@ class Reproduction:
           self.progress,
           reuse_finished=True,
         )
-        table["results"].setdefault(task, {})[model] = res
+        table["results"].setdefault(task, {})[model] = repo_relative_fields(res)
         table["runs"].setdefault(task, {})[model] = info
         table.update(self._meta(), paper=PAPER_TABLE1)
         write_json(path, table)
@@ -349,7 +349,7 @@ class Reproduction:
           last_metrics=last,
           dyn_config=config.to_dict(dcfg),
         )
-        fig["results"].setdefault(task, {})[rep] = res
+        fig["results"].setdefault(task, {})[rep] = repo_relative_fields(res)
         fig.update(self._meta())
         write_json(path, fig)
         video_curves(figure4_curves(fig["results"]), self.results / "figure4.png")
@@ -412,7 +412,7 @@ class Reproduction:
         res.update(
           train_s=round(t1 - t0, 1), eval_s=round(time.time() - t1, 1), config=config.to_dict(mcfg)
         )
-        fig["results"].setdefault(task, {})[method] = res
+        fig["results"].setdefault(task, {})[method] = repo_relative_fields(res)
         fig.update(self._meta())
         write_json(path, fig)
         success_bars(fig["results"], self.results / "figure7.png")
