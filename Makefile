@@ -75,7 +75,7 @@ demo: install
 	$(KPNERF) data --env door --preset tiny --out runs/demo/door --overwrite
 	$(KPNERF) show-data runs/demo/door --out runs/demo/door_contact_sheet.png
 	rm -rf runs/demo/block_kpnerf
-	$(KPNERF) train-render --data runs/demo/block --model kpnerf --steps 150 --out runs/demo/block_kpnerf
+	$(KPNERF) train-render --data runs/demo/block --model kpnerf --steps 60 --warmup 20 --out runs/demo/block_kpnerf
 	$(KPNERF) eval-render --run runs/demo/block_kpnerf --data runs/demo/block
 	$(KPNERF) data --env block --preset tiny --views single --out runs/demo/block_single --overwrite
 	rm -rf runs/demo/block_kpnerf_dyn
