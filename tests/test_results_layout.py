@@ -65,7 +65,11 @@ def test_results_sit_in_subfolders():
   assert not loose, f"files directly in experiments/results (put them in a subfolder): {loose}"
 
 
-@pytest.mark.parametrize("path", sorted(p for p in results_files() if p.suffix == ".json"), ids=lambda p: str(p.relative_to(RESULTS)))
+@pytest.mark.parametrize(
+  "path",
+  sorted(p for p in results_files() if p.suffix == ".json"),
+  ids=lambda p: str(p.relative_to(RESULTS)),
+)
 def test_results_json_records_no_absolute_path_and_its_results_paths_exist(path):
   text = path.read_text()
   assert not ABSOLUTE.search(text), f"{path.relative_to(ROOT)}: {ABSOLUTE.search(text).group(0)}"
