@@ -19,6 +19,7 @@ finished runs are kept and skipped) and one markdown table beside it.
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
 import time
@@ -169,13 +170,11 @@ def _main(argv=None) -> None:
   out = pathlib.Path(args.out)
   doc = {}
   if out.exists():
-    import json
-
     doc = json.loads(out.read_text())
   results = doc.get("results", {})
   for (task, seed, name), cfg in cfgs.items():
     key = f"{task}/{name}/seed{seed}"
-    if key in results and results[key].get("config") == config.to_dict(cfg):
+    if key in results and results[key].get("config") == json.loads(json.dumps(config.to_dict(cfg))):
       continue
     run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
     t0 = time.time()
