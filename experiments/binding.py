@@ -26,7 +26,14 @@ import time
 from typing import Any
 
 from kpnerf_jax import config
-from kpnerf_jax._util import enable_compilation_cache, provenance, write_json, write_text
+from kpnerf_jax._util import (
+  command_line,
+  enable_compilation_cache,
+  provenance,
+  repo_relative,
+  write_json,
+  write_text,
+)
 from kpnerf_jax.errors import KpnerfError, exit_status
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -212,7 +219,7 @@ def _main(argv=None) -> None:
     doc = {
       "what": __doc__.split("\n")[0],
       "bar": {"corr": FOLLOW_CORR, "probe_r2": FOLLOW_R2},
-      "data": data,
+      "data": {t: repo_relative(d) for t, d in data.items()},
       "steps": args.steps,
       "max_frames": args.max_frames,
       "variants": {
@@ -224,7 +231,7 @@ def _main(argv=None) -> None:
     write_json(out, doc)
   doc.setdefault("calls", []).append(
     {
-      "command": " ".join(["python", "experiments/binding.py", *(argv or sys.argv[1:])]),
+      "command": command_line("experiments/binding.py", list(argv or sys.argv[1:])),
       "provenance": provenance(),
     }
   )
