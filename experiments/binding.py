@@ -66,6 +66,12 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot, with the earlier CPU levers: half the fixed rays where the frame differs from the "
     "dataset median, heatmap concentration 0.1",
   ),
+  "robot+levers+sep": (
+    "kpnerf_robot",
+    {**LEVERS, "change_exclude_robot": True, "window": 4, "temporal_separation": 0.01},
+    "robot+levers, change rays off the robot's pixels, and temporal separation over 4-frame "
+    "windows with the robot's points among the trajectories (weight 0.01, sigma 2 cm)",
+  ),
   "robot+all": (
     "kpnerf_robot",
     {

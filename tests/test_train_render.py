@@ -475,3 +475,37 @@ def test_temporal_and_multiview_losses_add_their_weight_times_their_value(tiny_d
     loss, stats = train_lib.make_loss(model, cfg)(*args)
     assert float(stats[stat]) > 0
     np.testing.assert_allclose(float(loss - base), 0.5 * float(stats[stat]), rtol=1e-4, atol=1e-7)
+
+
+def test_temporal_separation_counts_pairs_with_the_robots_points_not_among_them():
+  """A robot model's known points join the loss: a learned keypoint that moves with the robot
+  scores like a pair of learned ones that move together; the known points' own pairs (they move
+  together by construction) do not count."""
+  rng = np.random.default_rng(1)
+  hand = rng.normal(scale=0.05, size=(4, 1, 3))
+  known = hand + np.array([[[0, 0, 0], [0, 0, 0.09], [0, 0, 0.35]]])  # (4, 3, 3)
+  free = rng.normal(scale=0.5, size=(4, 2, 3))  # learned keypoints moving on their own
+  assert float(train_lib.temporal_separation(jnp.asarray(free), 4, 0.02, jnp.asarray(known))) < 1e-3
+  on_hand = np.concatenate([free[:, :1], hand + 0.1], axis=1)  # the second learned one follows it
+  got = float(train_lib.temporal_separation(jnp.asarray(on_hand), 4, 0.02, jnp.asarray(known)))
+  # pairs with a learned keypoint: 2 learned x (1 other learned + 3 known) x 2 orders = 14; the one
+  # on the hand matches the 3 known points both ways: 6 of 14
+  assert got == pytest.approx(6 / 14, abs=1e-3)
+  np.testing.assert_allclose(
+    got, _temporal_separation_numpy_known(on_hand, known, 4, 0.02), rtol=1e-5
+  )
+
+
+def _temporal_separation_numpy_known(kp, known, window, sigma):
+  pts = np.concatenate([kp, known], axis=1)
+  k, n = kp.shape[1], pts.shape[1]
+  total, count = 0.0, 0
+  for r in range(pts.shape[0] // window):
+    c = pts[r * window : (r + 1) * window]
+    c = c - c.mean(axis=0)
+    for i in range(n):
+      for j in range(n):
+        if i != j and (i < k or j < k):
+          total += np.exp(-np.mean(np.sum((c[:, i] - c[:, j]) ** 2, -1)) / (2 * sigma**2))
+          count += 1
+  return total / count

@@ -172,6 +172,11 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     help=f"{prefix}the median image that change rays are drawn against (default episode)",
   )
   p.add_argument(
+    "--change-exclude-robot",
+    action="store_true",
+    help=f"{prefix}change rays skip the robot's own pixels (its geoms in the fixed view)",
+  )
+  p.add_argument(
     "--keypoint-concentration",
     type=float,
     help=f"{prefix}weight of the squared-heatmap-spread loss, keypoint models only (default 0: off)",
@@ -233,6 +238,8 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
   over = {k: v for k, v in over.items() if v is not None}
   if args.bf16:
     over["field_bf16"] = True
+  if args.change_exclude_robot:
+    over["change_exclude_robot"] = True
   return over
 
 

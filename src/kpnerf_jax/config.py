@@ -23,6 +23,8 @@ PAPER_MODELS = ("kpnerf", "kpnerf_nolocal", "nerf", "nerf_lowdim")
 MODELS = PAPER_MODELS + ("kpnerf_robot",)
 KEYPOINT_MODELS = ("kpnerf", "kpnerf_nolocal", "kpnerf_robot")
 ROBOT_MODELS = ("kpnerf_robot",)
+# The robot's geoms in the scenes (envs/scenes/common.xml): a gantry finger, hand and arm.
+ROBOT_GEOMS = ("finger", "hand", "arm")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -288,6 +290,9 @@ class RenderTrainConfig:
   change_ray_fraction: float = 0.0
   change_threshold: float = 0.05
   change_reference: str = "episode"
+  # Change rays skip the robot's own pixels (its geoms, ROBOT_GEOMS, in the fixed view): the robot
+  # knows where it is, so what is left to chase is what it moved (not in the paper).
+  change_exclude_robot: bool = False
   lr: float = 1e-3
   encoder_lr: float = 1e-3
   warmup: int = 100

@@ -122,6 +122,7 @@ def render_data(
   change_threshold: float = 0.05,
   change_reference: str = "episode",
   window: int = 1,
+  exclude_robot: bool = False,
 ) -> RenderData:
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; train-render needs --views multi")
@@ -131,13 +132,15 @@ def render_data(
   K_f, c2w_f = ds.camera_matrices("fixed")
   fixed = np.asarray(ds["fixed_rgb"][idx])
   starts = window_starts(np.asarray(ds["episode"][idx]), np.asarray(ds["step"][idx]), window)
+  change = change_masks(fixed, np.asarray(ds["episode"][idx]), change_threshold, change_reference)
+  if exclude_robot:  # the robot's own pixels (its geoms in the fixed view) are not changes to chase
+    ids = [i for i, n in enumerate(ds.meta["geoms"]) if n in config_lib.ROBOT_GEOMS]
+    change &= ~np.isin(np.asarray(ds["fixed_seg"][idx]), ids)
   if starts.size == 0:
     raise KpnerfError(f"{ds.path} has no {window} consecutive frames of one episode for --window")
   return RenderData(
     fixed_rgb=jnp.asarray(fixed),
-    fixed_change=jnp.asarray(
-      change_masks(fixed, np.asarray(ds["episode"][idx]), change_threshold, change_reference)
-    ),
+    fixed_change=jnp.asarray(change),
     moving_rgb=jnp.asarray(ds["moving_rgb"][idx]),
     moving_c2w=jnp.asarray(ds["moving_c2w"][idx]),
     K_fixed=jnp.asarray(K_f),
@@ -256,18 +259,25 @@ def keypoint_separation(kp: jax.Array, scale: float = 0.1) -> jax.Array:
   return jnp.sum(jnp.exp(-d2 / (2 * scale**2)) * off, axis=(-1, -2)).mean() / (k * (k - 1))
 
 
-def temporal_separation(kp: jax.Array, window: int, sigma: float) -> jax.Array:
+def temporal_separation(
+  kp: jax.Array, window: int, sigma: float, known: jax.Array | None = None
+) -> jax.Array:
   """Minderer et al. (2019)'s separation loss: keypoints (F, k, 3) in F / window runs of `window`
   consecutive frames; per run, each keypoint's trajectory minus its mean over the run, and for
   every pair i != j the mean squared distance d2_ij of their centred trajectories; the loss is the
   mean over runs and pairs of exp(-d2_ij / (2 sigma^2)): 1 for keypoints that move together, 0
-  for keypoints whose motions differ by much more than sigma."""
-  F, k = kp.shape[0], kp.shape[1]
-  traj = kp.reshape(F // window, window, k, 3)
+  for keypoints whose motions differ by much more than sigma. `known` (F, m, 3), the robot's
+  points of a robot model, join as trajectories the learned keypoints must not repeat: the pairs
+  of a learned keypoint with a known point count too (known pairs among themselves do not)."""
+  k = kp.shape[1]
+  pts = kp if known is None else jnp.concatenate([kp, known], axis=1)
+  F, n = pts.shape[0], pts.shape[1]
+  traj = pts.reshape(F // window, window, n, 3)
   centred = traj - traj.mean(axis=1, keepdims=True)
   d2 = jnp.mean(jnp.sum((centred[:, :, :, None] - centred[:, :, None]) ** 2, axis=-1), axis=1)
-  off = 1.0 - jnp.eye(k)
-  return jnp.sum(jnp.exp(-d2 / (2 * sigma**2)) * off, axis=(-1, -2)).mean() / (k * (k - 1))
+  learned = jnp.arange(n) < k
+  pairs = (1.0 - jnp.eye(n)) * (learned[:, None] | learned[None, :])
+  return jnp.sum(jnp.exp(-d2 / (2 * sigma**2)) * pairs, axis=(-1, -2)).mean() / jnp.sum(pairs)
 
 
 def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
@@ -303,8 +313,8 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
       stats["train/heat_spread"] = jnp.mean(enc["spread"])
       if cfg.keypoint_concentration > 0:
         loss = loss + cfg.keypoint_concentration * jnp.mean(enc["spread"] ** 2)
-      if cfg.temporal_separation > 0 and kp.shape[-2] > 1:
-        tsep = temporal_separation(kp, cfg.window, cfg.temporal_sigma)
+      if cfg.temporal_separation > 0 and kp.shape[-2] + ("robot_points" in enc) > 1:
+        tsep = temporal_separation(kp, cfg.window, cfg.temporal_sigma, enc.get("robot_points"))
         loss = loss + cfg.temporal_separation * tsep
         stats["train/temporal_separation"] = tsep
       if cfg.multiview_consistency > 0:
@@ -378,7 +388,9 @@ def train_render(
     raise KpnerfError(
       f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices"
     )
-  data = render_data(ds, "train", cfg.change_threshold, cfg.change_reference, cfg.window)
+  data = render_data(
+    ds, "train", cfg.change_threshold, cfg.change_reference, cfg.window, cfg.change_exclude_robot
+  )
   model = build_model(cfg, ds.meta)
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, data.fixed_rgb.shape[1], data.K_fixed, data.c2w_fixed)
