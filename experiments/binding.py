@@ -72,6 +72,17 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+levers, change rays off the robot's pixels, and temporal separation over 4-frame "
     "windows with the robot's points among the trajectories (weight 0.01, sigma 2 cm)",
   ),
+  "robot+levers+sep+slow": (
+    "kpnerf_robot",
+    {
+      **LEVERS,
+      "change_exclude_robot": True,
+      "window": 4,
+      "temporal_separation": 0.01,
+      "temporal_slowness": 10.0,
+    },
+    "robot+levers+sep, and slowness: 10 x the learned keypoints' mean squared step (m^2)",
+  ),
   "robot+all": (
     "kpnerf_robot",
     {

@@ -509,3 +509,15 @@ def _temporal_separation_numpy_known(kp, known, window, sigma):
           total += np.exp(-np.mean(np.sum((c[:, i] - c[:, j]) ** 2, -1)) / (2 * sigma**2))
           count += 1
   return total / count
+
+
+def test_temporal_slowness_is_the_mean_squared_step_within_windows():
+  rng = np.random.default_rng(2)
+  kp = rng.normal(scale=0.02, size=(8, 3, 3)).astype(np.float32)
+  runs = kp.reshape(2, 4, 3, 3)
+  want = np.mean(np.sum((runs[:, 1:] - runs[:, :-1]) ** 2, -1))  # steps across runs do not count
+  np.testing.assert_allclose(
+    float(train_lib.temporal_slowness(jnp.asarray(kp), 4)), want, rtol=1e-5
+  )
+  still = np.broadcast_to(kp[:1], kp.shape)
+  assert float(train_lib.temporal_slowness(jnp.asarray(still), 4)) == 0.0

@@ -202,6 +202,12 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "--temporal-sigma", type=float, help=f"{prefix}its length scale in metres (default 0.02)"
   )
   p.add_argument(
+    "--temporal-slowness",
+    type=float,
+    help=f"{prefix}weight of the keypoints' mean squared step between consecutive frames "
+    "(metres^2), needs --window >= 2 (default 0: off)",
+  )
+  p.add_argument(
     "--window",
     type=int,
     help=f"{prefix}frames of one episode drawn together, consecutive (keypoint models; default 1)",
@@ -231,6 +237,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     field_locality_radius=args.locality_radius,
     temporal_separation=args.temporal_separation,
     temporal_sigma=args.temporal_sigma,
+    temporal_slowness=args.temporal_slowness,
     window=args.window,
     multiview_consistency=args.multiview_consistency,
     seed=getattr(args, "seed", None),

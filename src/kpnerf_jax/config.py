@@ -308,6 +308,10 @@ class RenderTrainConfig:
   # then hold frames_per_step / window such windows.
   temporal_separation: float = 0.0
   temporal_sigma: float = 0.02
+  # Slowness (not in the paper): weight of the mean squared step (metres^2) of each learned
+  # keypoint between consecutive frames of a window; it takes away the separation loss's cheap
+  # way out (keypoints that jitter move unlike any other) and suits objects that mostly rest.
+  temporal_slowness: float = 0.0
   window: int = 1
   # Multi-view consistency (Chen, Abbeel, Pathak 2021; not in the paper): weight of the squared
   # distance (scene units) between the keypoints encoded from the moving camera's image and those
@@ -343,6 +347,7 @@ KEYPOINT_LOSSES = (
   "keypoint_separation",
   "keypoint_concentration",
   "temporal_separation",
+  "temporal_slowness",
   "multiview_consistency",
 )
 # Overrides that only a model with keypoints has a use for: its losses and the keypoint count k.
@@ -441,8 +446,11 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
       f"--window must be a positive divisor of the {cfg.frames_per_step} frames per step, "
       f"got {cfg.window}"
     )
-  if cfg.temporal_separation and cfg.window < 2:
-    raise KpnerfError("--temporal-separation needs --window of at least 2 consecutive frames")
+  for name in ("temporal_separation", "temporal_slowness"):
+    if getattr(cfg, name) and cfg.window < 2:
+      raise KpnerfError(
+        f"--{name.replace('_', '-')} needs --window of at least 2 consecutive frames"
+      )
   if not cfg.temporal_sigma > 0:
     raise KpnerfError(f"--temporal-sigma must be positive, got {cfg.temporal_sigma}")
   return cfg

@@ -280,6 +280,14 @@ def temporal_separation(
   return jnp.sum(jnp.exp(-d2 / (2 * sigma**2)) * pairs, axis=(-1, -2)).mean() / jnp.sum(pairs)
 
 
+def temporal_slowness(kp: jax.Array, window: int) -> jax.Array:
+  """The mean squared step of keypoints (F, k, 3) between consecutive frames of each of the
+  F / window runs of `window` frames (metres^2)."""
+  F, k = kp.shape[0], kp.shape[1]
+  traj = kp.reshape(F // window, window, k, 3)
+  return jnp.mean(jnp.sum((traj[:, 1:] - traj[:, :-1]) ** 2, axis=-1))
+
+
 def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
   def encode(params, images, robot, K, c2w):  # c2w (4, 4) or one per image (F, 4, 4)
     c2w_axis = 0 if c2w.ndim == 3 else None
@@ -317,6 +325,10 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         tsep = temporal_separation(kp, cfg.window, cfg.temporal_sigma, enc.get("robot_points"))
         loss = loss + cfg.temporal_separation * tsep
         stats["train/temporal_separation"] = tsep
+      if cfg.temporal_slowness > 0:
+        slow = temporal_slowness(kp, cfg.window)
+        loss = loss + cfg.temporal_slowness * slow
+        stats["train/temporal_slowness"] = slow
       if cfg.multiview_consistency > 0:
         moving = encode(params, batch.moving_images, batch.robot, data.K_moving, batch.moving_c2w)
         gap = jnp.mean(
