@@ -37,7 +37,23 @@ from kpnerf_jax._util import (
 from kpnerf_jax.errors import KpnerfError, exit_status
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from levers import parse_setting  # noqa: E402
+import levers  # noqa: E402
+
+
+def parse_overrides(text: str) -> dict[str, Any]:
+  """'a=1,b=x' -> render_config overrides typed by their config fields (levers.parse_setting,
+  which also takes the fields that levers.py fixes for every setting)."""
+  over = {}
+  for part in text.split(","):
+    name = part.partition("=")[0]
+    reserved = levers.RESERVED.pop(name, None)
+    try:
+      over.update(levers.parse_setting(part)[1])
+    finally:
+      if reserved is not None:
+        levers.RESERVED[name] = reserved
+  return over
+
 
 # The levers of the earlier CPU runs (REPORT.md, Table I with the levers).
 LEVERS = {"change_ray_fraction": 0.5, "change_reference": "dataset", "keypoint_concentration": 0.1}
@@ -181,7 +197,7 @@ def _main(argv=None) -> None:
     model, sep2, fields = rest.partition(":")
     if not sep or not sep2 or model not in config.MODELS:
       raise KpnerfError(f"--set wants NAME=MODEL:FIELD=VALUE,..., got {text!r}")
-    over = parse_setting(fields)[1] if fields else {}
+    over = parse_overrides(fields) if fields else {}
     variants[name] = (model, over, f"{model} {fields}")
   cfgs = {
     (task, seed, name): config.render_config(
