@@ -498,7 +498,7 @@ def test_train_step_traces_once(linear_npz, tmp_path, monkeypatch):
 # --------------------------------------------------------------------------- representations
 
 
-@pytest.mark.parametrize("kind", MODELS)
+@pytest.mark.parametrize("kind", MODELS + ("kpnerf_robot",))
 def test_representation_and_condition_shapes(kind, tiny_dataset):
   path, _ = tiny_dataset
   ds = load(path)
@@ -509,18 +509,22 @@ def test_representation_and_condition_shapes(kind, tiny_dataset):
     model, cfg, render_lib.make_optimizer(cfg), ds.meta["image_size"], K, c2w
   ).params
   images = jnp.asarray(ds["fixed_rgb"][:3], jnp.float32) / 255.0
-  enc = jax.vmap(lambda im: model.apply(params, im, K, c2w, method=SceneModel.encode))(images)
+  robot = jnp.asarray(ds["hand_pos"][:3], jnp.float32)
+  enc = jax.vmap(lambda im, r: model.apply(params, im, K, c2w, r, method=SceneModel.encode))(
+    images, robot
+  )
   expect = {
     "kpnerf": 18,
+    "kpnerf_robot": 18 + dyn_lib.ROBOT_DIMS,
     "kpnerf_nolocal": 18,
     "nerf": cfg.field.embed_dim,
     "nerf_lowdim": cfg.field.lowdim_embed,
   }
   assert expect["nerf"] == 128 and expect["nerf_lowdim"] == 18  # FieldConfig defaults
-  z = dyn_lib.representation(kind, enc)
+  z = dyn_lib.representation(kind, enc, robot)
   assert z.shape == (3, expect[kind])
   np.testing.assert_allclose(
-    np.asarray(dyn_lib.make_encode_fn(model)(params, images, K, c2w)),
+    np.asarray(dyn_lib.make_encode_fn(model)(params, images, K, c2w, robot)),
     np.asarray(z),
     rtol=1e-5,
     atol=1e-6,
