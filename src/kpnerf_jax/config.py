@@ -44,6 +44,9 @@ class EnvConfig:
   door_init: tuple[float, float] = (0.6, 1.3)
   door_tolerance: float = 0.1  # paper: within 0.1 rad
   door_goal_margin: float = 0.15  # goals are at least this much more closed than the start
+  # ...and at least this open: the hand, kept in front of the frame, closes the door to 0.13 rad
+  # at best, so a goal nearer 0 than 0.03 rad is out of reach (0 gives the first Figure 7's goals).
+  door_goal_min: float = 0.05
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import abc
 import functools
 import pathlib
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +39,18 @@ def full_precision_methods(cls: type) -> type:
     ):
       setattr(cls, name, full_precision(fn))
   return cls
+
+
+class PushPlan(NamedTuple):
+  """The scripted push from a state (`Env.push_plan`): whether the hand is `ready` () to push the
+  object towards the goal; where it heads until it is (`approach` (3,), on a path round the
+  objects) and while it is (`push` (3,)); `to_go` () the length of that path still to go (0 once
+  ready), which falls as the hand follows it, waypoint switches included."""
+
+  ready: jax.Array
+  approach: jax.Array
+  push: jax.Array
+  to_go: jax.Array
 
 
 @struct.dataclass
@@ -162,6 +174,18 @@ class Env(abc.ABC):
   @abc.abstractmethod
   def exploration_aims(self, key: jax.Array, state: State) -> tuple[jax.Array, jax.Array]:
     """(pre-push point, push-through point) for a directed push at a random object."""
+
+  @abc.abstractmethod
+  def push_plan(self, state: State, goal: jax.Array) -> PushPlan:
+    """The exploration policy's directed push (`exploration_aims`) aimed at `goal`, as a pure
+    function of the state (no phase to carry)."""
+
+  def expert_target(self, state: State, goal: jax.Array) -> jax.Array:
+    """Where the scripted expert's fingertip heads next (`push_plan`), inside the workspace. The
+    expert steers its set point there (`control.mpc`, method `expert`); goal images of
+    `goal_image='scripted'` are the last frame of its push."""
+    plan = self.push_plan(state, goal)
+    return self._clip_hand(jnp.where(plan.ready, plan.push, plan.approach))
 
   @abc.abstractmethod
   def moved(self, before: dict[str, jax.Array], after: dict[str, jax.Array]) -> jax.Array:

@@ -8,10 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from kpnerf_jax.envs.base import Env, State, register
+from kpnerf_jax.envs.base import Env, PushPlan, State, register
 
 HALF = 0.025  # block half-size, metres
 PUSH_BACK, PUSH_Z = 0.07, 0.02  # a push starts this far behind a block's centre, at this height
+FINGER_R = 0.012  # the finger capsule's radius
+SAFE_Z = 0.09  # the expert moves between push points this high, clear of the 5 cm blocks
 BLOCKS = ("block_target", "block_other")
 
 
@@ -106,6 +108,30 @@ class BlockEnv(Env):
     low = jnp.array([1.0, 1.0, 0.0])
     z = jnp.array([0.0, 0.0, PUSH_Z])
     return pos * low - PUSH_BACK * d + z, pos * low + 0.10 * d + z
+
+  def push_plan(self, state: State, goal: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The directed push of `exploration_aims` at the target block, along the line from it to
+    `goal`: the hand approaches over the blocks (SAFE_Z) to the pre-push point PUSH_BACK behind
+    it, goes down to PUSH_Z, then pushes through, the aim kept on the line through the block's
+    centre as it turns, and holds still once the block is within 1 cm of the goal."""
+    hand = state.truth["hand_pos"]
+    block = state.truth["block_pos"][0, :2]
+    to_goal = goal[:2] - block
+    dist = jnp.linalg.norm(to_goal)
+    d = to_goal / jnp.maximum(dist, 1e-6)
+    rel = hand[:2] - block
+    back = -(rel @ d)  # how far behind the block's centre, along the push
+    side = jnp.abs(rel @ jnp.stack([-d[1], d[0]]))
+    arrived = dist < 0.01
+    ready = (back > HALF) & (back < PUSH_BACK + 0.02) & (side < 0.02) & (hand[2] < 0.05)
+    contact = block - (HALF + FINGER_R) * d  # the finger on the block's back face
+    push = jnp.concatenate([contact + jnp.minimum(dist, 0.04) * d, jnp.array([PUSH_Z])])
+    pre = block - PUSH_BACK * d
+    over = jnp.linalg.norm(hand[:2] - pre) < 0.015
+    approach = jnp.concatenate([pre, jnp.where(over, PUSH_Z, SAFE_Z)[None]])
+    to_go = jnp.linalg.norm(hand - approach) + jnp.where(over, 0.0, SAFE_Z - PUSH_Z)
+    ready = ready | arrived
+    return PushPlan(ready, approach, jnp.where(arrived, hand, push), jnp.where(ready, 0.0, to_go))
 
   def moved(self, before, after) -> jax.Array:
     return jnp.any(jnp.linalg.norm(after["block_pos"] - before["block_pos"], axis=-1) > 1e-3)

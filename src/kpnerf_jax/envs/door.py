@@ -7,11 +7,18 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from kpnerf_jax.envs.base import Env, State, register
+from kpnerf_jax.envs.base import Env, PushPlan, State, register
 
 WIDTH = 0.3  # door width from the hinge, metres
 FRONT = 0.012  # half thickness of the panel
 HAND_GAP = 0.03  # a push-end hand stands this far in front of the panel's face
+FINGER_R = 0.012  # the finger capsule's radius
+PUSH_U, PUSH_H = (
+  0.85 * WIDTH,
+  0.2,
+)  # the expert pushes the panel here (from the hinge; above the handle)
+# The expert turns the panel by PRESS_GAIN x (angle - goal) a step, within [PRESS_MIN, PRESS_STEP]
+PRESS_GAIN, PRESS_MIN, PRESS_STEP = 0.5, 0.015, 0.16
 
 
 @register
@@ -34,9 +41,13 @@ class DoorEnv(Env):
     return {"hand_pos": self.hand_pos(data), "door_angle": data.qpos[self.hinge_qadr]}
 
   def sample_goal(self, key: jax.Array, state: State) -> jax.Array:
-    """A hinge angle between closed (0) and `door_goal_margin` more closed than now."""
-    hi = jnp.maximum(state.truth["door_angle"] - self.cfg.door_goal_margin, 0.0)
-    return jax.random.uniform(key, (), minval=0.0, maxval=1.0) * hi
+    """A hinge angle between `door_goal_min` and `door_goal_margin` more closed than now. The
+    hand stays in front of the door frame (`hand_high` y = 0.1), so the finger closes the panel
+    to 0.13 rad at best: goals nearer closed than `door_goal_min` (0.05) could not be reached
+    within the 0.1 rad tolerance (`door_goal_min=0` gives the goals of the first Figure 7)."""
+    lo = self.cfg.door_goal_min
+    hi = jnp.maximum(state.truth["door_angle"] - self.cfg.door_goal_margin, lo)
+    return lo + jax.random.uniform(key, (), minval=0.0, maxval=1.0) * (hi - lo)
 
   def goal_state(self, state: State, goal: jax.Array, hand: jax.Array | None = None) -> State:
     qpos = state.data.qpos.at[self.hinge_qadr].set(goal)
@@ -69,6 +80,47 @@ class DoorEnv(Env):
     face = origin + rot @ jnp.array([u, -FRONT, 0.0]) + jnp.array([0.0, 0.0, z])
     normal = rot @ jnp.array([0.0, -1.0, 0.0])  # out of the front face, towards the robot
     return face + 0.07 * normal, face - 0.08 * normal
+
+  def push_plan(self, state: State, goal: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The directed push of `exploration_aims` at the panel, PUSH_U from the hinge and PUSH_H
+    high (above the handle): a hand behind the panel slides out past its free edge, then round
+    it to the front; a hand in front goes to a point 5 cm before the front face; from there it
+    presses the face round the hinge towards where the finger touches it at the goal angle, by at
+    most PRESS_STEP a step, slowing as the door nears the goal (the panel is light next to the
+    hand, and coasts past the goal when struck fast)."""
+    hand = state.truth["hand_pos"]
+    angle = state.truth["door_angle"]
+    up = jnp.array([0.0, 0.0, PUSH_H])
+    touch = FRONT + FINGER_R  # the finger's centre on the front face
+    origin = state.data.xpos[self.door_body]
+
+    def contact(a, gap=0.0):  # the finger's centre `gap` off the front face at hinge angle a
+      c, s = jnp.cos(a), jnp.sin(a)
+      return (
+        origin + PUSH_U * jnp.array([c, -s, 0.0]) + (touch + gap) * jnp.array([-s, -c, 0.0]) + up
+      )
+
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    along_v, normal = jnp.array([c, -s, 0.0]), jnp.array([-s, -c, 0.0])
+    rel = hand - origin
+    along, side = rel @ along_v, rel @ normal
+    in_front = side > 0.0
+    ready = in_front & (side < touch + 0.06) & (jnp.abs(along - PUSH_U) < 0.04)
+    ready = ready & (jnp.abs(rel[2] - PUSH_H) < 0.03)
+    step = jnp.clip(PRESS_GAIN * (angle - goal), PRESS_MIN, PRESS_STEP)
+    tip = origin + (WIDTH + 0.05) * along_v + up
+    out, past = tip - 0.03 * normal, tip + 0.06 * normal  # behind, then beyond the free edge
+    pre = contact(angle, 0.05)
+    beyond = along > WIDTH + 0.03
+    leg = lambda a, b: jnp.linalg.norm(a - b)
+    approach = jnp.where(in_front, pre, jnp.where(beyond, past, out))
+    to_go = jnp.where(
+      in_front,
+      leg(hand, pre),
+      jnp.where(beyond, leg(hand, past), leg(hand, out) + leg(out, past)) + leg(past, pre),
+    )
+    press = contact(jnp.maximum(angle - step, goal))
+    return PushPlan(ready, approach, press, jnp.where(ready, 0.0, to_go))
 
   def moved(self, before, after) -> jax.Array:
     return jnp.abs(after["door_angle"] - before["door_angle"]) > 5e-3
