@@ -8,7 +8,10 @@ tiny CEM), so the persistent compilation cache serves every call after the first
 lowered text depends on what the process traced before (private function numbering), so each
 MPC program is lowered after `jax.clear_caches()` (`fresh`): the same program, the same cache key."""
 
+import dataclasses
 import json
+import os
+import signal
 
 import jax
 import jax.numpy as jnp
@@ -20,18 +23,32 @@ from kpnerf_jax.cli import main
 from kpnerf_jax.config import (
   CEMConfig,
   RenderConfig,
+  cost_name,
   env_config,
   from_dict,
   mpc_config,
+  protocol_of,
   render_config,
   vae_config,
 )
-from kpnerf_jax.control.cem import cem, warm_start
+from kpnerf_jax.control.cem import (
+  PLANNERS,
+  ICEMCarry,
+  cem,
+  colored_noise,
+  icem,
+  icem_schedule,
+  kept_elites,
+  warm_start,
+)
 from kpnerf_jax.control import mpc as mpc_lib
 from kpnerf_jax.control.mpc import (
   Method,
+  cost_weights,
   load_method,
   make_observe,
+  representation_cost,
+  robot_probe,
   run_trials,
   trial_keys,
   wilson_interval,
@@ -241,8 +258,8 @@ def test_observation_is_the_datasets_fixed_image(tiny_dataset):
 # --------------------------------------------------------------------------- the oracle on easy trials
 
 N_EASY = 4
-ORACLE = mpc_config("tiny", steps=12, oracle_population=16, oracle_iterations=2)
-RANDOM_PUSH_END = mpc_config("tiny", steps=12, goal_hand="push_end")
+ORACLE = mpc_config("tiny", steps=12, oracle_population=16, oracle_iterations=2, goal_image="home")
+RANDOM_PUSH_END = mpc_config("tiny", steps=12, goal_image="push_end")
 
 
 def easiness(env, key):
@@ -267,7 +284,7 @@ def easiness(env, key):
 def closed_loop(request):
   """Oracle and random on the same easiest N_EASY of 100 trials of a task (16 px, default renderer).
   Random runs with push-end goal images: it ignores its goal image, so its trials test
-  goal_hand='push_end' against the oracle's home-hand goals without a third compile."""
+  goal_image='push_end' against the oracle's home-hand goals without a third compile."""
   env = make_env(request.param)
   keys = trial_keys(0, 100)
   d, e = (np.asarray(x) for x in jax.jit(jax.vmap(lambda k: easiness(env, k)))(keys))
@@ -282,7 +299,7 @@ def closed_loop(request):
 
 
 def test_push_end_goal_images_move_only_the_hand(closed_loop):
-  """goal_hand='push_end' through the jitted, vmapped trial: each goal image shows the hand at
+  """goal_image='push_end' through the jitted, vmapped trial: each goal image shows the hand at
   env.push_end_hand of that trial's start and goal, the rest of the scene as with the hand at
   home, and the diagnostics measure the hand against that pose."""
   env, keys, out = closed_loop
@@ -640,10 +657,23 @@ def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
     np.linalg.norm(np.diff(hand, axis=1), axis=-1).sum(1).mean(),
     rtol=1e-5,
   )
-  home = np.asarray(env_config("block").home)
-  np.testing.assert_allclose(
-    diag["hand_to_goal_image_pose_m"], np.linalg.norm(hand - home, axis=-1).mean(0), rtol=1e-5
+  # The goal image is the last frame of the scripted push (the default), so its hand is where
+  # that push left it, not at home.
+  pose = raw["goal_hand"][:, None]
+  assert (
+    np.linalg.norm(raw["goal_hand"] - np.asarray(env_config("block").home), axis=-1).min() > 0.05
   )
+  np.testing.assert_allclose(
+    diag["hand_to_goal_image_pose_m"], np.linalg.norm(hand - pose, axis=-1).mean(0), rtol=1e-5
+  )
+  assert res["protocol"] == {
+    "name": None,
+    "paper": False,
+    "planner": "cem",
+    "goal_image": "scripted",
+    "cost": "eq9-all-sum",
+  }
+  assert diag["goal_image_error_max"] < 0.05  # the scripted push brought the block to its goal
   lat = raw["traj"]["latent_error"]
   np.testing.assert_allclose(
     diag["representation_cost_relative"], (lat / lat[:, :1]).mean(0), rtol=1e-5
@@ -739,7 +769,27 @@ def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, ca
     (["--method", "vae", "--run", str(vae_run), "--dyn", str(vae_run)], "is not a train-dyn run"),
     (["--method", "random", "--population", "0"], "--population must be positive"),
     (["--method", "random", "--cost", "mean"], "unknown CEM cost 'mean'"),
-    (["--method", "random", "--goal-hand", "side"], "unknown goal hand 'side'"),
+    (["--method", "random", "--goal-hand", "side"], "unknown --goal-image 'side'"),
+    (["--method", "random", "--planner", "mppi"], "unknown --planner 'mppi'; choose cem, icem"),
+    (["--method", "random", "--protocol", "gap"], "unknown --protocol 'gap'; choose paper"),
+    (["--method", "random", "--cost-keypoints", "hand"], "unknown --cost-keypoints 'hand'"),
+    (["--method", "random", "--reach-weight", "-1"], "--reach-weight must be non-negative"),
+    (["--method", "random", "--keep-elites", "1.5"], "--keep-elites must be in [0, 1]"),
+    (["--method", "random", "--population-decay", "0.5"], "--population-decay must be at least 1"),
+    (["--method", "random", "--chunk", "0"], "--chunk must be positive"),
+    (["--method", "random", "--resume"], "does not exist; nothing to resume"),
+    (
+      ["--method", "random", "--cost-keypoints", "objects"],
+      "--cost-keypoints objects acts on methods planning on eq. (9) with keypoints, not random",
+    ),
+    (
+      ["--method", "oracle", "--reach-weight", "1"],
+      "--reach-weight acts on methods planning on eq. (9) with keypoints, not oracle",
+    ),
+    (
+      ["--method", "vae", "--run", str(vae_run), "--dyn", str(vae_dyn), "--reach-weight", "1"],
+      "--reach-weight needs keypoints; method vae's z has none",
+    ),
     (["--method", "random", "--trials", "0"], "--trials must be positive"),
     (["--method", "random", "--population", "2"], "must not exceed the population (2"),
     (["--method", "random", "--seed", "-1"], "--seed must be non-negative"),
@@ -765,7 +815,7 @@ def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, ca
     and "Traceback" not in err
   )
   assert not out.exists()
-  with pytest.raises(KpnerfError, match="unknown --oracle-bodies 'hand'; choose all or objects"):
+  with pytest.raises(KpnerfError, match="unknown --oracle-bodies 'hand'; choose all, objects"):
     mpc_config(
       "tiny", oracle_bodies="hand"
     )  # the CLI's choices stop it before; the library checks too
@@ -860,7 +910,14 @@ def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms()
 
   env = make_env("block")
   cfg = mpc_config(
-    "tiny", trials=2, steps=2, oracle_population=4, oracle_iterations=1, cem_horizon=2, cem_elites=2
+    "tiny",
+    trials=2,
+    steps=2,
+    oracle_population=4,
+    oracle_iterations=1,
+    cem_horizon=2,
+    cem_elites=2,
+    goal_image="home",
   )
   out, _ = run_trials(
     env, load_method("oracle_keypoints", None, None, None), cfg, 16, RenderConfig()
@@ -914,3 +971,334 @@ def test_oracle_keypoints_on_the_objects_alone_leave_the_hand_out():
     traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5
   )
   assert np.isfinite(traj["plan_cost"]).all()
+
+
+# --------------------------------------------------------------------------- iCEM
+
+
+def test_colored_noise_has_unit_variance_and_its_power_law():
+  """Unit variance at every time step; the power spectrum along time falls as 1/f^beta (the
+  log-log slope of the mean periodogram, fitted over the middle frequencies), white noise has no
+  lag-1 correlation and red noise a strong one."""
+  T, n = 128, 2000
+  for beta in (0.0, 1.0, 2.0):
+    x = np.asarray(colored_noise(jax.random.PRNGKey(int(beta)), beta, (n, T, 2)))
+    assert x.shape == (n, T, 2) and np.all(np.isfinite(x))
+    assert abs(x.var() - 1.0) < 0.05, (beta, x.var())
+    power = (np.abs(np.fft.rfft(x, axis=1)) ** 2).mean(axis=(0, 2))
+    f = np.fft.rfftfreq(T)
+    band = slice(2, T // 2 - 4)
+    slope = np.polyfit(np.log(f[band]), np.log(power[band]), 1)[0]
+    assert abs(slope + beta) < 0.15, (beta, slope)
+  white = np.asarray(colored_noise(jax.random.PRNGKey(5), 0.0, (n, 10, 3)))
+  red = np.asarray(colored_noise(jax.random.PRNGKey(5), 2.0, (n, 10, 3)))
+  lag1 = lambda a: np.corrcoef(a[:, :-1].ravel(), a[:, 1:].ravel())[0, 1]
+  assert abs(lag1(white)) < 0.03 and lag1(red) > 0.6, (lag1(white), lag1(red))
+  odd = np.asarray(colored_noise(jax.random.PRNGKey(6), 2.0, (n, 7, 1)))
+  assert abs(odd.var() - 1.0) < 0.1  # odd horizons have no Nyquist term
+
+
+def test_icem_shrinks_its_population_and_finds_the_minimum():
+  """The sample counts per iteration are population x decay^-i (at least 2 elites), plus the
+  kept elites, plus the mean in the last iteration: the shapes the cost is vmapped over in the
+  traced program. On the quadratic iCEM ends near the optimum, and its plan (the best sample
+  seen) has the best cost."""
+  W, a_star, cost = quadratic(seed=3)
+  cfg = cem_cfg(population=128, elites=10, iterations=4)
+  assert icem_schedule(cfg, 128, 4) == (128, 102, 81, 65)
+  assert icem_schedule(cfg, 24, 4) == (24, 20, 20, 20)  # floored at twice the elites
+  keep = kept_elites(cfg)
+  assert keep == 3
+  carry = PLANNERS["icem"].init(cfg, H, A)
+  jaxpr = str(jax.make_jaxpr(lambda k: icem(cost, k, carry, cfg))(jax.random.PRNGKey(0)))
+  for n in (128 + keep, 102 + keep, 81 + keep, 65 + keep + 1):
+    assert f"f32[{n},{H},{A}]" in jaxpr, n
+  plan, elites = jax.jit(lambda k: icem(cost, k, carry, cfg))(jax.random.PRNGKey(0))
+  assert elites.shape == (keep, H, A)
+  # Converging (this quadratic's optimum is white in time, red noise explores smooth plans) takes
+  # more iterations, and a slower shrink so that they keep enough samples.
+  longer = dataclasses.replace(cfg, iterations=15, population_decay=1.1)
+  plan, _ = jax.jit(lambda k: icem(cost, k, carry, longer))(jax.random.PRNGKey(0))
+  np.testing.assert_allclose(np.asarray(plan.best), np.asarray(a_star), atol=0.1)
+  np.testing.assert_array_equal(np.asarray(plan.action), np.asarray(plan.best))
+  assert float(plan.action_cost) == pytest.approx(float(cost(plan.best)), rel=1e-5)
+  assert float(plan.best_cost) <= float(np.min(plan.costs)) + 1e-7 and float(plan.best_cost) < 0.02
+
+
+def test_icem_carries_its_elites_into_the_next_control_step():
+  """The carry holds the last iteration's kept elites shifted one step, and the mean shifted; a
+  next plan starts from them, so on a cost that the shifted elite already solves, one iteration
+  of a tiny population does at least as well as that elite."""
+  _, a_star, _ = quadratic(seed=4)
+  target = jnp.concatenate([a_star[1:], jnp.zeros((1, A))])  # the shifted optimum
+  cost = lambda a: jnp.sum((a - target) ** 2)
+  cfg = cem_cfg(population=64, elites=10, iterations=10, population_decay=1.1)
+  planner = PLANNERS["icem"]
+  shifted_cost = lambda a: jnp.sum((a - a_star) ** 2)  # this step's cost
+  plan, carry = jax.jit(lambda k: planner.plan(shifted_cost, k, planner.init(cfg, H, A), cfg))(
+    jax.random.PRNGKey(1)
+  )
+  _, elites = jax.jit(lambda k: icem(shifted_cost, k, planner.init(cfg, H, A), cfg))(
+    jax.random.PRNGKey(1)
+  )
+  np.testing.assert_array_equal(np.asarray(carry.elites[:, :-1]), np.asarray(elites[:, 1:]))
+  np.testing.assert_array_equal(np.asarray(carry.elites[:, -1]), 0.0)
+  np.testing.assert_array_equal(np.asarray(carry.mean), np.asarray(warm_start(plan.mean)))
+  small = dataclasses.replace(cfg, population=4, elites=2, keep_elites=1.0)
+  carry2 = ICEMCarry(mean=jnp.zeros((H, A)), elites=carry.elites[:2])
+  nxt, _ = jax.jit(lambda k: icem(cost, k, carry2, small, iterations=1))(jax.random.PRNGKey(2))
+  best_kept = min(float(cost(e)) for e in carry.elites[:2])
+  assert float(nxt.best_cost) <= best_kept + 1e-6
+  # Without the kept elites, the same tiny search does much worse.
+  cold, _ = jax.jit(
+    lambda k: icem(cost, k, ICEMCarry(jnp.zeros((H, A)), jnp.zeros((2, H, A))), small, iterations=1)
+  )(jax.random.PRNGKey(2))
+  assert best_kept < 0.1 and float(cold.best_cost) > best_kept + 0.5, (best_kept, cold.best_cost)
+
+
+def test_cem_planner_is_the_paper_cem():
+  """PLANNERS['cem'] is `cem` executing the final mean, warm-started by `warm_start`."""
+  _, _, cost = quadratic(seed=5)
+  cfg = cem_cfg(iterations=3)
+  mean = jnp.zeros((H, A))
+  plan, nxt = jax.jit(lambda k: PLANNERS["cem"].plan(cost, k, mean, cfg))(jax.random.PRNGKey(3))
+  ref = run_cem(cost, cfg, key=3)
+  np.testing.assert_array_equal(np.asarray(plan.mean), np.asarray(ref.mean))
+  np.testing.assert_array_equal(np.asarray(plan.action), np.asarray(ref.mean))
+  np.testing.assert_array_equal(np.asarray(nxt), np.asarray(warm_start(ref.mean)))
+
+
+# --------------------------------------------------------------------------- costs
+
+
+def test_cost_weights_and_representation_cost_by_hand():
+  """eq. (9) leaves out the robot's own numbers and the dropped keypoints; the reach term is the
+  squared distance from the fingertip to the nearest kept keypoint; sum or final over H."""
+  m = Method("kpnerf", keypoints=True, robot_dims=3, object_keypoints=(1, 2))
+  w = cost_weights(m, 3 * 3 + 3, objects_only=True)
+  np.testing.assert_array_equal(w, [0, 0, 0, 1, 1, 1, 1, 1, 1, 0, 0, 0])
+  np.testing.assert_array_equal(cost_weights(m, 12), [1] * 9 + [0] * 3)  # every keypoint
+  np.testing.assert_array_equal(cost_weights(Method("vae"), 4), np.ones(4))
+  rng = np.random.default_rng(0)
+  z, zg, hand = rng.normal(size=(2, 12)), rng.normal(size=12), rng.normal(size=(2, 3))
+  for how in ("sum", "final"):
+    for reach_w in (0.0, 0.5):
+      cfg = mpc_config("tiny", keypoints="objects", reach_weight=reach_w, cem_cost=how)
+      got = float(
+        representation_cost(m, cfg, 12)(jnp.asarray(z), jnp.asarray(hand), jnp.asarray(zg))
+      )
+      per = ((z - zg) ** 2 * w).sum(-1)
+      kp = z[:, :9].reshape(2, 3, 3)[:, [1, 2]]
+      per = per + reach_w * ((kp - hand[:, None]) ** 2).sum(-1).min(-1)
+      want = per.sum() if how == "sum" else per[-1]
+      assert got == pytest.approx(want, rel=1e-5), (how, reach_w)
+
+
+def test_robot_probe():
+  """R^2 of a keypoint that is the fingertip plus a small offset and noise is near 1, of one that
+  moves on its own near 0, of a linear map of the fingertip 1, against a numpy least squares."""
+  rng = np.random.default_rng(1)
+  hand = rng.uniform(-0.2, 0.2, (300, 3))
+  rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+  x = np.stack(
+    [
+      hand + 0.05 + 0.002 * rng.normal(size=hand.shape),
+      rng.uniform(-0.2, 0.2, (300, 3)),
+      hand @ rot,
+    ],
+    axis=1,
+  )
+  r2 = robot_probe(x, hand)
+  assert r2[0] > 0.99 and abs(r2[1]) < 0.05 and r2[2] == pytest.approx(1.0, abs=1e-9)
+  a = np.concatenate([x[:, 1], np.ones((300, 1))], 1)
+  res = hand - a @ np.linalg.lstsq(a, hand, rcond=None)[0]
+  assert r2[1] == pytest.approx(1 - (res**2).sum() / ((hand - hand.mean(0)) ** 2).sum(), rel=1e-9)
+
+
+def test_probe_drops_the_hand_of_oracle_keypoints(tiny_dataset):
+  """On the dataset's training frames, oracle_keypoints' hand keypoint follows the fingertip
+  (R^2 = 1) and is dropped; the blocks are kept."""
+  path, _ = tiny_dataset
+  env = make_env("block")
+  cfg = mpc_config("tiny", keypoints="objects")
+  m, record = mpc_lib.probe_keypoints(
+    env, load_method("oracle_keypoints", None, None, None), cfg, load(path, verify=False)
+  )
+  assert record["r2_to_hand"][0] > 0.999 and max(record["r2_to_hand"][1:]) < 0.9, record
+  assert m.object_keypoints == (1, 2) == tuple(record["object_keypoints"])
+
+
+# --------------------------------------------------------------------------- protocols
+
+
+def test_named_protocols():
+  paper = mpc_config("tiny", protocol="paper")
+  assert (paper.planner, paper.goal_image, paper.keypoints, paper.reach_weight, paper.cem.cost) == (
+    "cem",
+    "home",
+    "all",
+    0.0,
+    "sum",
+  )
+  assert protocol_of(paper) == "paper" and cost_name(paper) == "eq9-all-sum"
+  assert protocol_of(mpc_config("tiny")) is None  # the default goal image is the scripted push's
+  assert protocol_of(mpc_config("tiny", goal_image="home")) == "paper"
+  other = mpc_config("tiny", protocol="paper", planner="icem", reach_weight=0.5)
+  assert protocol_of(other) is None and cost_name(other) == "eq9-all+reach-sum"
+  assert mpc_lib.protocol_record("kpnerf", paper)["paper"]
+  assert not mpc_lib.protocol_record("oracle", paper)["paper"]
+  assert mpc_lib.protocol_record("oracle", paper)["cost"] == "true"
+  assert mpc_lib.protocol_record("expert", paper)["planner"] is None
+
+
+# --------------------------------------------------------------------------- the expert, goals
+
+
+def expert_trials(task, n, steps=40):
+  env = make_env(task)
+  cfg = mpc_config("tiny", trials=n, steps=steps, goal_image="home")
+  fresh()
+  return env, run_trials(env, Method("expert"), cfg, 16, RenderConfig())[0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["block", "door"])
+def test_expert_solves_the_sampled_goals(task):
+  """The scripted expert (the exploration policy's directed push, run to the goal) solves at
+  least 15 of 16 sampled trials within 40 steps; it is the first method of the table."""
+  env, out = expert_trials(task, 16)
+  succ = np.asarray(out["final"]["success"])
+  assert succ.sum() >= 15, out["final"]["error"]
+  assert not np.asarray(out["initial_success"]).any()
+  assert np.abs(out["traj"]["action"]).max() <= 1.0
+  assert np.median(out["final"]["error"]) < (0.03 if task == "block" else 0.03)
+
+
+def test_scripted_goal_images_show_the_end_of_the_experts_push():
+  """goal_image='scripted': the goal image is of the state the expert's push leaves (the block
+  near its goal, the hand against it), not the sampled configuration."""
+  env = make_env("block")
+  cfg = mpc_config("tiny", trials=2, steps=1, goal_image="scripted", goal_push_steps=40)
+  fresh()
+  out, _ = run_trials(env, Method("random"), cfg, 16, RenderConfig())
+  keys = trial_keys(0, 2)
+
+  def want(k):
+    k_reset, k_goal, _ = jax.random.split(k, 3)
+    s0 = env.reset(k_reset)
+    goal = env.sample_goal(k_goal, s0)
+    return mpc_lib.scripted_push(env, s0, goal, 40).truth["hand_pos"]
+
+  hands = np.asarray(jax.jit(jax.vmap(want))(keys))
+  np.testing.assert_allclose(out["goal_hand"], hands, atol=1e-5)
+  assert np.all(out["goal_image_error"] < 0.03)  # the block within 3 cm of its goal
+  assert np.all(out["initial_error"] > 0.1)
+  assert np.all(hands[:, 2] < 0.05)  # the hand ends low, at the push's height
+
+
+def test_a_robot_aware_method_plans_on_its_learned_keypoints():
+  """The interface of the robot-aware KP-NeRF (issue 30), with an oracle-style stand-in: z =
+  (true object positions, the fingertip hand_pos given to `encode`), the last 3 numbers marked
+  `robot_dims`. The encoder is handed each observed state's hand_pos; eq. (9) (the recorded
+  latent error) leaves the robot dims out; the reach term takes the fingertip from them."""
+  env = make_env("block")
+
+  def encode(params, image, hand):
+    del image
+    return jnp.concatenate([params["objects"], hand])
+
+  def predict(params, z, actions):  # objects stay, the fingertip follows the commands
+    hand = z[-3:] + jnp.cumsum(env.cfg.max_delta * jnp.clip(actions, -1, 1), axis=0)
+    return jnp.concatenate([jnp.broadcast_to(z[:-3], (len(actions), len(z) - 3)), hand], -1)
+
+  objects = jnp.array([0.0, 0.0, 0.2, 0.0, 0.0, 0.2])  # two "keypoints" above the table
+  m = Method(
+    "kpnerf",
+    params={"objects": objects},
+    encode=encode,
+    predict=predict,
+    dim=9,
+    robot_dims=3,
+    keypoints=True,
+  )
+  cfg = mpc_config("tiny", trials=2, steps=3, goal_image="home", reach_weight=1.0)
+  fresh()
+  out, _ = run_trials(env, m, cfg, 16, RenderConfig())
+  traj = out["traj"]
+  observed = np.concatenate([out["qpos0"][:, None], traj["qpos"][:, :-1]], axis=1)
+  np.testing.assert_allclose(traj["z"][..., -3:], observed[..., env.hand_qadr], atol=1e-6)
+  np.testing.assert_allclose(
+    out["z_goal"][:, -3:], np.broadcast_to(env.cfg.home, (2, 3)), atol=1e-5
+  )
+  np.testing.assert_allclose(traj["latent_error"], 0.0, atol=1e-9)  # the objects never differ
+  # With the object terms equal, the plan is the reach term alone: the hand heads for the
+  # nearest object keypoint, and gets closer every step.
+  dist = np.linalg.norm(traj["z"][..., -3:] - np.array([0.0, 0.0, 0.2]), axis=-1)
+  assert np.all(np.diff(dist, axis=1) < 0), dist
+
+
+# --------------------------------------------------------------------------- chunks, signals, resume
+
+
+def test_eval_mpc_stops_on_sigterm_and_resumes_to_the_same_json(tiny_dataset, tmp_path, capsys):
+  """--chunk 1: a SIGTERM (a real one, to this process) while the second chunk runs ends eval-mpc
+  after that chunk with a one-line message and status 143, the JSON marked interrupted with the
+  two trials done; --resume runs the third, and its JSON is the uninterrupted run's (timing and
+  provenance aside). A chunked run gives the trials an unchunked one gives."""
+  path, _ = tiny_dataset
+  args = ["eval-mpc", "--method", "random", "--data", str(path), "--trials", "3", "--steps", "2"]
+  args += ["--goal-image", "home", "--no-gif", "--chunk", "1"]
+  fresh()
+  assert main([*args, "--out", str(tmp_path / "straight.json")]) == 0
+  capsys.readouterr()
+  real = mpc_lib.trial_chunks
+
+  def signalled(start, n, chunk):
+    for i, c in enumerate(real(start, n, chunk)):
+      if i == 1:
+        os.kill(os.getpid(), signal.SIGTERM)  # handled while chunk 1 is in flight
+      yield c
+
+  out = tmp_path / "cut.json"
+  handler = signal.getsignal(signal.SIGTERM)
+  with pytest.MonkeyPatch.context() as mp:
+    mp.setattr(mpc_lib, "trial_chunks", signalled)
+    fresh()
+    assert main([*args, "--out", str(out)]) == 128 + signal.SIGTERM
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "interrupted by SIGTERM after 2 of 3 trials" in err, err
+  assert "--resume" in err and "Traceback" not in err
+  part = json.loads(out.read_text())
+  assert part["interrupted"] and part["trials_done"] == 2 and part["trials"] == 2
+  assert (tmp_path / "cut.json.partial.npz").exists()
+  assert signal.getsignal(signal.SIGTERM) is handler  # the previous handler is back
+  fresh()
+  assert main([*args, "--out", str(out), "--resume"]) == 0
+  assert not (tmp_path / "cut.json.partial.npz").exists()
+  strip = lambda r: {
+    k: v for k, v in r.items() if k not in TIMING + ("chunks", "gif", "provenance")
+  }
+  straight = json.loads((tmp_path / "straight.json").read_text())
+  resumed = json.loads(out.read_text())
+  assert strip(resumed) == strip(straight)
+  assert straight["trials"] == 3 and straight["chunks"] == resumed["chunks"] == 3
+  # A finished run is not resumed again.
+  assert main([*args, "--out", str(out), "--resume"]) == 2
+  assert "holds a finished run" in capsys.readouterr().err
+  # One chunk of all three trials: the same outcomes.
+  fresh()
+  assert main([*args[:-2], "--out", str(tmp_path / "whole.json")]) == 0
+  whole = json.loads((tmp_path / "whole.json").read_text())
+  np.testing.assert_allclose(
+    whole["per_trial"]["final_error"], straight["per_trial"]["final_error"], rtol=1e-5
+  )
+  np.testing.assert_allclose(
+    whole["per_trial"]["initial_error"], straight["per_trial"]["initial_error"], rtol=1e-6
+  )
+
+
+def test_trial_chunks_pad_to_one_shape_from_any_start():
+  got = [(f, c, i.tolist()) for f, c, i in mpc_lib.trial_chunks(2, 7, 3)]
+  assert got == [(2, 3, [2, 3, 4]), (5, 2, [5, 6, 6])]
+  assert [c for _, c, _ in mpc_lib.trial_chunks(0, 4, 4)] == [4]
+  assert list(mpc_lib.trial_chunks(4, 4, 2)) == []

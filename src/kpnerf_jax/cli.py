@@ -12,7 +12,12 @@ from typing import Sequence
 
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
-from kpnerf_jax.config import CHANGE_REFERENCES, FIGURE7_METHODS, ORACLE_BODIES
+from kpnerf_jax.config import (
+  CHANGE_REFERENCES,
+  FIGURE7_METHODS,
+  MPC_PROTOCOLS,
+  ORACLE_BODIES,
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -341,35 +346,50 @@ def cmd_train_vae(args) -> int:
 
 def cmd_eval_mpc(args) -> int:
   from kpnerf_jax import config
-  from kpnerf_jax.control.mpc import ORACLES, evaluate_mpc
+  from kpnerf_jax.control.mpc import ORACLES, Interrupted, evaluate_mpc
 
   oracle = args.method in ORACLES  # the oracles have their own (smaller) sample budget
   cfg = config.mpc_config(
     args.preset,
+    protocol=args.protocol,
     trials=args.trials,
     steps=args.steps,
     seed=args.seed,
+    planner=args.planner,
     cem_population=None if oracle else args.population,
     cem_iterations=None if oracle else args.iterations,
     oracle_population=args.population if oracle else None,
     oracle_iterations=args.iterations if oracle else None,
     cem_horizon=args.horizon,
     cem_cost=args.cost,
-    goal_hand=args.goal_hand,
+    cem_noise_beta=args.beta,
+    cem_keep_elites=args.keep_elites,
+    cem_population_decay=args.population_decay,
+    goal_image=args.goal_image,
+    keypoints=args.cost_keypoints,
+    reach_weight=args.reach_weight,
+    reach_to=args.reach_to,
+    robot_r2=args.robot_r2,
     oracle_bodies=args.oracle_bodies,
+    oracle_reach=args.oracle_reach,
   )
   out = pathlib.Path(args.out)
-  res = evaluate_mpc(
-    args.env,
-    args.method,
-    cfg,
-    args.data,
-    run=args.run,
-    dyn=args.dyn,
-    gif=None if args.no_gif else out.with_suffix(".gif"),
-  )
-  res["config"] = config.to_dict(cfg)
-  write_json(out, res)
+  try:
+    res = evaluate_mpc(
+      args.env,
+      args.method,
+      cfg,
+      args.data,
+      run=args.run,
+      dyn=args.dyn,
+      gif=None if args.no_gif else out.with_suffix(".gif"),
+      out=out,
+      chunk=args.chunk,
+      resume=args.resume,
+    )
+  except Interrupted as e:
+    print(f"kpnerf eval-mpc: {e}", file=sys.stderr)
+    return e.status
   line = (
     f"{args.env} {args.method}: success {100 * res['success_rate']:.0f}% of {res['trials']} trials "
     f"(95% CI {100 * res['success_ci95'][0]:.0f}-{100 * res['success_ci95'][1]:.0f}%)"
@@ -379,7 +399,7 @@ def cmd_eval_mpc(args) -> int:
   line += (
     f"; final error {res['final_error_mean']:.3f} {res['error_unit'].split()[0]} (from "
     f"{res['initial_error_mean']:.3f}); {1000 * res['s_per_control_step']:.1f} ms per control step "
-    f"for all trials"
+    f"for a chunk of trials"
   )
   print(line)
   print(f"wrote {out}" + ("" if args.no_gif else f" and {out.with_suffix('.gif')}"))
@@ -403,7 +423,7 @@ def cmd_reproduce(args) -> int:
       trials=args.trials,
       steps=args.mpc_steps,
       cem_population=args.population,
-      goal_hand=args.goal_hand,
+      goal_image=args.goal_image,
     ),
     data_over=pick(episodes=args.episodes),
     single_over=pick(episodes=args.single_episodes),
@@ -622,18 +642,28 @@ def build_parser() -> argparse.ArgumentParser:
   m.add_argument(
     "--method",
     default="kpnerf",
-    help="kpnerf | nerf | vae | oracle | random | oracle_keypoints (CEM on MJX with eq. (9) on "
-    "the true positions of the hand and objects: perfect keypoints under the image-goal protocol)",
+    help="kpnerf | nerf | vae | oracle | oracle_keypoints (CEM on MJX with eq. (9) on the true "
+    "positions of the hand and objects: perfect keypoints under the image-goal protocol) | "
+    "expert (the scripted push, run to the goal) | random",
   )
   m.add_argument("--run", help="train-render run (kpnerf, nerf) or train-vae run (vae)")
   m.add_argument("--dyn", help="train-dyn run on that run's representation")
   m.add_argument(
-    "--data", required=True, help="a dataset of the task (sets image size and renderer)"
+    "--data",
+    required=True,
+    help="a dataset of the task (sets image size and renderer; its training frames feed the "
+    "robot probe of --cost-keypoints objects)",
   )
   m.add_argument("--preset", default="tiny", help="tiny (4 trials x 10 steps) or paper (100 x 40)")
-  m.add_argument("--trials", type=int, help="trials, all batched (default: the preset's)")
+  m.add_argument(
+    "--protocol",
+    help=f"a named protocol ({', '.join(MPC_PROTOCOLS)}): paper (CEM, goal image with the hand at home, eq. (9) on every "
+    "keypoint summed over the horizon); the options below override it",
+  )
+  m.add_argument("--trials", type=int, help="trials (default: the preset's)")
   m.add_argument("--steps", type=int, help="control steps per trial")
   m.add_argument("--seed", type=int, help="random seed; same seed, same result")
+  m.add_argument("--planner", help="cem (the paper's, default) or icem")
   m.add_argument(
     "--population", type=int, help="CEM population (for the oracles: their own, default 16/64)"
   )
@@ -641,9 +671,39 @@ def build_parser() -> argparse.ArgumentParser:
   m.add_argument("--horizon", type=int, help="CEM planning horizon")
   m.add_argument("--cost", help="eq. (9) summed over the horizon (sum) or at its end (final)")
   m.add_argument(
+    "--cost-keypoints",
+    help="eq. (9) on all keypoints (the paper's, default) or on the objects' alone (keypoints "
+    "whose linear probe to the fingertip reaches R^2 > --robot-r2 on the data's training frames "
+    "are dropped)",
+  )
+  m.add_argument(
+    "--robot-r2", type=float, help="the probe R^2 above which a keypoint follows the robot (0.9)"
+  )
+  m.add_argument(
+    "--reach-weight",
+    type=float,
+    help="adds this x (the robot's fingertip to the nearest object keypoint)^2 to each step of "
+    "eq. (9) (default 0: off)",
+  )
+  m.add_argument(
+    "--reach-to",
+    help="the reach term's point: the nearest object keypoint (default) or behind the object "
+    "keypoint furthest from its goal (where a push towards it starts)",
+  )
+  m.add_argument("--beta", type=float, help="icem: exponent of the coloured noise (default 2)")
+  m.add_argument(
+    "--keep-elites", type=float, help="icem: fraction of elites carried over (default 0.3)"
+  )
+  m.add_argument(
+    "--population-decay", type=float, help="icem: population shrink factor per iteration (1.25)"
+  )
+  m.add_argument(
+    "--goal-image",
     "--goal-hand",
-    help="the hand in the goal image: home (default) or push_end (where a "
-    "successful push leaves it)",
+    dest="goal_image",
+    help="the goal image: scripted (default: the last frame of the scripted push to the goal), "
+    "home (the goal configuration, hand out of the way: the paper protocol's) or push_end (the "
+    "goal configuration, the hand where a push ends)",
   )
   m.add_argument(
     "--oracle-bodies",
@@ -651,8 +711,21 @@ def build_parser() -> argparse.ArgumentParser:
     help="oracle_keypoints: its perfect keypoints on all tracked bodies (default: the hand and "
     "every object) or on the objects alone (keypoints that lost the hand)",
   )
+  m.add_argument(
+    "--oracle-reach",
+    help="oracle: its shaping term draws the hand along the scripted approach (default) or "
+    "straight to the object",
+  )
   m.add_argument("--out", required=True, help="JSON path; the GIF goes beside it")
   m.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
+  m.add_argument(
+    "--chunk", type=int, help="trials per jitted call (default: all); one compile serves all"
+  )
+  m.add_argument(
+    "--resume",
+    action="store_true",
+    help="continue the interrupted run whose partial results are in --out",
+  )
   m.set_defaults(fn=cmd_eval_mpc)
 
   r = sub.add_parser(
@@ -706,7 +779,10 @@ def build_parser() -> argparse.ArgumentParser:
   r.add_argument("--mpc-steps", type=int, help="MPC control steps per trial")
   r.add_argument("--population", type=int, help="CEM population of the learned methods")
   r.add_argument(
-    "--goal-hand", help="figure7: the hand in the goal images, home (default) or push_end"
+    "--goal-image",
+    "--goal-hand",
+    dest="goal_image",
+    help="figure7: the goal images, scripted (default), home or push_end",
   )
   r.add_argument("--quiet", action="store_true", help="no progress bars")
   r.set_defaults(fn=cmd_reproduce)

@@ -31,7 +31,8 @@ class EnvConfig:
   # Initial fingertip position range.
   hand_init_low: tuple[float, float, float] = (-0.2, -0.2, 0.08)
   hand_init_high: tuple[float, float, float] = (0.2, 0.2, 0.2)
-  home: tuple[float, float, float] = (0.0, -0.2, 0.2)  # hand pose in goal images (goal_hand='home')
+  # The hand's pose in goal images of goal_image='home'.
+  home: tuple[float, float, float] = (0.0, -0.2, 0.2)
   # block: initial block centres in this square (x, y), at least `block_gap` apart.
   block_range: float = 0.15
   block_gap: float = 0.09
@@ -44,8 +45,9 @@ class EnvConfig:
   door_init: tuple[float, float] = (0.6, 1.3)
   door_tolerance: float = 0.1  # paper: within 0.1 rad
   door_goal_margin: float = 0.15  # goals are at least this much more closed than the start
-  # ...and at least this open: the hand, kept in front of the frame, closes the door to 0.13 rad
-  # at best, so a goal nearer 0 than 0.03 rad is out of reach (0 gives the first Figure 7's goals).
+  # ...and at least this open: a hand kept in front of the frame presses the door to 0.13 rad at
+  # best, so a pressing push cannot reach a goal nearer 0 than 0.03 rad (only a strike that lets
+  # the door coast shut can); 0 gives the first Figure 7's goals.
   door_goal_min: float = 0.05
 
 
@@ -515,24 +517,58 @@ class CEMConfig:
   cost: str = "sum"  # eq. (9) summed over the horizon ("sum") or at its end ("final")
   low: float = -1.0
   high: float = 1.0
+  # iCEM only (MPCConfig.planner = "icem"; Pinneri et al. 2020's defaults): the exponent of the
+  # coloured noise along the horizon (0 white, 2 red), the fraction of elites kept into the next
+  # iteration and (shifted) the next control step, the factor the population shrinks by per
+  # iteration.
+  noise_beta: float = 2.0
+  keep_elites: float = 0.3
+  population_decay: float = 1.25
 
 
 @dataclasses.dataclass(frozen=True)
 class MPCConfig:
-  """`kpnerf eval-mpc`: image-goal MPC trials, all batched under one vmap."""
+  """`kpnerf eval-mpc`: image-goal MPC trials, batched under one vmap (in chunks of trials).
+
+  The protocol is four choices, each recorded in the results JSON; `MPC_PROTOCOLS["paper"]` names
+  the paper's (CEM; a goal image of the goal configuration with the hand out of the way; eq. (9)
+  on every keypoint, summed over the horizon; no reach term)."""
 
   cem: CEMConfig = CEMConfig()
   trials: int = 4
   steps: int = 10  # control steps per trial
   seed: int = 0
+  planner: str = "cem"  # cem (the paper's) or icem (control.cem.PLANNERS)
+  # The goal image: "scripted", the last frame of the scripted expert's push from the trial's
+  # start to its goal (hand, objects and all: where the push leaves them); "home", the goal
+  # configuration with the hand at EnvConfig.home (out of the way); "push_end", the goal
+  # configuration with the hand where a push would end (behind the goal block; in front of the
+  # panel at the goal angle), everything else as sampled.
+  goal_image: str = "scripted"
+  goal_push_steps: int = 40  # the scripted push's control steps (goal_image="scripted")
+  # The representation cost of eq. (9) on "all" keypoints (the paper's), or on the "objects"
+  # alone: keypoints whose linear probe to the fingertip position reaches R^2 > robot_r2 on the
+  # dataset's training frames follow the robot and are dropped (keypoint methods only).
+  keypoints: str = "all"
+  robot_r2: float = 0.9
+  # Adds reach_weight x (fingertip to the nearest object keypoint)^2 at each predicted step; the
+  # fingertip is the robot's known one (its commanded position along the plan, or the model's
+  # robot dimensions where the representation has them). 0: off (the paper's).
+  reach_weight: float = 0.0
+  # ...the reach term's point: the "nearest" object keypoint, or a point "behind" the object
+  # keypoint furthest from its goal, on the far side from that goal (where a push towards it
+  # starts).
+  reach_to: str = "nearest"
   # The oracles (oracle, oracle_keypoints) plan with the MJX simulator itself: fewer samples keep
   # them affordable.
   oracle_population: int = 16
   oracle_iterations: int = 2
-  oracle_reach_weight: float = 0.1  # its cost adds this x (hand to object distance)^2
-  # The hand in the goal image: at "home" (out of the way), or "push_end", where it stands once
-  # it has moved the object to the goal (behind the goal block; against the closed panel).
-  goal_hand: str = "home"
+  # The oracle's cost adds oracle_reach_weight x (hand to where it must go)^2, that place being
+  # the "approach": the scripted push's next point while the hand is not in position to push
+  # (round the panel, over and behind the block: Env.push_plan; 0 once in position), or the
+  # "object" itself (Env.reach_point; the first Figure 7's).
+  oracle_reach: str = "approach"
+  oracle_reach_weight: float = 1.0
   # oracle_keypoints only: the bodies its perfect keypoints sit on, "all" of the task's tracked
   # geoms (the hand and every object) or the "objects" alone (keypoints that lost the hand).
   oracle_bodies: str = "all"
@@ -549,16 +585,49 @@ MPC_PRESETS: dict[str, dict[str, Any]] = {
     cem=CEMConfig(population=256, elites=25, iterations=4, horizon=10),
   ),
 }
-MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random", "oracle_keypoints")
+# Named protocols: the MPCConfig (and CEMConfig, cem_*) settings each one fixes.
+MPC_PROTOCOLS: dict[str, dict[str, Any]] = {
+  "paper": dict(
+    planner="cem", goal_image="home", keypoints="all", reach_weight=0.0, cem_cost="sum"
+  ),
+}
+MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random", "oracle_keypoints", "expert")
 # Figure 7: the paper's methods and our two bounds (not the oracle_keypoints diagnostic).
 FIGURE7_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")
-GOAL_HANDS = ("home", "push_end")
+PLANNER_NAMES = ("cem", "icem")  # control.cem.PLANNERS
+GOAL_IMAGES = ("scripted", "home", "push_end")
+COST_KEYPOINTS = ("all", "objects")  # MPCConfig.keypoints
+REACH_TO = ("nearest", "behind")  # MPCConfig.reach_to
 ORACLE_BODIES = ("all", "objects")  # MPCConfig.oracle_bodies
+ORACLE_REACHES = ("approach", "object")  # MPCConfig.oracle_reach
 
 
-def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
+def protocol_of(cfg: MPCConfig) -> str | None:
+  """The name of the MPC_PROTOCOLS entry whose settings `cfg` has, or None."""
+  for name, settings in MPC_PROTOCOLS.items():
+    if all(
+      (getattr(cfg.cem, k[4:]) if k.startswith("cem_") else getattr(cfg, k)) == v
+      for k, v in settings.items()
+    ):
+      return name
+  return None
+
+
+def cost_name(cfg: MPCConfig) -> str:
+  """A short name of the representation cost: eq9-{all|objects}[+reach[-behind]]-{sum|final}."""
+  reach = ("+reach" + ("-behind" if cfg.reach_to == "behind" else "")) if cfg.reach_weight else ""
+  return f"eq9-{cfg.keypoints}{reach}-{cfg.cem.cost}"
+
+
+def mpc_config(preset: str = "tiny", protocol: str | None = None, **overrides: Any) -> MPCConfig:
+  """The eval-mpc config of `preset`, the settings of the named `protocol` (MPC_PROTOCOLS) on
+  top, then `overrides` (None values skipped; cem_* reach CEMConfig); validated."""
   _check_preset(preset)
   base = MPCConfig(**MPC_PRESETS[preset])
+  if protocol is not None:
+    if protocol not in MPC_PROTOCOLS:
+      raise KpnerfError(f"unknown --protocol {protocol!r}; choose {' or '.join(MPC_PROTOCOLS)}")
+    overrides = {**MPC_PROTOCOLS[protocol], **{k: v for k, v in overrides.items() if v is not None}}
   cem_over = {k[len("cem_") :]: overrides.pop(k) for k in list(overrides) if k.startswith("cem_")}
   cfg = replace(base, **overrides)
   cfg = dataclasses.replace(cfg, cem=replace(cfg.cem, **cem_over))
@@ -572,6 +641,7 @@ def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
     ("horizon", c.horizon),
     ("oracle-population", cfg.oracle_population),
     ("oracle-iterations", cfg.oracle_iterations),
+    ("goal-push-steps", cfg.goal_push_steps),
   ):
     if v <= 0:
       raise KpnerfError(f"--{name} must be positive, got {v}")
@@ -582,12 +652,29 @@ def mpc_config(preset: str = "tiny", **overrides: Any) -> MPCConfig:
     )
   if c.cost not in ("sum", "final"):
     raise KpnerfError(f"unknown CEM cost {c.cost!r}; choose sum or final")
-  if cfg.goal_hand not in GOAL_HANDS:
-    raise KpnerfError(f"unknown goal hand {cfg.goal_hand!r}; choose {' or '.join(GOAL_HANDS)}")
-  if cfg.oracle_bodies not in ORACLE_BODIES:
-    raise KpnerfError(
-      f"unknown --oracle-bodies {cfg.oracle_bodies!r}; choose {' or '.join(ORACLE_BODIES)}"
-    )
+  for flag, value, choices in (
+    ("--planner", cfg.planner, PLANNER_NAMES),
+    ("--goal-image", cfg.goal_image, GOAL_IMAGES),
+    ("--cost-keypoints", cfg.keypoints, COST_KEYPOINTS),
+    ("--reach-to", cfg.reach_to, REACH_TO),
+    ("--oracle-bodies", cfg.oracle_bodies, ORACLE_BODIES),
+    ("--oracle-reach", cfg.oracle_reach, ORACLE_REACHES),
+  ):
+    if value not in choices:
+      raise KpnerfError(f"unknown {flag} {value!r}; choose {', '.join(choices)}")
+  for flag, value in (
+    ("--reach-weight", cfg.reach_weight),
+    ("--oracle-reach-weight", cfg.oracle_reach_weight),
+    ("--beta", c.noise_beta),
+  ):
+    if not value >= 0.0:
+      raise KpnerfError(f"{flag} must be non-negative, got {value}")
+  if not 0.0 <= c.keep_elites <= 1.0:
+    raise KpnerfError(f"--keep-elites must be in [0, 1], got {c.keep_elites}")
+  if not c.population_decay >= 1.0:
+    raise KpnerfError(f"--population-decay must be at least 1, got {c.population_decay}")
+  if not 0.0 < cfg.robot_r2 < 1.0:
+    raise KpnerfError(f"--robot-r2 must be in (0, 1), got {cfg.robot_r2}")
   if not c.low < c.high:
     raise KpnerfError(f"action bounds must satisfy low < high, got [{c.low}, {c.high}]")
   _check_seed(cfg.seed)

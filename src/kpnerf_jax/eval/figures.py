@@ -192,88 +192,31 @@ def _mark(img: np.ndarray, uv: np.ndarray, k: int) -> np.ndarray:
   return out
 
 
-def mpc_rollout_gif(
-  env,
-  method,
-  out: dict,
-  size: int,
-  render_cfg,
-  ds,
+def rollout_gif(
+  observations: np.ndarray,
+  views: np.ndarray,
+  goal: np.ndarray,
   path: str | os.PathLike,
-  title: str = "",
-  trial: int = 0,
-  side_offset: tuple[float, float, float] = (0.5, -0.4, 0.45),
+  view_marks: np.ndarray | None = None,
+  goal_marks: np.ndarray | None = None,
+  size: int = 128,
 ) -> pathlib.Path:
-  """Figure-6-style rollout of one trial as a GIF: the fixed-camera observation at each step,
-  beside a view from another camera (the field's render with the keypoints projected for
-  KP-NeRF and NeRF, the simulator's picture otherwise), and the goal image at the end. For
-  `oracle_keypoints` the side view marks the true tracked positions it plans on, and the goal
-  image their goal positions."""
+  """Figure-6-style rollout GIF from given pictures: at each step t the observation
+  `observations[t]` (T, S, S, 3) uint8 beside another view `views[t]` (T, S, S, 3) uint8, with
+  `view_marks[t]` (T, n, 2) pixel coordinates drawn on it, and the goal image `goal` (S, S, 3)
+  uint8 with `goal_marks` (n, 2); each picture scaled up by whole pixels to about `size`."""
   import imageio.v2 as imageio
-  import jax
-  import jax.numpy as jnp
 
-  from kpnerf_jax.config import CameraConfig, from_dict
-  from kpnerf_jax.data.rollout import fixed_camera, make_frame_renderer
-  from kpnerf_jax.envs.camera import Camera, camera_to_world, intrinsics, look_at, project
-  from kpnerf_jax.envs.raycast import GeomPoses, raycaster
-  from kpnerf_jax.eval.render_eval import geom_poses_from_qpos, make_chunk_renderer, render_image
-  from kpnerf_jax.models.scene import KEYPOINT_MODELS
-
-  qpos = np.concatenate([out["qpos0"][trial][None], out["traj"]["qpos"][trial]])
-  xpos, xmat = geom_poses_from_qpos(env, qpos)
-  draw = make_frame_renderer(raycaster(env, render_cfg), size)
-  cam_f = fixed_camera(env)
-  cam_cfg = from_dict(CameraConfig, ds.meta["config"]["camera"])
-  centre = np.asarray(cam_cfg.center, np.float32)
-  side_pos = jnp.asarray(centre + np.asarray(side_offset, np.float32))[None]  # front right, above
-  cam_side = Camera(
-    pos=side_pos,
-    xmat=look_at(side_pos[0], jnp.asarray(centre))[None],
-    fovy=jnp.full((1,), cam_cfg.fovy_deg, jnp.float32),
-  )
-  batch = lambda cam, n: jax.tree.map(lambda a: jnp.broadcast_to(a[0], (n,) + a.shape[1:]), cam)
-  T = len(qpos)
-  poses = GeomPoses(xpos=jnp.asarray(xpos), xmat=jnp.asarray(xmat))
-  fixed = np.asarray(
-    draw(poses, jax.tree.map(lambda a: jnp.broadcast_to(a, (T,) + a.shape), cam_f))[0]
-  )
-  side = np.asarray(draw(poses, batch(cam_side, T))[0])
-  k = max(1, 128 // size)
-  enc = getattr(method, "encoder", None)
-  scene = getattr(enc, "scene", None)
+  k = max(1, size // observations.shape[1])
+  goal = _upscale(goal, k)
+  if goal_marks is not None:
+    goal = _mark(goal, goal_marks, k)
   frames = []
-  goal = _upscale((np.clip(out["goal_image"][trial], 0, 1) * 255).astype(np.uint8), k)
-  K_m = jnp.asarray(
-    intrinsics(float(ds.meta["config"]["camera"]["fovy_deg"]), size, size, np), jnp.float32
-  )
-  c2w = camera_to_world(jax.tree.map(lambda a: a[0], cam_side))
-  zs = np.asarray(out["traj"]["z"][trial])
-  true_marks = method.name == "oracle_keypoints"  # z is the tracked geoms' world positions
-  if true_marks:
-    K_f = jnp.asarray(intrinsics(float(cam_f.fovy), size, size, np), jnp.float32)
-    uv_goal, _ = project(
-      jnp.asarray(np.asarray(out["z_goal"][trial]).reshape(-1, 3)), K_f, camera_to_world(cam_f)
-    )
-    goal = _mark(goal, np.asarray(uv_goal), k)
-  if scene is not None:
-    from kpnerf_jax.train.dynamics import condition
-
-    chunk = make_chunk_renderer(scene)
-  for t in range(T):
-    obs = _upscale(fixed[t], k)
-    if scene is not None:
-      z = zs[min(t, len(zs) - 1)]  # the encoding of observation t (the last one: of t - 1)
-      img = render_image(chunk, enc.params, condition(scene, jnp.asarray(z)), K_m, c2w, size, 4096)
-      view = _upscale((np.clip(img, 0, 1) * 255).astype(np.uint8), k)
-      if scene.cfg.model in KEYPOINT_MODELS:
-        uv, _ = project(jnp.asarray(z.reshape(-1, 3)), K_m, c2w)
-        view = _mark(view, np.asarray(uv), k)
-    else:
-      view = _upscale(side[t], k)
-      if true_marks:
-        uv, _ = project(jnp.asarray(zs[min(t, len(zs) - 1)].reshape(-1, 3)), K_m, c2w)
-        view = _mark(view, np.asarray(uv), k)
+  for t in range(len(observations)):
+    view = _upscale(views[t], k)
+    if view_marks is not None:
+      view = _mark(view, view_marks[t], k)
+    obs = _upscale(observations[t], k)
     gap = np.full((obs.shape[0], 4, 3), 255, np.uint8)
     frames.append(np.concatenate([obs, gap, view, gap, goal], axis=1))
   path = pathlib.Path(path)
