@@ -163,7 +163,9 @@ def test_door_goals_are_more_closed_and_goal_state_succeeds(sims):
   states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
   goals = np.asarray(sim.sample_goals(jax.random.split(jax.random.PRNGKey(2), 64), states))
   angle = np.asarray(states.truth["door_angle"])
-  assert np.all(goals >= 0) and np.all(goals <= angle - env.cfg.door_goal_margin + 1e-6)
+  assert np.all(goals >= env.cfg.door_goal_min - 1e-6)
+  assert np.all(goals <= angle - env.cfg.door_goal_margin + 1e-6)
+  assert env.cfg.door_goal_min == 0.05 and goals.min() < 0.2  # goals reach down near the floor
   lo, hi = env.cfg.door_init
   assert np.all((angle >= lo) & (angle <= hi))
   one = jax.tree.map(lambda a: a[0], states)
@@ -206,6 +208,74 @@ def test_push_end_goal_hands(sims):
   assert 0 < local[0] < 0.3 and local[1] < -0.012, local
   assert np.all(hand >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(
     hand <= np.asarray(env.cfg.hand_high) + 1e-6
+  )
+
+
+def test_push_plans(sims):
+  """Env.push_plan, the scripted push as a rule of the state. Door: a hand behind the panel is
+  sent past its free edge (not through the panel), with the whole way round still to go; a hand
+  5 cm before the front face at the push point is ready, and presses towards the goal angle.
+  Block: a hand far and high heads over the blocks (SAFE_Z) to the pre-push point 7 cm behind
+  the target block, down there it is ready and pushes along the line to the goal."""
+  from kpnerf_jax.envs import block as block_mod, door as door_mod
+
+  door = sims["door"]
+  env = door.env
+  state = door.configured([(slice(0, 3), [0.0, -0.2, 0.2]), (3, 1.0)])
+  c, s = np.cos(1.0), np.sin(1.0)
+  along, normal = np.array([c, -s, 0.0]), np.array([-s, -c, 0.0])
+  origin = np.asarray(state.data.xpos[env.door_body])
+  up = np.array([0, 0, door_mod.PUSH_H])
+  behind = origin + 0.15 * along - 0.05 * normal + up
+  plan = jax.jit(env.push_plan)(
+    door.set_configuration(state, state.data.qpos.at[:3].set(behind)), jnp.asarray(0.4)
+  )
+  tip = origin + (door_mod.WIDTH + 0.05) * along + up
+  assert not bool(plan.ready)
+  np.testing.assert_allclose(plan.approach, tip - 0.03 * normal, atol=1e-5)
+  pre = origin + door_mod.PUSH_U * along + (door_mod.FRONT + door_mod.FINGER_R + 0.05) * normal + up
+  way = (
+    np.linalg.norm(behind - plan.approach)
+    + np.linalg.norm(0.09 * normal)
+    + np.linalg.norm(tip + 0.06 * normal - pre)
+  )
+  assert float(plan.to_go) == pytest.approx(way, rel=1e-4)
+  ready = jax.jit(env.push_plan)(
+    door.set_configuration(state, state.data.qpos.at[:3].set(pre)), jnp.asarray(0.4)
+  )
+  assert bool(ready.ready) and float(ready.to_go) == 0.0
+  # The press target: the finger against the face at 1 - 0.16 rad (the largest step), round the hinge.
+  a = 1.0 - door_mod.PRESS_STEP
+  want = (
+    origin
+    + door_mod.PUSH_U * np.array([np.cos(a), -np.sin(a), 0])
+    + (door_mod.FRONT + door_mod.FINGER_R) * np.array([-np.sin(a), -np.cos(a), 0])
+    + up
+  )
+  np.testing.assert_allclose(ready.push, want, atol=1e-5)
+
+  block = sims["block"]
+  env = block.env
+  state = block.configured(BLOCK_PUSH[0])  # the target block at the origin, the hand at x -0.12
+  goal = jnp.asarray([0.15, 0.0, 0.025])
+  far = jax.jit(env.push_plan)(
+    block.set_configuration(state, state.data.qpos.at[:3].set(jnp.asarray([0.1, 0.1, 0.15]))), goal
+  )
+  assert not bool(far.ready)
+  np.testing.assert_allclose(far.approach, [-block_mod.PUSH_BACK, 0.0, block_mod.SAFE_Z], atol=1e-5)
+  assert float(far.to_go) == pytest.approx(
+    np.linalg.norm(np.array([0.1, 0.1, 0.15]) - np.asarray(far.approach))
+    + block_mod.SAFE_Z
+    - block_mod.PUSH_Z,
+    rel=1e-5,
+  )
+  low = jax.jit(env.push_plan)(
+    block.set_configuration(state, state.data.qpos.at[:3].set(jnp.asarray([-0.07, 0.0, 0.02]))),
+    goal,
+  )
+  assert bool(low.ready) and float(low.to_go) == 0.0
+  np.testing.assert_allclose(
+    low.push, [-(block_mod.HALF + block_mod.FINGER_R) + 0.04, 0.0, block_mod.PUSH_Z], atol=1e-5
   )
 
 
