@@ -579,6 +579,57 @@ def kp_run(tiny_dataset, tmp_path_factory):
   return run
 
 
+@pytest.mark.slow
+def test_kpnerf_robot_train_dyn_and_eval_mpc(tiny_dataset, tmp_path):
+  """A kpnerf_robot run plans through eval-mpc --method kpnerf: z is the learned keypoints then
+  the fingertip (3 known numbers that eq. (9) leaves out), the probe runs on the learned ones only,
+  and the reach term takes the fingertip from z's end."""
+  path, _ = tiny_dataset
+  run, dyn, out = tmp_path / "robot", tmp_path / "dyn", tmp_path / "mpc.json"
+  cfg = render_config(
+    "kpnerf_robot",
+    "tiny",
+    steps=10,
+    frames_per_step=2,
+    rays_per_frame=16,
+    log_every=10,
+    ckpt_every=10,
+    warmup=5,
+    field_width=16,
+    field_depth=1,
+    field_pos_freqs=2,
+    field_kp_freqs=1,
+    field_view_freqs=1,
+    field_encoder_features=(8, 8),
+    field_encoder_strides=(1, 2),
+    field_n_samples=8,
+  )
+  render_lib.train_render(cfg, path, run, progress=False)
+  dyn_args = ["--steps", "10", "--horizon", "2", "--batch", "4", "--width", "16", "--quiet"]
+  assert (
+    main(["train-dyn", "--run", str(run), "--data", str(path), "--out", str(dyn), *dyn_args]) == 0
+  )
+  saved = json.loads((dyn / "config.json").read_text())
+  k = cfg.field.num_keypoints
+  assert saved["model"] == "kpnerf_robot" and saved["dim"] == 3 * k + 3
+  ds = load(path, verify=False)
+  method = load_method("kpnerf", str(run), str(dyn), ds)
+  assert method.keypoints and method.robot_dims == 3 and method.dim == 3 * k + 3
+  image = jnp.asarray(ds["fixed_rgb"][0], jnp.float32) / 255.0
+  hand = jnp.asarray(ds["hand_pos"][0], jnp.float32)
+  z = np.asarray(method.encode(method.params, image, hand))
+  np.testing.assert_allclose(z[-3:], np.asarray(hand), atol=1e-6)  # the known state, as given
+  w = mpc_lib.cost_weights(method, method.dim)
+  assert w[-3:].sum() == 0 and w[:-3].sum() == 3 * k
+  args = ["--method", "kpnerf", "--run", str(run), "--dyn", str(dyn), "--data", str(path)]
+  extra = ["--cost-keypoints", "objects", "--reach-weight", "1", "--robot-r2", "0.9999"]
+  assert eval_mpc(*args, *MPC_ARGS, *extra, "--no-gif", "--out", str(out)) == 0
+  res = json.loads(out.read_text())
+  assert res["method"] == "kpnerf" and res["trials"] == 3
+  probe = res["robot_probe"]  # on the k learned keypoints; none of a 10-step run follows it
+  assert len(probe["r2_to_hand"]) == k and probe["object_keypoints"] == list(range(k))
+
+
 def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
   path, meta = tiny_dataset
   saved = json.loads((vae_run / "config.json").read_text())
@@ -638,7 +689,9 @@ def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
   ds = load(path, verify=False)
   enc = load_method("vae", str(vae_run), str(vae_dyn), ds)
   np.testing.assert_allclose(
-    np.asarray(jax.vmap(lambda im: enc.encode(enc.params, im))(jnp.asarray(raw["goal_image"]))),
+    np.asarray(
+      jax.vmap(lambda im: enc.encode(enc.params, im, None))(jnp.asarray(raw["goal_image"]))
+    ),
     raw["z_goal"],
     rtol=1e-4,
     atol=1e-5,

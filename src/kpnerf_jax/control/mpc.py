@@ -50,7 +50,15 @@ import numpy as np
 from flax import struct
 
 from kpnerf_jax._util import padded_chunks, provenance, write_json
-from kpnerf_jax.config import MPCConfig, RenderConfig, cost_name, from_dict, protocol_of, to_dict
+from kpnerf_jax.config import (
+  KEYPOINT_MODELS,
+  MPCConfig,
+  RenderConfig,
+  cost_name,
+  from_dict,
+  protocol_of,
+  to_dict,
+)
 from kpnerf_jax.control.cem import PLANNERS
 from kpnerf_jax.data import store
 from kpnerf_jax.data.rollout import fixed_camera
@@ -131,12 +139,13 @@ def _learned(name, run, dyn, ds) -> Method:
   return Method(
     name,
     params=params,
-    encode=lambda p, im, hand: enc.encode(p["enc"], im),
+    encode=lambda p, im, hand: enc.encode(p["enc"], im, hand),
     predict=lambda p, z, a: rollout(dmodel, p["dyn"], p["norm"], z, a),
     encoder=enc,
     dim=int(saved["dim"]),
     dyn_step=int(saved["selected_step"]),
-    keypoints=enc.kind in ("kpnerf", "kpnerf_nolocal"),
+    robot_dims=enc.robot_dims,
+    keypoints=enc.kind in KEYPOINT_MODELS,
   )
 
 
@@ -320,7 +329,9 @@ def _random_controller(env, method, cfg, observe) -> Controller:
 
 
 METHODS: dict[str, MethodSpec] = {
-  "kpnerf": MethodSpec(_learned, _learned_controller, ("kpnerf", "kpnerf_nolocal"), True),
+  "kpnerf": MethodSpec(
+    _learned, _learned_controller, ("kpnerf", "kpnerf_nolocal", "kpnerf_robot"), True
+  ),
   "nerf": MethodSpec(_learned, _learned_controller, ("nerf", "nerf_lowdim"), True),
   "vae": MethodSpec(_learned, _learned_controller, ("vae",), True),
   "oracle": MethodSpec(_simulated, _oracle_controller),
