@@ -230,3 +230,52 @@ def test_locality_scales_each_keypoints_local_encoding_by_a_gaussian(radius):
   )
   np.testing.assert_allclose(got[:, : xs.shape[1]], xs, atol=1e-5)
   np.testing.assert_allclose(got[:, xs.shape[1] :], enc.reshape(5, -1), atol=1e-5)
+
+
+def test_parts_dense_is_dense_of_the_concatenation():
+  """PartsDense over parts that broadcast (per point, per ray, per scene): nn.Dense's parameters
+  (same names, shapes and initial values) and, to rounding, nn.Dense of the broadcast
+  concatenation (a float64 numpy product); bfloat16 within its rounding."""
+  import flax.linen as nn
+
+  from kpnerf_jax.models.fields import PartsDense
+
+  rng = np.random.default_rng(0)
+  a = rng.normal(size=(4, 6, 5)).astype(np.float32)  # per point
+  b = rng.normal(size=(4, 6, 3)).astype(np.float32)  # per point
+  c = rng.normal(size=(4, 1, 2)).astype(np.float32)  # per ray
+  e = rng.normal(size=(7,)).astype(np.float32)  # per scene
+  parts = [jnp.asarray(p) for p in (a, b, c, e)]
+  cat = np.concatenate([np.broadcast_to(p, (4, 6, p.shape[-1])) for p in (a, b, c, e)], -1)
+  layer = PartsDense(8)
+  params = layer.init(jax.random.PRNGKey(1), *parts)
+  dense_params = nn.Dense(8).init(jax.random.PRNGKey(1), jnp.asarray(cat))
+  jax.tree.map(np.testing.assert_array_equal, params, dense_params)
+  params = jax.tree.map(lambda p: p + 0.1, params)  # a non-zero bias too
+  kernel, bias = (np.asarray(params["params"][k], np.float64) for k in ("kernel", "bias"))
+  want = cat.astype(np.float64) @ kernel + bias
+  got = layer.apply(params, *parts)
+  assert got.shape == (4, 6, 8)
+  np.testing.assert_allclose(np.asarray(got), want, atol=1e-5)
+  got16 = PartsDense(8, dtype=jnp.bfloat16).apply(params, *parts)
+  assert got16.dtype == jnp.bfloat16
+  np.testing.assert_allclose(np.asarray(got16, np.float64), want, atol=0.05 * np.abs(want).max())
+
+
+@pytest.mark.parametrize(
+  "kind,cond_dim", [("kpnerf", None), ("nerf", 128), ("kpnerf_nolocal", None)]
+)
+def test_field_takes_one_direction_per_ray(kind, cond_dim):
+  """x (R, N, 3) with d (R, 1, 3) gives what the field gives per point with d repeated: the
+  view encoding (and the scene's part of the input) multiplied once gives the same numbers."""
+  field, params, *_, cond = _field_and_params(kind, cond_dim=cond_dim)
+  x = jax.random.uniform(jax.random.PRNGKey(5), (5, 7, 3), minval=-1, maxval=1)
+  d = jax.random.normal(jax.random.PRNGKey(6), (5, 1, 3))
+  d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+  sigma, rgb = field.apply(params, x, d, cond)
+  assert sigma.shape == (5, 7) and rgb.shape == (5, 7, 3)
+  flat_s, flat_c = field.apply(
+    params, x.reshape(-1, 3), jnp.broadcast_to(d, x.shape).reshape(-1, 3), cond
+  )
+  np.testing.assert_allclose(np.asarray(sigma).ravel(), np.asarray(flat_s), rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(rgb).reshape(-1, 3), np.asarray(flat_c), atol=1e-6)

@@ -27,6 +27,43 @@ from kpnerf_jax.render.rays import positional_encoding
 LOCAL_MODELS = ("kpnerf", "kpnerf_robot")
 
 
+def field_input_parts(
+  kind: str,
+  x: jax.Array,
+  cond: jax.Array,
+  pos_freqs: int,
+  kp_freqs: int,
+  use_position: bool = True,
+  locality: float = 0.0,
+) -> tuple[list[jax.Array], list[jax.Array]]:
+  """The trunk's input for points x (..., 3) and the scene's condition, in two lists of parts
+  whose concatenation (per-point parts first) is the input: the parts that vary with the point,
+  each (..., D_i), and those that are the same for every point of the scene, each (E_j,)
+  (the nerfs' embedding, kpnerf_nolocal's encoded keypoints), so a layer can multiply them once
+  per scene (`PartsDense`).
+
+  cond: keypoints (k, 3) for kpnerf and kpnerf_nolocal (for kpnerf_robot the learned keypoints
+  and the robot's points, (k + m, 3)), an embedding (E,) for the nerfs. `use_position=False` drops
+  x itself from the local-encoding fields' input. `locality` > 0 scales keypoint i's part of the
+  local encoding by exp(-|x - kp_i|^2 / (2 locality^2)) (scene units), so a keypoint speaks only
+  for points near it.
+  """
+  local_kind = kind in LOCAL_MODELS
+  points = [positional_encoding(x, pos_freqs)] if (use_position or not local_kind) else []
+  if local_kind:
+    local = x[..., None, :] - cond  # (..., k, 3): eq. (6)
+    # Offsets span [-2, 2]; halved, the lowest frequency (period 2) does not alias d with d +- 2.
+    enc = positional_encoding(0.5 * local, kp_freqs)  # (..., k, D)
+    if locality > 0:
+      enc = enc * jnp.exp(-jnp.sum(local**2, axis=-1) / (2 * locality**2))[..., None]
+    return points + [enc.reshape(x.shape[:-1] + (-1,))], []
+  if kind == "kpnerf_nolocal":
+    return points, [positional_encoding(cond, kp_freqs).reshape(-1)]  # eq. (7)
+  if kind in ("nerf", "nerf_lowdim"):
+    return points, [cond]
+  raise ValueError(f"unknown field {kind!r}")
+
+
 def field_inputs(
   kind: str,
   x: jax.Array,
@@ -36,35 +73,60 @@ def field_inputs(
   use_position: bool = True,
   locality: float = 0.0,
 ) -> jax.Array:
-  """The trunk's input for points x (P, 3) and the scene's condition.
+  """The trunk's input (..., D) for points x (..., 3): `field_input_parts` concatenated, the
+  scene's parts broadcast to every point."""
+  points, scene = field_input_parts(kind, x, cond, pos_freqs, kp_freqs, use_position, locality)
+  scene = [jnp.broadcast_to(c, x.shape[:-1] + c.shape) for c in scene]
+  return jnp.concatenate(points + scene, axis=-1)
 
-  cond: keypoints (k, 3) for kpnerf and kpnerf_nolocal (for kpnerf_robot the learned keypoints
-  and the robot's points, (k + m, 3)), an embedding (E,) for the nerfs. `use_position=False` drops
-  x itself from the local-encoding fields' input. `locality` > 0 scales keypoint i's part of the
-  local encoding by exp(-|x - kp_i|^2 / (2 locality^2)) (scene units), so a keypoint speaks only
-  for points near it.
-  """
-  local_kind = kind in LOCAL_MODELS
-  parts = [positional_encoding(x, pos_freqs)] if (use_position or not local_kind) else []
-  if local_kind:
-    local = x[:, None, :] - cond[None, :, :]  # (P, k, 3): eq. (6)
-    # Offsets span [-2, 2]; halved, the lowest frequency (period 2) does not alias d with d +- 2.
-    enc = positional_encoding(0.5 * local, kp_freqs)  # (P, k, D)
-    if locality > 0:
-      enc = enc * jnp.exp(-jnp.sum(local**2, axis=-1) / (2 * locality**2))[..., None]
-    parts.append(enc.reshape(x.shape[0], -1))
-  elif kind == "kpnerf_nolocal":
-    enc = positional_encoding(cond, kp_freqs).reshape(-1)  # eq. (7)
-    parts.append(jnp.broadcast_to(enc, (x.shape[0], enc.shape[0])))
-  elif kind in ("nerf", "nerf_lowdim"):
-    parts.append(jnp.broadcast_to(cond, (x.shape[0], cond.shape[0])))
-  else:
-    raise ValueError(f"unknown field {kind!r}")
-  return jnp.concatenate(parts, axis=-1)
+
+class PartsDense(nn.Module):
+  """nn.Dense of the concatenation of `parts` along their last axis, without broadcasting the
+  parts that hold fewer points: parts (..., D_i) whose leading axes broadcast against each other
+  -> (..., features). Consecutive parts of the full leading shape are concatenated and multiplied
+  together; a smaller part (a scene's embedding (E,), a ray's view encoding (R, 1, D)) is
+  multiplied by its rows of the kernel once, and the sum broadcast. The parameters ('kernel'
+  (sum D_i, features), 'bias') and their initialisation are nn.Dense's over the concatenation,
+  so checkpoints of either load in the other; the result equals it to rounding."""
+
+  features: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, *parts: jax.Array) -> jax.Array:
+    widths = [p.shape[-1] for p in parts]
+    kernel = self.param(
+      "kernel", nn.initializers.lecun_normal(), (sum(widths), self.features), jnp.float32
+    )
+    bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+    kernel = kernel.astype(self.dtype)
+    full = jnp.broadcast_shapes(*(p.shape[:-1] for p in parts))
+    groups, start = [], 0  # (first kernel row, [parts]) runs: full-shape parts run together
+    for p, w in zip(parts, widths):
+      if groups and p.shape[:-1] == full and groups[-1][1][-1].shape[:-1] == full:
+        groups[-1][1].append(p)
+      else:
+        groups.append((start, [p]))
+      start += w
+    small = bias.astype(self.dtype)  # the bias and the smaller parts' products, added first
+    big = []
+    for first, ps in groups:
+      x = ps[0] if len(ps) == 1 else jnp.concatenate([q.astype(self.dtype) for q in ps], -1)
+      y = jnp.dot(x.astype(self.dtype), kernel[first : first + x.shape[-1]])
+      if ps[0].shape[:-1] == full:
+        big.append(y)
+      else:
+        small = small + y
+    out = big[0] if big else jnp.broadcast_to(small, full + (self.features,))
+    for y in big[1:]:
+      out = out + y
+    return out + small if big else out
 
 
 class Field(nn.Module):
-  """(x (P, 3), d (P, 3), cond) -> (sigma (P,), rgb (P, 3))."""
+  """(x (..., 3), d, cond) -> (sigma (...,), rgb (..., 3)). d: unit directions broadcastable
+  against x, per point (..., 3) or per ray (R, 1, 3) for x (R, N, 3): a ray's view encoding is
+  then computed once for its N points."""
 
   kind: str = "kpnerf"
   width: int = 128
@@ -78,33 +140,38 @@ class Field(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, d: jax.Array, cond: jax.Array) -> tuple[jax.Array, jax.Array]:
-    inp = field_inputs(
+    points, scene = field_input_parts(
       self.kind, x, cond, self.pos_freqs, self.kp_freqs, self.use_position, self.locality
     )
+    # One cast of the input to the matmul dtype, shared by the first layer and the skip.
+    points = [p.astype(self.dtype) for p in points]
     dense = lambda n, name: nn.Dense(n, dtype=self.dtype, param_dtype=jnp.float32, name=name)
-    h = inp
+    layer = lambda n, name: PartsDense(n, dtype=self.dtype, name=name)
+    h = None
     for i in range(self.depth):
-      if i == self.depth // 2 and i > 0:
-        h = jnp.concatenate([h, inp.astype(h.dtype)], axis=-1)
-      h = nn.relu(dense(self.width, f"trunk_{i}")(h))
+      if i == 0:
+        h = layer(self.width, "trunk_0")(*points, *scene)
+      elif i == self.depth // 2:  # the skip: the input again beside h
+        h = layer(self.width, f"trunk_{i}")(h, *points, *scene)
+      else:
+        h = dense(self.width, f"trunk_{i}")(h)
+      h = nn.relu(h)
     sigma = jax.nn.softplus(dense(1, "sigma")(h)[..., 0].astype(jnp.float32) - 1.0)
     feat = dense(self.width, "feature")(h)
     view = positional_encoding(d, self.view_freqs).astype(feat.dtype)
-    c = nn.relu(dense(self.width // 2, "view")(jnp.concatenate([feat, view], axis=-1)))
+    c = nn.relu(layer(self.width // 2, "view")(feat, view))
     rgb = jax.nn.sigmoid(dense(3, "rgb")(c).astype(jnp.float32))
     return sigma, rgb
 
-  def trunk_flops(self, num_keypoints: int, embed_dim: int) -> int:
-    """Multiply-adds x 2 of one point through the network (for benchmark reports);
-    `num_keypoints`: the points of the condition (k, or k + m for kpnerf_robot)."""
-    kp_in = num_keypoints * 3 * (2 * self.kp_freqs + 1)
-    pos_in = 3 * (2 * self.pos_freqs + 1)
-    if self.kind in LOCAL_MODELS:
-      d_in = (pos_in if self.use_position else 0) + kp_in
-    elif self.kind == "kpnerf_nolocal":
-      d_in = pos_in + kp_in
-    else:
-      d_in = pos_in + embed_dim
+  def trunk_flops(self, num_keypoints: int, embed_dim: int = 0) -> int:
+    """Multiply-adds x 2 of one point through the network as it runs (for benchmark reports):
+    the parts of the input that are the same for the whole scene (the nerfs' embedding,
+    kpnerf_nolocal's keypoints) and the view direction, multiplied once per scene or ray, are
+    not counted. `num_keypoints`: the points of the condition (k, or k + m for kpnerf_robot);
+    `embed_dim` is not needed any more (kept for callers)."""
+    d_in = point_input_width(
+      self.kind, num_keypoints, self.pos_freqs, self.kp_freqs, self.use_position
+    )
     flops, n_in = 0, d_in
     for i in range(self.depth):
       if i == self.depth // 2 and i > 0:
@@ -112,7 +179,15 @@ class Field(nn.Module):
       flops += n_in * self.width
       n_in = self.width
     flops += self.width * 1 + self.width * self.width
-    flops += (self.width + 3 * (2 * self.view_freqs + 1)) * (self.width // 2) + (
-      self.width // 2
-    ) * 3
+    flops += self.width * (self.width // 2) + (self.width // 2) * 3
     return 2 * flops
+
+
+def point_input_width(
+  kind: str, num_keypoints: int, pos_freqs: int, kp_freqs: int, use_position: bool = True
+) -> int:
+  """Width of the per-point parts of `field_input_parts` (what a layer multiplies per point)."""
+  pos_in = 3 * (2 * pos_freqs + 1)
+  if kind in LOCAL_MODELS:
+    return (pos_in if use_position else 0) + num_keypoints * 3 * (2 * kp_freqs + 1)
+  return pos_in

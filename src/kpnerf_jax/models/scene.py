@@ -94,26 +94,31 @@ class SceneModel(nn.Module):
       out["cond"] = out["embedding"]
     return out
 
-  def _shade(self, cond: jax.Array, rays: Rays, s: jax.Array) -> Composite:
-    R, N = s.shape
-    pts = rays.origins[:, None, :] + s[..., None] * rays.directions[:, None, :]
-    dirs = jnp.broadcast_to(rays.directions[:, None, :], pts.shape)
-    sigma, rgb = self.field(self.normalise(pts).reshape(-1, 3), dirs.reshape(-1, 3), cond)
-    sigma = jnp.where(rays.hit[:, None], sigma.reshape(R, N), 0.0)
-    return composite(sigma, rgb.reshape(R, N, 3), s, rays.far, jnp.asarray(self.background))
+  def _points(self, rays: Rays, s: jax.Array) -> jax.Array:
+    """Normalised points (R, N, 3) at distances s (R, N) along rays (R,)."""
+    return self.normalise(rays.origins[:, None, :] + s[..., None] * rays.directions[:, None, :])
+
+  def _field(self, cond: jax.Array, rays: Rays, s: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The field at distances s (R, N): sigma (R, N), 0 on rays that miss the box, and rgb
+    (R, N, 3); each ray's view direction is encoded once for its N points."""
+    sigma, rgb = self.field(self._points(rays, s), rays.directions[:, None, :], cond)
+    return jnp.where(rays.hit[:, None], sigma, 0.0), rgb
+
+  def _composite(self, sigma: jax.Array, rgb: jax.Array, s: jax.Array, rays: Rays) -> Composite:
+    return composite(sigma, rgb, s, rays.far, jnp.asarray(self.background))
 
   def render(self, cond: jax.Array, rays: Rays, key: jax.Array | None) -> dict[str, Composite]:
     """Rays (R,) of one scene -> {'coarse'[, 'fine']} composites. key None: deterministic."""
     k1, k2 = jax.random.split(key) if key is not None else (None, None)
     s = stratified_samples(k1, rays.near, rays.far, self.cfg.n_samples)
-    out = {"coarse": self._shade(cond, rays, s)}
+    out = {"coarse": self._composite(*self._field(cond, rays, s), s, rays)}
     if self.cfg.n_fine:
       mids = 0.5 * (s[:, 1:] + s[:, :-1])
       bins = jnp.concatenate([rays.near[:, None], mids, rays.far[:, None]], axis=-1)
       s_fine = sample_pdf(k2, bins, out["coarse"].weights, self.cfg.n_fine)
       with jax.named_scope("sort_samples"):
         s_all = jnp.sort(jnp.concatenate([s, s_fine], axis=-1), axis=-1)
-      out["fine"] = self._shade(cond, rays, s_all)
+      out["fine"] = self._composite(*self._field(cond, rays, s_all), s_all, rays)
     return out
 
   def __call__(
