@@ -279,3 +279,110 @@ def test_field_takes_one_direction_per_ray(kind, cond_dim):
   )
   np.testing.assert_allclose(np.asarray(sigma).ravel(), np.asarray(flat_s), rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(np.asarray(rgb).reshape(-1, 3), np.asarray(flat_c), atol=1e-6)
+
+
+def _small_scene(model="kpnerf", **over):
+  cfg = FieldConfig(
+    model=model,
+    width=32,
+    depth=2,
+    pos_freqs=2,
+    kp_freqs=2,
+    view_freqs=1,
+    encoder_features=(8, 8),
+    encoder_strides=(1, 2),
+    n_samples=8,
+    n_fine=12,
+    **over,
+  )
+  sm = SceneModel(cfg)
+  K, c2w = _camera(16)
+  image = jax.random.uniform(jax.random.PRNGKey(0), (16, 16, 3))
+  uv = jax.random.uniform(jax.random.PRNGKey(1), (20, 2), minval=0, maxval=16)
+  rays = make_rays(uv, K, c2w, jnp.asarray(cfg.box_lo), jnp.asarray(cfg.box_hi))
+  robot = jnp.array([0.05, -0.02, 0.1])
+  params = sm.init(jax.random.PRNGKey(2), image, K, c2w, rays, None, robot)
+  return cfg, sm, params, (image, K, c2w, rays, robot)
+
+
+@pytest.mark.parametrize("model", ["kpnerf", "nerf"])
+def test_fine_pass_reuses_the_coarse_points_values(model):
+  """Hierarchical sampling re-derived the long way: the field evaluated again at every point of
+  the fine pass (the stratified ones and the resampled ones, sorted), composited. The render,
+  which evaluates the field only at the resampled points and takes the coarse pass's values at
+  the others, gives the same composites and the same gradients."""
+  from kpnerf_jax.render.rays import sample_pdf, stratified_samples
+  from kpnerf_jax.render.volume import composite
+
+  cfg, sm, params, (image, K, c2w, rays, robot) = _small_scene(model=model)
+  key = jax.random.PRNGKey(3)
+  field = sm.bind(params).field  # the same module, parameters bound
+
+  def long_way(p):
+    cond = sm.apply(p, image, K, c2w, robot, method=SceneModel.encode)["cond"]
+    bg = jnp.asarray(sm.background)
+
+    def shade(s):
+      x = rays.origins[:, None] + s[..., None] * rays.directions[:, None]
+      x = sm.apply(p, x, method=SceneModel.normalise)
+      d = jnp.broadcast_to(rays.directions[:, None], x.shape)
+      sigma, rgb = field.clone(parent=None).apply(
+        {"params": p["params"]["field"]}, x.reshape(-1, 3), d.reshape(-1, 3), cond
+      )
+      sigma = jnp.where(rays.hit[:, None], sigma.reshape(s.shape), 0.0)
+      return composite(sigma, rgb.reshape(s.shape + (3,)), s, rays.far, bg)
+
+    k1, k2 = jax.random.split(key)
+    s = stratified_samples(k1, rays.near, rays.far, cfg.n_samples)
+    coarse = shade(s)
+    mids = 0.5 * (s[:, 1:] + s[:, :-1])
+    bins = jnp.concatenate([rays.near[:, None], mids, rays.far[:, None]], -1)
+    s_fine = sample_pdf(k2, bins, coarse.weights, cfg.n_fine)
+    return {"coarse": coarse, "fine": shade(jnp.sort(jnp.concatenate([s, s_fine], -1), -1))}
+
+  def short_way(p):
+    return sm.apply(p, image, K, c2w, rays, key, robot)
+
+  got, want = jax.jit(short_way)(params), jax.jit(long_way)(params)
+  for name in ("coarse", "fine"):
+    for f in ("rgb", "weights", "depth"):
+      np.testing.assert_allclose(
+        np.asarray(getattr(got[name], f)), np.asarray(getattr(want[name], f)), atol=2e-6
+      )
+  assert float(jnp.max(got["fine"].weights)) > 1e-3  # not a vacuous comparison
+  scalar = lambda fn: lambda p: sum(jnp.sum(o.rgb**2) + jnp.sum(o.depth) for o in fn(p).values())
+  g_got, g_want = (
+    jax.jit(jax.grad(scalar(short_way)))(params),
+    jax.jit(jax.grad(scalar(long_way)))(params),
+  )
+  flat_got, flat_want = jax.tree.leaves(g_got), jax.tree.leaves(g_want)
+  for a, b in zip(flat_got, flat_want):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def _rows_into(jaxpr, rhs_shape) -> int:
+  """Rows (points) multiplied by a (K, N) = rhs_shape matrix in a jaxpr, nested ones included."""
+  total = 0
+  for eqn in jaxpr.eqns:
+    if eqn.primitive.name == "dot_general" and tuple(eqn.invars[1].aval.shape) == rhs_shape:
+      total += int(np.prod(eqn.invars[0].aval.shape[:-1]))
+    for v in eqn.params.values():
+      for sub in v if isinstance(v, (list, tuple)) else [v]:
+        inner = getattr(sub, "jaxpr", sub)
+        if hasattr(inner, "eqns"):
+          total += _rows_into(inner, rhs_shape)
+  return total
+
+
+def test_the_field_evaluates_the_configured_points():
+  """Counted in the traced program, by the rows that meet the field's density head (32 -> 1):
+  n_samples + n_fine = 20 points a ray, not the 8 + (8 + 12) of evaluating the coarse points
+  again in the fine pass (`points_per_ray`)."""
+  from kpnerf_jax.models.scene import points_per_ray
+
+  cfg, sm, params, (image, K, c2w, rays, robot) = _small_scene()
+  jaxpr = jax.make_jaxpr(lambda p: sm.apply(p, image, K, c2w, rays, jax.random.PRNGKey(3), robot))(
+    params
+  ).jaxpr
+  assert _rows_into(jaxpr, (32, 1)) == 20 * 20
+  assert points_per_ray(cfg) == {"field": 20}

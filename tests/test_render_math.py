@@ -655,3 +655,15 @@ def test_sample_pdf_has_no_gradient(use_key):
   g_bins, g_w = jax.jit(jax.grad(f, argnums=(0, 1)))(jnp.asarray(bins), jnp.asarray(weights))
   np.testing.assert_array_equal(g_w, 0.0)
   np.testing.assert_array_equal(g_bins, 0.0)
+
+
+def test_sort_samples_permutes_values_with_their_distances():
+  rng = np.random.default_rng(17)
+  s = rng.uniform(0, 1, (3, 4, 9)).astype(np.float32)
+  sigma = rng.uniform(0, 5, (3, 4, 9)).astype(np.float32)
+  rgb = rng.uniform(0, 1, (3, 4, 9, 3)).astype(np.float32)
+  got_s, got_sigma, got_rgb = jax.jit(rays_lib.sort_samples)(s, sigma, rgb)
+  order = np.argsort(s, axis=-1)
+  np.testing.assert_array_equal(got_s, np.take_along_axis(s, order, -1))
+  np.testing.assert_array_equal(got_sigma, np.take_along_axis(sigma, order, -1))
+  np.testing.assert_array_equal(got_rgb, np.take_along_axis(rgb, order[..., None], -2))

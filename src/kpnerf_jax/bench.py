@@ -323,7 +323,7 @@ def bench_render(
 
   from kpnerf_jax.config import render_config
   from kpnerf_jax.models.fields import Field
-  from kpnerf_jax.models.scene import SceneModel, condition_points
+  from kpnerf_jax.models.scene import SceneModel, condition_points, points_per_ray
   from kpnerf_jax.train import render as tr
 
   size = size or (128 if preset == "paper" else 32)
@@ -347,7 +347,7 @@ def bench_render(
       sec = _seconds_per_step(tr.make_train_step(model, cfg, tx, mesh), state, data, steps, repeats)
       rays = cfg.frames_per_step * cfg.rays_per_frame
       f = cfg.field
-      points = rays * (f.n_samples + (f.n_samples + f.n_fine if f.n_fine else 0))
+      points = rays * points_per_ray(f)["field"]
       dim = f.embed_dim if name == "nerf" else f.lowdim_embed
       per_point = Field(
         kind=name,
@@ -487,7 +487,7 @@ def bench_profile(
 
   from kpnerf_jax.config import render_config
   from kpnerf_jax.models.fields import Field
-  from kpnerf_jax.models.scene import SceneModel, condition_points
+  from kpnerf_jax.models.scene import SceneModel, condition_points, points_per_ray
   from kpnerf_jax.train import render as tr
 
   size = 128 if preset == "paper" else 32
@@ -520,11 +520,7 @@ def bench_profile(
     with gzip.open(tmp / "hlo.txt.gz", "wt") as f:
       f.write(hlo)
   f = cfg.field
-  points = (
-    cfg.frames_per_step
-    * cfg.rays_per_frame
-    * (f.n_samples + (f.n_samples + f.n_fine if f.n_fine else 0))
-  )
+  points = cfg.frames_per_step * cfg.rays_per_frame * points_per_ray(f)["field"]
   dim = f.embed_dim if model == "nerf" else f.lowdim_embed
   per_point = Field(
     kind=model,

@@ -20,7 +20,7 @@ import numpy as np
 from kpnerf_jax.config import KEYPOINT_MODELS, ROBOT_MODELS, FieldConfig
 from kpnerf_jax.models.encoder import GlobalEncoder, KeypointEncoder
 from kpnerf_jax.models.fields import Field
-from kpnerf_jax.render.rays import Rays, sample_pdf, stratified_samples
+from kpnerf_jax.render.rays import Rays, sample_pdf, sort_samples, stratified_samples
 from kpnerf_jax.render.volume import Composite, composite
 
 
@@ -36,6 +36,13 @@ def condition_points(cfg: FieldConfig) -> int:
   if cfg.model not in KEYPOINT_MODELS:
     return 0
   return cfg.num_keypoints + (len(cfg.robot_offsets) if cfg.model in ROBOT_MODELS else 0)
+
+
+def points_per_ray(cfg: FieldConfig) -> dict[str, int]:
+  """How many points of a ray the field evaluates in training: {'field': ...}. The n_samples
+  coarse points and the n_fine resampled ones (the fine pass reuses the coarse pass's values
+  at the coarse points)."""
+  return {"field": cfg.n_samples + cfg.n_fine}
 
 
 class SceneModel(nn.Module):
@@ -111,14 +118,22 @@ class SceneModel(nn.Module):
     """Rays (R,) of one scene -> {'coarse'[, 'fine']} composites. key None: deterministic."""
     k1, k2 = jax.random.split(key) if key is not None else (None, None)
     s = stratified_samples(k1, rays.near, rays.far, self.cfg.n_samples)
-    out = {"coarse": self._composite(*self._field(cond, rays, s), s, rays)}
+    sigma, rgb = self._field(cond, rays, s)
+    out = {"coarse": self._composite(sigma, rgb, s, rays)}
     if self.cfg.n_fine:
       mids = 0.5 * (s[:, 1:] + s[:, :-1])
       bins = jnp.concatenate([rays.near[:, None], mids, rays.far[:, None]], axis=-1)
       s_fine = sample_pdf(k2, bins, out["coarse"].weights, self.cfg.n_fine)
-      with jax.named_scope("sort_samples"):
-        s_all = jnp.sort(jnp.concatenate([s, s_fine], axis=-1), axis=-1)
-      out["fine"] = self._composite(*self._field(cond, rays, s_all), s_all, rays)
+      # The fine pass composites the coarse points and the new ones. One field serves both
+      # passes, so at the coarse points it takes the coarse pass's values: only the n_fine new
+      # points are evaluated (the same numbers as evaluating all n_samples + n_fine again).
+      sigma_f, rgb_f = self._field(cond, rays, s_fine)
+      s_all, sigma_all, rgb_all = sort_samples(
+        jnp.concatenate([s, s_fine], axis=-1),
+        jnp.concatenate([sigma, sigma_f], axis=-1),
+        jnp.concatenate([rgb, rgb_f], axis=-2),
+      )
+      out["fine"] = self._composite(sigma_all, rgb_all, s_all, rays)
     return out
 
   def __call__(

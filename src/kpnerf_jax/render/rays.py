@@ -103,3 +103,15 @@ def sample_pdf(key: jax.Array | None, bins: jax.Array, weights: jax.Array, n: in
   b1 = jnp.take_along_axis(bins, above, -1)
   t = jnp.clip(jnp.where(c1 - c0 > 1e-9, (u - c0) / (c1 - c0), 0.0), 0.0, 1.0)
   return jax.lax.stop_gradient(b0 + t * (b1 - b0))
+
+
+@jax.named_scope("sort_samples")
+def sort_samples(s: jax.Array, *values: jax.Array) -> tuple[jax.Array, ...]:
+  """Distances s (..., N) sorted along the ray, and each of `values` (..., N, ...) (the field's
+  density and colour at them) in the same order: (s sorted, *values permuted)."""
+  order = jnp.argsort(s, axis=-1)
+  out = [jnp.take_along_axis(s, order, axis=-1)]
+  for v in values:
+    idx = order.reshape(order.shape + (1,) * (v.ndim - s.ndim))
+    out.append(jnp.take_along_axis(v, idx, axis=s.ndim - 1))
+  return tuple(out)
