@@ -657,6 +657,30 @@ def test_sample_pdf_has_no_gradient(use_key):
   np.testing.assert_array_equal(g_bins, 0.0)
 
 
+def _ref_sample_pdf(u, bins, weights):
+  """NeRF's inverse-cdf sampling at given u, one ray at a time in float64 (np.searchsorted)."""
+  w = weights.astype(np.float64) + 1e-5
+  cdf = np.concatenate([[0.0], np.minimum(1.0, np.cumsum(w / w.sum()))])
+  out = []
+  for v in u:
+    i = np.searchsorted(cdf, v, side="right")
+    lo, hi = max(i - 1, 0), min(i, len(cdf) - 1)
+    t = (v - cdf[lo]) / (cdf[hi] - cdf[lo]) if cdf[hi] - cdf[lo] > 1e-9 else 0.0
+    out.append(bins[lo] + np.clip(t, 0.0, 1.0) * (bins[hi] - bins[lo]))
+  return np.array(out)
+
+
+def test_sample_pdf_matches_a_numpy_inverse_cdf():
+  """The counting search (entries of the cdf <= u) lands in np.searchsorted's interval: the same
+  samples as a float64 inverse cdf, with the evenly spaced u of key=None."""
+  rng = np.random.default_rng(16)
+  bins, weights = _random_bins_and_weights(rng, (5,), 20)
+  got = np.asarray(sample_pdf(None, jnp.asarray(bins), jnp.asarray(weights), 33))
+  u = np.linspace(0.0, 1.0, 35)[1:-1]
+  want = np.stack([_ref_sample_pdf(u, b, w) for b, w in zip(bins, weights)])
+  np.testing.assert_allclose(got, want, atol=2e-5)
+
+
 def test_sort_samples_permutes_values_with_their_distances():
   rng = np.random.default_rng(17)
   s = rng.uniform(0, 1, (3, 4, 9)).astype(np.float32)

@@ -92,9 +92,9 @@ def sample_pdf(key: jax.Array | None, bins: jax.Array, weights: jax.Array, n: in
     u = jnp.broadcast_to(jnp.linspace(0.0, 1.0, n + 2)[1:-1], shape)
   else:
     u = jax.random.uniform(key, shape)
-  idx = jax.vmap(lambda c, v: jnp.searchsorted(c, v, side="right"), in_axes=(0, 0))(
-    cdf.reshape(-1, cdf.shape[-1]), u.reshape(-1, n)
-  ).reshape(shape)
+  # searchsorted(cdf, u, side="right") as a count of the cdf's entries <= u: one fused compare
+  # and sum over the B + 1 entries, where a binary search is a loop of gathers.
+  idx = jnp.sum(cdf[..., None, :] <= u[..., None], axis=-1)
   below = jnp.clip(idx - 1, 0, cdf.shape[-1] - 1)
   above = jnp.clip(idx, 0, cdf.shape[-1] - 1)
   c0 = jnp.take_along_axis(cdf, below, -1)
