@@ -386,3 +386,23 @@ def test_the_field_evaluates_the_configured_points():
   ).jaxpr
   assert _rows_into(jaxpr, (32, 1)) == 20 * 20
   assert points_per_ray(cfg) == {"field": 20}
+
+
+def test_bf16_encoder_keypoints_within_a_pixel_of_float32():
+  """`encoder_bf16` (set by --bf16): the backbone's convolutions in bfloat16, the heads and the
+  spatial softmax in float32. Same parameters, same image: keypoints within 0.05 px and 1 mm of
+  depth of the float32 encoder's (the stated tolerance), and different (the flag acts)."""
+  K, c2w = _camera(32)
+  image = jax.random.uniform(jax.random.PRNGKey(0), (32, 32, 3))
+  enc32 = KeypointEncoder(num_keypoints=6, features=(16, 16, 32), strides=(1, 2, 1))
+  enc16 = enc32.clone(dtype=jnp.bfloat16)
+  params = enc32.init(jax.random.PRNGKey(1), image, K, c2w)
+  # A depth head that is not zero (its initial value), so depth differences can show.
+  params = jax.tree_util.tree_map_with_path(
+    lambda path, p: p + 0.05 if "depth" in jax.tree_util.keystr(path) else p, params
+  )
+  a, b = enc32.apply(params, image, K, c2w), enc16.apply(params, image, K, c2w)
+  du = np.abs(np.asarray(a["uv"]) - np.asarray(b["uv"])).max()
+  dz = np.abs(np.asarray(a["depth"]) - np.asarray(b["depth"])).max()
+  assert 0 < du < 0.05 and dz < 1e-3, (du, dz)
+  assert b["keypoints"].dtype == jnp.float32

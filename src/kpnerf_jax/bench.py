@@ -272,7 +272,14 @@ def bench_scaling(
       frames = base.frames_per_step * n if mode == "weak" else base.frames_per_step
       if frames % n:
         continue
-      cfg = render_config(model, preset, steps=10**6, frames_per_step=frames, field_bf16=bf16)
+      cfg = render_config(
+        model,
+        preset,
+        steps=10**6,
+        frames_per_step=frames,
+        field_bf16=bf16,
+        field_encoder_bf16=bf16,
+      )
       mesh = Mesh(np.array(jax.devices()[:n]), ("data",))
       sm = SceneModel(cfg.field)
       tx = tr.make_optimizer(cfg)
@@ -340,7 +347,8 @@ def bench_render(
     results.setdefault("matmul_flops_per_s", {})[dtype] = rate
     log(f"matmul {dtype}: {rate / 1e12:.2f} TFLOP/s measured")
     for name in models:
-      cfg = render_config(name, preset, steps=10**6, field_bf16=(dtype == "bfloat16"))
+      bf16 = dtype == "bfloat16"  # as --bf16: the field's matmuls, the encoder's convolutions
+      cfg = render_config(name, preset, steps=10**6, field_bf16=bf16, field_encoder_bf16=bf16)
       model = SceneModel(cfg.field)
       tx = tr.make_optimizer(cfg)
       state = tr.initial_state(model, cfg, tx, size, data.K_fixed, data.c2w_fixed)
@@ -493,7 +501,7 @@ def bench_profile(
   size = 128 if preset == "paper" else 32
   data = _synthetic_render_data(size)
   mesh = Mesh(np.array(jax.devices()), ("data",))
-  cfg = render_config(model, preset, steps=10**6, field_bf16=bf16)
+  cfg = render_config(model, preset, steps=10**6, field_bf16=bf16, field_encoder_bf16=bf16)
   sm = SceneModel(cfg.field)
   tx = tr.make_optimizer(cfg)
   state = tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed)

@@ -73,7 +73,11 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     help=f"{prefix}weight of the loss pulling the moving camera's keypoints onto the fixed "
     "camera's (Chen et al. 2021; default 0: off)",
   )
-  p.add_argument("--bf16", action="store_true", help=f"{prefix}bfloat16 matmuls in the fields")
+  p.add_argument(
+    "--bf16",
+    action="store_true",
+    help=f"{prefix}bfloat16 matmuls in the fields and convolutions in the encoder",
+  )
   if seed:
     p.add_argument(
       "--seed", type=int, help=f"{prefix}training seed of every model (default: the preset's)"
@@ -98,7 +102,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
   )
   over = {k: v for k, v in over.items() if v is not None}
   if args.bf16:
-    over["field_bf16"] = True
+    over["field_bf16"] = over["field_encoder_bf16"] = True
   return over
 
 
@@ -769,7 +773,9 @@ def build_parser() -> argparse.ArgumentParser:
     "--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts"
   )
   b.add_argument(
-    "--bf16", action="store_true", help="scaling, profile: bfloat16 matmuls in the field"
+    "--bf16",
+    action="store_true",
+    help="scaling, profile: bfloat16 matmuls in the field and convolutions in the encoder",
   )
   b.add_argument("--preset", default="tiny", help="render: the train-render preset to time")
   b.add_argument("--models", nargs="+", default=["kpnerf", "nerf"], help="render: fields to time")

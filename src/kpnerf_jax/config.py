@@ -257,6 +257,7 @@ class FieldConfig:
   n_samples: int = 32
   n_fine: int = 0  # hierarchical samples (0: none)
   bf16: bool = False  # bfloat16 matmuls in the field
+  encoder_bf16: bool = False  # bfloat16 convolutions in the encoder (`--bf16` sets both)
   # Scene box (world metres) that bounds the rays and maps to [-1, 1]^3.
   box_lo: tuple[float, float, float] = (-0.5, -0.5, -0.02)
   box_hi: tuple[float, float, float] = (0.5, 0.5, 1.0)

@@ -8,7 +8,7 @@ D_i under H_i; unprojection through the fixed camera gives k 3-D keypoints in wo
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -58,16 +58,18 @@ def heatmap_spread(heat: jax.Array) -> jax.Array:
 
 
 class Backbone(nn.Module):
-  """Conv-ReLU stack; `strides` set the output resolution."""
+  """Conv-ReLU stack; `strides` set the output resolution; `dtype` the convolutions' (float32
+  parameters either way)."""
 
   features: Sequence[int] = (32, 32, 64, 64)
   strides: Sequence[int] = (1, 2, 1, 1)
+  dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, image: jax.Array) -> jax.Array:
     x = image
     for f, s in zip(self.features, self.strides):
-      x = nn.relu(nn.Conv(f, (3, 3), strides=(s, s), padding="SAME")(x))
+      x = nn.relu(nn.Conv(f, (3, 3), strides=(s, s), padding="SAME", dtype=self.dtype)(x))
     return x
 
 
@@ -81,11 +83,13 @@ class KeypointEncoder(nn.Module):
   temperature: float = 1.0
   depth_center: float = 0.7  # metres: the fixed camera's distance to the workspace centre
   depth_scale: float = 0.2  # metres per unit of the depth head (linear, unbounded)
+  dtype: Any = jnp.float32  # the backbone's convolutions; the heads and the softmax stay float32
 
   @nn.compact
   def __call__(self, image: jax.Array, K: jax.Array, c2w: jax.Array) -> dict[str, jax.Array]:
     H, W = image.shape[-3], image.shape[-2]
-    feat = Backbone(self.features, self.strides)(image * 2.0 - 1.0)
+    feat = Backbone(self.features, self.strides, self.dtype)(image * 2.0 - 1.0)
+    feat = feat.astype(jnp.float32)
     logits = nn.Conv(self.num_keypoints, (1, 1), name="heat")(feat)
     depth_map = nn.Conv(
       self.num_keypoints, (1, 1), name="depth", kernel_init=nn.initializers.zeros
@@ -113,12 +117,13 @@ class GlobalEncoder(nn.Module):
   dim: int = 128
   features: Sequence[int] = (32, 32, 64, 64)
   strides: Sequence[int] = (1, 2, 1, 1)
+  dtype: Any = jnp.float32  # the convolutions'; the linear layer stays float32
 
   @nn.compact
   def __call__(
     self, image: jax.Array, K: jax.Array | None = None, c2w: jax.Array | None = None
   ) -> dict[str, jax.Array]:
-    feat = Backbone(self.features, self.strides)(image * 2.0 - 1.0)
-    feat = nn.relu(nn.Conv(self.features[-1], (3, 3), strides=(2, 2))(feat))
-    flat = feat.reshape(feat.shape[:-3] + (-1,))
+    feat = Backbone(self.features, self.strides, self.dtype)(image * 2.0 - 1.0)
+    feat = nn.relu(nn.Conv(self.features[-1], (3, 3), strides=(2, 2), dtype=self.dtype)(feat))
+    flat = feat.reshape(feat.shape[:-3] + (-1,)).astype(jnp.float32)
     return {"embedding": nn.Dense(self.dim)(flat)}

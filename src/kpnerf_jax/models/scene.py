@@ -60,10 +60,16 @@ class SceneModel(nn.Module):
         temperature=c.softmax_temperature,
         depth_center=self.depth_center,
         depth_scale=c.depth_scale,
+        dtype=jnp.bfloat16 if c.encoder_bf16 else jnp.float32,
       )
     else:
       dim = c.embed_dim if c.model == "nerf" else c.lowdim_embed
-      self.encoder = GlobalEncoder(dim=dim, features=c.encoder_features, strides=c.encoder_strides)
+      self.encoder = GlobalEncoder(
+        dim=dim,
+        features=c.encoder_features,
+        strides=c.encoder_strides,
+        dtype=jnp.bfloat16 if c.encoder_bf16 else jnp.float32,
+      )
     self.field = Field(
       kind=c.model,
       width=c.width,
