@@ -281,7 +281,7 @@ def test_field_takes_one_direction_per_ray(kind, cond_dim):
   np.testing.assert_allclose(np.asarray(rgb).reshape(-1, 3), np.asarray(flat_c), atol=1e-6)
 
 
-def _small_scene(model="kpnerf", **over):
+def _small_scene(sampler="hierarchical", model="kpnerf", **over):
   cfg = FieldConfig(
     model=model,
     width=32,
@@ -293,6 +293,9 @@ def _small_scene(model="kpnerf", **over):
     encoder_strides=(1, 2),
     n_samples=8,
     n_fine=12,
+    sampler=sampler,
+    proposal_width=16,
+    proposal_depth=2,
     **over,
   )
   sm = SceneModel(cfg)
@@ -374,18 +377,54 @@ def _rows_into(jaxpr, rhs_shape) -> int:
   return total
 
 
-def test_the_field_evaluates_the_configured_points():
-  """Counted in the traced program, by the rows that meet the field's density head (32 -> 1):
-  n_samples + n_fine = 20 points a ray, not the 8 + (8 + 12) of evaluating the coarse points
-  again in the fine pass (`points_per_ray`)."""
+@pytest.mark.parametrize("sampler", ["hierarchical", "proposal"])
+def test_the_field_and_the_proposal_evaluate_the_configured_points(sampler):
+  """Counted in the traced program, by the rows that meet the density heads (field: 32 -> 1,
+  proposal: 16 -> 1): hierarchical, the field at n_samples + n_fine = 20 points a ray and no
+  proposal; proposal, the field at n_fine = 12 points a ray and the proposal MLP at the
+  n_samples = 8 stratified ones (`points_per_ray`)."""
   from kpnerf_jax.models.scene import points_per_ray
 
-  cfg, sm, params, (image, K, c2w, rays, robot) = _small_scene()
+  cfg, sm, params, (image, K, c2w, rays, robot) = _small_scene(sampler)
   jaxpr = jax.make_jaxpr(lambda p: sm.apply(p, image, K, c2w, rays, jax.random.PRNGKey(3), robot))(
     params
   ).jaxpr
-  assert _rows_into(jaxpr, (32, 1)) == 20 * 20
-  assert points_per_ray(cfg) == {"field": 20}
+  want = {"hierarchical": (20, 0), "proposal": (12, 8)}[sampler]
+  assert (_rows_into(jaxpr, (32, 1)) // 20, _rows_into(jaxpr, (16, 1)) // 20) == want
+  assert (_rows_into(jaxpr, (32, 1)), _rows_into(jaxpr, (16, 1))) == (20 * want[0], 20 * want[1])
+  assert points_per_ray(cfg) == {"field": want[0], "proposal": want[1]}
+
+
+@pytest.mark.parametrize("model", ["kpnerf", "nerf", "kpnerf_robot"])
+def test_proposal_sampler_gradients_stay_apart(model):
+  """The proposal sampler: finite composites and gradients; the photometric loss (eq. 5) of the
+  fine composite trains the encoder and the field and never the proposal MLP (its samples are
+  stop-gradient'ed); the interlevel loss trains the proposal MLP alone (the field's weights and
+  the condition are held fixed)."""
+  cfg, sm, params, (image, K, c2w, rays, robot) = _small_scene("proposal", model=model)
+  assert set(params["params"]) == {"encoder", "field", "proposal"}
+  out = sm.apply(params, image, K, c2w, rays, jax.random.PRNGKey(3), robot)
+  assert set(out) == {"fine", "interlevel"} and out["interlevel"].shape == (20,)
+  assert out["fine"].rgb.shape == (20, 3) and np.all(np.isfinite(np.asarray(out["fine"].rgb)))
+  assert np.all(np.asarray(out["interlevel"]) >= 0)
+
+  def parts(p):
+    o = sm.apply(p, image, K, c2w, rays, jax.random.PRNGKey(3), robot)
+    return jnp.mean(o["fine"].rgb ** 2), jnp.mean(o["interlevel"])
+
+  g_photo = jax.grad(lambda p: parts(p)[0])(params)["params"]
+  g_inter = jax.grad(lambda p: parts(p)[1])(params)["params"]
+  biggest = lambda t: max(float(jnp.abs(g).max()) for g in jax.tree.leaves(t))
+  for g in (g_photo, g_inter):
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g))
+  assert biggest(g_photo["field"]) > 0 and biggest(g_photo["encoder"]) > 0
+  assert biggest(g_photo["proposal"]) == 0
+  assert biggest(g_inter["proposal"]) > 0
+  assert biggest(g_inter["field"]) == 0 and biggest(g_inter["encoder"]) == 0
+  # Deterministic without a key, and the evaluation render is the fine composite.
+  a = sm.apply(params, image, K, c2w, rays, None, robot)["fine"].rgb
+  b = sm.apply(params, image, K, c2w, rays, None, robot)["fine"].rgb
+  np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_bf16_encoder_keypoints_within_a_pixel_of_float32():

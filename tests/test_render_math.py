@@ -691,3 +691,77 @@ def test_sort_samples_permutes_values_with_their_distances():
   np.testing.assert_array_equal(got_s, np.take_along_axis(s, order, -1))
   np.testing.assert_array_equal(got_sigma, np.take_along_axis(sigma, order, -1))
   np.testing.assert_array_equal(got_rgb, np.take_along_axis(rgb, order[..., None], -2))
+
+
+# ----------------------------------------------------------------------------- interlevel loss
+# mip-NeRF 360 (Barron et al., CVPR 2022): bound(t_hat, w_hat, T) = sum of w_hat_j over the
+# proposal intervals that overlap T (eq. 12); L_prop = sum_i max(0, w_i - bound_i)^2 / w_i (13).
+
+
+def _ref_bound(t, t_hat, w_hat):
+  """Eq. (12), interval by interval: [a, b) and [c, d) overlap when c < b and d > a."""
+  out = np.zeros(len(t) - 1)
+  for i in range(len(t) - 1):
+    for j in range(len(t_hat) - 1):
+      if t_hat[j] < t[i + 1] and t_hat[j + 1] > t[i]:
+        out[i] += w_hat[j]
+  return out
+
+
+def _ref_interlevel(t, w, t_hat, w_hat, eps=1.2e-7):
+  b = _ref_bound(t, t_hat, w_hat)
+  return sum(max(0.0, w[i] - b[i]) ** 2 / (w[i] + eps) for i in range(len(w)))
+
+
+def _random_histograms(rng, rays, n, m):
+  t = np.sort(rng.uniform(1.0, 3.0, (rays, n + 1)), -1)
+  t_hat = np.sort(rng.uniform(0.8, 3.2, (rays, m + 1)), -1)
+  w = rng.dirichlet(np.ones(n), rays) * rng.uniform(0.2, 1.0, (rays, 1))
+  w_hat = rng.dirichlet(np.ones(m) * 0.3, rays)
+  return [a.astype(np.float32) for a in (t, w, t_hat, w_hat)]
+
+
+@pytest.mark.parametrize("n,m", [(7, 5), (16, 16), (3, 24)])
+def test_interval_bound_and_interlevel_loss_match_numpy_loops(n, m):
+  rng = np.random.default_rng(n * 100 + m)
+  t, w, t_hat, w_hat = _random_histograms(rng, 6, n, m)
+  bound = np.asarray(jax.jit(volume_lib.interval_bound)(t, t_hat, w_hat))
+  want = np.stack([_ref_bound(*a) for a in zip(t, t_hat, w_hat)])
+  np.testing.assert_allclose(bound, want, atol=1e-6)
+  loss = np.asarray(jax.jit(volume_lib.interlevel_loss)(t, w, t_hat, w_hat))
+  assert loss.shape == (6,)
+  np.testing.assert_allclose(
+    loss, [_ref_interlevel(*a) for a in zip(t, w, t_hat, w_hat)], rtol=1e-4
+  )
+
+
+def test_interlevel_loss_is_zero_when_the_proposal_bounds_the_field_and_positive_otherwise():
+  """A proposal histogram on a subset of the field's edges holding the sum of the field's
+  weights inside each of its intervals (or more) bounds every interval: loss 0. Shrink one
+  proposal weight to a tenth and the largest of the four field weights under it (at least a
+  quarter of their sum) is no longer bounded: the loss is positive, and its gradient raises
+  that weight only (the field's side is held fixed)."""
+  rng = np.random.default_rng(3)
+  n, rays = 24, 4
+  t = np.sort(rng.uniform(1.0, 3.0, (rays, n + 1)), -1).astype(np.float32)
+  w = (rng.dirichlet(np.ones(n), rays) * 0.9).astype(np.float32)
+  keep = np.arange(0, n + 1, 4)  # every 4th edge: 6 proposal intervals of 4 field intervals
+  t_hat = t[:, keep]
+  w_hat = w.reshape(rays, 6, 4).sum(-1)
+  for extra in (0.0, 0.05):
+    loss = np.asarray(volume_lib.interlevel_loss(t, w, t_hat, w_hat + extra))
+    np.testing.assert_allclose(loss, 0.0, atol=1e-9)
+  short = w_hat.copy()
+  short[:, 2] *= 0.1
+  loss = np.asarray(volume_lib.interlevel_loss(t, w, t_hat, short))
+  assert np.all(loss > 1e-4)
+  np.testing.assert_allclose(
+    loss, [_ref_interlevel(*a) for a in zip(t, w, t_hat, short)], rtol=1e-4
+  )
+  g_t, g_w, g_th, g_wh = jax.grad(
+    lambda *a: jnp.sum(volume_lib.interlevel_loss(*a)), argnums=(0, 1, 2, 3)
+  )(*(jnp.asarray(a) for a in (t, w, t_hat, short)))
+  for g in (g_t, g_w, g_th):
+    np.testing.assert_array_equal(g, 0.0)
+  g_wh = np.asarray(g_wh)
+  assert np.all(g_wh[:, 2] < 0) and np.all(g_wh[:, [0, 1, 3, 4, 5]] == 0)

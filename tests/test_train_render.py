@@ -475,3 +475,98 @@ def test_temporal_and_multiview_losses_add_their_weight_times_their_value(tiny_d
     loss, stats = train_lib.make_loss(model, cfg)(*args)
     assert float(stats[stat]) > 0
     np.testing.assert_allclose(float(loss - base), 0.5 * float(stats[stat]), rtol=1e-4, atol=1e-7)
+
+
+PROPOSAL = dict(field_sampler="proposal", field_n_fine=12, field_proposal_width=16)
+
+
+def test_proposal_sampler_trains_and_resumes(tiny_dataset, tmp_path):
+  """train-render with the proposal sampler on the tiny dataset: the photometric error falls
+  (as hierarchical sampling's does in test_tiny_training_lowers_the_loss), the interlevel loss
+  is logged and finite, and a run stopped at step 20 and resumed repeats the uninterrupted one."""
+  path, _ = tiny_dataset
+  cfg = small(steps=100, **PROPOSAL)
+  train_lib.train_render(cfg, path, tmp_path / "straight", progress=False)
+  rows = ckpt.read_metrics(tmp_path / "straight")
+  first, last = rows[0]["train/mse"], rows[-1]["train/mse"]
+  assert last < 0.6 * first, (first, last)
+  assert all(np.isfinite(r["train/interlevel"]) and r["train/interlevel"] >= 0 for r in rows)
+  assert "train/mse_coarse" not in rows[0]  # no coarse composite: the proposal has no colour
+  train_lib.train_render(cfg, path, tmp_path / "killed", progress=False, stop_after=20)
+  train_lib.train_render(cfg, path, tmp_path / "killed", resume=True, progress=False)
+  again = ckpt.read_metrics(tmp_path / "killed")
+  assert [r["step"] for r in again] == [r["step"] for r in rows]
+  np.testing.assert_allclose(
+    [r["train/loss"] for r in again], [r["train/loss"] for r in rows], rtol=1e-6
+  )
+
+
+def test_proposal_gradients_never_scale_the_scene_update():
+  """The proposal MLP has its own Adam and its own clipping: with huge proposal gradients the
+  encoder's and the field's updates are exactly those of the same gradients without a proposal
+  (one global clip would have shrunk them), and the proposal's update is Adam's, about lr."""
+  import jax
+
+  rng = np.random.default_rng(0)
+  tree = lambda scale, *names: {
+    "params": {
+      n: {"kernel": jnp.asarray(scale * rng.normal(size=(3, 4)), jnp.float32)} for n in names
+    }
+  }
+  params = tree(1.0, "encoder", "field", "proposal")
+  grads = tree(0.3, "encoder", "field")
+  grads["params"]["proposal"] = {"kernel": jnp.full((3, 4), 1e3, jnp.float32)}
+  plain = {"params": {k: params["params"][k] for k in ("encoder", "field")}}
+  tx, tx0 = train_lib.make_optimizer(small(**PROPOSAL)), train_lib.make_optimizer(small())
+  grads0 = {"params": {k: grads["params"][k] for k in ("encoder", "field")}}
+  state, state0 = tx.init(params), tx0.init(plain)
+  for _ in range(3):
+    u, state = tx.update(grads, state, params)
+    u0, state0 = tx0.update(grads0, state0, plain)
+  for k in ("encoder", "field"):
+    np.testing.assert_array_equal(u["params"][k]["kernel"], u0["params"][k]["kernel"])
+  step = np.abs(np.asarray(u["params"]["proposal"]["kernel"]))
+  lr = float(optax_lr(small(**PROPOSAL), 3))
+  np.testing.assert_allclose(step, lr, rtol=1e-3)
+  assert jax.tree.structure(u) == jax.tree.structure(params)
+
+
+def optax_lr(cfg, step):
+  import optax
+
+  return optax.warmup_cosine_decay_schedule(
+    0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1), cfg.lr * cfg.final_lr_fraction
+  )(step - 1)
+
+
+def test_sampler_config_checks(tiny_dataset, tmp_path, capsys):
+  """The paper preset samples hierarchically (the faithful configuration), 64 + 64 field points
+  a ray; --sampler proposal there evaluates the field at 64. Settings that make no sense are
+  refused in one line."""
+  from kpnerf_jax.models.scene import points_per_ray
+
+  paper = render_config("kpnerf", "paper")
+  assert paper.field.sampler == "hierarchical"
+  assert points_per_ray(paper.field) == {"field": 128, "proposal": 0}
+  prop = render_config("kpnerf", "paper", field_sampler="proposal")
+  assert points_per_ray(prop.field) == {"field": 64, "proposal": 64}
+  for over, message in [
+    ({"field_sampler": "importance"}, "unknown --sampler 'importance'"),
+    ({"field_sampler": "proposal"}, "--sampler proposal evaluates the field only at the n_fine"),
+    ({**PROPOSAL, "field_proposal_depth": 0}, "the proposal MLP needs a positive width and depth"),
+    ({"field_proposal_width": 32}, "--proposal-width sizes the proposal MLP, which the hier"),
+    ({"field_n_fine": -1}, "need n_samples > 0 and n_fine >= 0"),
+  ]:
+    with pytest.raises(KpnerfError, match=message):
+      render_config("kpnerf", "tiny", **over)
+  path, _ = tiny_dataset
+  out = tmp_path / "p"
+  assert (
+    main(
+      ["train-render", "--quiet", "--data", str(path), "--sampler", "proposal", "--out", str(out)]
+    )
+    == 2
+  )
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "n_fine 0" in err, err
+  assert not out.exists()

@@ -12,7 +12,7 @@ from typing import Sequence
 
 from kpnerf_jax.errors import KpnerfError, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
-from kpnerf_jax.config import CHANGE_REFERENCES, FIGURE7_METHODS, ORACLE_BODIES
+from kpnerf_jax.config import CHANGE_REFERENCES, FIGURE7_METHODS, ORACLE_BODIES, SAMPLERS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -74,6 +74,13 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "camera's (Chen et al. 2021; default 0: off)",
   )
   p.add_argument(
+    "--sampler",
+    choices=list(SAMPLERS),
+    help=f"{prefix}hierarchical (the paper's, default) or proposal (mip-NeRF 360's proposal MLP; "
+    "the field then evaluates only the --n-fine resampled points)",
+  )
+  p.add_argument("--n-fine", type=int, help=f"{prefix}resampled points per ray (default: preset's)")
+  p.add_argument(
     "--bf16",
     action="store_true",
     help=f"{prefix}bfloat16 matmuls in the fields and convolutions in the encoder",
@@ -98,6 +105,8 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     temporal_sigma=args.temporal_sigma,
     window=args.window,
     multiview_consistency=args.multiview_consistency,
+    field_sampler=args.sampler,
+    field_n_fine=args.n_fine,
     seed=getattr(args, "seed", None),
   )
   over = {k: v for k, v in over.items() if v is not None}

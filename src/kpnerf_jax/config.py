@@ -147,6 +147,7 @@ def _check_training(cfg: Any, positive: tuple[str, ...]) -> None:
 
 
 CHANGE_REFERENCES = ("episode", "dataset")  # RenderTrainConfig.change_reference
+SAMPLERS = ("hierarchical", "proposal")  # FieldConfig.sampler
 SELECTS = ("best_val", "last")  # DynConfig.select, VAEConfig.select
 
 
@@ -254,9 +255,19 @@ class FieldConfig:
   encoder_strides: tuple[int, ...] = (1, 2, 1, 1)
   softmax_temperature: float = 1.0
   depth_scale: float = 0.2
+  # How the points along a ray are chosen (SAMPLERS). "hierarchical" (the paper's, NeRF's): the
+  # field at n_samples stratified points (the coarse pass), then at those and n_fine more drawn
+  # from the coarse weights (the fine pass; n_fine 0: the coarse pass alone). "proposal"
+  # (mip-NeRF 360, Barron et al. 2022, not in the paper): a small proposal MLP, of
+  # proposal_width x proposal_depth, gives densities at the n_samples stratified points, and the
+  # field is evaluated at the n_fine points drawn from the proposal's weights alone; the proposal
+  # is trained only by the interlevel loss, to bound the field's weights.
+  sampler: str = "hierarchical"
   n_samples: int = 32
-  n_fine: int = 0  # hierarchical samples (0: none)
-  bf16: bool = False  # bfloat16 matmuls in the field
+  n_fine: int = 0  # resampled points (0: none; the proposal sampler needs some)
+  proposal_width: int = 64
+  proposal_depth: int = 2
+  bf16: bool = False  # bfloat16 matmuls in the field (and the proposal MLP)
   encoder_bf16: bool = False  # bfloat16 convolutions in the encoder (`--bf16` sets both)
   # Scene box (world metres) that bounds the rays and maps to [-1, 1]^3.
   box_lo: tuple[float, float, float] = (-0.5, -0.5, -0.02)
@@ -430,6 +441,29 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
       f"--locality-radius acts on the local encoding; model {model} has none "
       "(local-encoding models: kpnerf, kpnerf_robot)"
     )
+  if f.sampler not in SAMPLERS:
+    raise KpnerfError(f"unknown --sampler {f.sampler!r}; choose {' or '.join(SAMPLERS)}")
+  if f.n_samples <= 0 or f.n_fine < 0:
+    raise KpnerfError(f"need n_samples > 0 and n_fine >= 0, got {f.n_samples} and {f.n_fine}")
+  sized = [
+    n for n in ("proposal_width", "proposal_depth") if getattr(f, n) != getattr(FieldConfig, n)
+  ]
+  if sized and f.sampler != "proposal":
+    raise KpnerfError(
+      f"--{sized[0].replace('_', '-')} sizes the proposal MLP, which the {f.sampler} sampler "
+      "does not have (use --sampler proposal)"
+    )
+  if f.sampler == "proposal":
+    if not f.n_fine:
+      raise KpnerfError(
+        "--sampler proposal evaluates the field only at the n_fine points it resamples; "
+        "this config has n_fine 0 (set field_n_fine)"
+      )
+    if f.proposal_width <= 0 or f.proposal_depth <= 0:
+      raise KpnerfError(
+        f"the proposal MLP needs a positive width and depth, got {f.proposal_width} x "
+        f"{f.proposal_depth}"
+      )
   if model in ROBOT_MODELS and not f.robot_offsets:
     raise KpnerfError(f"model {model} needs at least one robot point (robot_offsets)")
   if cfg.window < 1 or cfg.frames_per_step % cfg.window:

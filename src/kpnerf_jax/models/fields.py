@@ -191,3 +191,38 @@ def point_input_width(
   if kind in LOCAL_MODELS:
     return (pos_in if use_position else 0) + num_keypoints * 3 * (2 * kp_freqs + 1)
   return pos_in
+
+
+class ProposalField(nn.Module):
+  """The proposal MLP of mip-NeRF 360's online distillation (Barron et al. 2022, Sec. 3):
+  (x (..., 3), cond) -> density (...,) >= 0, no colour. Its input is the field's
+  (`field_input_parts`: x and the scene's condition, encoded alike); width x depth ReLU layers.
+  It is trained only to bound the field's weights (`volume.interlevel_loss`)."""
+
+  kind: str = "kpnerf"
+  width: int = 64
+  depth: int = 2
+  pos_freqs: int = 6
+  kp_freqs: int = 4
+  use_position: bool = True
+  locality: float = 0.0
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
+    points, scene = field_input_parts(
+      self.kind, x, cond, self.pos_freqs, self.kp_freqs, self.use_position, self.locality
+    )
+    points = [p.astype(self.dtype) for p in points]
+    h = nn.relu(PartsDense(self.width, dtype=self.dtype, name="layer_0")(*points, *scene))
+    for i in range(1, self.depth):
+      h = nn.relu(nn.Dense(self.width, dtype=self.dtype, name=f"layer_{i}")(h))
+    out = nn.Dense(1, dtype=self.dtype, name="sigma")(h)[..., 0].astype(jnp.float32)
+    return jax.nn.softplus(out - 1.0)
+
+  def flops(self, num_keypoints: int) -> int:
+    """Multiply-adds x 2 of one point through the proposal MLP as it runs (see trunk_flops)."""
+    d_in = point_input_width(
+      self.kind, num_keypoints, self.pos_freqs, self.kp_freqs, self.use_position
+    )
+    return 2 * (d_in * self.width + (self.depth - 1) * self.width**2 + self.width)

@@ -4,8 +4,9 @@
 coordinates, or an embedding) and what to report (world keypoints, their pixels and depths);
 `kpnerf_robot` adds the robot's known points, from its fingertip position `robot` (3,), to the
 learned keypoints of the condition;
-`SceneModel.render(cond, rays, key)` renders rays with stratified (and optionally
-hierarchical) samples. Params are explicit: `model.apply(params, ..., method=...)`.
+`SceneModel.render(cond, rays, key)` renders rays with stratified samples, then hierarchical
+ones (NeRF's coarse-to-fine, the paper's) or those of a proposal MLP (mip-NeRF 360's online
+distillation; `FieldConfig.sampler`). Params are explicit: `model.apply(params, ..., method=...)`.
 """
 
 from __future__ import annotations
@@ -19,9 +20,14 @@ import numpy as np
 
 from kpnerf_jax.config import KEYPOINT_MODELS, ROBOT_MODELS, FieldConfig
 from kpnerf_jax.models.encoder import GlobalEncoder, KeypointEncoder
-from kpnerf_jax.models.fields import Field
+from kpnerf_jax.models.fields import Field, ProposalField
 from kpnerf_jax.render.rays import Rays, sample_pdf, sort_samples, stratified_samples
-from kpnerf_jax.render.volume import Composite, composite
+from kpnerf_jax.render.volume import (
+  Composite,
+  alpha_and_transmittance,
+  composite,
+  interlevel_loss,
+)
 
 
 def robot_points(hand_pos: jax.Array, offsets: Any) -> jax.Array:
@@ -39,10 +45,13 @@ def condition_points(cfg: FieldConfig) -> int:
 
 
 def points_per_ray(cfg: FieldConfig) -> dict[str, int]:
-  """How many points of a ray the field evaluates in training: {'field': ...}. The n_samples
-  coarse points and the n_fine resampled ones (the fine pass reuses the coarse pass's values
-  at the coarse points)."""
-  return {"field": cfg.n_samples + cfg.n_fine}
+  """How many points of a ray each network evaluates in training: {'field': ..., 'proposal':
+  ...}. Hierarchical: the n_samples coarse points and the n_fine resampled ones (the fine pass
+  reuses the coarse pass's values at the coarse points); proposal: the proposal MLP at the
+  n_samples stratified points, the field at the n_fine resampled ones."""
+  if cfg.sampler == "proposal":
+    return {"field": cfg.n_fine, "proposal": cfg.n_samples}
+  return {"field": cfg.n_samples + cfg.n_fine, "proposal": 0}
 
 
 class SceneModel(nn.Module):
@@ -70,19 +79,19 @@ class SceneModel(nn.Module):
         strides=c.encoder_strides,
         dtype=jnp.bfloat16 if c.encoder_bf16 else jnp.float32,
       )
-    self.field = Field(
+    inputs = dict(
       kind=c.model,
-      width=c.width,
-      depth=c.depth,
       pos_freqs=c.pos_freqs,
       kp_freqs=c.kp_freqs,
-      view_freqs=c.view_freqs,
       use_position=c.use_position,
       # metres -> scene units (the box is nearly a cube: its mean half-extent)
       locality=c.locality_radius
       / float(np.mean((np.asarray(c.box_hi) - np.asarray(c.box_lo)) / 2)),
       dtype=jnp.bfloat16 if c.bf16 else jnp.float32,
     )
+    self.field = Field(width=c.width, depth=c.depth, view_freqs=c.view_freqs, **inputs)
+    if c.sampler == "proposal":
+      self.proposal = ProposalField(width=c.proposal_width, depth=c.proposal_depth, **inputs)
 
   def normalise(self, x: jax.Array) -> jax.Array:
     """World points -> the scene box mapped to [-1, 1]^3."""
@@ -120,10 +129,14 @@ class SceneModel(nn.Module):
   def _composite(self, sigma: jax.Array, rgb: jax.Array, s: jax.Array, rays: Rays) -> Composite:
     return composite(sigma, rgb, s, rays.far, jnp.asarray(self.background))
 
-  def render(self, cond: jax.Array, rays: Rays, key: jax.Array | None) -> dict[str, Composite]:
-    """Rays (R,) of one scene -> {'coarse'[, 'fine']} composites. key None: deterministic."""
+  def render(self, cond: jax.Array, rays: Rays, key: jax.Array | None) -> dict[str, Any]:
+    """Rays (R,) of one scene -> composites {'coarse'[, 'fine']} (hierarchical sampler) or
+    {'fine': composite, 'interlevel': (R,) the proposal's loss, `volume.interlevel_loss`}
+    (proposal sampler). key None: deterministic."""
     k1, k2 = jax.random.split(key) if key is not None else (None, None)
     s = stratified_samples(k1, rays.near, rays.far, self.cfg.n_samples)
+    if self.cfg.sampler == "proposal":
+      return self._render_proposal(cond, rays, s, k2)
     sigma, rgb = self._field(cond, rays, s)
     out = {"coarse": self._composite(sigma, rgb, s, rays)}
     if self.cfg.n_fine:
@@ -142,6 +155,27 @@ class SceneModel(nn.Module):
       out["fine"] = self._composite(sigma_all, rgb_all, s_all, rays)
     return out
 
+  def _render_proposal(
+    self, cond: jax.Array, rays: Rays, s: jax.Array, key: jax.Array | None
+  ) -> dict[str, Any]:
+    """mip-NeRF 360's sampler: the proposal MLP's densities at the stratified distances s (R, M)
+    give a histogram (edges s and far, weights T_j alpha_j of eqs. 3-4); the field is evaluated
+    at n_fine distances drawn from it alone. The proposal sees the condition under a stop
+    gradient, so its loss trains it and nothing else."""
+    with jax.named_scope("proposal"):
+      sigma_p = self.proposal(self._points(rays, s), jax.lax.stop_gradient(cond))
+      sigma_p = jnp.where(rays.hit[:, None], sigma_p, 0.0)
+      alpha, T = alpha_and_transmittance(sigma_p, s, rays.far)
+      edges_p = jnp.concatenate([s, rays.far[:, None]], axis=-1)  # (R, M + 1)
+      w_p = T * alpha
+      s_f = sample_pdf(key, edges_p, w_p, self.cfg.n_fine)
+      with jax.named_scope("sort_samples"):
+        s_f = jnp.sort(s_f, axis=-1)
+    sigma, rgb = self._field(cond, rays, s_f)
+    fine = self._composite(sigma, rgb, s_f, rays)
+    edges = jnp.concatenate([s_f, rays.far[:, None]], axis=-1)
+    return {"fine": fine, "interlevel": interlevel_loss(edges, fine.weights, edges_p, w_p)}
+
   def __call__(
     self, image, K, c2w, rays: Rays, key: jax.Array | None, robot: jax.Array | None = None
   ) -> dict[str, Any]:
@@ -151,4 +185,4 @@ class SceneModel(nn.Module):
 
 def final(out: dict[str, Composite]) -> Composite:
   """The finest composite of a render."""
-  return out.get("fine", out["coarse"])
+  return out["fine"] if "fine" in out else out["coarse"]

@@ -200,7 +200,20 @@ def make_optimizer(cfg: RenderTrainConfig) -> optax.GradientTransformation:
   tx = optax.multi_transform(
     {"encoder": optax.adam(schedule(cfg.encoder_lr)), "field": optax.adam(schedule(cfg.lr))}, labels
   )
-  return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
+  clip = lambda t: (
+    optax.chain(optax.clip_by_global_norm(cfg.grad_clip), t) if cfg.grad_clip > 0 else t
+  )
+  if cfg.field.sampler != "proposal":
+    return clip(tx)
+  # The proposal MLP: its own Adam at the field's rate and its own clipping, so its gradients
+  # (of the interlevel loss) never scale the scene model's update, which stays what it is
+  # without a proposal.
+  parts = lambda params: {
+    "params": {k: ("proposal" if k == "proposal" else "scene") for k in params["params"]}
+  }
+  return optax.multi_transform(
+    {"scene": clip(tx), "proposal": clip(optax.adam(schedule(cfg.lr)))}, parts
+  )
 
 
 def sample_batch(key: jax.Array, data: RenderData, cfg: RenderTrainConfig) -> Batch:
@@ -289,10 +302,14 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
     mse = photometric_loss(pred, targets)
     loss = mse
     stats = {"train/mse": mse, "train/psnr": -10.0 * jnp.log10(jnp.maximum(mse, 1e-10))}
-    if "fine" in outs:
+    if "coarse" in outs and "fine" in outs:
       coarse = photometric_loss(outs["coarse"].rgb, targets)
       loss = loss + coarse
       stats["train/mse_coarse"] = coarse
+    if "interlevel" in outs:  # trains the proposal MLP alone (stop gradients inside)
+      interlevel = jnp.mean(outs["interlevel"])
+      loss = loss + interlevel
+      stats["train/interlevel"] = interlevel
     if cfg.field.model in KEYPOINT_MODELS:
       kp = enc["keypoints"]
       stats["train/kp_spread_cm"] = 100.0 * jnp.mean(jnp.std(kp, axis=0))
