@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 import platform
 import sys
 import time
@@ -272,14 +273,7 @@ def bench_scaling(
       frames = base.frames_per_step * n if mode == "weak" else base.frames_per_step
       if frames % n:
         continue
-      cfg = render_config(
-        model,
-        preset,
-        steps=10**6,
-        frames_per_step=frames,
-        field_bf16=bf16,
-        field_encoder_bf16=bf16,
-      )
+      cfg = render_config(model, preset, steps=10**6, frames_per_step=frames, field_bf16=bf16)
       mesh = Mesh(np.array(jax.devices()[:n]), ("data",))
       sm = SceneModel(cfg.field)
       tx = tr.make_optimizer(cfg)
@@ -315,6 +309,212 @@ def bench_scaling(
   return results
 
 
+def time_train_steps(spec: dict[str, Any], log: Callable[[str], None] = print) -> dict[str, Any]:
+  """The timing harness of `bench render`: seconds per train-render step on synthetic frames
+  for each dtype x model x sampler of `spec` (keys preset, models, dtypes, samplers, overrides,
+  steps, repeats, size), and each dtype's measured matmul rate.
+
+  Self-contained (imports inside; `_time`, `matmul_rate`, `_seconds_per_step` beside it) and
+  calling only what every commit since the benchmark began has (`render_config`, `SceneModel`,
+  `train.render.make_optimizer / initial_state / make_train_step`, `_synthetic_render_data`),
+  so `bench render --against` runs its source over another commit's code too (`_child_script`).
+  A row this code cannot build (a sampler it lacks) gets an 'error' instead of a time.
+  bfloat16 is what `--bf16` means to the code: bfloat16 matmuls in the field, and in the
+  encoder's convolutions where the config has `encoder_bf16`."""
+  import dataclasses
+  import platform
+  import sys
+
+  import jax
+  import numpy as np
+  from jax.sharding import Mesh
+
+  import kpnerf_jax
+  from kpnerf_jax import bench
+  from kpnerf_jax.config import FieldConfig, render_config
+  from kpnerf_jax.errors import KpnerfError
+  from kpnerf_jax.models.scene import SceneModel
+  from kpnerf_jax.train import render as tr
+
+  size = spec.get("size") or (128 if spec["preset"] == "paper" else 32)
+  data = bench._synthetic_render_data(size)
+  mesh = Mesh(np.array(jax.devices()), ("data",))
+  have = {f.name for f in dataclasses.fields(FieldConfig)}
+  dev = jax.devices()[0]
+  out: dict[str, Any] = {
+    "code": str(kpnerf_jax.__file__),
+    "device": {
+      "platform": dev.platform,
+      "device_kind": dev.device_kind,
+      "device_count": jax.device_count(),
+      "host": platform.machine(),
+      "python": sys.version.split()[0],
+      "jax": jax.__version__,
+    },
+    "matmul_flops_per_s": {},
+    "rows": [],
+  }
+  for dtype in spec["dtypes"]:
+    rate = matmul_rate(dtype)
+    out["matmul_flops_per_s"][dtype] = rate
+    log(f"matmul {dtype}: {rate / 1e12:.2f} TFLOP/s measured")
+    bf16 = {f"field_{n}": True for n in ("bf16", "encoder_bf16") if n in have}
+    for name in spec["models"]:
+      for sampler in spec["samplers"]:
+        row: dict[str, Any] = {"model": name, "dtype": dtype, "sampler": sampler}
+        over = dict(spec.get("overrides") or {})
+        if sampler != "hierarchical":
+          over["field_sampler"] = sampler
+        if dtype == "bfloat16":
+          over.update(bf16)
+        try:
+          cfg = render_config(name, spec["preset"], steps=10**6, **over)
+        except KpnerfError as e:
+          out["rows"].append({**row, "error": str(e)})
+          log(f"train  {name:14s} {dtype:8s} {sampler:12s}: not built by this code ({e})")
+          continue
+        model = SceneModel(cfg.field)
+        tx = tr.make_optimizer(cfg)
+        state = tr.initial_state(model, cfg, tx, size, data.K_fixed, data.c2w_fixed)
+        step_fn = tr.make_train_step(model, cfg, tx, mesh)
+        sec = _seconds_per_step(step_fn, state, data, spec["steps"], spec["repeats"])
+        rays = cfg.frames_per_step * cfg.rays_per_frame
+        row.update(step_seconds=sec, rays_per_step=rays, rays_per_s=rays / sec)
+        out["rows"].append(row)
+        log(f"train  {name:14s} {dtype:8s} {sampler:12s}: {rays / sec:12,.0f} rays/s")
+  return out
+
+
+RESULT_MARK = "KPNERF_BENCH_RESULT"
+
+
+def _child_main(argv: list[str]) -> int:
+  """`time_train_steps` of the JSON spec argv[1], in a subprocess: its result on one line of
+  stdout after RESULT_MARK, its log on stderr."""
+  import json
+
+  spec = json.loads(argv[1])
+  if spec.get("cache_dir"):
+    jax.config.update("jax_compilation_cache_dir", spec["cache_dir"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  import kpnerf_jax
+
+  if not str(pathlib.Path(kpnerf_jax.__file__).resolve()).startswith(spec["src"]):
+    print(f"kpnerf_jax came from {kpnerf_jax.__file__}, not from {spec['src']}", file=sys.stderr)
+    return 3
+  res = time_train_steps(spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+  print(f"{RESULT_MARK} {json.dumps(res)}", flush=True)
+  return 0
+
+
+def _child_script() -> str:
+  """A script of the timing harness's own source (this commit's), to run over any commit's
+  `src/`: `python -c SCRIPT SPEC_JSON`."""
+  import inspect
+
+  head = (
+    "from __future__ import annotations\n"
+    "import pathlib, sys, time\n"
+    "from typing import Any, Callable\n"
+    "import jax\n"
+    "import jax.numpy as jnp\n"
+    "import numpy as np\n"
+    f"RESULT_MARK = {RESULT_MARK!r}\n"
+  )
+  fns = (_time, matmul_rate, _seconds_per_step, time_train_steps, _child_main)
+  body = "\n\n".join(inspect.getsource(f) for f in fns)
+  return f"{head}\n{body}\n\nsys.exit(_child_main(sys.argv))\n"
+
+
+def _run_child(src: pathlib.Path, spec: dict[str, Any], log: Callable[[str], None]) -> dict:
+  """The harness over the package in `src` (a folder holding kpnerf_jax/), in a subprocess."""
+  import json
+  import os
+  import subprocess
+  import tempfile
+
+  from kpnerf_jax.errors import KpnerfError
+
+  src = src.resolve()
+  env = dict(os.environ)
+  env["PYTHONPATH"] = os.pathsep.join([str(src)] + [p for p in [env.get("PYTHONPATH")] if p])
+  spec = {**spec, "src": str(src)}
+  with tempfile.TemporaryDirectory(prefix="kpnerf_bench_") as cwd:  # nothing to import from cwd
+    proc = subprocess.Popen(
+      [sys.executable, "-c", _child_script(), json.dumps(spec)],
+      cwd=cwd,
+      env=env,
+      stdout=subprocess.PIPE,
+      stderr=subprocess.PIPE,
+      text=True,
+    )
+    lines = []
+    for line in proc.stderr:  # the child's log as it comes
+      lines.append(line.rstrip())
+      if line.startswith(("matmul", "train")):
+        log(f"  [{src.parent.name or src}] {line.rstrip()}")
+    stdout = proc.stdout.read()
+    proc.wait()
+  found = [ln for ln in stdout.splitlines() if ln.startswith(RESULT_MARK)]
+  if proc.returncode or not found:
+    tail = " | ".join(lines[-3:])
+    raise KpnerfError(f"the benchmark of {src} failed (exit {proc.returncode}): {tail}")
+  return json.loads(found[-1][len(RESULT_MARK) :])
+
+
+def render_points(cfg: Any) -> dict[str, int]:
+  """Points per train-render step that the field and the proposal MLP evaluate."""
+  from kpnerf_jax.models.scene import points_per_ray
+
+  rays = cfg.frames_per_step * cfg.rays_per_frame
+  return {k: rays * n for k, n in points_per_ray(cfg.field).items()}
+
+
+def render_flops(cfg: Any) -> dict[str, float]:
+  """Matmul FLOPs per train-render step of the field (the trunk and its heads) and of the
+  proposal MLP: forward plus backward, the backward taken as twice the forward."""
+  from kpnerf_jax.models.fields import Field, ProposalField
+  from kpnerf_jax.models.scene import condition_points
+
+  f = cfg.field
+  inputs = dict(
+    kind=f.model, pos_freqs=f.pos_freqs, kp_freqs=f.kp_freqs, use_position=f.use_position
+  )
+  trunk = Field(width=f.width, depth=f.depth, view_freqs=f.view_freqs, **inputs)
+  prop = ProposalField(width=f.proposal_width, depth=f.proposal_depth, **inputs)
+  points = render_points(cfg)
+  k = condition_points(f)
+  return {
+    "field": 3.0 * trunk.trunk_flops(k) * points["field"],
+    "proposal": 3.0 * prop.flops(k) * points["proposal"],
+  }
+
+
+def _render_row(row: dict[str, Any], preset: str, overrides: dict, rate: float) -> dict[str, Any]:
+  """A timed row of this code with its points, FLOPs, matmul-rate fraction and the estimated
+  minutes per 100,000 steps."""
+  from kpnerf_jax.config import render_config
+
+  over = dict(overrides)
+  if row["sampler"] != "hierarchical":
+    over["field_sampler"] = row["sampler"]
+  cfg = render_config(row["model"], preset, steps=10**6, **over)
+  points, flops = render_points(cfg), render_flops(cfg)
+  sec = row["step_seconds"]
+  return {
+    **row,
+    "points_per_step": points["field"],
+    "proposal_points_per_step": points["proposal"],
+    "field_evals_per_s": points["field"] / sec,
+    "field_flops_per_step": flops["field"],
+    "proposal_flops_per_step": flops["proposal"],
+    "field_flops_per_s": flops["field"] / sec,
+    # the trunk's (and its heads') matmul FLOP/s over the same dtype's measured matmul rate
+    "fraction_of_matmul_rate": flops["field"] / sec / rate,
+    "minutes_per_100k_steps": 1e5 * sec / 60.0,
+  }
+
+
 def bench_render(
   preset: str = "tiny",
   models=("kpnerf", "nerf"),
@@ -322,67 +522,138 @@ def bench_render(
   repeats: int = 3,
   dtypes=("float32", "bfloat16"),
   size: int | None = None,
+  samplers=("hierarchical",),
+  overrides: dict[str, Any] | None = None,
+  against: str | None = None,
+  rounds: int = 2,
   log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
   """Training rays/s and field evaluations/s of train-render's jitted step on synthetic frames,
-  with the trunk's FLOPs per step and the fraction of the measured matmul rate they reach."""
-  from jax.sharding import Mesh
+  with the field's FLOPs per step, the fraction of the measured matmul rate they reach and the
+  estimated minutes per 100,000 steps, for each dtype x model x sampler; `overrides` are
+  `render_config` overrides for every row.
 
-  from kpnerf_jax.config import render_config
-  from kpnerf_jax.models.fields import Field
-  from kpnerf_jax.models.scene import SceneModel, condition_points, points_per_ray
-  from kpnerf_jax.train import render as tr
+  `against`: a folder holding another commit's `src/` (`git archive <commit> src | tar -x -C
+  DIR`). Both codes are then timed by this harness in subprocesses (the parent never touches the
+  device), `rounds` times in alternating order (old, new, new, old, ...), best time kept per
+  row; the baseline's rows carry its own rays/s, and 'comparison' pairs each row of this code
+  with the baseline's row of its model and dtype (the baseline samples hierarchically: it may
+  have no other sampler) and their ratio.
+  """
+  import pathlib
 
-  size = size or (128 if preset == "paper" else 32)
-  data = _synthetic_render_data(size)
-  mesh = Mesh(np.array(jax.devices()), ("data",))
+  overrides = dict(overrides or {})
+  spec = dict(
+    preset=preset,
+    models=list(models),
+    dtypes=list(dtypes),
+    samplers=list(samplers),
+    overrides=overrides,
+    steps=steps,
+    repeats=repeats,
+    size=size,
+  )
+  if against is None:
+    new = time_train_steps(spec, log=lambda s: None)
+    runs = {"new": [new]}
+  else:
+    from kpnerf_jax.errors import KpnerfError
+
+    old_src = pathlib.Path(against) / "src"
+    if not (old_src / "kpnerf_jax" / "__init__.py").exists():
+      raise KpnerfError(
+        f"--against {against}: no src/kpnerf_jax there (make it with `git archive <commit> src "
+        f"| tar -x -C {against}`)"
+      )
+    if rounds < 1:
+      raise KpnerfError(f"--rounds must be positive, got {rounds}")
+    here = pathlib.Path(__file__).resolve().parents[1]
+    cache = jax.config.jax_compilation_cache_dir
+    base_spec = {**spec, "samplers": ["hierarchical"], "cache_dir": cache}
+    runs = {"old": [], "new": []}
+    for r in range(rounds):
+      order = ("old", "new") if r % 2 == 0 else ("new", "old")
+      for side in order:
+        log(f"round {r + 1}/{rounds}: {side} code ({old_src if side == 'old' else here})")
+        if side == "old":
+          runs["old"].append(_run_child(old_src, base_spec, log))
+        else:
+          runs["new"].append(_run_child(here, {**spec, "cache_dir": cache}, log))
+
+  def best(side: str) -> tuple[dict, list[dict]]:
+    first = runs[side][0]
+    rows = []
+    for i, row in enumerate(first["rows"]):
+      times = [r["rows"][i].get("step_seconds") for r in runs[side]]
+      if "error" in row:
+        rows.append(row)
+        continue
+      sec = min(times)
+      rows.append({**row, "step_seconds": sec, "rays_per_s": row["rays_per_step"] / sec})
+    rates = {
+      d: max(r["matmul_flops_per_s"][d] for r in runs[side]) for d in first["matmul_flops_per_s"]
+    }
+    return {**first, "matmul_flops_per_s": rates}, rows
+
+  new_run, new_rows = best("new")
+  rates = new_run["matmul_flops_per_s"]
   results: dict[str, Any] = {
-    "device": device_info(),
+    "device": {**new_run["device"], "packages": package_versions()},
     "preset": preset,
-    "image_size": size,
+    "image_size": size or (128 if preset == "paper" else 32),
+    "overrides": overrides,
+    "matmul_flops_per_s": rates,
     "rows": [],
   }
-  for dtype in dtypes:
-    rate = matmul_rate(dtype)
-    results.setdefault("matmul_flops_per_s", {})[dtype] = rate
-    log(f"matmul {dtype}: {rate / 1e12:.2f} TFLOP/s measured")
-    for name in models:
-      bf16 = dtype == "bfloat16"  # as --bf16: the field's matmuls, the encoder's convolutions
-      cfg = render_config(name, preset, steps=10**6, field_bf16=bf16, field_encoder_bf16=bf16)
-      model = SceneModel(cfg.field)
-      tx = tr.make_optimizer(cfg)
-      state = tr.initial_state(model, cfg, tx, size, data.K_fixed, data.c2w_fixed)
-      sec = _seconds_per_step(tr.make_train_step(model, cfg, tx, mesh), state, data, steps, repeats)
-      rays = cfg.frames_per_step * cfg.rays_per_frame
-      f = cfg.field
-      points = rays * points_per_ray(f)["field"]
-      dim = f.embed_dim if name == "nerf" else f.lowdim_embed
-      per_point = Field(
-        kind=name,
-        width=f.width,
-        depth=f.depth,
-        pos_freqs=f.pos_freqs,
-        kp_freqs=f.kp_freqs,
-        view_freqs=f.view_freqs,
-        use_position=f.use_position,
-      ).trunk_flops(condition_points(f), dim)
-      flops = 3 * per_point * points  # forward + backward (about twice the forward)
-      row = {
-        "model": name,
-        "dtype": dtype,
-        "rays_per_step": rays,
-        "points_per_step": points,
-        "step_seconds": sec,
-        "rays_per_s": rays / sec,
-        "field_evals_per_s": points / sec,
-        "field_flops_per_step": flops,
-        "field_flops_per_s": flops / sec,
-        "fraction_of_matmul_rate": flops / sec / rate,
-      }
+  for row in new_rows:
+    if "error" in row:
       results["rows"].append(row)
+      log(f"train  {row['model']:14s} {row['dtype']:8s} {row['sampler']}: {row['error']}")
+      continue
+    row = _render_row(row, preset, overrides, rates[row["dtype"]])
+    results["rows"].append(row)
+    log(
+      f"train  {row['model']:14s} {row['dtype']:8s} {row['sampler']:12s}: "
+      f"{row['rays_per_s']:12,.0f} rays/s, {row['field_evals_per_s']:14,.0f} field evals/s, "
+      f"{row['field_flops_per_step'] / 1e9:8.2f} GFLOP/step = "
+      f"{100 * row['fraction_of_matmul_rate']:5.1f}% of the {row['dtype']} matmul rate "
+      f"({rates[row['dtype']] / 1e12:.1f} TFLOP/s); 100k steps in "
+      f"{row['minutes_per_100k_steps']:.1f} min"
+    )
+  if against is not None:
+    old_run, old_rows = best("old")
+    for row in old_rows:
+      if "rays_per_s" in row:
+        row["minutes_per_100k_steps"] = 1e5 * row["step_seconds"] / 60.0
+    results.update(
+      against=str(pathlib.Path(against).resolve()),
+      rounds=rounds,
+      baseline_code=old_run["code"],
+      baseline_device=old_run["device"],
+      baseline_matmul_flops_per_s=old_run["matmul_flops_per_s"],
+      baseline_rows=old_rows,
+      comparison=[],
+    )
+    base = {(r["model"], r["dtype"]): r for r in old_rows if "rays_per_s" in r}
+    log(f"{'model':14s} {'dtype':8s} {'sampler':12s} {'old rays/s':>12s} {'new rays/s':>12s} ratio")
+    for row in results["rows"]:
+      old = base.get((row["model"], row["dtype"]))
+      if old is None or "rays_per_s" not in row:
+        continue
+      cmp = {
+        "model": row["model"],
+        "dtype": row["dtype"],
+        "sampler": row["sampler"],
+        "old_rays_per_s": old["rays_per_s"],
+        "new_rays_per_s": row["rays_per_s"],
+        "ratio": row["rays_per_s"] / old["rays_per_s"],
+        "old_minutes_per_100k_steps": old["minutes_per_100k_steps"],
+        "new_minutes_per_100k_steps": row["minutes_per_100k_steps"],
+      }
+      results["comparison"].append(cmp)
       log(
-        f"train  {name:14s} {dtype:8s}: {row['rays_per_s']:12,.0f} rays/s, {row['field_evals_per_s']:14,.0f} "
-        f"field evals/s, {flops / 1e9:8.2f} GFLOP/step = {100 * row['fraction_of_matmul_rate']:5.1f}% of matmul rate"
+        f"{row['model']:14s} {row['dtype']:8s} {row['sampler']:12s} "
+        f"{cmp['old_rays_per_s']:12,.0f} {cmp['new_rays_per_s']:12,.0f} {cmp['ratio']:5.2f}x"
       )
   return results
 
@@ -395,6 +666,7 @@ PROFILE_KINDS = (
   ("encoder", ("/encoder/",)),
   ("positional encoding", ("positional_encoding",)),
   ("samples and sorting", ("sample_pdf", "stratified_samples", "sort_samples")),
+  ("proposal MLP", ("/proposal/",)),
   ("compositing", ("composite",)),
   ("field matmuls", ("/field/|dot_general",)),
   ("field elementwise", ("/field/",)),
@@ -480,12 +752,15 @@ def bench_profile(
   bf16: bool = True,
   steps: int = 5,
   out_dir: str | None = None,
+  sampler: str = "hierarchical",
+  overrides: dict[str, Any] | None = None,
   log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
   """One train-render step of `model` at `preset` profiled: wall time per step, XLA's cost analysis
   (FLOPs, bytes) beside `Field.trunk_flops`, and, from a `jax.profiler` trace of `steps` steps,
   device time by kind of work (`summarise_trace`). `out_dir` keeps the raw trace and the
-  optimised HLO for a closer look."""
+  optimised HLO for a closer look. `bf16` is `--bf16`: bfloat16 in the field and the encoder's
+  convolutions; `overrides` are further `render_config` overrides."""
   import gzip
   import json
   import pathlib
@@ -494,14 +769,16 @@ def bench_profile(
   from jax.sharding import Mesh
 
   from kpnerf_jax.config import render_config
-  from kpnerf_jax.models.fields import Field
-  from kpnerf_jax.models.scene import SceneModel, condition_points, points_per_ray
+  from kpnerf_jax.models.scene import SceneModel
   from kpnerf_jax.train import render as tr
 
   size = 128 if preset == "paper" else 32
   data = _synthetic_render_data(size)
   mesh = Mesh(np.array(jax.devices()), ("data",))
-  cfg = render_config(model, preset, steps=10**6, field_bf16=bf16, field_encoder_bf16=bf16)
+  over = dict(overrides or {}, field_sampler=sampler)
+  if bf16:
+    over.update(field_bf16=True, field_encoder_bf16=True)
+  cfg = render_config(model, preset, steps=10**6, **over)
   sm = SceneModel(cfg.field)
   tx = tr.make_optimizer(cfg)
   state = tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed)
@@ -527,18 +804,8 @@ def bench_profile(
   if out_dir:
     with gzip.open(tmp / "hlo.txt.gz", "wt") as f:
       f.write(hlo)
-  f = cfg.field
-  points = cfg.frames_per_step * cfg.rays_per_frame * points_per_ray(f)["field"]
-  dim = f.embed_dim if model == "nerf" else f.lowdim_embed
-  per_point = Field(
-    kind=model,
-    width=f.width,
-    depth=f.depth,
-    pos_freqs=f.pos_freqs,
-    kp_freqs=f.kp_freqs,
-    view_freqs=f.view_freqs,
-    use_position=f.use_position,
-  ).trunk_flops(condition_points(f), dim)
+  points, flops = render_points(cfg), render_flops(cfg)
+  rate = matmul_rate("bfloat16" if bf16 else "float32")  # 8192^3 on a GPU
   res = {
     "device": device_info(),
     "preset": preset,
@@ -548,15 +815,22 @@ def bench_profile(
     "rays_per_s": cfg.frames_per_step * cfg.rays_per_frame / sec,
     "xla_flops_per_step": float(cost.get("flops", float("nan"))),
     "xla_bytes_accessed_per_step": float(cost.get("bytes accessed", float("nan"))),
-    "analytic_field_flops_per_step": float(3 * per_point * points),
-    "points_per_step": points,
+    "sampler": sampler,
+    "analytic_field_flops_per_step": flops["field"],
+    "analytic_proposal_flops_per_step": flops["proposal"],
+    "points_per_step": points["field"],
+    "proposal_points_per_step": points["proposal"],
+    "matmul_flops_per_s": rate,
+    "field_fraction_of_matmul_rate": flops["field"] / sec / rate,
     "trace": summary,
     "trace_file": str(trace_file) if out_dir else None,
   }
   log(
-    f"profile {model} {preset} bf16={bf16}: {1e3 * sec:.2f} ms/step wall, "
+    f"profile {model} {preset} {sampler} bf16={bf16}: {1e3 * sec:.2f} ms/step wall, "
     f"{summary['device_us_per_step'] / 1e3:.2f} ms/step on the device; XLA {res['xla_flops_per_step'] / 1e9:.1f} "
     f"GFLOP, {res['xla_bytes_accessed_per_step'] / 1e9:.2f} GB; analytic field {res['analytic_field_flops_per_step'] / 1e9:.1f} GFLOP"
+    f" (+ proposal {flops['proposal'] / 1e9:.1f}) = {100 * res['field_fraction_of_matmul_rate']:.1f}% "
+    f"of the measured matmul rate ({rate / 1e12:.1f} TFLOP/s)"
   )
   for k, v in summary["by_kind_us_per_step"].items():
     log(f"  {k:24s} {v / 1e3:8.3f} ms  {100 * summary['by_kind_fraction'][k]:5.1f}%")

@@ -162,6 +162,8 @@ def cmd_bench(args) -> int:
   for name in ("batch", "render_batch", "sizes"):
     if any(v <= 0 for v in getattr(args, name)):
       raise KpnerfError(f"--{name.replace('_', '-')} values must be positive")
+  if args.against is not None and args.what != "render":
+    raise KpnerfError("--against compares two codes' bench render; drop it for bench " + args.what)
   if args.what == "scaling":
     for m in args.models:
       config.render_config(m, args.preset)
@@ -178,19 +180,27 @@ def cmd_bench(args) -> int:
       bf16=args.bf16,
     )
   elif args.what == "profile":
-    for m in args.models:
-      config.render_config(m, args.preset)
+    over = {} if args.n_fine is None else {"field_n_fine": args.n_fine}
+    runs = {
+      m if len(args.samplers) == 1 else f"{m}_{s}": (m, s)
+      for m in args.models
+      for s in args.samplers
+    }
+    for m, sampler in runs.values():
+      config.render_config(m, args.preset, field_sampler=sampler, **over)
     from kpnerf_jax.bench import bench_profile
 
     results = {
-      m: bench_profile(
+      name: bench_profile(
         args.preset,
         m,
         bf16=args.bf16,
         steps=args.steps,
-        out_dir=None if args.trace_dir is None else str(pathlib.Path(args.trace_dir) / m),
+        out_dir=None if args.trace_dir is None else str(pathlib.Path(args.trace_dir) / name),
+        sampler=sampler,
+        overrides=over,
       )
-      for m in args.models
+      for name, (m, sampler) in runs.items()
     }
   elif args.what == "precision":
     from kpnerf_jax.bench import bench_precision
@@ -205,10 +215,20 @@ def cmd_bench(args) -> int:
       repeats=args.repeats,
     )
   else:
-    for m in args.models:
-      config.render_config(m, args.preset)  # validates model and preset names
+    over = {} if args.n_fine is None else {"field_n_fine": args.n_fine}
+    for m in args.models:  # validates names, and each sampler's config
+      for sampler in args.samplers:
+        config.render_config(m, args.preset, field_sampler=sampler, **over)
     results = bench_render(
-      args.preset, models=tuple(args.models), steps=args.steps, repeats=args.repeats
+      args.preset,
+      models=tuple(args.models),
+      steps=args.steps,
+      repeats=args.repeats,
+      dtypes=tuple(args.dtypes),
+      samplers=tuple(args.samplers),
+      overrides={} if args.n_fine is None else {"field_n_fine": args.n_fine},
+      against=args.against,
+      rounds=args.rounds,
     )
   if args.out:
     write_json(pathlib.Path(args.out), results)
@@ -779,12 +799,32 @@ def build_parser() -> argparse.ArgumentParser:
   )
   b.add_argument("--trace-dir", help="profile: keep the raw trace and the optimised HLO here")
   b.add_argument(
+    "--against",
+    metavar="DIR",
+    help="render: also time the code in DIR/src (git archive <commit> src | tar -x -C DIR), "
+    "both in subprocesses, alternating, and print old and new rays/s with their ratio",
+  )
+  b.add_argument("--rounds", type=int, default=2, help="render --against: rounds of each code")
+  b.add_argument(
+    "--samplers",
+    nargs="+",
+    choices=list(SAMPLERS),
+    default=["hierarchical"],
+    help="render, profile: the samplers to time (proposal: mip-NeRF 360's proposal MLP)",
+  )
+  b.add_argument("--n-fine", type=int, help="render, profile: resampled points (default: preset's)")
+  b.add_argument(
+    "--dtypes",
+    nargs="+",
+    choices=["float32", "bfloat16"],
+    default=["float32", "bfloat16"],
+    help="render: matmul dtypes to time",
+  )
+  b.add_argument(
     "--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts"
   )
   b.add_argument(
-    "--bf16",
-    action="store_true",
-    help="scaling, profile: bfloat16 matmuls in the field and convolutions in the encoder",
+    "--bf16", action="store_true", help="scaling, profile: bfloat16 matmuls in the field"
   )
   b.add_argument("--preset", default="tiny", help="render: the train-render preset to time")
   b.add_argument("--models", nargs="+", default=["kpnerf", "nerf"], help="render: fields to time")
