@@ -29,6 +29,7 @@ from kpnerf_jax.config import (
   FIGURE7_METHODS,
   MPC_PROTOCOLS,
   ORACLE_BODIES,
+  SAMPLERS,
 )
 
 
@@ -223,7 +224,18 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     help=f"{prefix}weight of the loss pulling the moving camera's keypoints onto the fixed "
     "camera's (Chen et al. 2021; default 0: off)",
   )
-  p.add_argument("--bf16", action="store_true", help=f"{prefix}bfloat16 matmuls in the fields")
+  p.add_argument(
+    "--sampler",
+    choices=list(SAMPLERS),
+    help=f"{prefix}hierarchical (the paper's, default) or proposal (mip-NeRF 360's proposal MLP; "
+    "the field then evaluates only the --n-fine resampled points)",
+  )
+  p.add_argument("--n-fine", type=int, help=f"{prefix}resampled points per ray (default: preset's)")
+  p.add_argument(
+    "--bf16",
+    action="store_true",
+    help=f"{prefix}bfloat16 matmuls in the fields and convolutions in the encoder",
+  )
   if seed:
     p.add_argument(
       "--seed", type=int, help=f"{prefix}training seed of every model (default: the preset's)"
@@ -245,11 +257,13 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     temporal_slowness=args.temporal_slowness,
     window=args.window,
     multiview_consistency=args.multiview_consistency,
+    field_sampler=args.sampler,
+    field_n_fine=args.n_fine,
     seed=getattr(args, "seed", None),
   )
   over = {k: v for k, v in over.items() if v is not None}
   if args.bf16:
-    over["field_bf16"] = True
+    over["field_bf16"] = over["field_encoder_bf16"] = True
   if args.change_exclude_robot:
     over["change_exclude_robot"] = True
   return over
@@ -313,6 +327,8 @@ def cmd_bench(args) -> int:
     _output_file(args.out, "--out")
   if args.trace_dir:
     _output_folder(args.trace_dir, "--trace-dir")
+  if args.against is not None and args.what != "render":
+    raise KpnerfError("--against compares two codes' bench render; drop it for bench " + args.what)
   if args.what == "scaling":
     for m in args.models:
       config.render_config(m, args.preset)
@@ -329,19 +345,27 @@ def cmd_bench(args) -> int:
       bf16=args.bf16,
     )
   elif args.what == "profile":
-    for m in args.models:
-      config.render_config(m, args.preset)
+    over = {} if args.n_fine is None else {"field_n_fine": args.n_fine}
+    runs = {
+      m if len(args.samplers) == 1 else f"{m}_{s}": (m, s)
+      for m in args.models
+      for s in args.samplers
+    }
+    for m, sampler in runs.values():
+      config.render_config(m, args.preset, field_sampler=sampler, **over)
     from kpnerf_jax.bench import bench_profile
 
     results = {
-      m: bench_profile(
+      name: bench_profile(
         args.preset,
         m,
         bf16=args.bf16,
         steps=args.steps,
-        out_dir=None if args.trace_dir is None else str(pathlib.Path(args.trace_dir) / m),
+        out_dir=None if args.trace_dir is None else str(pathlib.Path(args.trace_dir) / name),
+        sampler=sampler,
+        overrides=over,
       )
-      for m in args.models
+      for name, (m, sampler) in runs.items()
     }
   elif args.what == "precision":
     from kpnerf_jax.bench import bench_precision
@@ -356,10 +380,20 @@ def cmd_bench(args) -> int:
       repeats=args.repeats,
     )
   else:
-    for m in args.models:
-      config.render_config(m, args.preset)  # validates model and preset names
+    over = {} if args.n_fine is None else {"field_n_fine": args.n_fine}
+    for m in args.models:  # validates names, and each sampler's config
+      for sampler in args.samplers:
+        config.render_config(m, args.preset, field_sampler=sampler, **over)
     results = bench_render(
-      args.preset, models=tuple(args.models), steps=args.steps, repeats=args.repeats
+      args.preset,
+      models=tuple(args.models),
+      steps=args.steps,
+      repeats=args.repeats,
+      dtypes=tuple(args.dtypes),
+      samplers=tuple(args.samplers),
+      overrides={} if args.n_fine is None else {"field_n_fine": args.n_fine},
+      against=args.against,
+      rounds=args.rounds,
     )
   if args.out:
     write_json(pathlib.Path(args.out), results)
@@ -1066,6 +1100,28 @@ def build_parser() -> argparse.ArgumentParser:
     "profile: one train-render step's device time by kind of work, from a jax.profiler trace)",
   )
   b.add_argument("--trace-dir", help="profile: keep the raw trace and the optimised HLO here")
+  b.add_argument(
+    "--against",
+    metavar="DIR",
+    help="render: also time the code in DIR/src (git archive <commit> src | tar -x -C DIR), "
+    "both in subprocesses, alternating, and print old and new rays/s with their ratio",
+  )
+  b.add_argument("--rounds", type=int, default=2, help="render --against: rounds of each code")
+  b.add_argument(
+    "--samplers",
+    nargs="+",
+    choices=list(SAMPLERS),
+    default=["hierarchical"],
+    help="render, profile: the samplers to time (proposal: mip-NeRF 360's proposal MLP)",
+  )
+  b.add_argument("--n-fine", type=int, help="render, profile: resampled points (default: preset's)")
+  b.add_argument(
+    "--dtypes",
+    nargs="+",
+    choices=["float32", "bfloat16"],
+    default=["float32", "bfloat16"],
+    help="render: matmul dtypes to time",
+  )
   b.add_argument(
     "--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts"
   )

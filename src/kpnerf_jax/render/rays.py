@@ -92,9 +92,9 @@ def sample_pdf(key: jax.Array | None, bins: jax.Array, weights: jax.Array, n: in
     u = jnp.broadcast_to(jnp.linspace(0.0, 1.0, n + 2)[1:-1], shape)
   else:
     u = jax.random.uniform(key, shape)
-  idx = jax.vmap(lambda c, v: jnp.searchsorted(c, v, side="right"), in_axes=(0, 0))(
-    cdf.reshape(-1, cdf.shape[-1]), u.reshape(-1, n)
-  ).reshape(shape)
+  # searchsorted(cdf, u, side="right") as a count of the cdf's entries <= u: one fused compare
+  # and sum over the B + 1 entries, where a binary search is a loop of gathers.
+  idx = jnp.sum(cdf[..., None, :] <= u[..., None], axis=-1)
   below = jnp.clip(idx - 1, 0, cdf.shape[-1] - 1)
   above = jnp.clip(idx, 0, cdf.shape[-1] - 1)
   c0 = jnp.take_along_axis(cdf, below, -1)
@@ -103,3 +103,15 @@ def sample_pdf(key: jax.Array | None, bins: jax.Array, weights: jax.Array, n: in
   b1 = jnp.take_along_axis(bins, above, -1)
   t = jnp.clip(jnp.where(c1 - c0 > 1e-9, (u - c0) / (c1 - c0), 0.0), 0.0, 1.0)
   return jax.lax.stop_gradient(b0 + t * (b1 - b0))
+
+
+@jax.named_scope("sort_samples")
+def sort_samples(s: jax.Array, *values: jax.Array) -> tuple[jax.Array, ...]:
+  """Distances s (..., N) sorted along the ray, and each of `values` (..., N, ...) (the field's
+  density and colour at them) in the same order: (s sorted, *values permuted)."""
+  order = jnp.argsort(s, axis=-1)
+  out = [jnp.take_along_axis(s, order, axis=-1)]
+  for v in values:
+    idx = order.reshape(order.shape + (1,) * (v.ndim - s.ndim))
+    out.append(jnp.take_along_axis(v, idx, axis=s.ndim - 1))
+  return tuple(out)
