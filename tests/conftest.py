@@ -1,4 +1,6 @@
-"""Shared fixtures: compiled env functions and a tiny dataset, built once per session.
+"""Shared fixtures, built once per session: compiled env functions, a tiny dataset, and the tiny
+trained runs that test files of several modules use (the CLI's world of runs and broken copies,
+a train-render run, a kpnerf run with its train-dyn run, a train-vae run).
 
 JAX's persistent compilation cache lives in .cache/jax-tests at the repository root, so a
 second run of the suite skips most of the MJX compiles (10-20 s each on a CPU).
@@ -8,6 +10,8 @@ from __future__ import annotations
 
 import os
 import pathlib
+import shutil
+from types import SimpleNamespace
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -20,7 +24,25 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 jax.config.update("jax_compilation_cache_dir", str(ROOT / ".cache" / "jax-tests"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
+from _helpers import (  # noqa: E402
+  DYN,
+  VAE,
+  biggest_data_file,
+  broken_dataset,
+  broken_run,
+  flip_a_byte,
+  render_cfg,
+  small,
+  truncate,
+)
 from kpnerf_jax import data_config, generate, make_env  # noqa: E402
+from kpnerf_jax.cli import main  # noqa: E402
+from kpnerf_jax.config import dyn_config, vae_config  # noqa: E402
+from kpnerf_jax.train import checkpoint as ckpt  # noqa: E402
+from kpnerf_jax.train import dynamics as dyn_lib  # noqa: E402
+from kpnerf_jax.train import render as render_lib  # noqa: E402
+from kpnerf_jax.train import render as train_lib  # noqa: E402
+from kpnerf_jax.train import vae as vae_lib  # noqa: E402
 
 
 class Sim:
@@ -62,18 +84,6 @@ def sims():
   return {name: Sim(name) for name in ("block", "door")}
 
 
-# Scripted pushes used by several tests: (initial qpos entries, waypoints).
-BLOCK_PUSH = (
-  [
-    (slice(0, 3), [-0.12, 0.0, 0.1]),
-    (slice(3, 10), [0, 0, 0.025, 1, 0, 0, 0]),
-    (slice(10, 17), [-0.15, 0.15, 0.025, 1, 0, 0, 0]),
-  ],
-  [((-0.07, 0.0, 0.1), 5), ((-0.07, 0.0, 0.015), 6), ((0.12, 0.0, 0.015), 15)],
-)
-DOOR_PUSH = ([(slice(0, 3), [-0.09, -0.09, 0.12]), (3, 1.0)], [((0.09, 0.1, 0.12), 20)])
-
-
 @pytest.fixture(scope="session")
 def tiny_data_cfg():
   return data_config("block", "tiny", episodes=4, steps=6, size=16)
@@ -94,3 +104,179 @@ def single_door_dataset(tmp_path_factory):
     data_config("door", "tiny", views="single", episodes=4, steps=24, size=16), out, progress=False
   )
   return out, meta
+
+
+@pytest.fixture(scope="session")
+def world(tiny_dataset, tmp_path_factory):
+  data, _ = tiny_dataset
+  root = tmp_path_factory.mktemp("cli")
+  w = SimpleNamespace(root=root, data=data, base=tmp_path_factory.getbasetemp())
+  w.render = root / "render"
+  render_lib.train_render(render_cfg(), data, w.render, progress=False)
+  w.dyn = root / "dyn"
+  dyn_lib.train_dyn(dyn_config("tiny", **DYN), w.render, data, w.dyn, progress=False)
+  w.vae = root / "vae"
+  vae_lib.train_vae(vae_config("tiny", **VAE), data, w.vae, progress=False)
+
+  b = root / "broken"
+  b.mkdir()
+  w.file = b / "a_file"
+  w.file.write_text("not a folder")
+  w.folder = b / "a_folder"
+  w.folder.mkdir()
+  (w.folder / "notes.txt").write_text("hello")
+  w.gif_dir = b / "mpc.gif"  # a folder where eval-mpc's GIF would go
+  w.gif_dir.mkdir()
+  w.readonly = b / "read_only"
+  w.readonly.mkdir()
+  w.readonly.chmod(0o555)
+  w.cwd = b / "cwd"  # where the tests run, so a default output path would show in the snapshot
+  w.cwd.mkdir()
+
+  # Datasets: meta.json broken in one way each, and arrays broken.
+  w.ds_badjson = b / "ds_badjson"
+  shutil.copytree(data, w.ds_badjson)
+  (w.ds_badjson / "meta.json").write_text('{"format": "kpnerf-dataset", ')
+  w.ds_list = b / "ds_list"
+  w.ds_list.mkdir()
+  (w.ds_list / "meta.json").write_text("[]")
+  w.ds_nosplits = broken_dataset(data, b / "ds_nosplits", lambda m: m.pop("splits"))
+  w.ds_noenv = broken_dataset(data, b / "ds_noenv", lambda m: m["config"].pop("env"))
+  w.ds_nosha = broken_dataset(
+    data, b / "ds_nosha", lambda m: m["arrays"]["fixed_rgb"].pop("sha256")
+  )
+  w.ds_nomoving = broken_dataset(data, b / "ds_nomoving", lambda m: m["cameras"].pop("moving"))
+  w.ds_frames = broken_dataset(data, b / "ds_frames", lambda m: m["counts"].update(frames=7))
+  w.ds_size = broken_dataset(data, b / "ds_size", lambda m: m.update(image_size="16"))
+  w.ds_split = broken_dataset(data, b / "ds_split", lambda m: m["splits"].update(test=[99]))
+  w.ds_noarray = broken_dataset(data, b / "ds_noarray", lambda m: None)
+  (w.ds_noarray / "fixed_rgb.npy").unlink()
+  w.ds_trunc = broken_dataset(data, b / "ds_trunc", lambda m: None)
+  truncate(w.ds_trunc / "qpos.npy")
+
+  # Run folders.
+  w.run_empty = b / "run_empty"
+  w.run_empty.mkdir()
+  w.run_badjson = b / "run_badjson"
+  w.run_badjson.mkdir()
+  (w.run_badjson / "config.json").write_text('{"kind": "train-render", "con')
+  w.run_kind = b / "run_kind"
+  w.run_kind.mkdir()
+  (w.run_kind / "config.json").write_text('{"kind": "train-gan", "config": {}}')
+  w.run_noconf = b / "run_noconf"
+  w.run_noconf.mkdir()
+  (w.run_noconf / "config.json").write_text('{"kind": "train-dyn"}')
+  # Checkpoints: none, a save cut off before orbax's rename, a missing item folder, a truncated
+  # and a modified data file, a damaged best step, and a run saved before checksums existed.
+  w.r_nockpt = broken_run(w.render, b / "r_nockpt", lambda r: shutil.rmtree(r / "checkpoints"))
+
+  def only_tmp(r):
+    ck = r / "checkpoints"
+    for s in ckpt.steps_of(ck):
+      (ck / str(s)).rename(ck / f"{s}.orbax-checkpoint-tmp-1767225600")
+
+  w.r_tmp = broken_run(w.render, b / "r_tmp", only_tmp)
+  w.r_item = broken_run(
+    w.render, b / "r_item", lambda r: shutil.rmtree(r / "checkpoints" / "30" / "default")
+  )
+  w.r_trunc = broken_run(
+    w.render, b / "r_trunc", lambda r: truncate(biggest_data_file(r / "checkpoints" / "30"))
+  )
+  w.r_flip = broken_run(
+    w.render, b / "r_flip", lambda r: flip_a_byte(biggest_data_file(r / "checkpoints" / "30"))
+  )
+
+  def unrecorded_and_truncated(r):
+    (r / "checkpoints" / ckpt.CHECKSUMS).unlink()
+    truncate(biggest_data_file(r / "checkpoints" / "30"))
+
+  w.r_legacy = broken_run(w.render, b / "r_legacy", unrecorded_and_truncated)
+  best = ckpt.latest_step(w.dyn, "best")
+  w.d_best = broken_run(
+    w.dyn, b / "d_best", lambda r: truncate(biggest_data_file(r / "best" / str(best)))
+  )
+  w.v_item = broken_run(
+    w.vae, b / "v_item", lambda r: shutil.rmtree(r / "checkpoints" / "40" / "default")
+  )
+  shutil.rmtree(w.v_item / "best")  # so the last checkpoint is what a loader would use
+
+  # Encodings.
+  w.e_junk = b / "junk.npz"
+  w.e_junk.write_bytes(b"PK not a zip")
+  w.e_noz = b / "noz.npz"
+  enc = dyn_lib.load_encoding(w.dyn / dyn_lib.ENCODING)
+  np.savez(w.e_noz, action=enc["action"], meta=np.asarray("{}"))
+  w.e_len = b / "len.npz"
+  dyn_lib.save_encoding(w.e_len, {**enc, "step": enc["step"][:-1]})
+  return w
+
+
+@pytest.fixture(scope="session")
+def vae_run(tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  out = tmp_path_factory.mktemp("vae") / "vae_run"
+  assert (
+    main(
+      [
+        "train-vae",
+        "--data",
+        str(path),
+        "--out",
+        str(out),
+        "--steps",
+        "60",
+        "--batch",
+        "8",
+        "--quiet",
+      ]
+    )
+    == 0
+  )
+  return out
+
+
+# --------------------------------------------------------------------------- end to end on the tiny dataset
+
+
+@pytest.fixture(scope="session")
+def render_run(tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  run = tmp_path_factory.mktemp("runs") / "kp"
+  render_lib.train_render(small(steps=20), path, run, progress=False)
+  return run
+
+
+@pytest.fixture(scope="session")
+def dyn_run(render_run, tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  out = tmp_path_factory.mktemp("dyn") / "kp_dyn"
+  rc = main(
+    [
+      "train-dyn",
+      "--run",
+      str(render_run),
+      "--data",
+      str(path),
+      "--out",
+      str(out),
+      "--steps",
+      "30",
+      "--horizon",
+      "3",
+      "--batch",
+      "8",
+      "--width",
+      "32",
+      "--quiet",
+    ]
+  )
+  assert rc == 0
+  return out
+
+
+@pytest.fixture(scope="session")
+def trained(tiny_dataset, tmp_path_factory):
+  path, _ = tiny_dataset
+  run = tmp_path_factory.mktemp("runs") / "kp"
+  train_lib.train_render(small(steps=150), path, run, progress=False)
+  return run

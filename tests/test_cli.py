@@ -1,193 +1,22 @@
 """The CLI's guarantees: every verb refuses bad input (datasets, run folders, checkpoints,
 encodings, outputs, numbers, flags) in one line with exit status 2 before any work and without
-writing a byte; damaged checkpoints are named (step and file) and `--resume` falls back to the
-newest intact step; SIGTERM/SIGINT stop each trainer after a step with a checkpoint, and the
-resumed run equals the uninterrupted one.
+writing a byte, also in a real process; damaged checkpoints are named (step and file); every
+subcommand has help.
 
-One tiny trained run of each kind (train-render, train-dyn on it, train-vae) and the broken
-copies of runs and datasets are built once for the module."""
+The tiny trained runs and broken copies the cases use are built once (`world` in conftest.py)."""
 
-import json
 import os
 import pathlib
-import shutil
-import signal
 import subprocess
 import sys
 import time
-from types import SimpleNamespace
 
-import jax
-import numpy as np
 import pytest
 
 from kpnerf_jax.cli import main
-from kpnerf_jax.config import dyn_config, render_config, vae_config
 from kpnerf_jax.errors import Interrupted
-from kpnerf_jax.train import checkpoint as ckpt
-from kpnerf_jax.train import dynamics as dyn_lib
-from kpnerf_jax.train import render as render_lib
-from kpnerf_jax.train import vae as vae_lib
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-# A field small enough for a CPU test (as in test_train_render.py); 30 steps, rows every 10.
-RENDER = dict(
-  steps=30,
-  frames_per_step=2,
-  rays_per_frame=32,
-  log_every=10,
-  ckpt_every=10,
-  warmup=10,
-  field_width=32,
-  field_depth=2,
-  field_pos_freqs=3,
-  field_kp_freqs=2,
-  field_view_freqs=1,
-  field_encoder_features=(8, 8),
-  field_encoder_strides=(1, 2),
-  field_n_samples=12,
-)
-DYN = dict(steps=30, horizon=3, batch=8, width=32, depth=2, warmup=5, log_every=10, ckpt_every=10)
-VAE = dict(steps=40, batch=8, warmup=5, log_every=10, ckpt_every=20)
-
-
-def render_cfg():
-  return render_config("kpnerf", "tiny", **RENDER)
-
-
-def biggest_data_file(step_dir: pathlib.Path) -> pathlib.Path:
-  return max((step_dir / "default").rglob("d/*"), key=lambda p: p.stat().st_size)
-
-
-def truncate(path: pathlib.Path) -> None:
-  path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-
-
-def flip_a_byte(path: pathlib.Path) -> None:
-  data = bytearray(path.read_bytes())
-  data[len(data) // 2] ^= 0xFF
-  path.write_bytes(bytes(data))
-
-
-def broken_dataset(src: pathlib.Path, dst: pathlib.Path, edit) -> pathlib.Path:
-  """A copy of the dataset `src` whose meta.json dict `edit` changes in place."""
-  shutil.copytree(src, dst)
-  meta = json.loads((dst / "meta.json").read_text())
-  edit(meta)
-  (dst / "meta.json").write_text(json.dumps(meta))
-  return dst
-
-
-def broken_run(src: pathlib.Path, dst: pathlib.Path, damage) -> pathlib.Path:
-  shutil.copytree(src, dst)
-  damage(dst)
-  return dst
-
-
-@pytest.fixture(scope="module")
-def world(tiny_dataset, tmp_path_factory):
-  data, _ = tiny_dataset
-  root = tmp_path_factory.mktemp("cli")
-  w = SimpleNamespace(root=root, data=data, base=tmp_path_factory.getbasetemp())
-  w.render = root / "render"
-  render_lib.train_render(render_cfg(), data, w.render, progress=False)
-  w.dyn = root / "dyn"
-  dyn_lib.train_dyn(dyn_config("tiny", **DYN), w.render, data, w.dyn, progress=False)
-  w.vae = root / "vae"
-  vae_lib.train_vae(vae_config("tiny", **VAE), data, w.vae, progress=False)
-
-  b = root / "broken"
-  b.mkdir()
-  w.file = b / "a_file"
-  w.file.write_text("not a folder")
-  w.folder = b / "a_folder"
-  w.folder.mkdir()
-  (w.folder / "notes.txt").write_text("hello")
-  w.gif_dir = b / "mpc.gif"  # a folder where eval-mpc's GIF would go
-  w.gif_dir.mkdir()
-  w.readonly = b / "read_only"
-  w.readonly.mkdir()
-  w.readonly.chmod(0o555)
-  w.cwd = b / "cwd"  # where the tests run, so a default output path would show in the snapshot
-  w.cwd.mkdir()
-
-  # Datasets: meta.json broken in one way each, and arrays broken.
-  w.ds_badjson = b / "ds_badjson"
-  shutil.copytree(data, w.ds_badjson)
-  (w.ds_badjson / "meta.json").write_text('{"format": "kpnerf-dataset", ')
-  w.ds_list = b / "ds_list"
-  w.ds_list.mkdir()
-  (w.ds_list / "meta.json").write_text("[]")
-  w.ds_nosplits = broken_dataset(data, b / "ds_nosplits", lambda m: m.pop("splits"))
-  w.ds_noenv = broken_dataset(data, b / "ds_noenv", lambda m: m["config"].pop("env"))
-  w.ds_nosha = broken_dataset(
-    data, b / "ds_nosha", lambda m: m["arrays"]["fixed_rgb"].pop("sha256")
-  )
-  w.ds_nomoving = broken_dataset(data, b / "ds_nomoving", lambda m: m["cameras"].pop("moving"))
-  w.ds_frames = broken_dataset(data, b / "ds_frames", lambda m: m["counts"].update(frames=7))
-  w.ds_size = broken_dataset(data, b / "ds_size", lambda m: m.update(image_size="16"))
-  w.ds_split = broken_dataset(data, b / "ds_split", lambda m: m["splits"].update(test=[99]))
-  w.ds_noarray = broken_dataset(data, b / "ds_noarray", lambda m: None)
-  (w.ds_noarray / "fixed_rgb.npy").unlink()
-  w.ds_trunc = broken_dataset(data, b / "ds_trunc", lambda m: None)
-  truncate(w.ds_trunc / "qpos.npy")
-
-  # Run folders.
-  w.run_empty = b / "run_empty"
-  w.run_empty.mkdir()
-  w.run_badjson = b / "run_badjson"
-  w.run_badjson.mkdir()
-  (w.run_badjson / "config.json").write_text('{"kind": "train-render", "con')
-  w.run_kind = b / "run_kind"
-  w.run_kind.mkdir()
-  (w.run_kind / "config.json").write_text('{"kind": "train-gan", "config": {}}')
-  w.run_noconf = b / "run_noconf"
-  w.run_noconf.mkdir()
-  (w.run_noconf / "config.json").write_text('{"kind": "train-dyn"}')
-  # Checkpoints: none, a save cut off before orbax's rename, a missing item folder, a truncated
-  # and a modified data file, a damaged best step, and a run saved before checksums existed.
-  w.r_nockpt = broken_run(w.render, b / "r_nockpt", lambda r: shutil.rmtree(r / "checkpoints"))
-
-  def only_tmp(r):
-    ck = r / "checkpoints"
-    for s in ckpt.steps_of(ck):
-      (ck / str(s)).rename(ck / f"{s}.orbax-checkpoint-tmp-1767225600")
-
-  w.r_tmp = broken_run(w.render, b / "r_tmp", only_tmp)
-  w.r_item = broken_run(
-    w.render, b / "r_item", lambda r: shutil.rmtree(r / "checkpoints" / "30" / "default")
-  )
-  w.r_trunc = broken_run(
-    w.render, b / "r_trunc", lambda r: truncate(biggest_data_file(r / "checkpoints" / "30"))
-  )
-  w.r_flip = broken_run(
-    w.render, b / "r_flip", lambda r: flip_a_byte(biggest_data_file(r / "checkpoints" / "30"))
-  )
-
-  def unrecorded_and_truncated(r):
-    (r / "checkpoints" / ckpt.CHECKSUMS).unlink()
-    truncate(biggest_data_file(r / "checkpoints" / "30"))
-
-  w.r_legacy = broken_run(w.render, b / "r_legacy", unrecorded_and_truncated)
-  best = ckpt.latest_step(w.dyn, "best")
-  w.d_best = broken_run(
-    w.dyn, b / "d_best", lambda r: truncate(biggest_data_file(r / "best" / str(best)))
-  )
-  w.v_item = broken_run(
-    w.vae, b / "v_item", lambda r: shutil.rmtree(r / "checkpoints" / "40" / "default")
-  )
-  shutil.rmtree(w.v_item / "best")  # so the last checkpoint is what a loader would use
-
-  # Encodings.
-  w.e_junk = b / "junk.npz"
-  w.e_junk.write_bytes(b"PK not a zip")
-  w.e_noz = b / "noz.npz"
-  enc = dyn_lib.load_encoding(w.dyn / dyn_lib.ENCODING)
-  np.savez(w.e_noz, action=enc["action"], meta=np.asarray("{}"))
-  w.e_len = b / "len.npz"
-  dyn_lib.save_encoding(w.e_len, {**enc, "step": enc["step"][:-1]})
-  return w
+from _helpers import ROOT, _files
 
 
 def snapshot(root: pathlib.Path) -> dict[str, tuple]:
@@ -704,76 +533,6 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(case, world, capfd, mon
   assert seconds < 30, (argv, seconds)  # refused before the work, not after it
 
 
-# --------------------------------------------------------------------------- damaged checkpoints
-
-
-def curve(run):
-  """The metric rows of a run without the timings (which differ run to run)."""
-  return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in ckpt.read_metrics(run)]
-
-
-def assert_same_curve(a, b):
-  ra, rb = curve(a), curve(b)
-  assert [r["step"] for r in ra] == [r["step"] for r in rb]
-  assert [sorted(r) for r in ra] == [sorted(r) for r in rb]
-  for x, y in zip(ra, rb):
-    for k in x:
-      np.testing.assert_allclose(y[k], x[k], rtol=1e-6, err_msg=f"step {x['step']} {k}")
-
-
-def assert_same_tree(a, b):
-  la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-  assert len(la) == len(lb)
-  for x, y in zip(la, lb):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-
-
-def files_of(folder):
-  return {
-    p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()
-  }
-
-
-def test_resume_falls_back_to_the_newest_intact_step(world, tmp_path, capfd):
-  run = broken_run(world.dyn, tmp_path / "dyn", lambda r: None)
-  damaged = run / "checkpoints" / "30"
-  bad_file = biggest_data_file(damaged)
-  truncate(bad_file)
-  kept = files_of(damaged)
-  capfd.readouterr()
-  dyn_lib.train_dyn(dyn_config("tiny", **DYN), None, None, run, resume=True, progress=False)
-  err = capfd.readouterr().err.strip().splitlines()
-  assert len(err) == 1, err
-  assert (
-    err[0].startswith("warning: damaged checkpoint step in ") and "resuming from step 20" in err[0]
-  )
-  assert f"step 30: {bad_file.relative_to(damaged).as_posix()} has " in err[0]
-  # Nothing deleted: the damaged step is kept, byte for byte, beside the run's checkpoints.
-  assert files_of(run / ckpt.DAMAGED / "checkpoints-30") == kept
-  assert ckpt.steps_of(run / "checkpoints") == [20, 30]
-  assert_same_curve(world.dyn, run)
-  a, b = dyn_lib.load_dyn(world.dyn), dyn_lib.load_dyn(run)
-  assert a[4]["selected_step"] == b[4]["selected_step"]
-  assert_same_tree(a[2], b[2])
-  assert_same_tree(dyn_lib.load_dyn(world.dyn, step=30)[2], dyn_lib.load_dyn(run, step=30)[2])
-
-
-def test_a_damaged_best_step_is_moved_aside_on_resume(world, tmp_path, capfd):
-  best = ckpt.latest_step(world.dyn, "best")
-  run = broken_run(
-    world.dyn, tmp_path / "dyn", lambda r: truncate(biggest_data_file(r / "best" / str(best)))
-  )
-  with pytest.raises(Exception, match=f"step {best} in .*best is damaged"):
-    dyn_lib.load_dyn(run)
-  capfd.readouterr()
-  dyn_lib.train_dyn(dyn_config("tiny", **DYN), None, None, run, resume=True, progress=False)
-  err = capfd.readouterr().err.strip().splitlines()
-  assert len(err) == 1 and f"the kept best step {best} in " in err[0], err
-  assert (run / ckpt.DAMAGED / f"best-{best}").is_dir()
-  # Nothing was left to train (the run was at its last step): the last step is used.
-  assert dyn_lib.load_dyn(run)[4]["selected_by"] == "last step"
-
-
 def test_a_damaged_checkpoint_is_one_line_in_a_real_process(world):
   res = subprocess.run(
     [sys.executable, "-m", "kpnerf_jax", "encode", "--run", world.r_legacy, "--data", world.data]
@@ -790,162 +549,6 @@ def test_a_damaged_checkpoint_is_one_line_in_a_real_process(world):
   assert not (world.root / "never.npz").exists() and res.stdout == ""
 
 
-# --------------------------------------------------------------------------- SIGTERM, SIGINT
-
-
-def signal_during_step(monkeypatch, module, at: int, signum: int) -> None:
-  """The trainer's next jitted step function sends `signum` to this process during its call
-  number `at` (once): a real signal, handled by the loop's StopSignals."""
-  real = module.make_train_step
-  sent = []
-
-  def make(*args, **kwargs):
-    fn = real(*args, **kwargs)
-    calls = [0]
-
-    def step(state, data):
-      calls[0] += 1
-      if calls[0] == at and not sent:
-        sent.append(at)
-        os.kill(os.getpid(), signum)
-      return fn(state, data)
-
-    return step
-
-  monkeypatch.setattr(module, "make_train_step", make)
-
-
-TRAINERS = {
-  "train-render": (
-    render_lib,
-    lambda w, out, **kw: render_lib.train_render(render_cfg(), w.data, out, progress=False, **kw),
-    lambda run: render_lib.load_run(run)[2],
-    "render",
-  ),
-  "train-dyn": (
-    dyn_lib,
-    lambda w, out, **kw: dyn_lib.train_dyn(
-      dyn_config("tiny", **DYN),
-      None,
-      None,
-      out,
-      progress=False,
-      encoding=None if kw.get("resume") else w.dyn / dyn_lib.ENCODING,
-      **kw,
-    ),
-    lambda run: dyn_lib.load_dyn(run)[2],
-    "dyn",
-  ),
-  "train-vae": (
-    vae_lib,
-    lambda w, out, **kw: vae_lib.train_vae(
-      vae_config("tiny", **VAE), w.data, out, progress=False, **kw
-    ),
-    lambda run: vae_lib.load_vae(run)[2],
-    "vae",
-  ),
-}
-
-
-@pytest.mark.parametrize(
-  "verb,signum,at",
-  [
-    ("train-render", signal.SIGTERM, 13),
-    ("train-dyn", signal.SIGTERM, 17),
-    ("train-vae", signal.SIGINT, 23),
-  ],
-)
-def test_a_signal_stops_after_the_step_and_resume_equals_the_uninterrupted_run(
-  verb, signum, at, world, tmp_path, monkeypatch
-):
-  module, train, params, baseline = TRAINERS[verb]
-  straight = getattr(world, baseline)  # the same config, trained without interruption
-  out = tmp_path / "run"
-  handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
-  signal_during_step(monkeypatch, module, at, signum)
-  with pytest.raises(Interrupted) as exc:
-    train(world, out)
-  e = exc.value
-  assert e.status == 128 + signum == (143 if signum == signal.SIGTERM else 130)
-  assert str(e).startswith(f"stopped by {signal.Signals(signum).name} after step {at} of ")
-  assert "\n" not in str(e) and "--resume" in str(e)
-  assert {s: signal.getsignal(s) for s in handlers} == handlers  # the previous handlers are back
-  # The step under way was finished and saved; its metrics row covers the steps since the last.
-  assert ckpt.latest_step(out) == at
-  rows = ckpt.read_metrics(out)
-  assert [r["step"] for r in rows] == list(range(10, at, 10)) + [at]
-  assert rows[-1]["partial"] == at % 10 and "partial" not in rows[0]
-  train(world, out, resume=True)
-  assert not any("partial" in r for r in ckpt.read_metrics(out))
-  assert_same_curve(straight, out)
-  assert_same_tree(params(straight), params(out))
-
-
-def test_sigterm_ends_a_real_process_with_143_and_a_resumable_run(world, tmp_path):
-  out = tmp_path / "dyn"
-  argv = [
-    sys.executable,
-    "-m",
-    "kpnerf_jax",
-    "train-dyn",
-    "--encoding",
-    world.dyn / dyn_lib.ENCODING,
-  ]
-  argv += ["--steps", "1000000", "--horizon", "3", "--batch", "8", "--width", "32", "--depth", "2"]
-  argv += ["--out", out, "--quiet"]
-  proc = subprocess.Popen(
-    [str(a) for a in argv],
-    stdout=subprocess.PIPE,
-    stderr=subprocess.PIPE,
-    text=True,
-    env={**os.environ, "PYTHONPATH": str(ROOT / "src")},
-  )
-  try:
-    deadline = time.time() + 300
-    while not ckpt.read_metrics(out) and time.time() < deadline and proc.poll() is None:
-      time.sleep(0.2)
-    assert ckpt.read_metrics(out), proc.poll()
-    proc.send_signal(signal.SIGTERM)
-    stdout, stderr = proc.communicate(timeout=120)
-  finally:
-    proc.kill()
-  assert proc.returncode == 143, stderr[-3000:]
-  lines = stderr.strip().splitlines()
-  assert len(lines) == 1 and lines[0].startswith("kpnerf train-dyn: stopped by SIGTERM after step ")
-  assert stdout == ""
-  step = ckpt.latest_step(out)
-  assert ckpt.read_metrics(out)[-1]["step"] == step and f"after step {step} of 1000000;" in lines[0]
-  # The same command with --resume goes on from there (here to the next logging step).
-  cfg = dyn_config("tiny", steps=1000000, horizon=3, batch=8, width=32, depth=2)
-  to_next = cfg.log_every - step % cfg.log_every
-  dyn_lib.train_dyn(cfg, None, None, out, resume=True, progress=False, stop_after=to_next)
-  rows = ckpt.read_metrics(out)
-  assert [r["step"] for r in rows] == list(range(cfg.log_every, step + to_next + 1, cfg.log_every))
-  assert not any("partial" in r for r in rows)
-
-
-def test_a_second_sigint_interrupts_at_once_and_ignored_signals_stay_ignored():
-  from kpnerf_jax.train.loop import StopSignals
-
-  before = signal.getsignal(signal.SIGINT)
-  with StopSignals() as stop:
-    os.kill(os.getpid(), signal.SIGINT)
-    assert stop.requested and stop.name == "SIGINT"
-    with pytest.raises(KeyboardInterrupt):
-      os.kill(os.getpid(), signal.SIGINT)
-      time.sleep(1)  # the handler runs at the next bytecode; never reached
-  assert signal.getsignal(signal.SIGINT) is before
-  old = signal.signal(signal.SIGTERM, signal.SIG_IGN)
-  try:
-    with StopSignals() as stop:
-      assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
-      os.kill(os.getpid(), signal.SIGTERM)
-      time.sleep(0.05)
-      assert not stop.requested
-  finally:
-    signal.signal(signal.SIGTERM, old)
-
-
 def test_reproduce_stopped_by_a_signal_says_to_run_it_again(tmp_path, capfd, monkeypatch):
   from kpnerf_jax import reproduce
 
@@ -959,3 +562,81 @@ def test_reproduce_stopped_by_a_signal_says_to_run_it_again(tmp_path, capfd, mon
     "kpnerf reproduce: stopped by SIGTERM after step 7 of 40; its checkpoint is in X; "
     "run the same command to go on"
   )
+
+
+@pytest.mark.parametrize(
+  "args,message",
+  [
+    (["data", "--env", "drawer"], "unknown task 'drawer'"),
+    (["data", "--preset", "huge"], "unknown preset 'huge'"),
+    (["data", "--views", "stereo"], "unknown views 'stereo'"),
+    (["data", "--episodes", "0"], "--episodes must be positive"),
+    (["data", "--steps", "-3"], "--steps must be positive"),
+    (["data", "--size", "20"], "unsupported image size 20"),
+    (["data", "--size", "1024"], "unsupported image size 1024"),
+    (["data", "--seed", "-1"], "--seed must be non-negative"),
+    (["show-data", "/nonexistent/folder"], "is not a folder"),
+    (["bench", "sim", "--batch", "0"], "--batch values must be positive"),
+  ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message):
+  out = tmp_path / "out"
+  argv = args + (["--out", str(out)] if args[0] == "data" else [])
+  assert main(argv) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and message in err, err
+  assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_existing_output_and_non_dataset_folders_are_refused(tmp_path, capsys, tiny_dataset):
+  path, _ = tiny_dataset
+  before = _files(path)
+  assert main(["data", "--out", str(path), "--episodes", "2", "--steps", "2", "--size", "16"]) == 2
+  assert "exists; pass --overwrite" in capsys.readouterr().err
+  assert _files(path) == before
+  empty = tmp_path / "plain"
+  empty.mkdir()
+  (empty / "x.txt").write_text("x")
+  assert main(["show-data", str(empty)]) == 2
+  assert "is not a kpnerf dataset" in capsys.readouterr().err
+
+
+def test_cli_error_has_no_traceback_in_a_real_process(tmp_path):
+  res = subprocess.run(
+    [
+      sys.executable,
+      "-m",
+      "kpnerf_jax.cli",
+      "data",
+      "--env",
+      "drawer",
+      "--out",
+      str(tmp_path / "x"),
+    ],
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
+  assert res.returncode == 2
+  assert (
+    res.stderr.strip() == "kpnerf data: error: unknown task 'drawer'; choose one of block, door"
+  )
+  assert "Traceback" not in res.stderr and res.stdout == ""
+
+
+@pytest.mark.parametrize(
+  "verb", [[], ["data"], ["show-data"], ["train-render"], ["eval-render"], ["bench"]]
+)
+def test_every_subcommand_has_help(verb, capsys):
+  with pytest.raises(SystemExit) as exc:
+    main(verb + ["--help"])
+  assert exc.value.code == 0
+  assert "usage: kpnerf" in capsys.readouterr().out
+
+
+def test_argument_errors_are_one_line_and_exit_2(capsys):
+  with pytest.raises(SystemExit) as exc:
+    main(["data", "--episodes", "many"])
+  assert exc.value.code == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "invalid int value: 'many'" in err

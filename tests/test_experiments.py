@@ -167,7 +167,7 @@ def test_train_length_trains_in_chunks_evaluates_and_resumes(
   import json
 
   import train_length  # noqa: E402
-  from test_train_render import SMALL
+  from _helpers import SMALL
 
   from kpnerf_jax import config
   from kpnerf_jax.train import checkpoint as ckpt
@@ -288,33 +288,3 @@ def test_train_length_continues_a_results_file_saved_before_a_config_field():
   changed["configs"]["kpnerf"]["lr"] = 0.5
   with pytest.raises(KpnerfError, match=r"other settings \(kpnerf config\)"):
     train_length.merge_settings(copy.deepcopy(old), changed, pathlib.Path("x.json"))
-
-
-def test_provenance_names_the_commit_and_whether_the_tree_differs_from_it(tmp_path, monkeypatch):
-  """git_commit is HEAD of the checkout that holds the package, git_dirty whether a tracked file
-  differs from it; $KPNERF_GIT_COMMIT (a tree copied without its history) overrides both."""
-  import subprocess
-
-  from kpnerf_jax import _util
-
-  git = lambda *a: subprocess.run(
-    ["git", "-c", "user.name=t", "-c", "user.email=t@t", *a],
-    cwd=tmp_path,
-    check=True,
-    capture_output=True,
-    text=True,
-  ).stdout.strip()
-  git("init", "-q")
-  (tmp_path / "mod.py").write_text("x = 1\n")
-  git("add", "mod.py")
-  git("commit", "-qm", "one")
-  head = git("rev-parse", "HEAD")
-  monkeypatch.delenv("KPNERF_GIT_COMMIT", raising=False)
-  monkeypatch.setattr(_util, "__file__", str(tmp_path / "mod.py"))
-  p = _util.provenance()
-  assert (p["git_commit"], p["git_dirty"]) == (head, False)
-  (tmp_path / "mod.py").write_text("x = 2\n")
-  assert _util.provenance()["git_dirty"] is True
-  monkeypatch.setenv("KPNERF_GIT_COMMIT", "abc123")
-  p = _util.provenance()
-  assert (p["git_commit"], p["git_dirty"]) == ("abc123", None)

@@ -10,7 +10,6 @@ import re
 
 import pytest
 
-from kpnerf_jax._util import command_line, repo_relative, repo_relative_fields
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -101,16 +100,3 @@ def test_the_checks_fail_on_a_broken_reference(tmp_path):
     named("experiments/results/table1/table1.{json,md}", RESULTS)
   assert ABSOLUTE.search(json.dumps({"run": "/work/main/runs/x"}))
   assert not ABSOLUTE.search(json.dumps({"run": "runs/x", "frac": "1/2"}))
-
-
-def test_repo_relative_paths(tmp_path, monkeypatch):
-  monkeypatch.chdir(tmp_path)
-  assert repo_relative(tmp_path / "runs" / "a") == "runs/a"
-  assert repo_relative("runs/b/") == "runs/b"
-  assert repo_relative(tmp_path) == "."
-  assert repo_relative("/elsewhere/c") == "/elsewhere/c"  # not under the current directory
-  assert repo_relative("../d") == "../d"
-  res = repo_relative_fields({"run": str(tmp_path / "r"), "dyn": None, "psnr": 20.0})
-  assert res == {"run": "r", "dyn": None, "psnr": 20.0}
-  cmd = command_line("experiments/x.py", ["--data", str(tmp_path / "d"), "--out", "/o/p.json"])
-  assert cmd == "python experiments/x.py --data d --out /o/p.json"

@@ -1,14 +1,14 @@
-"""CEM (Section II-C), closed-loop image-goal MPC (Section III-C, eq. 9), the VAE baseline and
-the train-vae / eval-mpc verbs: a known quadratic, bounds, Wilson intervals, the oracle planner
-against random actions on easy trials of both tasks, batch == one by one, same seed same result,
-VAE training and resume, and the train-vae -> train-dyn -> eval-mpc CLI chain on the tiny dataset.
+"""Closed-loop image-goal MPC (Section III-C, eq. 9; control/mpc.py) and the eval-mpc verb: Wilson
+intervals, trial keys, observations, the oracle against random actions on easy trials of both
+tasks, the train-vae -> train-dyn -> eval-mpc CLI chain on the tiny dataset (batch == one by one,
+same seed same result, bad input), oracle keypoints, costs, probes, protocols, the expert,
+scripted goal images, chunks, SIGTERM and resume.
 
 Compiles are shared: the learned-method tests all use one MPC program (3 trials x 2 steps, the
 tiny CEM), so the persistent compilation cache serves every call after the first. A program's
 lowered text depends on what the process traced before (private function numbering), so each
 MPC program is lowered after `jax.clear_caches()` (`fresh`): the same program, the same cache key."""
 
-import dataclasses
 import json
 import os
 import signal
@@ -21,7 +21,6 @@ import pytest
 from kpnerf_jax import KpnerfError
 from kpnerf_jax.cli import main
 from kpnerf_jax.config import (
-  CEMConfig,
   RenderConfig,
   cost_name,
   env_config,
@@ -29,17 +28,6 @@ from kpnerf_jax.config import (
   mpc_config,
   protocol_of,
   render_config,
-  vae_config,
-)
-from kpnerf_jax.control.cem import (
-  PLANNERS,
-  ICEMCarry,
-  cem,
-  colored_noise,
-  icem,
-  icem_schedule,
-  kept_elites,
-  warm_start,
 )
 from kpnerf_jax.control import mpc as mpc_lib
 from kpnerf_jax.control.mpc import (
@@ -55,12 +43,12 @@ from kpnerf_jax.control.mpc import (
 )
 from kpnerf_jax.data.store import load
 from kpnerf_jax.envs import make_env
-from kpnerf_jax.models.vae import VAE, kl_divergence
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train import render as render_lib
 from kpnerf_jax.train import vae as vae_lib
 
-H, A = 5, 3
+from _helpers import vae_quick
+
 TIMING = ("compile_s", "run_s", "s_per_control_step")
 
 
@@ -68,119 +56,6 @@ def fresh():
   """Before lowering an MPC program: clear JAX's tracing caches, so its text (hence its persistent
   cache key) does not depend on what this process traced before."""
   jax.clear_caches()
-
-
-# --------------------------------------------------------------------------- CEM on a known quadratic
-
-
-def quadratic(seed=0, lo=-0.6, hi=0.6):
-  rng = np.random.default_rng(seed)
-  W = jnp.asarray(rng.uniform(0.5, 2.0, (H, A)), jnp.float32)
-  a_star = jnp.asarray(rng.uniform(lo, hi, (H, A)), jnp.float32)
-  return W, a_star, lambda a: jnp.sum(W * (a - a_star) ** 2)
-
-
-def cem_cfg(**over):
-  return CEMConfig(**{**dict(population=128, elites=10, iterations=15, horizon=H), **over})
-
-
-def run_cem(cost, cfg, key=0, mean=None, **kw):
-  mean = jnp.zeros((H, A)) if mean is None else mean
-  return jax.jit(lambda k, m: cem(cost, k, m, cfg, **kw))(jax.random.PRNGKey(key), mean)
-
-
-def test_cem_finds_the_minimum_of_a_quadratic():
-  W, a_star, cost = quadratic()
-  cfg = cem_cfg()
-  plan = run_cem(cost, cfg)
-  assert plan.mean.shape == plan.best.shape == (H, A) and plan.costs.shape == (cfg.iterations,)
-  assert float(cost(jnp.zeros((H, A)))) > 1.0  # the start is far from the optimum
-  np.testing.assert_allclose(np.asarray(plan.mean), np.asarray(a_star), atol=0.05)
-  np.testing.assert_allclose(np.asarray(plan.best), np.asarray(a_star), atol=0.1)
-  assert float(plan.best_cost) < 0.02
-  # best_cost is the cost of best, and the lowest of the per-iteration bests.
-  np.testing.assert_allclose(float(cost(plan.best)), float(plan.best_cost), rtol=1e-5)
-  costs = np.asarray(plan.costs)
-  assert float(plan.best_cost) == pytest.approx(costs.min(), rel=1e-6)
-  assert costs[-1] < 0.01 * costs[0], costs
-  # 15 iterations end better than 3, and than a population of 12.
-  short = run_cem(cost, cfg, iterations=3)
-  assert short.costs.shape == (3,) and float(plan.best_cost) < float(short.best_cost)
-  small = run_cem(cost, cfg, population=12, iterations=2)
-  assert small.costs.shape == (2,) and float(small.best_cost) > float(plan.best_cost)
-
-
-def test_cem_keeps_the_best_sample_seen():
-  """best/best_cost are the lowest over all iterations (the running minimum, which never
-  increases), not the last iteration's: a noisy CEM (high min_std) whose last iteration is worse."""
-  _, _, cost = quadratic(seed=0)
-  plan = run_cem(cost, cem_cfg(population=16, elites=4, iterations=8, min_std=0.3), key=2)
-  costs = np.asarray(plan.costs)
-  assert costs[-1] > costs.min() * 1.05, costs  # a non-monotone run
-  running = np.minimum.accumulate(costs)
-  assert float(plan.best_cost) == pytest.approx(running[-1], rel=1e-6)
-  np.testing.assert_allclose(float(cost(plan.best)), float(plan.best_cost), rtol=1e-5)
-  assert running[-1] < 0.5 * costs[0]
-  # The final mean is not the best sample: the MPC acts on plan.mean, so both are kept.
-  assert not np.allclose(np.asarray(plan.mean), np.asarray(plan.best))
-
-
-def test_cem_respects_the_bounds():
-  """a* outside [low, high] on some coordinates: the plan sits at the bound there, at a* elsewhere."""
-  W, a_star, _ = quadratic(seed=1)
-  lo, hi = -0.5, 0.8
-  outside = np.zeros((H, A), bool)
-  outside[:, 0] = True
-  target = np.asarray(a_star).copy()
-  target[:, 0] = np.where(np.arange(H) % 2 == 0, 1.7, -1.4)  # beyond high / beyond low
-  target[:, 1] = np.clip(target[:, 1], lo + 0.1, hi - 0.1)
-  target[:, 2] = np.clip(target[:, 2], lo + 0.1, hi - 0.1)
-  t = jnp.asarray(target)
-  cost = lambda a: jnp.sum(W * (a - t) ** 2)
-  plan = run_cem(cost, cem_cfg(low=lo, high=hi))
-  mean, best = np.asarray(plan.mean), np.asarray(plan.best)
-  for arr in (mean, best):
-    assert arr.min() >= lo - 1e-6 and arr.max() <= hi + 1e-6
-  bound = np.clip(target, lo, hi)
-  np.testing.assert_allclose(best[outside], bound[outside], atol=2e-3)
-  np.testing.assert_allclose(mean[outside], bound[outside], atol=0.01)
-  np.testing.assert_allclose(mean[~outside], target[~outside], atol=0.1)
-  # The best cost is close to the constrained optimum's (a* clipped to the box).
-  optimum = float(cost(jnp.asarray(bound)))
-  assert optimum > 1.0 and optimum <= float(plan.best_cost) < optimum + 0.05, (
-    optimum,
-    float(plan.best_cost),
-  )
-  # A mean that starts outside the bounds competes clipped.
-  far = run_cem(cost, cem_cfg(low=lo, high=hi, iterations=1), mean=jnp.full((H, A), 5.0))
-  assert np.asarray(far.best).max() <= hi + 1e-6
-
-
-def test_cem_ignores_non_finite_costs():
-  _, a_star, cost = quadratic(seed=2)
-  # NaN wherever the first action's x exceeds 0.1 (a* has it elsewhere): never chosen.
-  masked = lambda a: jnp.where(a[0, 0] > 0.1, jnp.nan, cost(a))
-  plan = run_cem(masked, cem_cfg())
-  assert np.isfinite(float(plan.best_cost)) and float(plan.best[0, 0]) <= 0.1
-  assert np.all(np.isfinite(np.asarray(plan.costs)))
-
-
-def test_cem_is_deterministic_for_a_key():
-  _, _, cost = quadratic(seed=4)
-  cfg = cem_cfg(iterations=3)
-  a, b, c = run_cem(cost, cfg, key=7), run_cem(cost, cfg, key=7), run_cem(cost, cfg, key=8)
-  for x, y in ((a.mean, b.mean), (a.best, b.best), (a.costs, b.costs)):
-    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-  assert not np.allclose(np.asarray(a.mean), np.asarray(c.mean))
-
-
-def test_warm_start_shifts_and_appends_zeros():
-  plan = jnp.arange(H * A, dtype=jnp.float32).reshape(H, A) + 1.0
-  out = np.asarray(warm_start(plan))
-  assert out.shape == (H, A)
-  np.testing.assert_array_equal(out[:-1], np.asarray(plan)[1:])
-  np.testing.assert_array_equal(out[-1], np.zeros(A))
-  np.testing.assert_array_equal(np.asarray(warm_start(plan[:1])), np.zeros((1, A)))
 
 
 # --------------------------------------------------------------------------- Wilson intervals
@@ -258,7 +133,11 @@ def test_observation_is_the_datasets_fixed_image(tiny_dataset):
 # --------------------------------------------------------------------------- the oracle on easy trials
 
 N_EASY = 4
+
+
 ORACLE = mpc_config("tiny", steps=12, oracle_population=16, oracle_iterations=2, goal_image="home")
+
+
 RANDOM_PUSH_END = mpc_config("tiny", steps=12, goal_image="push_end")
 
 
@@ -354,135 +233,9 @@ def test_oracle_beats_random_on_easy_trials(closed_loop):
   assert timing["compile_s"] > 0 and timing["run_s"] > 0
 
 
-# --------------------------------------------------------------------------- the VAE
-
-
-def test_kl_divergence_matches_the_closed_form():
-  rng = np.random.default_rng(0)
-  mu, logvar = rng.normal(size=(4, 7)), rng.normal(scale=0.8, size=(4, 7))
-  got = np.asarray(kl_divergence(jnp.asarray(mu, jnp.float32), jnp.asarray(logvar, jnp.float32)))
-  assert got.shape == (4,)
-  for i in range(
-    4
-  ):  # KL(N(mu, S) || N(0, I)) = (tr S + mu'mu - k - log det S) / 2, S = diag(exp(logvar))
-    S = np.diag(np.exp(logvar[i]))
-    ref = 0.5 * (np.trace(S) + mu[i] @ mu[i] - 7 - np.log(np.linalg.det(S)))
-    assert got[i] == pytest.approx(ref, rel=1e-5)
-  assert float(kl_divergence(jnp.zeros(5), jnp.zeros(5))) == 0.0
-  assert np.all(got > 0)
-
-
-def test_vae_shapes(tiny_dataset):
-  path, meta = tiny_dataset
-  size = meta["image_size"]
-  cfg = vae_config("tiny", latent=5)
-  model = vae_lib.build_vae(cfg, size)
-  params = vae_lib.initial_state(model, cfg, vae_lib.make_optimizer(cfg)).params
-  images = jnp.asarray(load(path)["fixed_rgb"][:3], jnp.float32) / 255.0
-  out = model.apply(params, images, jax.random.PRNGKey(0))
-  assert out["mu"].shape == out["logvar"].shape == (3, 5) and out["recon"].shape == images.shape
-  assert float(out["recon"].min()) >= 0 and float(out["recon"].max()) <= 1
-  mu, _ = model.apply(params, images[0], method=VAE.encode)
-  np.testing.assert_allclose(np.asarray(mu), np.asarray(out["mu"][0]), rtol=1e-5, atol=1e-6)
-  with pytest.raises(KpnerfError, match="multiple of 8"):
-    vae_lib.build_vae(cfg, 20)
-
-
-def vae_quick(**over):
-  return vae_config(
-    "tiny", **{**dict(steps=40, batch=8, warmup=5, log_every=10, ckpt_every=20), **over}
-  )
-
-
-def test_vae_training_lowers_the_reconstruction_error(tiny_dataset, tmp_path):
-  path, _ = tiny_dataset
-  cfg = vae_quick(steps=150, batch=16, log_every=10, ckpt_every=50)
-  row = vae_lib.train_vae(cfg, path, tmp_path / "vae", progress=False)
-  rows = ckpt.read_metrics(tmp_path / "vae")
-  assert [r["step"] for r in rows] == list(range(10, 151, 10)) and row["step"] == 150
-  first, last = rows[0]["train/recon_mse"], rows[-1]["train/recon_mse"]
-  assert last < 0.5 * first, (first, last)
-  assert rows[-1]["train/loss"] < rows[0]["train/loss"]
-  assert all(np.isfinite(r["train/kl"]) and r["train/kl"] >= 0 for r in rows)
-  saved = json.loads((tmp_path / "vae" / "config.json").read_text())
-  assert (
-    saved["kind"] == "train-vae" and saved["config"]["steps"] == 150 and saved["env"] == "block"
-  )
-  # Validation is logged at every row, and load_vae gives the parameters of its lowest value
-  # (RUN/best): their reconstructions are as good as the log says.
-  assert all(np.isfinite(r["val/loss"]) and np.isfinite(r["val/recon_mse"]) for r in rows)
-  _, model, params, step, saved = vae_lib.load_vae(tmp_path / "vae")
-  assert (
-    step == min(rows, key=lambda r: r["val/loss"])["step"] == vae_lib.best_step(tmp_path / "vae")
-  )
-  assert saved["selected_by"] == "lowest validation loss"
-  assert vae_lib.load_vae(tmp_path / "vae", step=150)[3] == 150
-  images = jnp.asarray(load(path)["fixed_rgb"], jnp.float32) / 255.0
-  mu, _ = model.apply(params, images, method=VAE.encode)
-  mse = float(jnp.mean((model.apply(params, mu, method=VAE.decode) - images) ** 2))
-  assert mse < 0.5 * first, (mse, first)
-
-
-def test_vae_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
-  path, _ = tiny_dataset
-  cfg = vae_quick()
-  vae_lib.train_vae(cfg, path, tmp_path / "straight", progress=False)
-  vae_lib.train_vae(cfg, path, tmp_path / "killed", progress=False, stop_after=20)
-  assert [r["step"] for r in ckpt.read_metrics(tmp_path / "killed")] == [10, 20]
-  ckpt.append_metrics(
-    tmp_path / "killed", {"step": 30, "train/loss": 123.0}
-  )  # lost work after the checkpoint
-  with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:
-    f.write('{"step": 31, "train/lo')  # a torn line
-  vae_lib.train_vae(cfg, path, tmp_path / "killed", resume=True, progress=False)
-  a, b = ckpt.read_metrics(tmp_path / "straight"), ckpt.read_metrics(tmp_path / "killed")
-  assert [r["step"] for r in a] == [r["step"] for r in b] == [10, 20, 30, 40]
-  for key in ("train/loss", "train/recon_mse", "train/kl", "train/grad_norm"):
-    np.testing.assert_allclose([r[key] for r in b], [r[key] for r in a], rtol=1e-5, err_msg=key)
-  assert (
-    vae_lib.best_step(tmp_path / "straight") == vae_lib.best_step(tmp_path / "killed") is not None
-  )
-  pa, pb = vae_lib.load_vae(tmp_path / "straight")[2], vae_lib.load_vae(tmp_path / "killed")[2]
-  jax.tree_util.tree_map(
-    lambda x, y: np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7),
-    pa,
-    pb,
-  )
-  with pytest.raises(KpnerfError, match=r"config differs from the run's \(config.lr\)"):
-    vae_lib.train_vae(vae_quick(lr=1e-2), path, tmp_path / "killed", resume=True, progress=False)
-  with pytest.raises(KpnerfError, match="exists; pass --resume"):
-    vae_lib.train_vae(cfg, path, tmp_path / "killed", progress=False)
-  with pytest.raises(KpnerfError, match="holds no run to resume"):
-    vae_lib.train_vae(cfg, path, tmp_path / "nothing", resume=True, progress=False)
-
-
 # --------------------------------------------------------------------------- train-vae -> train-dyn -> eval-mpc
 
 MPC_ARGS = ["--trials", "3", "--steps", "2"]  # the tiny CEM (32 x 2 iterations, horizon 4)
-
-
-@pytest.fixture(scope="module")
-def vae_run(tiny_dataset, tmp_path_factory):
-  path, _ = tiny_dataset
-  out = tmp_path_factory.mktemp("vae") / "vae_run"
-  assert (
-    main(
-      [
-        "train-vae",
-        "--data",
-        str(path),
-        "--out",
-        str(out),
-        "--steps",
-        "60",
-        "--batch",
-        "8",
-        "--quiet",
-      ]
-    )
-    == 0
-  )
-  return out
 
 
 @pytest.fixture(scope="module")
@@ -878,29 +631,6 @@ def test_load_method_refuses_a_dyn_of_another_run(vae_dyn, other_vae_runs, tiny_
     load_method("vae", str(same_dim), str(vae_dyn), load(path, verify=False))
 
 
-def test_train_vae_bad_input(vae_run, tiny_dataset, tmp_path, capsys):
-  path, _ = tiny_dataset
-  cases = [
-    (["--out", str(vae_run)], "exists; pass --resume"),
-    (["--out", str(vae_run), "--resume", "--steps", "80"], "config differs"),
-    (["--out", str(tmp_path / "none"), "--resume"], "holds no run to resume"),
-    (["--out", str(tmp_path / "zero"), "--steps", "0"], "--steps must be positive"),
-    (["--out", str(tmp_path / "lat"), "--latent", "0"], "--latent must be positive"),
-    (["--out", str(tmp_path / "neg"), "--seed", "-1"], "--seed must be non-negative"),
-    (["--out", str(tmp_path / "pre"), "--preset", "huge"], "unknown preset 'huge'"),
-  ]
-  for args, message in cases:
-    assert main(["train-vae", "--data", str(path), *args, "--quiet"]) == 2, args
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err, (args, err)
-    assert err.startswith("kpnerf train-vae: error: "), err
-  for name in ("none", "zero", "lat", "pre"):
-    assert not (tmp_path / name).exists(), name
-  assert [r["step"] for r in ckpt.read_metrics(vae_run)][
-    -1
-  ] == 60  # the refused calls left the run alone
-
-
 def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms():
   """oracle_keypoints' z is the world positions of env.tracked at each observed state (against
   MuJoCo C kinematics of the same qpos); z_g is the goal image's state (the target block on the
@@ -971,101 +701,6 @@ def test_oracle_keypoints_on_the_objects_alone_leave_the_hand_out():
     traj["latent_error"], ((traj["z"] - out["z_goal"][:, None]) ** 2).sum(-1), rtol=1e-5
   )
   assert np.isfinite(traj["plan_cost"]).all()
-
-
-# --------------------------------------------------------------------------- iCEM
-
-
-def test_colored_noise_has_unit_variance_and_its_power_law():
-  """Unit variance at every time step; the power spectrum along time falls as 1/f^beta (the
-  log-log slope of the mean periodogram, fitted over the middle frequencies), white noise has no
-  lag-1 correlation and red noise a strong one."""
-  T, n = 128, 2000
-  for beta in (0.0, 1.0, 2.0):
-    x = np.asarray(colored_noise(jax.random.PRNGKey(int(beta)), beta, (n, T, 2)))
-    assert x.shape == (n, T, 2) and np.all(np.isfinite(x))
-    assert abs(x.var() - 1.0) < 0.05, (beta, x.var())
-    power = (np.abs(np.fft.rfft(x, axis=1)) ** 2).mean(axis=(0, 2))
-    f = np.fft.rfftfreq(T)
-    band = slice(2, T // 2 - 4)
-    slope = np.polyfit(np.log(f[band]), np.log(power[band]), 1)[0]
-    assert abs(slope + beta) < 0.15, (beta, slope)
-  white = np.asarray(colored_noise(jax.random.PRNGKey(5), 0.0, (n, 10, 3)))
-  red = np.asarray(colored_noise(jax.random.PRNGKey(5), 2.0, (n, 10, 3)))
-  lag1 = lambda a: np.corrcoef(a[:, :-1].ravel(), a[:, 1:].ravel())[0, 1]
-  assert abs(lag1(white)) < 0.03 and lag1(red) > 0.6, (lag1(white), lag1(red))
-  odd = np.asarray(colored_noise(jax.random.PRNGKey(6), 2.0, (n, 7, 1)))
-  assert abs(odd.var() - 1.0) < 0.1  # odd horizons have no Nyquist term
-
-
-def test_icem_shrinks_its_population_and_finds_the_minimum():
-  """The sample counts per iteration are population x decay^-i (at least 2 elites), plus the
-  kept elites, plus the mean in the last iteration: the shapes the cost is vmapped over in the
-  traced program. On the quadratic iCEM ends near the optimum, and its plan (the best sample
-  seen) has the best cost."""
-  W, a_star, cost = quadratic(seed=3)
-  cfg = cem_cfg(population=128, elites=10, iterations=4)
-  assert icem_schedule(cfg, 128, 4) == (128, 102, 81, 65)
-  assert icem_schedule(cfg, 24, 4) == (24, 20, 20, 20)  # floored at twice the elites
-  keep = kept_elites(cfg)
-  assert keep == 3
-  carry = PLANNERS["icem"].init(cfg, H, A)
-  jaxpr = str(jax.make_jaxpr(lambda k: icem(cost, k, carry, cfg))(jax.random.PRNGKey(0)))
-  for n in (128 + keep, 102 + keep, 81 + keep, 65 + keep + 1):
-    assert f"f32[{n},{H},{A}]" in jaxpr, n
-  plan, elites = jax.jit(lambda k: icem(cost, k, carry, cfg))(jax.random.PRNGKey(0))
-  assert elites.shape == (keep, H, A)
-  # Converging (this quadratic's optimum is white in time, red noise explores smooth plans) takes
-  # more iterations, and a slower shrink so that they keep enough samples.
-  longer = dataclasses.replace(cfg, iterations=15, population_decay=1.1)
-  plan, _ = jax.jit(lambda k: icem(cost, k, carry, longer))(jax.random.PRNGKey(0))
-  np.testing.assert_allclose(np.asarray(plan.best), np.asarray(a_star), atol=0.1)
-  np.testing.assert_array_equal(np.asarray(plan.action), np.asarray(plan.best))
-  assert float(plan.action_cost) == pytest.approx(float(cost(plan.best)), rel=1e-5)
-  assert float(plan.best_cost) <= float(np.min(plan.costs)) + 1e-7 and float(plan.best_cost) < 0.02
-
-
-def test_icem_carries_its_elites_into_the_next_control_step():
-  """The carry holds the last iteration's kept elites shifted one step, and the mean shifted; a
-  next plan starts from them, so on a cost that the shifted elite already solves, one iteration
-  of a tiny population does at least as well as that elite."""
-  _, a_star, _ = quadratic(seed=4)
-  target = jnp.concatenate([a_star[1:], jnp.zeros((1, A))])  # the shifted optimum
-  cost = lambda a: jnp.sum((a - target) ** 2)
-  cfg = cem_cfg(population=64, elites=10, iterations=10, population_decay=1.1)
-  planner = PLANNERS["icem"]
-  shifted_cost = lambda a: jnp.sum((a - a_star) ** 2)  # this step's cost
-  plan, carry = jax.jit(lambda k: planner.plan(shifted_cost, k, planner.init(cfg, H, A), cfg))(
-    jax.random.PRNGKey(1)
-  )
-  _, elites = jax.jit(lambda k: icem(shifted_cost, k, planner.init(cfg, H, A), cfg))(
-    jax.random.PRNGKey(1)
-  )
-  np.testing.assert_array_equal(np.asarray(carry.elites[:, :-1]), np.asarray(elites[:, 1:]))
-  np.testing.assert_array_equal(np.asarray(carry.elites[:, -1]), 0.0)
-  np.testing.assert_array_equal(np.asarray(carry.mean), np.asarray(warm_start(plan.mean)))
-  small = dataclasses.replace(cfg, population=4, elites=2, keep_elites=1.0)
-  carry2 = ICEMCarry(mean=jnp.zeros((H, A)), elites=carry.elites[:2])
-  nxt, _ = jax.jit(lambda k: icem(cost, k, carry2, small, iterations=1))(jax.random.PRNGKey(2))
-  best_kept = min(float(cost(e)) for e in carry.elites[:2])
-  assert float(nxt.best_cost) <= best_kept + 1e-6
-  # Without the kept elites, the same tiny search does much worse.
-  cold, _ = jax.jit(
-    lambda k: icem(cost, k, ICEMCarry(jnp.zeros((H, A)), jnp.zeros((2, H, A))), small, iterations=1)
-  )(jax.random.PRNGKey(2))
-  assert best_kept < 0.1 and float(cold.best_cost) > best_kept + 0.5, (best_kept, cold.best_cost)
-
-
-def test_cem_planner_is_the_paper_cem():
-  """PLANNERS['cem'] is `cem` executing the final mean, warm-started by `warm_start`."""
-  _, _, cost = quadratic(seed=5)
-  cfg = cem_cfg(iterations=3)
-  mean = jnp.zeros((H, A))
-  plan, nxt = jax.jit(lambda k: PLANNERS["cem"].plan(cost, k, mean, cfg))(jax.random.PRNGKey(3))
-  ref = run_cem(cost, cfg, key=3)
-  np.testing.assert_array_equal(np.asarray(plan.mean), np.asarray(ref.mean))
-  np.testing.assert_array_equal(np.asarray(plan.action), np.asarray(ref.mean))
-  np.testing.assert_array_equal(np.asarray(nxt), np.asarray(warm_start(ref.mean)))
 
 
 # --------------------------------------------------------------------------- costs

@@ -1,4 +1,5 @@
-"""train-render and eval-render on the tiny dataset: learning, resume, NaN guard, sharding."""
+"""train-render (train/render.py) on the tiny dataset: learning, resume, NaN guard, sharding, the
+keypoint losses, change rays, windows and the proposal sampler."""
 
 import json
 import os
@@ -10,40 +11,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kpnerf_jax import KpnerfError, config
+from kpnerf_jax import KpnerfError
 from kpnerf_jax.cli import main
-from kpnerf_jax.config import render_config
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train import render as train_lib
 
-# A field small enough for a CPU test; same code path as the presets.
-SMALL = dict(
-  frames_per_step=2,
-  rays_per_frame=32,
-  log_every=10,
-  ckpt_every=10,
-  warmup=10,
-  field_width=32,
-  field_depth=2,
-  field_pos_freqs=3,
-  field_kp_freqs=2,
-  field_view_freqs=1,
-  field_encoder_features=(8, 8),
-  field_encoder_strides=(1, 2),
-  field_n_samples=12,
-)
-
-
-def small(model="kpnerf", **over):
-  return render_config(model, "tiny", **{**SMALL, **over})
-
-
-@pytest.fixture(scope="module")
-def trained(tiny_dataset, tmp_path_factory):
-  path, _ = tiny_dataset
-  run = tmp_path_factory.mktemp("runs") / "kp"
-  train_lib.train_render(small(steps=150), path, run, progress=False)
-  return run
+from _helpers import PROPOSAL, SMALL, small
 
 
 def test_tiny_training_lowers_the_loss(trained):
@@ -149,30 +122,6 @@ def test_two_and_four_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path
   np.testing.assert_allclose(out[4]["loss"], out[1]["loss"], rtol=1e-4)
 
 
-def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_path, capsys):
-  path, _ = tiny_dataset
-  out = tmp_path / "eval.json"
-  assert (
-    main(["eval-render", "--run", str(trained), "--data", str(path), "--out", str(out), "--quiet"])
-    == 0
-  )
-  res = json.loads(out.read_text())
-  for key in ("psnr", "mse", "ssim", "object_psnr", "static_floor_psnr"):
-    assert np.isfinite(res[key]), key
-  assert 10 < res["psnr"] < 60 and 0 < res["mse"] < 0.1 and -1 <= res["ssim"] <= 1
-  kb = res["keypoint_binding"]
-  assert len(kb["keypoints"]) == 6 and set(kb["best_corr_per_body"]) == {
-    "hand",
-    "block_target",
-    "block_other",
-  }
-  assert set(res["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
-  spread = res["heatmap_spread"]
-  assert len(spread["per_keypoint"]) == 6 and 0.0 < spread["mean"] < 0.41
-  assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
-  assert "PSNR" in capsys.readouterr().out
-
-
 def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
   path, _ = tiny_dataset
   cases = [
@@ -236,88 +185,6 @@ def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_da
   np.testing.assert_allclose(float(with_term - base), w * float(jnp.mean(spread**2)), rtol=1e-5)
 
 
-def test_config_checks():
-  with pytest.raises(KpnerfError, match="must be a multiple of log_every"):
-    render_config("kpnerf", "tiny", log_every=50, ckpt_every=75)
-  with pytest.raises(KpnerfError, match="change-ray-fraction must be in"):
-    render_config("kpnerf", "tiny", change_ray_fraction=1.5)
-  with pytest.raises(KpnerfError, match="keypoint-concentration must be non-negative"):
-    render_config("kpnerf", "tiny", keypoint_concentration=-1.0)
-  for model in ("nerf", "nerf_lowdim"):  # a keypoint loss on a model without keypoints is refused
-    with pytest.raises(
-      KpnerfError, match=f"keypoint-concentration acts on keypoints; model {model} has none"
-    ):
-      render_config(model, "tiny", keypoint_concentration=0.01)
-  assert render_config("kpnerf_nolocal", "tiny", keypoint_separation=0.1).keypoint_separation == 0.1
-  # Overrides meant for every model keep the keypoint losses for the keypoint models only.
-  over = {"steps": 20, "keypoint_concentration": 0.01, "field_num_keypoints": 12}
-  assert config.model_overrides("nerf", over) == {"steps": 20}
-  assert config.model_overrides("kpnerf", over) == over
-  assert config.shared_render_config("nerf", "tiny", over) == render_config(
-    "nerf", "tiny", steps=20
-  )
-  assert config.shared_render_config("kpnerf_nolocal", "tiny", over).field.num_keypoints == 12
-  # NeRF low dim keeps as many numbers as the keypoints: 3k.
-  assert config.shared_render_config("nerf_lowdim", "tiny", over).field.lowdim_embed == 36
-  assert config.shared_render_config("nerf_lowdim", "tiny", {"steps": 20}).field.lowdim_embed == 18
-  assert (
-    config.shared_render_config(
-      "nerf_lowdim", "tiny", over | {"field_lowdim_embed": 8}
-    ).field.lowdim_embed
-    == 8
-  )
-  with pytest.raises(KpnerfError, match="num-keypoints counts keypoints; model nerf has none"):
-    render_config("nerf", "tiny", field_num_keypoints=12)
-  for bad in (0, 2.5):
-    with pytest.raises(KpnerfError, match="num-keypoints must be a positive integer"):
-      render_config("kpnerf", "tiny", field_num_keypoints=bad)
-  with pytest.raises(
-    KpnerfError, match="num-keypoints must be a positive integer"
-  ):  # even where dropped
-    config.shared_render_config("nerf", "tiny", {"field_num_keypoints": 0})
-  with pytest.raises(KpnerfError, match="one stride per conv layer"):
-    render_config("kpnerf", "tiny", field_encoder_features=(32, 32, 64, 64, 64))
-  with pytest.raises(KpnerfError, match="unknown preset"):
-    render_config("kpnerf", "huge")
-
-
-def test_eval_render_bad_input(trained, tiny_dataset, tmp_path, capsys):
-  path, _ = tiny_dataset
-  assert (
-    main(
-      [
-        "eval-render",
-        "--run",
-        str(trained),
-        "--data",
-        str(path),
-        "--max-frames",
-        "-1",
-        "--out",
-        str(tmp_path / "e.json"),
-      ]
-    )
-    == 2
-  )
-  assert "--max-frames must be positive" in capsys.readouterr().err
-  assert (
-    main(
-      [
-        "eval-render",
-        "--run",
-        str(tmp_path),
-        "--data",
-        str(path),
-        "--out",
-        str(tmp_path / "e.json"),
-      ]
-    )
-    == 2
-  )
-  assert "is not a train-render run" in capsys.readouterr().err
-  assert not (tmp_path / "e.json").exists()
-
-
 def test_single_view_data_is_refused(single_door_dataset, tmp_path, capsys):
   single, _ = single_door_dataset
   assert (
@@ -377,62 +244,6 @@ def test_change_rays_land_on_changed_pixels(tiny_dataset):
   pix = np.floor(np.asarray(uv)).astype(int)
   assert np.all(pix[:, :8] == [5, 3])  # every change ray
   assert np.mean(np.all(pix[:, 8:16] == [5, 3], axis=-1)) < 0.5  # the other fixed rays: anywhere
-
-
-def test_bench_render_runs_and_counts_flops():
-  """Rows per model x sampler with the points each network evaluates, the field's FLOPs (per
-  point as `Field.trunk_flops` counts them), the matmul-rate fraction and the minutes per
-  100,000 steps."""
-  from kpnerf_jax.bench import bench_render
-  from kpnerf_jax.models.fields import Field
-
-  res = bench_render(
-    "tiny",
-    models=("nerf",),
-    steps=1,
-    repeats=1,
-    dtypes=("float32",),
-    samplers=("hierarchical", "proposal"),
-    overrides={"field_n_fine": 16},
-    log=lambda _: None,
-  )
-  hier, prop = res["rows"]
-  assert (hier["sampler"], prop["sampler"]) == ("hierarchical", "proposal")
-  assert hier["rays_per_step"] == 8 * 64 and hier["points_per_step"] == 8 * 64 * (32 + 16)
-  assert (prop["points_per_step"], prop["proposal_points_per_step"]) == (8 * 64 * 16, 8 * 64 * 32)
-  per_point = Field(kind="nerf", width=128, depth=4, pos_freqs=6, view_freqs=2).trunk_flops(0)
-  assert hier["field_flops_per_step"] == 3 * per_point * hier["points_per_step"]
-  for row in (hier, prop):
-    assert row["rays_per_s"] > 0 and 0 < row["fraction_of_matmul_rate"]
-    np.testing.assert_allclose(row["minutes_per_100k_steps"], 1e5 * row["step_seconds"] / 60)
-  assert prop["proposal_flops_per_step"] > 0 == hier["proposal_flops_per_step"]
-
-
-@pytest.mark.slow
-def test_bench_render_against_a_copy_of_this_code(tmp_path, capsys):
-  """`bench render --against DIR` with DIR/src a copy of this very code: both timed by one
-  harness in subprocesses, old and new rays/s side by side; their ratio is near 1 (the same
-  program, on a CPU shared with other work: within a factor 2), and both are in the JSON."""
-  import pathlib
-  import shutil
-
-  src = pathlib.Path(train_lib.__file__).resolve().parents[2]
-  shutil.copytree(src, tmp_path / "base" / "src", ignore=shutil.ignore_patterns("__pycache__"))
-  out = tmp_path / "bench.json"
-  args = ["bench", "render", "--models", "nerf", "--dtypes", "float32", "--steps", "2"]
-  args += ["--repeats", "2", "--rounds", "2", "--against", str(tmp_path / "base")]
-  assert main(args + ["--out", str(out)]) == 0
-  printed = capsys.readouterr().out
-  assert "old rays/s" in printed and "new rays/s" in printed
-  res = json.loads(out.read_text())
-  (cmp,) = res["comparison"]
-  assert res["baseline_code"].startswith(str(tmp_path / "base" / "src"))
-  assert (cmp["model"], cmp["dtype"], cmp["sampler"]) == ("nerf", "float32", "hierarchical")
-  assert cmp["old_rays_per_s"] == res["baseline_rows"][0]["rays_per_s"]
-  assert cmp["new_rays_per_s"] == res["rows"][0]["rays_per_s"]
-  assert 0.5 < cmp["ratio"] < 2.0, cmp
-  assert main(["bench", "render", "--against", str(tmp_path / "nothing")]) == 2
-  assert "no src/kpnerf_jax there" in capsys.readouterr().err
 
 
 def _temporal_separation_numpy(kp, window, sigma):
@@ -568,9 +379,6 @@ def test_temporal_slowness_is_the_mean_squared_step_within_windows():
   assert float(train_lib.temporal_slowness(jnp.asarray(still), 4)) == 0.0
 
 
-PROPOSAL = dict(field_sampler="proposal", field_n_fine=12, field_proposal_width=16)
-
-
 def test_proposal_sampler_trains_and_resumes(tiny_dataset, tmp_path):
   """train-render with the proposal sampler on the tiny dataset: the photometric error falls
   (as hierarchical sampling's does in test_tiny_training_lowers_the_loss), the interlevel loss
@@ -628,36 +436,3 @@ def optax_lr(cfg, step):
   return optax.warmup_cosine_decay_schedule(
     0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1), cfg.lr * cfg.final_lr_fraction
   )(step - 1)
-
-
-def test_sampler_config_checks(tiny_dataset, tmp_path, capsys):
-  """The paper preset samples hierarchically (the faithful configuration), 64 + 64 field points
-  a ray; --sampler proposal there evaluates the field at 64. Settings that make no sense are
-  refused in one line."""
-  from kpnerf_jax.models.scene import points_per_ray
-
-  paper = render_config("kpnerf", "paper")
-  assert paper.field.sampler == "hierarchical"
-  assert points_per_ray(paper.field) == {"field": 128, "proposal": 0}
-  prop = render_config("kpnerf", "paper", field_sampler="proposal")
-  assert points_per_ray(prop.field) == {"field": 64, "proposal": 64}
-  for over, message in [
-    ({"field_sampler": "importance"}, "unknown --sampler 'importance'"),
-    ({"field_sampler": "proposal"}, "--sampler proposal evaluates the field only at the n_fine"),
-    ({**PROPOSAL, "field_proposal_depth": 0}, "the proposal MLP needs a positive width and depth"),
-    ({"field_proposal_width": 32}, "--proposal-width sizes the proposal MLP, which the hier"),
-    ({"field_n_fine": -1}, "need n_samples > 0 and n_fine >= 0"),
-  ]:
-    with pytest.raises(KpnerfError, match=message):
-      render_config("kpnerf", "tiny", **over)
-  path, _ = tiny_dataset
-  out = tmp_path / "p"
-  assert (
-    main(
-      ["train-render", "--quiet", "--data", str(path), "--sampler", "proposal", "--out", str(out)]
-    )
-    == 2
-  )
-  err = capsys.readouterr().err.strip()
-  assert len(err.splitlines()) == 1 and "n_fine 0" in err, err
-  assert not out.exists()

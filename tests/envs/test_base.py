@@ -1,13 +1,15 @@
-"""The MJX scenes: API, bounds, MuJoCo C agreement, scripted pushes, goals and success."""
+"""The MJX scenes through the Env interface (envs/base.py): API, bounds, MuJoCo C agreement,
+scripted push plans and push-end hands of both tasks, one compile, make_env."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import BLOCK_PUSH, DOOR_PUSH
 from kpnerf_jax import KpnerfError, make_env
 from kpnerf_jax._mjx import mujoco
+
+from _helpers import BLOCK_PUSH, DOOR_PUSH
 
 TASKS = ("block", "door")
 
@@ -16,7 +18,7 @@ TASKS = ("block", "door")
 def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
   sim = sims[name]
   env = sim.env
-  # One batch shape (64) for every batched reset in this file: one compile per task.
+  # One batch shape (64) for every batched reset in tests/envs: one compile per task.
   states = jax.tree.map(
     lambda a: a[:4], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64))
   )
@@ -100,80 +102,6 @@ def test_mjx_matches_mujoco_c_free_motion(sims):
   assert np.abs(mjx_q - c).max() < 1e-4
 
 
-def test_scripted_push_moves_target_block(sims):
-  sim = sims["block"]
-  states = sim.drive(sim.configured(BLOCK_PUSH[0]), BLOCK_PUSH[1])
-  start, end = states[0].truth["block_pos"], states[-1].truth["block_pos"]
-  assert end[0, 0] - start[0, 0] > 0.1  # pushed 10+ cm along +x
-  assert abs(float(end[0, 2]) - 0.025) < 2e-3  # slid on the table, not tipped or lifted
-  np.testing.assert_allclose(end[1], start[1], atol=1e-3)  # the other block stayed
-
-
-def test_scripted_push_closes_door(sims):
-  sim = sims["door"]
-  states = sim.drive(sim.configured(DOOR_PUSH[0]), DOOR_PUSH[1])
-  assert float(states[0].truth["door_angle"]) == pytest.approx(1.0, abs=1e-5)
-  assert float(states[-1].truth["door_angle"]) < 0.3
-
-
-def test_block_success_criteria(sims):
-  env = sims["block"].env
-  state = sims["block"].configured(BLOCK_PUSH[0])
-  pos = np.asarray(state.truth["block_pos"][0])
-  for offset, ok, strict in [
-    (0.0, True, True),
-    (0.04, True, True),
-    (0.07, True, False),
-    (0.12, False, False),
-  ]:
-    res = env.success(state, jnp.asarray(pos + np.array([offset, 0.0, 0.0])))
-    assert bool(res["success"]) == ok and bool(res["success_strict"]) == strict
-    assert float(res["error"]) == pytest.approx(offset, abs=1e-5)
-
-
-def test_door_success_criteria(sims):
-  env = sims["door"].env
-  state = sims["door"].configured([(3, 0.5)])
-  for goal, ok in [(0.5, True), (0.45, True), (0.35, False), (0.0, False)]:
-    assert bool(env.success(state, jnp.asarray(goal))["success"]) == ok
-
-
-def test_block_goals_are_reachable_and_goal_state_succeeds(sims):
-  sim = sims["block"]
-  env = sim.env
-  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
-  goals = np.asarray(sim.sample_goals(jax.random.split(jax.random.PRNGKey(2), 64), states))
-  assert np.all(np.abs(goals[:, :2]) <= env.cfg.goal_range + 1e-6)
-  np.testing.assert_allclose(goals[:, 2], 0.025)
-  dist = np.linalg.norm(goals[:, :2] - np.asarray(states.truth["block_pos"][:, 0, :2]), axis=-1)
-  assert np.all(dist <= env.cfg.goal_dist[1] + 1e-6) and np.median(dist) > env.cfg.goal_dist[0]
-  other = np.linalg.norm(goals[:, :2] - np.asarray(states.truth["block_pos"][:, 1, :2]), axis=-1)
-  assert np.mean(other >= env.cfg.block_gap) > 0.9
-  one = jax.tree.map(lambda a: a[0], states)
-  g = sim.goal_state(one, jnp.asarray(goals[0]))
-  np.testing.assert_allclose(np.asarray(g.truth["block_pos"][0]), goals[0], atol=1e-5)
-  np.testing.assert_allclose(np.asarray(g.truth["hand_pos"]), env.cfg.home, atol=1e-5)
-  assert bool(env.success(g, jnp.asarray(goals[0]))["success_strict"])
-  assert not bool(env.success(one, jnp.asarray(goals[0]))["success_strict"]) or dist[0] < 0.05
-
-
-def test_door_goals_are_more_closed_and_goal_state_succeeds(sims):
-  sim = sims["door"]
-  env = sim.env
-  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
-  goals = np.asarray(sim.sample_goals(jax.random.split(jax.random.PRNGKey(2), 64), states))
-  angle = np.asarray(states.truth["door_angle"])
-  assert np.all(goals >= env.cfg.door_goal_min - 1e-6)
-  assert np.all(goals <= angle - env.cfg.door_goal_margin + 1e-6)
-  assert env.cfg.door_goal_min == 0.05 and goals.min() < 0.2  # goals reach down near the floor
-  lo, hi = env.cfg.door_init
-  assert np.all((angle >= lo) & (angle <= hi))
-  one = jax.tree.map(lambda a: a[0], states)
-  g = sim.goal_state(one, jnp.asarray(goals[0]))
-  assert float(g.truth["door_angle"]) == pytest.approx(goals[0], abs=1e-5)
-  assert bool(env.success(g, jnp.asarray(goals[0]))["success"])
-
-
 def test_push_end_goal_hands(sims):
   """goal_hand='push_end': behind the goal block on the line of the push (a numpy re-derivation),
   and in front of the goal-angle door panel at its reach point; the goal stays a success."""
@@ -217,7 +145,8 @@ def test_push_plans(sims):
   5 cm before the front face at the push point is ready, and presses towards the goal angle.
   Block: a hand far and high heads over the blocks (SAFE_Z) to the pre-push point 7 cm behind
   the target block, down there it is ready and pushes along the line to the goal."""
-  from kpnerf_jax.envs import block as block_mod, door as door_mod
+  from kpnerf_jax.envs import block as block_mod
+  from kpnerf_jax.envs import door as door_mod
 
   door = sims["door"]
   env = door.env
@@ -276,15 +205,6 @@ def test_push_plans(sims):
   assert bool(low.ready) and float(low.to_go) == 0.0
   np.testing.assert_allclose(
     low.push, [-(block_mod.HALF + block_mod.FINGER_R) + 0.04, 0.0, block_mod.PUSH_Z], atol=1e-5
-  )
-
-
-def test_block_starts_are_apart(sims):
-  sim = sims["block"]
-  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(3), 64))
-  pos = np.asarray(states.truth["block_pos"])
-  assert np.all(
-    np.linalg.norm(pos[:, 0, :2] - pos[:, 1, :2], axis=-1) >= sim.env.cfg.block_gap - 1e-6
   )
 
 

@@ -1,6 +1,5 @@
-"""F_dyn (eq. 8), train-dyn and eval-video: a known linear system, the loss and rollout against
-hand-written loops, representation shapes, resume, NaN guard, one trace, window boundaries, and
-the encode -> train-dyn -> eval-video CLI chain on the tiny dataset."""
+"""train-dyn (train/dynamics.py): a known linear system, encodings, windows, resume, validation
+selection, NaN guard, one trace, representation shapes and the CLI's bad input."""
 
 import json
 
@@ -11,36 +10,17 @@ import pytest
 
 from kpnerf_jax import KpnerfError
 from kpnerf_jax.cli import main
-from kpnerf_jax.config import dyn_config, render_config
+from kpnerf_jax.config import dyn_config
 from kpnerf_jax.data.store import load
-from kpnerf_jax.models.dynamics import Dynamics, Normaliser, multistep_loss, predict, rollout
+from kpnerf_jax.models.dynamics import Normaliser, predict, rollout
 from kpnerf_jax.models.scene import SceneModel
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train import dynamics as dyn_lib
 from kpnerf_jax.train import render as render_lib
 
-# A render model small enough for a CPU test (as in test_train_render.py).
-SMALL = dict(
-  frames_per_step=2,
-  rays_per_frame=32,
-  log_every=10,
-  ckpt_every=10,
-  warmup=10,
-  field_width=32,
-  field_depth=2,
-  field_pos_freqs=3,
-  field_kp_freqs=2,
-  field_view_freqs=1,
-  field_encoder_features=(8, 8),
-  field_encoder_strides=(1, 2),
-  field_n_samples=12,
-)
+from _helpers import A, D, small
+
 MODELS = ("kpnerf", "kpnerf_nolocal", "nerf", "nerf_lowdim")
-D, A = 6, 3
-
-
-def small(model="kpnerf", **over):
-  return render_config(model, "tiny", **{**SMALL, **over})
 
 
 # --------------------------------------------------------------------------- a known system
@@ -167,150 +147,6 @@ def test_learns_a_known_linear_system(linear_npz, tmp_path):
   e1 = np.linalg.norm(one - enc["z"][t + 1], axis=-1).mean()
   n1 = np.linalg.norm(enc["z"][t] - enc["z"][t + 1], axis=-1).mean()
   assert e1 < 0.05 * n1, (e1, n1)
-
-
-# --------------------------------------------------------------------------- eq. (8) and rollout
-
-
-def random_model(seed=0, dim=D, width=16, depth=2):
-  """A Dynamics with every parameter random (the zero-initialised last layer too), a random
-  normaliser, and a random window."""
-  model = Dynamics(dim=dim, width=width, depth=depth)
-  params = model.init(jax.random.PRNGKey(seed), jnp.zeros(dim), jnp.zeros(A))
-  leaves, tree = jax.tree_util.tree_flatten(params)
-  keys = jax.random.split(jax.random.PRNGKey(seed + 1), len(leaves))
-  params = jax.tree_util.tree_unflatten(
-    tree, [0.4 * jax.random.normal(k, l.shape) for k, l in zip(keys, leaves)]
-  )
-  rng = np.random.default_rng(seed)
-  f = lambda *s: jnp.asarray(rng.normal(size=s), jnp.float32)
-  u = lambda *s: jnp.asarray(rng.uniform(0.2, 3.0, size=s), jnp.float32)
-  norm = Normaliser(
-    z_mean=f(dim), z_std=u(dim), a_mean=f(A), a_std=u(A), dz_mean=0.1 * f(dim), dz_std=u(dim)
-  )
-  return model, params, norm
-
-
-def numpy_predict(params, norm, z, a, depth):
-  """predict re-derived in numpy (float64): whiten, ReLU MLP, unwhiten the change."""
-  p = {
-    k: {n: np.asarray(v, np.float64) for n, v in layer.items()}
-    for k, layer in params["params"].items()
-  }
-  n = {
-    k: np.asarray(getattr(norm, k), np.float64)
-    for k in ("z_mean", "z_std", "a_mean", "a_std", "dz_mean", "dz_std")
-  }
-  h = np.concatenate([(z - n["z_mean"]) / n["z_std"], (a - n["a_mean"]) / n["a_std"]])
-  for i in range(depth):
-    h = np.maximum(h @ p[f"hidden_{i}"]["kernel"] + p[f"hidden_{i}"]["bias"], 0.0)
-  out = h @ p["out"]["kernel"] + p["out"]["bias"]
-  return z + out * n["dz_std"] + n["dz_mean"]
-
-
-def test_multistep_loss_is_the_sum_of_whitened_squared_errors():
-  H, depth = 4, 2
-  model, params, norm = random_model(depth=depth)
-  rng = np.random.default_rng(5)
-  z0, actions, targets = rng.normal(size=D), rng.normal(size=(H, A)), rng.normal(size=(H, D))
-  loss, per_step = multistep_loss(
-    model,
-    params,
-    norm,
-    jnp.asarray(z0, jnp.float32),
-    jnp.asarray(actions, jnp.float32),
-    jnp.asarray(targets, jnp.float32),
-  )
-  z, ref, ref_jax = z0, [], []
-  zj = jnp.asarray(z0, jnp.float32)
-  for h in range(H):
-    z = numpy_predict(params, norm, z, actions[h], depth)
-    zj = predict(model, params, norm, zj, jnp.asarray(actions[h], jnp.float32))
-    np.testing.assert_allclose(np.asarray(zj), z, rtol=1e-4, atol=1e-4)  # predict itself
-    ref.append(np.sum(((z - targets[h]) / np.asarray(norm.z_std, np.float64)) ** 2))
-    ref_jax.append(float(jnp.sum(jnp.square((zj - targets[h]) / norm.z_std))))
-  assert per_step.shape == (H,) and min(ref) > 0.1  # a non-trivial window
-  np.testing.assert_allclose(np.asarray(per_step), ref, rtol=1e-4)
-  np.testing.assert_allclose(np.asarray(per_step), ref_jax, rtol=1e-5)
-  np.testing.assert_allclose(float(loss), sum(ref), rtol=1e-4)
-  # Perturbing one target changes its step's term only.
-  bumped = targets.copy()
-  bumped[2, 1] += 1.0
-  _, per_bumped = multistep_loss(
-    model,
-    params,
-    norm,
-    jnp.asarray(z0, jnp.float32),
-    jnp.asarray(actions, jnp.float32),
-    jnp.asarray(bumped, jnp.float32),
-  )
-  np.testing.assert_allclose(
-    np.delete(np.asarray(per_bumped), 2), np.delete(np.asarray(per_step), 2), rtol=1e-6
-  )
-  assert not np.isclose(float(per_bumped[2]), float(per_step[2]))
-
-
-def test_batch_loss_is_the_mean_over_windows():
-  model, params, norm = random_model(seed=3)
-  rng = np.random.default_rng(1)
-  z0, acts, tg = (
-    jnp.asarray(rng.normal(size=s), jnp.float32) for s in ((5, D), (5, 3, A), (5, 3, D))
-  )
-  loss, per_step = dyn_lib.batch_loss(model, params, norm, z0, acts, tg)
-  each = [multistep_loss(model, params, norm, z0[i], acts[i], tg[i]) for i in range(5)]
-  np.testing.assert_allclose(float(loss), np.mean([float(l) for l, _ in each]), rtol=1e-5)
-  np.testing.assert_allclose(
-    np.asarray(per_step), np.mean([np.asarray(p) for _, p in each], 0), rtol=1e-5
-  )
-
-
-@pytest.mark.parametrize("H", [1, 7])
-def test_rollout_matches_a_loop_of_predict(H):
-  model, params, norm = random_model(seed=H)
-  rng = np.random.default_rng(H)
-  z0, actions = (
-    jnp.asarray(rng.normal(size=D), jnp.float32),
-    jnp.asarray(rng.normal(size=(H, A)), jnp.float32),
-  )
-  z, loop = z0, []
-  for h in range(H):
-    z = predict(model, params, norm, z, actions[h])
-    loop.append(np.asarray(z))
-  for fn in (rollout, jax.jit(rollout, static_argnums=0)):
-    out = np.asarray(fn(model, params, norm, z0, actions))
-    assert out.shape == (H, D)
-    np.testing.assert_allclose(out, np.stack(loop), rtol=1e-5, atol=1e-5)
-  assert not np.allclose(loop[0], np.asarray(z0), atol=1e-3)  # the model moves z
-
-
-def test_a_fresh_model_predicts_the_mean_change():
-  model = Dynamics(dim=D, width=8, depth=2)
-  params = model.init(jax.random.PRNGKey(0), jnp.zeros(D), jnp.zeros(A))
-  _, _, norm = random_model()
-  z = jnp.arange(D, dtype=jnp.float32)
-  np.testing.assert_allclose(
-    np.asarray(predict(model, params, norm, z, jnp.ones(A))),
-    np.asarray(z + norm.dz_mean),
-    rtol=1e-6,
-  )
-
-
-def test_normaliser_fit():
-  rng = np.random.default_rng(0)
-  z, a, dz = rng.normal(3.0, 2.0, (500, D)), rng.normal(size=(500, A)), rng.normal(0, 0.1, (500, D))
-  a[:, 1] = 0.5  # a constant action coordinate: std floored at 1% of the mean spread, not 0
-  n = Normaliser.fit(z, a, dz)
-  np.testing.assert_allclose(np.asarray(n.z_mean), z.mean(0), rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(n.dz_std), dz.std(0), rtol=1e-5)
-  assert float(n.a_std[1]) == pytest.approx(1e-2 * a.std(0).mean(), rel=1e-5)
-  assert float(n.a_mean[1]) == pytest.approx(0.5)
-  still = Normaliser.fit(
-    np.stack([z[:, 0], 1e-7 * z[:, 1]], -1), a, dz[:, :2]
-  )  # a keypoint that barely moves
-  assert float(still.z_std[1]) == pytest.approx(
-    1e-2 * np.mean([z[:, 0].std(), 1e-7 * z[:, 1].std()]), rel=1e-4
-  )
-  assert all(getattr(n, k).dtype == jnp.float32 for k in ("z_mean", "z_std", "a_std"))
 
 
 # --------------------------------------------------------------------------- windows
@@ -541,113 +377,6 @@ def test_representation_and_condition_shapes(kind, tiny_dataset):
       np.testing.assert_allclose(np.asarray(z[i]).reshape(6, 3), np.asarray(enc["keypoints"][i]))
     else:
       np.testing.assert_array_equal(np.asarray(cond), np.asarray(enc["embedding"][i]))
-
-
-# --------------------------------------------------------------------------- end to end on the tiny dataset
-
-
-@pytest.fixture(scope="module")
-def render_run(tiny_dataset, tmp_path_factory):
-  path, _ = tiny_dataset
-  run = tmp_path_factory.mktemp("runs") / "kp"
-  render_lib.train_render(small(steps=20), path, run, progress=False)
-  return run
-
-
-@pytest.fixture(scope="module")
-def dyn_run(render_run, tiny_dataset, tmp_path_factory):
-  path, _ = tiny_dataset
-  out = tmp_path_factory.mktemp("dyn") / "kp_dyn"
-  rc = main(
-    [
-      "train-dyn",
-      "--run",
-      str(render_run),
-      "--data",
-      str(path),
-      "--out",
-      str(out),
-      "--steps",
-      "30",
-      "--horizon",
-      "3",
-      "--batch",
-      "8",
-      "--width",
-      "32",
-      "--quiet",
-    ]
-  )
-  assert rc == 0
-  return out
-
-
-def test_encode_train_dyn_eval_video(render_run, dyn_run, tiny_dataset, tmp_path, capsys):
-  path, meta = tiny_dataset
-  saved = json.loads((dyn_run / "config.json").read_text())
-  assert saved["kind"] == "train-dyn" and saved["model"] == "kpnerf" and saved["dim"] == 18
-  assert saved["config"]["horizon"] == 3 and saved["config"]["steps"] == 30
-  assert [r["step"] for r in ckpt.read_metrics(dyn_run)] == [30]
-  enc = dyn_lib.load_encoding(dyn_run / dyn_lib.ENCODING)
-  N = meta["counts"]["frames"]
-  assert enc["z"].shape == (N, 18) and np.all(np.isfinite(enc["z"]))
-  # `kpnerf encode` writes the same z as train-dyn computed.
-  npz = tmp_path / "enc.npz"
-  assert (
-    main(["encode", "--run", str(render_run), "--data", str(path), "--out", str(npz), "--quiet"])
-    == 0
-  )
-  assert "dim 18" in capsys.readouterr().out
-  standalone = dyn_lib.load_encoding(npz)
-  np.testing.assert_allclose(standalone["z"], enc["z"], rtol=1e-5, atol=1e-6)
-  assert standalone["meta"]["splits"] == meta["splits"] and standalone["meta"]["episode_steps"] == 6
-
-  out = tmp_path / "video.json"
-  H = 3
-  assert (
-    main(
-      [
-        "eval-video",
-        "--run",
-        str(render_run),
-        "--dyn",
-        str(dyn_run),
-        "--data",
-        str(path),
-        "--horizon",
-        str(H),
-        "--out",
-        str(out),
-        "--quiet",
-      ]
-    )
-    == 0
-  )
-  assert "predicted PSNR" in capsys.readouterr().out
-  res = json.loads(out.read_text())
-  assert (
-    res["horizon"] == H
-    and res["episodes"] == len(meta["splits"]["test"])
-    and res["model"] == "kpnerf"
-  )
-  ps = res["per_step"]
-  assert set(ps) == {
-    f"{k}{v}_psnr" for k in ("pred", "encoded", "hold") for v in ("", "_fixed", "_moving")
-  }
-  for key, curve in ps.items():
-    assert len(curve) == H + 1 and np.all(np.isfinite(curve)) and min(curve) > 5, (key, curve)
-  # Step 0 is the encoded first frame for all three.
-  assert (
-    ps["pred_psnr"][0] == pytest.approx(ps["encoded_psnr"][0]) == pytest.approx(ps["hold_psnr"][0])
-  )
-  assert ps["pred_fixed_psnr"][0] == pytest.approx(ps["hold_fixed_psnr"][0])
-  assert len(res["representation_error"]) == H + 1 and res["representation_error"][0] == 0
-  assert len(res["keypoint_error_cm"]) == H + 1 and res["keypoint_error_cm"][0] == 0
-  for key in ("mean_pred_psnr", "mean_hold_psnr", "mean_encoded_psnr"):
-    assert np.isfinite(res[key])
-  assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG" and res["strip"] == str(
-    out.with_suffix(".png")
-  )
 
 
 def test_dynamics_cli_bad_input(render_run, dyn_run, tiny_dataset, tmp_path, capsys):

@@ -1,0 +1,58 @@
+"""Damaged checkpoints (train/checkpoint.py): `--resume` falls back to the newest intact step and
+moves a damaged best step aside."""
+
+import pytest
+
+from kpnerf_jax.config import dyn_config
+from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train import dynamics as dyn_lib
+
+from _helpers import (
+  DYN,
+  assert_same_curve,
+  assert_same_tree,
+  biggest_data_file,
+  broken_run,
+  files_of,
+  truncate,
+)
+
+
+def test_resume_falls_back_to_the_newest_intact_step(world, tmp_path, capfd):
+  run = broken_run(world.dyn, tmp_path / "dyn", lambda r: None)
+  damaged = run / "checkpoints" / "30"
+  bad_file = biggest_data_file(damaged)
+  truncate(bad_file)
+  kept = files_of(damaged)
+  capfd.readouterr()
+  dyn_lib.train_dyn(dyn_config("tiny", **DYN), None, None, run, resume=True, progress=False)
+  err = capfd.readouterr().err.strip().splitlines()
+  assert len(err) == 1, err
+  assert (
+    err[0].startswith("warning: damaged checkpoint step in ") and "resuming from step 20" in err[0]
+  )
+  assert f"step 30: {bad_file.relative_to(damaged).as_posix()} has " in err[0]
+  # Nothing deleted: the damaged step is kept, byte for byte, beside the run's checkpoints.
+  assert files_of(run / ckpt.DAMAGED / "checkpoints-30") == kept
+  assert ckpt.steps_of(run / "checkpoints") == [20, 30]
+  assert_same_curve(world.dyn, run)
+  a, b = dyn_lib.load_dyn(world.dyn), dyn_lib.load_dyn(run)
+  assert a[4]["selected_step"] == b[4]["selected_step"]
+  assert_same_tree(a[2], b[2])
+  assert_same_tree(dyn_lib.load_dyn(world.dyn, step=30)[2], dyn_lib.load_dyn(run, step=30)[2])
+
+
+def test_a_damaged_best_step_is_moved_aside_on_resume(world, tmp_path, capfd):
+  best = ckpt.latest_step(world.dyn, "best")
+  run = broken_run(
+    world.dyn, tmp_path / "dyn", lambda r: truncate(biggest_data_file(r / "best" / str(best)))
+  )
+  with pytest.raises(Exception, match=f"step {best} in .*best is damaged"):
+    dyn_lib.load_dyn(run)
+  capfd.readouterr()
+  dyn_lib.train_dyn(dyn_config("tiny", **DYN), None, None, run, resume=True, progress=False)
+  err = capfd.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and f"the kept best step {best} in " in err[0], err
+  assert (run / ckpt.DAMAGED / f"best-{best}").is_dir()
+  # Nothing was left to train (the run was at its last step): the last step is used.
+  assert dyn_lib.load_dyn(run)[4]["selected_by"] == "last step"

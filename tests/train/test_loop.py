@@ -1,0 +1,174 @@
+"""The training loop's signals (train/loop.py): SIGTERM/SIGINT stop each trainer after a step with a
+checkpoint and the resumed run equals the uninterrupted one, also in a real process."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from kpnerf_jax.config import dyn_config, vae_config
+from kpnerf_jax.errors import Interrupted
+from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train import dynamics as dyn_lib
+from kpnerf_jax.train import render as render_lib
+from kpnerf_jax.train import vae as vae_lib
+
+from _helpers import DYN, ROOT, VAE, assert_same_curve, assert_same_tree, render_cfg
+
+# --------------------------------------------------------------------------- SIGTERM, SIGINT
+
+
+def signal_during_step(monkeypatch, module, at: int, signum: int) -> None:
+  """The trainer's next jitted step function sends `signum` to this process during its call
+  number `at` (once): a real signal, handled by the loop's StopSignals."""
+  real = module.make_train_step
+  sent = []
+
+  def make(*args, **kwargs):
+    fn = real(*args, **kwargs)
+    calls = [0]
+
+    def step(state, data):
+      calls[0] += 1
+      if calls[0] == at and not sent:
+        sent.append(at)
+        os.kill(os.getpid(), signum)
+      return fn(state, data)
+
+    return step
+
+  monkeypatch.setattr(module, "make_train_step", make)
+
+
+TRAINERS = {
+  "train-render": (
+    render_lib,
+    lambda w, out, **kw: render_lib.train_render(render_cfg(), w.data, out, progress=False, **kw),
+    lambda run: render_lib.load_run(run)[2],
+    "render",
+  ),
+  "train-dyn": (
+    dyn_lib,
+    lambda w, out, **kw: dyn_lib.train_dyn(
+      dyn_config("tiny", **DYN),
+      None,
+      None,
+      out,
+      progress=False,
+      encoding=None if kw.get("resume") else w.dyn / dyn_lib.ENCODING,
+      **kw,
+    ),
+    lambda run: dyn_lib.load_dyn(run)[2],
+    "dyn",
+  ),
+  "train-vae": (
+    vae_lib,
+    lambda w, out, **kw: vae_lib.train_vae(
+      vae_config("tiny", **VAE), w.data, out, progress=False, **kw
+    ),
+    lambda run: vae_lib.load_vae(run)[2],
+    "vae",
+  ),
+}
+
+
+@pytest.mark.parametrize(
+  "verb,signum,at",
+  [
+    ("train-render", signal.SIGTERM, 13),
+    ("train-dyn", signal.SIGTERM, 17),
+    ("train-vae", signal.SIGINT, 23),
+  ],
+)
+def test_a_signal_stops_after_the_step_and_resume_equals_the_uninterrupted_run(
+  verb, signum, at, world, tmp_path, monkeypatch
+):
+  module, train, params, baseline = TRAINERS[verb]
+  straight = getattr(world, baseline)  # the same config, trained without interruption
+  out = tmp_path / "run"
+  handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+  signal_during_step(monkeypatch, module, at, signum)
+  with pytest.raises(Interrupted) as exc:
+    train(world, out)
+  e = exc.value
+  assert e.status == 128 + signum == (143 if signum == signal.SIGTERM else 130)
+  assert str(e).startswith(f"stopped by {signal.Signals(signum).name} after step {at} of ")
+  assert "\n" not in str(e) and "--resume" in str(e)
+  assert {s: signal.getsignal(s) for s in handlers} == handlers  # the previous handlers are back
+  # The step under way was finished and saved; its metrics row covers the steps since the last.
+  assert ckpt.latest_step(out) == at
+  rows = ckpt.read_metrics(out)
+  assert [r["step"] for r in rows] == list(range(10, at, 10)) + [at]
+  assert rows[-1]["partial"] == at % 10 and "partial" not in rows[0]
+  train(world, out, resume=True)
+  assert not any("partial" in r for r in ckpt.read_metrics(out))
+  assert_same_curve(straight, out)
+  assert_same_tree(params(straight), params(out))
+
+
+def test_sigterm_ends_a_real_process_with_143_and_a_resumable_run(world, tmp_path):
+  out = tmp_path / "dyn"
+  argv = [
+    sys.executable,
+    "-m",
+    "kpnerf_jax",
+    "train-dyn",
+    "--encoding",
+    world.dyn / dyn_lib.ENCODING,
+  ]
+  argv += ["--steps", "1000000", "--horizon", "3", "--batch", "8", "--width", "32", "--depth", "2"]
+  argv += ["--out", out, "--quiet"]
+  proc = subprocess.Popen(
+    [str(a) for a in argv],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+    env={**os.environ, "PYTHONPATH": str(ROOT / "src")},
+  )
+  try:
+    deadline = time.time() + 300
+    while not ckpt.read_metrics(out) and time.time() < deadline and proc.poll() is None:
+      time.sleep(0.2)
+    assert ckpt.read_metrics(out), proc.poll()
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+  finally:
+    proc.kill()
+  assert proc.returncode == 143, stderr[-3000:]
+  lines = stderr.strip().splitlines()
+  assert len(lines) == 1 and lines[0].startswith("kpnerf train-dyn: stopped by SIGTERM after step ")
+  assert stdout == ""
+  step = ckpt.latest_step(out)
+  assert ckpt.read_metrics(out)[-1]["step"] == step and f"after step {step} of 1000000;" in lines[0]
+  # The same command with --resume goes on from there (here to the next logging step).
+  cfg = dyn_config("tiny", steps=1000000, horizon=3, batch=8, width=32, depth=2)
+  to_next = cfg.log_every - step % cfg.log_every
+  dyn_lib.train_dyn(cfg, None, None, out, resume=True, progress=False, stop_after=to_next)
+  rows = ckpt.read_metrics(out)
+  assert [r["step"] for r in rows] == list(range(cfg.log_every, step + to_next + 1, cfg.log_every))
+  assert not any("partial" in r for r in rows)
+
+
+def test_a_second_sigint_interrupts_at_once_and_ignored_signals_stay_ignored():
+  from kpnerf_jax.train.loop import StopSignals
+
+  before = signal.getsignal(signal.SIGINT)
+  with StopSignals() as stop:
+    os.kill(os.getpid(), signal.SIGINT)
+    assert stop.requested and stop.name == "SIGINT"
+    with pytest.raises(KeyboardInterrupt):
+      os.kill(os.getpid(), signal.SIGINT)
+      time.sleep(1)  # the handler runs at the next bytecode; never reached
+  assert signal.getsignal(signal.SIGINT) is before
+  old = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+  try:
+    with StopSignals() as stop:
+      assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+      os.kill(os.getpid(), signal.SIGTERM)
+      time.sleep(0.05)
+      assert not stop.requested
+  finally:
+    signal.signal(signal.SIGTERM, old)
