@@ -23,6 +23,7 @@ def test_frames_are_equal_at_default_and_highest_precision():
   )
 
 
+@pytest.mark.slow
 def test_bench_render_runs_and_counts_flops():
   """Rows per model x sampler with the points each network evaluates, the field's FLOPs (per
   point as `Field.trunk_flops` counts them), the matmul-rate fraction and the minutes per

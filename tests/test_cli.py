@@ -513,6 +513,7 @@ def test_the_cases_cover_every_verb_and_class():
   assert {v for v in verbs if any(n.startswith(v + "-") for n in names)} == verbs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(case, world, capfd, monkeypatch):
   name, _, argv, message = case
@@ -533,6 +534,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(case, world, capfd, mon
   assert seconds < 30, (argv, seconds)  # refused before the work, not after it
 
 
+@pytest.mark.slow
 def test_a_damaged_checkpoint_is_one_line_in_a_real_process(world):
   res = subprocess.run(
     [sys.executable, "-m", "kpnerf_jax", "encode", "--run", world.r_legacy, "--data", world.data]

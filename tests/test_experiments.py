@@ -161,6 +161,7 @@ def test_table1_checks_every_config_before_any_data(tmp_path, monkeypatch, capsy
   assert not any(tmp_path.iterdir())  # no data, run or result was started
 
 
+@pytest.mark.slow
 def test_train_length_trains_in_chunks_evaluates_and_resumes(
   tiny_dataset, tmp_path, monkeypatch, capsys
 ):

@@ -47,6 +47,7 @@ def repro(tmp_path_factory):
   return out
 
 
+@pytest.mark.slow
 def test_every_stage_writes_its_results(repro):
   res = repro / "results"
   stages = json.loads((res / "stages.json").read_text())
@@ -72,6 +73,7 @@ def test_every_stage_writes_its_results(repro):
     assert (res / name).stat().st_size > 0, name
 
 
+@pytest.mark.slow
 def test_a_repeat_skips_finished_work_and_other_settings_are_refused(repro, capsys):
   before = json.loads((repro / "results" / "figure7.json").read_text())
   assert main(["reproduce", "--out", str(repro), *ARGS]) == 0
@@ -84,6 +86,7 @@ def test_a_repeat_skips_finished_work_and_other_settings_are_refused(repro, caps
   assert len(err.splitlines()) == 1 and "other settings" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_fewer_models_limit_the_later_stages(repro, tmp_path, capsys):
   """With --models kpnerf, figure4 predicts with kpnerf only and figure7 skips nerf (no render
   run) with a line saying so, instead of stopping on the missing run."""
@@ -175,6 +178,7 @@ def test_bad_late_stage_settings_fail_before_any_work(tmp_path, capsys):
   assert not (out / "data").exists() and not (out / "results").exists()
 
 
+@pytest.mark.slow
 def test_a_finished_run_saved_before_a_config_field_existed_still_counts(repro, tmp_path):
   import shutil
 

@@ -177,6 +177,7 @@ def closed_loop(request):
   return env, keys, out
 
 
+@pytest.mark.slow
 def test_push_end_goal_images_move_only_the_hand(closed_loop):
   """goal_image='push_end' through the jitted, vmapped trial: each goal image shows the hand at
   env.push_end_hand of that trial's start and goal, the rest of the scene as with the hand at
@@ -204,6 +205,7 @@ def test_push_end_goal_images_move_only_the_hand(closed_loop):
   )
 
 
+@pytest.mark.slow
 def test_oracle_beats_random_on_easy_trials(closed_loop):
   env, keys, out = closed_loop
   (orc, timing), (rnd, _) = out["oracle"], out["random"]
@@ -332,6 +334,7 @@ def kp_run(tiny_dataset, tmp_path_factory):
   return run
 
 
+@pytest.mark.slow
 def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
   path, meta = tiny_dataset
   saved = json.loads((vae_run / "config.json").read_text())
@@ -440,6 +443,7 @@ def test_train_vae_train_dyn_eval_mpc(vae_run, vae_dyn, vae_mpc, tiny_dataset):
   assert len(frames) >= 3  # the start, 2 steps (and the goal)
 
 
+@pytest.mark.slow
 def test_batch_equals_trials_one_by_one(vae_run, vae_dyn, vae_mpc, tiny_dataset):
   """eval-mpc's 3 trials under one vmap give what run_trials gives for each trial's key alone
   (render -> VAE encoder -> CEM on the learned dynamics -> MJX, every step)."""
@@ -475,6 +479,7 @@ def test_batch_equals_trials_one_by_one(vae_run, vae_dyn, vae_mpc, tiny_dataset)
   assert np.abs(batch["traj"]["action"]).max() > 0.05
 
 
+@pytest.mark.slow
 def test_eval_mpc_same_seed_same_result(vae_run, vae_dyn, vae_mpc, tiny_dataset, tmp_path):
   path, _ = tiny_dataset
   _, first, _ = vae_mpc
@@ -502,6 +507,7 @@ def test_eval_mpc_same_seed_same_result(vae_run, vae_dyn, vae_mpc, tiny_dataset,
   assert other["per_trial"]["final_error"] != first["per_trial"]["final_error"]
 
 
+@pytest.mark.slow
 def test_eval_mpc_bad_input(vae_run, vae_dyn, kp_run, tiny_dataset, tmp_path, capsys):
   path, _ = tiny_dataset
   out = tmp_path / "bad.json"
@@ -584,6 +590,7 @@ def other_vae_runs(tiny_dataset, tmp_path_factory):
   return root / "same_dim", root / "latent8"
 
 
+@pytest.mark.slow
 def test_eval_mpc_refuses_a_dyn_of_another_latent_size(
   vae_dyn, other_vae_runs, tiny_dataset, tmp_path, capsys
 ):
@@ -623,6 +630,7 @@ def test_eval_mpc_refuses_a_dyn_of_another_latent_size(
   assert not out.exists()
 
 
+@pytest.mark.slow
 def test_load_method_refuses_a_dyn_of_another_run(vae_dyn, other_vae_runs, tiny_dataset):
   path, _ = tiny_dataset
   same_dim, _ = other_vae_runs
@@ -631,6 +639,7 @@ def test_load_method_refuses_a_dyn_of_another_run(vae_dyn, other_vae_runs, tiny_
     load_method("vae", str(same_dim), str(vae_dyn), load(path, verify=False))
 
 
+@pytest.mark.slow
 def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms():
   """oracle_keypoints' z is the world positions of env.tracked at each observed state (against
   MuJoCo C kinematics of the same qpos); z_g is the goal image's state (the target block on the
@@ -672,6 +681,7 @@ def test_oracle_keypoints_plans_eq9_on_the_true_positions_of_the_tracked_geoms()
   assert np.isfinite(traj["plan_cost"]).all() and (traj["plan_cost"] > 0).all()
 
 
+@pytest.mark.slow
 def test_oracle_keypoints_on_the_objects_alone_leave_the_hand_out():
   """oracle_bodies='objects': z and z_g are the door panel's and handle's positions only (the
   tracked geoms after the hand), against MuJoCo C kinematics; eq. (9) is taken between them."""
@@ -809,6 +819,7 @@ def test_expert_solves_the_sampled_goals(task):
   assert np.median(out["final"]["error"]) < (0.03 if task == "block" else 0.03)
 
 
+@pytest.mark.slow
 def test_scripted_goal_images_show_the_end_of_the_experts_push():
   """goal_image='scripted': the goal image is of the state the expert's push leaves (the block
   near its goal, the hand against it), not the sampled configuration."""
@@ -831,6 +842,7 @@ def test_scripted_goal_images_show_the_end_of_the_experts_push():
   assert np.all(hands[:, 2] < 0.05)  # the hand ends low, at the push's height
 
 
+@pytest.mark.slow
 def test_a_robot_aware_method_plans_on_its_learned_keypoints():
   """The interface of the robot-aware KP-NeRF (issue 30), with an oracle-style stand-in: z =
   (true object positions, the fingertip hand_pos given to `encode`), the last 3 numbers marked
@@ -875,6 +887,7 @@ def test_a_robot_aware_method_plans_on_its_learned_keypoints():
 # --------------------------------------------------------------------------- chunks, signals, resume
 
 
+@pytest.mark.slow
 def test_eval_mpc_stops_on_sigterm_and_resumes_to_the_same_json(tiny_dataset, tmp_path, capsys):
   """--chunk 1: a SIGTERM (a real one, to this process) while the second chunk runs ends eval-mpc
   after that chunk with a one-line message and status 143, the JSON marked interrupted with the

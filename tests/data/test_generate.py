@@ -62,6 +62,7 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path, tiny_dataset, tin
   assert np.any(load_dataset(other)["qpos"][:] != load_dataset(path)["qpos"][:])
 
 
+@pytest.mark.slow
 def test_hidden_geoms_leave_the_images_not_the_physics(tmp_path, tiny_dataset, capsys):
   path, _ = tiny_dataset
   hidden = tmp_path / "hidden"

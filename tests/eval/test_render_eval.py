@@ -3,10 +3,12 @@
 import json
 
 import numpy as np
+import pytest
 
 from kpnerf_jax.cli import main
 
 
+@pytest.mark.slow
 def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_path, capsys):
   path, _ = tiny_dataset
   out = tmp_path / "eval.json"
@@ -31,6 +33,7 @@ def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_
   assert "PSNR" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_eval_render_bad_input(trained, tiny_dataset, tmp_path, capsys):
   path, _ = tiny_dataset
   assert (

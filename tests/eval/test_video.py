@@ -11,6 +11,7 @@ from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train import dynamics as dyn_lib
 
 
+@pytest.mark.slow
 def test_encode_train_dyn_eval_video(render_run, dyn_run, tiny_dataset, tmp_path, capsys):
   path, meta = tiny_dataset
   saved = json.loads((dyn_run / "config.json").read_text())

@@ -18,6 +18,7 @@ from _helpers import (
 )
 
 
+@pytest.mark.slow
 def test_resume_falls_back_to_the_newest_intact_step(world, tmp_path, capfd):
   run = broken_run(world.dyn, tmp_path / "dyn", lambda r: None)
   damaged = run / "checkpoints" / "30"
@@ -42,6 +43,7 @@ def test_resume_falls_back_to_the_newest_intact_step(world, tmp_path, capfd):
   assert_same_tree(dyn_lib.load_dyn(world.dyn, step=30)[2], dyn_lib.load_dyn(run, step=30)[2])
 
 
+@pytest.mark.slow
 def test_a_damaged_best_step_is_moved_aside_on_resume(world, tmp_path, capfd):
   best = ckpt.latest_step(world.dyn, "best")
   run = broken_run(

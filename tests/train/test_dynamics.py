@@ -203,6 +203,7 @@ def quick(**over):
   )
 
 
+@pytest.mark.slow
 def test_resume_reproduces_the_uninterrupted_run(linear_npz, tmp_path):
   path, _ = linear_npz
   cfg = quick()
@@ -379,6 +380,7 @@ def test_representation_and_condition_shapes(kind, tiny_dataset):
       np.testing.assert_array_equal(np.asarray(cond), np.asarray(enc["embedding"][i]))
 
 
+@pytest.mark.slow
 def test_dynamics_cli_bad_input(render_run, dyn_run, tiny_dataset, tmp_path, capsys):
   path, _ = tiny_dataset
   (tmp_path / "not_data").mkdir()

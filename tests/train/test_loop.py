@@ -75,6 +75,7 @@ TRAINERS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
   "verb,signum,at",
   [
@@ -109,6 +110,7 @@ def test_a_signal_stops_after_the_step_and_resume_equals_the_uninterrupted_run(
   assert_same_tree(params(straight), params(out))
 
 
+@pytest.mark.slow
 def test_sigterm_ends_a_real_process_with_143_and_a_resumable_run(world, tmp_path):
   out = tmp_path / "dyn"
   argv = [

@@ -19,6 +19,7 @@ from kpnerf_jax.train import render as train_lib
 from _helpers import PROPOSAL, SMALL, small
 
 
+@pytest.mark.slow
 def test_tiny_training_lowers_the_loss(trained):
   rows = ckpt.read_metrics(trained)
   assert [r["step"] for r in rows] == list(range(10, 151, 10))
@@ -29,6 +30,7 @@ def test_tiny_training_lowers_the_loss(trained):
   assert saved["config"]["steps"] == 150 and saved["config"]["field"]["model"] == "kpnerf"
 
 
+@pytest.mark.slow
 def test_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   path, _ = tiny_dataset
   cfg = small(steps=40)
@@ -95,6 +97,7 @@ print(json.dumps({"devices": jax.device_count(), "loss": [r["train/loss"] for r 
 """
 
 
+@pytest.mark.slow
 def test_two_and_four_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path):
   path, _ = tiny_dataset
   over = {
@@ -122,6 +125,7 @@ def test_two_and_four_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path
   np.testing.assert_allclose(out[4]["loss"], out[1]["loss"], rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
   path, _ = tiny_dataset
   cases = [
@@ -379,6 +383,7 @@ def test_temporal_slowness_is_the_mean_squared_step_within_windows():
   assert float(train_lib.temporal_slowness(jnp.asarray(still), 4)) == 0.0
 
 
+@pytest.mark.slow
 def test_proposal_sampler_trains_and_resumes(tiny_dataset, tmp_path):
   """train-render with the proposal sampler on the tiny dataset: the photometric error falls
   (as hierarchical sampling's does in test_tiny_training_lowers_the_loss), the interlevel loss

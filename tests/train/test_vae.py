@@ -17,6 +17,7 @@ from kpnerf_jax.train import vae as vae_lib
 from _helpers import vae_quick
 
 
+@pytest.mark.slow
 def test_vae_training_lowers_the_reconstruction_error(tiny_dataset, tmp_path):
   path, _ = tiny_dataset
   cfg = vae_quick(steps=150, batch=16, log_every=10, ckpt_every=50)
@@ -46,6 +47,7 @@ def test_vae_training_lowers_the_reconstruction_error(tiny_dataset, tmp_path):
   assert mse < 0.5 * first, (mse, first)
 
 
+@pytest.mark.slow
 def test_vae_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
   path, _ = tiny_dataset
   cfg = vae_quick()
@@ -79,6 +81,7 @@ def test_vae_resume_reproduces_the_uninterrupted_run(tiny_dataset, tmp_path):
     vae_lib.train_vae(cfg, path, tmp_path / "nothing", resume=True, progress=False)
 
 
+@pytest.mark.slow
 def test_train_vae_bad_input(vae_run, tiny_dataset, tmp_path, capsys):
   path, _ = tiny_dataset
   cases = [
