@@ -63,6 +63,7 @@ def test_every_stage_writes_its_results(repro):
   f7 = json.loads((res / "figure7.json").read_text())["results"]["block"]
   assert set(f7) == {"random", "kpnerf"} and f7["kpnerf"]["trials"] == 2
   assert f7["kpnerf"]["provenance"]["git_commit"]
+  assert f7["kpnerf"]["protocol"]["name"] == "paper" and f7["kpnerf"]["protocol"]["paper"]
   for name in (
     "figure4.png",
     "figure7.png",

@@ -190,7 +190,7 @@ class Reproduction:
       self.render_config(m)
     config.dyn_config(preset, **self.dyn_over)
     config.vae_config(preset, **self.vae_over)
-    config.mpc_config(preset, **self.mpc_over)
+    config.mpc_config(preset, protocol="paper", **self.mpc_over)
     self.t0 = time.time()
     self.results = self.out / "results"
     self.stages_path = self.results / "stages.json"
@@ -363,7 +363,8 @@ class Reproduction:
 
     path = self.results / "figure7.json"
     fig = json.loads(path.read_text()) if path.exists() else {"results": {}}
-    mcfg = config.mpc_config(self.preset, **self.mpc_over)
+    # Figure 7 is the paper's artefact: its protocol (MPC_PROTOCOLS["paper"]) under the overrides.
+    mcfg = config.mpc_config(self.preset, protocol="paper", **self.mpc_over)
     dcfg = config.dyn_config(self.preset, **self.dyn_over)
     for task in self.tasks:
       single = self.data_dir(task, "single")
