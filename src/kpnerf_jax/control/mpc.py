@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 import pathlib
 import time
 from typing import Any, Callable
@@ -49,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from kpnerf_jax._util import padded_chunks, provenance, write_json
+from kpnerf_jax._util import atomic_path, padded_chunks, provenance, write_json
 from kpnerf_jax.config import (
   KEYPOINT_MODELS,
   MPCConfig,
@@ -756,9 +755,8 @@ def _unflat(flat: dict[str, np.ndarray]) -> dict[str, Any]:
 
 
 def _write_npz(path: pathlib.Path, arrays: dict[str, np.ndarray]) -> None:
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-  np.savez(tmp, **arrays)
-  tmp.replace(path)
+  with atomic_path(path) as tmp:
+    np.savez(tmp, **arrays)
 
 
 # ------------------------------------------------------------------------------------------ evaluate

@@ -218,10 +218,8 @@ def rollout_gif(
     gap = np.full((obs.shape[0], 4, 3), 255, np.uint8)
     frames.append(np.concatenate([obs, gap, view, gap, goal], axis=1))
   path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.gif")
-  imageio.mimsave(tmp, frames, duration=0.15, loop=0)
-  tmp.replace(path)
+  with atomic_path(path) as tmp:
+    imageio.mimsave(tmp, frames, duration=0.15, loop=0)
   return path
 
 
