@@ -8,7 +8,8 @@ fixed camera (the JAX raycaster, quantised to uint8 like the datasets), encode, 
 iCEM, `control.cem.PLANNERS`) against the cost of eq. (9) ||z_g - zhat||^2 under the method's
 model, apply the first action in MJX, carry the plan to the next step (warm start). The host
 loop (`run_trials`) runs chunks of trials under one `jit(vmap)` (one compile); trial i uses the
-key fold_in(seed, i), so any chunking gives the trials' results one by one would.
+key fold_in(seed, i), so its outcome does not depend on the chunk it runs in (up to float
+rounding, which programs of another width do differently and a push through contacts can amplify).
 `evaluate_mpc` summarises them, writes the JSON, and on SIGTERM/SIGINT ends after the chunk in
 flight with the partial results (`--resume` continues them).
 
