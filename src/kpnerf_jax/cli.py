@@ -701,7 +701,7 @@ def cmd_reproduce(args) -> int:
   with _as_typed(steps="--vae-steps"):
     config.vae_config(args.preset, **vae_over)
   with _as_typed(steps="--mpc-steps"):
-    config.mpc_config(args.preset, **mpc_over)
+    config.mpc_config(args.preset, protocol="paper", **mpc_over)
   _output_folder(args.out, "--out")
   rep = Reproduction(
     args.out,
@@ -1077,7 +1077,7 @@ def build_parser() -> argparse.ArgumentParser:
     "--goal-image",
     "--goal-hand",
     dest="goal_image",
-    help="figure7: the goal images, scripted (default), home or push_end",
+    help="figure7: the goal images, home (default: the paper's protocol), scripted or push_end",
   )
   r.add_argument("--quiet", action="store_true", help="no progress bars")
   r.set_defaults(fn=cmd_reproduce)

@@ -472,7 +472,7 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
     if not f.n_fine:
       raise KpnerfError(
         "--sampler proposal evaluates the field only at the n_fine points it resamples; "
-        "this config has n_fine 0 (set field_n_fine)"
+        "this config has n_fine 0 (pass --n-fine)"
       )
     if f.proposal_width <= 0 or f.proposal_depth <= 0:
       raise KpnerfError(

@@ -989,6 +989,24 @@ def test_eval_mpc_stops_on_sigterm_and_resumes_to_the_same_json(tiny_dataset, tm
   # A finished run is not resumed again.
   assert main([*args, "--out", str(out), "--resume"]) == 2
   assert "holds a finished run" in capsys.readouterr().err
+
+  # A signal while the last chunk runs: every trial is done and written, and the run still ends
+  # with the signal's status (a stop request is never swallowed).
+  def last(start, n, chunk):
+    for i, c in enumerate(real(start, n, chunk)):
+      if i == 2:
+        os.kill(os.getpid(), signal.SIGTERM)
+      yield c
+
+  late = tmp_path / "late.json"
+  with pytest.MonkeyPatch.context() as mp:
+    mp.setattr(mpc_lib, "trial_chunks", last)
+    fresh()
+    assert main([*args, "--out", str(late)]) == 128 + signal.SIGTERM
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "stopped by SIGTERM after all 3 trials" in err, err
+  assert strip(json.loads(late.read_text())) == strip(straight)
+  assert signal.getsignal(signal.SIGTERM) is handler
   # One chunk of all three trials: the same outcomes.
   fresh()
   assert main([*args[:-2], "--out", str(tmp_path / "whole.json")]) == 0

@@ -838,6 +838,13 @@ def evaluate_mpc(
     raise stop.interrupted(
       f"{what}; wrote the partial results to {out}", "rerun with --resume to continue"
     )
+  if stop.requested:  # the signal came while the last chunk ran: every trial is done
+    what = f"after all {cfg.trials} trials"
+    if out is None:
+      raise stop.interrupted(what)
+    write_json(out, res)
+    _partial_path(out).unlink(missing_ok=True)
+    raise stop.interrupted(f"{what}; wrote the results to {out}", "the GIF was not made")
   if gif:
     _write_gif(env, method, outcomes, size, render_cfg, ds, gif)
     res["gif"] = str(gif)
