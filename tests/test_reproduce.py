@@ -173,9 +173,11 @@ def test_figure4_curves_draw_each_representations_lines():
 
 def test_bad_late_stage_settings_fail_before_any_work(tmp_path, capsys):
   out = tmp_path / "r"
-  assert main(["reproduce", "--preset", "tiny", "--out", str(out), "--goal-hand", "side"]) == 2
+  assert main(["reproduce", "--preset", "tiny", "--out", str(out), "--goal-image", "side"]) == 2
   err = capsys.readouterr().err.strip()
-  assert len(err.splitlines()) == 1 and "unknown goal hand 'side'" in err and "Traceback" not in err
+  assert (
+    len(err.splitlines()) == 1 and "unknown --goal-image 'side'" in err and "Traceback" not in err
+  )
   assert not (out / "data").exists() and not (out / "results").exists()
 
 
