@@ -2,8 +2,9 @@
 trained runs that test files of several modules use (the CLI's world of runs and broken copies,
 a train-render run, a kpnerf run with its train-dyn run, a train-vae run).
 
-JAX's persistent compilation cache lives in .cache/jax-tests at the repository root, so a
-second run of the suite skips most of the MJX compiles (10-20 s each on a CPU).
+JAX's persistent compilation cache lives in .cache/jax-tests at the repository root (for the CLI
+calls too, through KPNERF_JAX_CACHE), so a second run of the suite skips most of the MJX compiles
+(10-20 s each on a CPU).
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ import pytest  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 jax.config.update("jax_compilation_cache_dir", str(ROOT / ".cache" / "jax-tests"))
+# The CLI's entry points (main() in-process, and `python -m kpnerf_jax` subprocesses) set the cache
+# from KPNERF_JAX_CACHE: the same folder, never the user's ~/.cache that other runs may share.
+os.environ["KPNERF_JAX_CACHE"] = str(ROOT / ".cache" / "jax-tests")
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 from _helpers import (  # noqa: E402
