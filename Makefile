@@ -82,7 +82,7 @@ demo: install
 	$(KPNERF) train-dyn --run runs/demo/block_kpnerf --data runs/demo/block_single --out runs/demo/block_kpnerf_dyn
 	$(KPNERF) eval-video --run runs/demo/block_kpnerf --dyn runs/demo/block_kpnerf_dyn --data runs/demo/block --horizon 8
 	$(KPNERF) eval-mpc --env block --method kpnerf --run runs/demo/block_kpnerf --dyn runs/demo/block_kpnerf_dyn \
-	  --data runs/demo/block_single --trials 4 --steps 10 --out runs/demo/mpc_block_kpnerf.json
+	  --data runs/demo/block_single --protocol paper --trials 4 --steps 10 --out runs/demo/mpc_block_kpnerf.json
 	@echo "demo done: pictures and JSON under runs/demo"
 
 test: install
