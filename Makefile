@@ -27,7 +27,7 @@ WHEELHOUSE ?= wheelhouse
         figure4 train-vae eval-mpc figure7 reproduce wheelhouse clean help
 
 help:
-	@echo "make demo            every stage once at toy scale (CPU; 11 min from a fresh clone on 2 cores at load 5-8)"
+	@echo "make demo            every stage once at toy scale (CPU; 10 min from a fresh clone on 2 cores shared with the test suite)"
 	@echo "make test            the whole test suite (what CI runs)"
 	@echo "make test-fast       the suite without the end-to-end tests marked slow"
 	@echo "make format / lint   ruff's formatter (100 columns) / its checks"

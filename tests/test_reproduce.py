@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import pytest
 
 from kpnerf_jax.cli import main
@@ -40,10 +41,17 @@ ARGS = [
 @pytest.fixture(scope="module")
 def repro(tmp_path_factory):
   out = tmp_path_factory.mktemp("repro") / "r"
-  # A zero budget stops before the first piece of work and leaves a resumable folder.
-  assert main(["reproduce", "--out", str(out), "--budget-s", "0", *ARGS]) == 0
-  assert not (out / "data").exists()
-  assert main(["reproduce", "--out", str(out), *ARGS]) == 0
+  # Twice on fresh clones (jax 0.10.2, 2-core CPU) the full suite died with a segfault inside
+  # JAX's persistent-cache write of this reproduction's first rollout compile; the run itself
+  # does not need the cache, so it goes without.
+  jax.config.update("jax_enable_compilation_cache", False)
+  try:
+    # A zero budget stops before the first piece of work and leaves a resumable folder.
+    assert main(["reproduce", "--out", str(out), "--budget-s", "0", *ARGS]) == 0
+    assert not (out / "data").exists()
+    assert main(["reproduce", "--out", str(out), *ARGS]) == 0
+  finally:
+    jax.config.update("jax_enable_compilation_cache", True)
   return out
 
 
