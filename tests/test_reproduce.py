@@ -38,20 +38,23 @@ ARGS = [
 ]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def no_persistent_cache():
+  """Twice on fresh clones (jax 0.10.2, 2-core CPU) the full suite died with a segfault inside
+  JAX's persistent-cache write of this module's first rollout compile (alone, the module passed);
+  its reproductions do not need the cache, so this module goes without."""
+  jax.config.update("jax_enable_compilation_cache", False)
+  yield
+  jax.config.update("jax_enable_compilation_cache", True)
+
+
 @pytest.fixture(scope="module")
 def repro(tmp_path_factory):
   out = tmp_path_factory.mktemp("repro") / "r"
-  # Twice on fresh clones (jax 0.10.2, 2-core CPU) the full suite died with a segfault inside
-  # JAX's persistent-cache write of this reproduction's first rollout compile; the run itself
-  # does not need the cache, so it goes without.
-  jax.config.update("jax_enable_compilation_cache", False)
-  try:
-    # A zero budget stops before the first piece of work and leaves a resumable folder.
-    assert main(["reproduce", "--out", str(out), "--budget-s", "0", *ARGS]) == 0
-    assert not (out / "data").exists()
-    assert main(["reproduce", "--out", str(out), *ARGS]) == 0
-  finally:
-    jax.config.update("jax_enable_compilation_cache", True)
+  # A zero budget stops before the first piece of work and leaves a resumable folder.
+  assert main(["reproduce", "--out", str(out), "--budget-s", "0", *ARGS]) == 0
+  assert not (out / "data").exists()
+  assert main(["reproduce", "--out", str(out), *ARGS]) == 0
   return out
 
 
