@@ -307,13 +307,10 @@ def vae_mpc(vae_run, vae_dyn, tiny_dataset, tmp_path_factory):
   return out, json.loads(out.read_text()), seen[0][0]
 
 
-@pytest.fixture(scope="module")
-def kp_run(tiny_dataset, tmp_path_factory):
-  """A tiny kpnerf train-render run (for representation mismatches)."""
-  path, _ = tiny_dataset
-  run = tmp_path_factory.mktemp("kp") / "kp"
-  cfg = render_config(
-    "kpnerf",
+def tiny_keypoint_config(model):
+  """A 10-step render config of a keypoint model, small enough to train in seconds."""
+  return render_config(
+    model,
     "tiny",
     steps=10,
     frames_per_step=2,
@@ -330,6 +327,14 @@ def kp_run(tiny_dataset, tmp_path_factory):
     field_encoder_strides=(1, 2),
     field_n_samples=8,
   )
+
+
+@pytest.fixture(scope="module")
+def kp_run(tiny_dataset, tmp_path_factory):
+  """A tiny kpnerf train-render run (for representation mismatches)."""
+  path, _ = tiny_dataset
+  run = tmp_path_factory.mktemp("kp") / "kp"
+  cfg = tiny_keypoint_config("kpnerf")
   render_lib.train_render(cfg, path, run, progress=False)
   return run
 
@@ -341,24 +346,7 @@ def test_kpnerf_robot_train_dyn_and_eval_mpc(tiny_dataset, tmp_path):
   and the reach term takes the fingertip from z's end."""
   path, _ = tiny_dataset
   run, dyn, out = tmp_path / "robot", tmp_path / "dyn", tmp_path / "mpc.json"
-  cfg = render_config(
-    "kpnerf_robot",
-    "tiny",
-    steps=10,
-    frames_per_step=2,
-    rays_per_frame=16,
-    log_every=10,
-    ckpt_every=10,
-    warmup=5,
-    field_width=16,
-    field_depth=1,
-    field_pos_freqs=2,
-    field_kp_freqs=1,
-    field_view_freqs=1,
-    field_encoder_features=(8, 8),
-    field_encoder_strides=(1, 2),
-    field_n_samples=8,
-  )
+  cfg = tiny_keypoint_config("kpnerf_robot")
   render_lib.train_render(cfg, path, run, progress=False)
   dyn_args = ["--steps", "10", "--horizon", "2", "--batch", "4", "--width", "16", "--quiet"]
   assert (
