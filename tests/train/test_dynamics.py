@@ -376,6 +376,16 @@ def test_representation_and_condition_shapes(kind, tiny_dataset):
         np.asarray(cond), np.asarray(model.normalise(enc["keypoints"][i])), rtol=1e-5, atol=1e-6
       )
       np.testing.assert_allclose(np.asarray(z[i]).reshape(6, 3), np.asarray(enc["keypoints"][i]))
+    elif kind == "kpnerf_robot":  # the learned keypoints, then the robot's known points
+      pts = jnp.concatenate([enc["keypoints"][i], enc["robot_points"][i]])
+      assert cond.shape == (6 + len(cfg.field.robot_offsets), 3)
+      np.testing.assert_allclose(
+        np.asarray(cond), np.asarray(model.normalise(pts)), rtol=1e-5, atol=1e-6
+      )
+      np.testing.assert_allclose(
+        np.asarray(z[i][:18]).reshape(6, 3), np.asarray(enc["keypoints"][i])
+      )
+      np.testing.assert_allclose(np.asarray(z[i][18:]), np.asarray(robot[i]))
     else:
       np.testing.assert_array_equal(np.asarray(cond), np.asarray(enc["embedding"][i]))
 
