@@ -99,6 +99,16 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     },
     "robot+levers+sep, and slowness: 10 x the learned keypoints' mean squared step (m^2)",
   ),
+  "robot+mask": (
+    "kpnerf_robot",
+    {"field_mask_robot": True},
+    "robot, the encoder seeing the fixed image with the robot's pixels from the robot-free plate",
+  ),
+  "robot+mask+levers": (
+    "kpnerf_robot",
+    {**LEVERS, "field_mask_robot": True},
+    "robot+levers, the encoder seeing the fixed image with the robot's pixels from the plate",
+  ),
   "robot+all": (
     "kpnerf_robot",
     {

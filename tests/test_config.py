@@ -85,3 +85,15 @@ def test_sampler_config_checks(tiny_dataset, tmp_path, capsys):
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and "n_fine 0" in err, err
   assert not out.exists()
+
+
+def test_mask_robot_needs_a_keypoint_encoder_and_no_moving_view_loss():
+  assert render_config("kpnerf_robot", "tiny", field_mask_robot=True).field.mask_robot
+  with pytest.raises(KpnerfError, match="--mask-robot hides the robot from a keypoint encoder"):
+    render_config("nerf", "tiny", field_mask_robot=True)
+  with pytest.raises(KpnerfError, match="moving camera's images of --multiview-consistency"):
+    render_config("kpnerf", "tiny", field_mask_robot=True, multiview_consistency=0.1)
+  # Given to every model, it reaches the keypoint models only.
+  assert not config.shared_render_config(
+    "nerf", "tiny", {"field_mask_robot": True}
+  ).field.mask_robot

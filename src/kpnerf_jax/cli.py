@@ -199,6 +199,13 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "(kpnerf, kpnerf_robot; default 0: off, the paper's)",
   )
   p.add_argument(
+    "--mask-robot",
+    action="store_true",
+    default=None,
+    help=f"{prefix}the keypoint encoder sees the fixed image with the robot's pixels taken from "
+    "the scene without it (keypoint models; default: off, the paper's)",
+  )
+  p.add_argument(
     "--temporal-separation",
     type=float,
     help=f"{prefix}weight of the temporal separation loss on keypoint trajectories (Minderer et "
@@ -252,6 +259,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     keypoint_concentration=args.keypoint_concentration,
     field_num_keypoints=args.num_keypoints,
     field_locality_radius=args.locality_radius,
+    field_mask_robot=args.mask_robot,
     temporal_separation=args.temporal_separation,
     temporal_sigma=args.temporal_sigma,
     temporal_slowness=args.temporal_slowness,

@@ -25,6 +25,7 @@ KEYPOINT_MODELS = ("kpnerf", "kpnerf_nolocal", "kpnerf_robot")
 ROBOT_MODELS = ("kpnerf_robot",)
 # The robot's geoms in the scenes (envs/scenes/common.xml): a gantry finger, hand and arm.
 ROBOT_GEOMS = ("finger", "hand", "arm")
+FLOOR_GEOMS = ("table", "floor")  # where shadows fall
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,6 +291,12 @@ class FieldConfig:
   # Locality (kpnerf, kpnerf_robot; not in the paper): each keypoint's part of the local encoding
   # is scaled by a Gaussian of its distance to the point, of this radius in metres (0: off).
   locality_radius: float = 0.0
+  # Robot masking (keypoint models; not in the paper; "robot-aware" inputs as in Hu et al. 2022,
+  # "Know Thyself"): the encoder sees the fixed image with the robot's pixels (its geoms,
+  # ROBOT_GEOMS, from the frame's segmentation) and its shadow taken from a robot-free plate of
+  # the training frames (`train.render.robot_plate`), so its keypoints can only come from what the
+  # robot is not; the field still renders the whole frame.
+  mask_robot: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -371,6 +378,7 @@ KEYPOINT_LOSSES = (
 KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
   "field_num_keypoints",
   "field_locality_radius",
+  "field_mask_robot",
   "window",
   "temporal_sigma",
 )
@@ -479,6 +487,13 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
         f"the proposal MLP needs a positive width and depth, got {f.proposal_width} x "
         f"{f.proposal_depth}"
       )
+  if f.mask_robot and model not in KEYPOINT_MODELS:
+    raise KpnerfError(f"--mask-robot hides the robot from a keypoint encoder; {model} has none")
+  if f.mask_robot and cfg.multiview_consistency:
+    raise KpnerfError(
+      "--mask-robot paints the robot from the fixed view's plate, which the moving camera's "
+      "images of --multiview-consistency have none of"
+    )
   if model in ROBOT_MODELS and not f.robot_offsets:
     raise KpnerfError(f"model {model} needs at least one robot point (robot_offsets)")
   if cfg.window < 1 or cfg.frames_per_step % cfg.window:

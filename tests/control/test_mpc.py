@@ -307,11 +307,12 @@ def vae_mpc(vae_run, vae_dyn, tiny_dataset, tmp_path_factory):
   return out, json.loads(out.read_text()), seen[0][0]
 
 
-def tiny_keypoint_config(model):
+def tiny_keypoint_config(model, **over):
   """A 10-step render config of a keypoint model, small enough to train in seconds."""
   return render_config(
     model,
     "tiny",
+    **over,
     steps=10,
     frames_per_step=2,
     rays_per_frame=16,
@@ -340,14 +341,17 @@ def kp_run(tiny_dataset, tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_kpnerf_robot_train_dyn_and_eval_mpc(tiny_dataset, tmp_path):
-  """A kpnerf_robot run plans through eval-mpc --method kpnerf: z is the learned keypoints then
-  the fingertip (3 known numbers that eq. (9) leaves out), the probe runs on the learned ones only,
-  and the reach term takes the fingertip from z's end."""
+def test_kpnerf_robot_masked_train_dyn_and_eval_mpc(tiny_dataset, tmp_path):
+  """A kpnerf_robot run that hides the robot from its encoder (--mask-robot) plans through
+  eval-mpc --method kpnerf: z is the learned keypoints then the fingertip (3 known numbers that
+  eq. (9) leaves out), the encoder reads each frame's segmentation (from the dataset in train-dyn
+  and the probe, from the raycaster in the trials) and its run's plate, and pixels of the robot
+  do not change z."""
   path, _ = tiny_dataset
   run, dyn, out = tmp_path / "robot", tmp_path / "dyn", tmp_path / "mpc.json"
-  cfg = tiny_keypoint_config("kpnerf_robot")
+  cfg = tiny_keypoint_config("kpnerf_robot", field_mask_robot=True)
   render_lib.train_render(cfg, path, run, progress=False)
+  assert np.load(run / render_lib.PLATE).shape == (*cfg_size(path), 3)
   dyn_args = ["--steps", "10", "--horizon", "2", "--batch", "4", "--width", "16", "--quiet"]
   assert (
     main(["train-dyn", "--run", str(run), "--data", str(path), "--out", str(dyn), *dyn_args]) == 0
@@ -358,10 +362,21 @@ def test_kpnerf_robot_train_dyn_and_eval_mpc(tiny_dataset, tmp_path):
   ds = load(path, verify=False)
   method = load_method("kpnerf", str(run), str(dyn), ds)
   assert method.keypoints and method.robot_dims == 3 and method.dim == 3 * k + 3
-  image = jnp.asarray(ds["fixed_rgb"][0], jnp.float32) / 255.0
-  hand = jnp.asarray(ds["hand_pos"][0], jnp.float32)
-  z = np.asarray(method.encode(method.params, image, hand))
+  assert method.encoder.needs_seg
+  i = int(np.argmax(render_lib.robot_pixels(ds, np.arange(len(ds["fixed_seg"]))).sum((1, 2))))
+  image = jnp.asarray(ds["fixed_rgb"][i], jnp.float32) / 255.0
+  seg = jnp.asarray(ds["fixed_seg"][i])
+  hand = jnp.asarray(ds["hand_pos"][i], jnp.float32)
+  z = np.asarray(method.encode(method.params, image, hand, seg))
   np.testing.assert_allclose(z[-3:], np.asarray(hand), atol=1e-6)  # the known state, as given
+  robot = render_lib.robot_pixels(ds, np.array([i]))[0]
+  assert robot.sum() > 0
+  repainted = jnp.where(jnp.asarray(robot)[..., None], jnp.array([1.0, 0.0, 1.0]), image)
+  np.testing.assert_allclose(
+    np.asarray(method.encode(method.params, repainted, hand, seg)), z, atol=1e-6
+  )  # the robot's pixels do not reach the keypoints
+  with pytest.raises(KpnerfError, match="mask-robot"):
+    method.encode(method.params, image, hand)
   w = mpc_lib.cost_weights(method, method.dim)
   assert w[-3:].sum() == 0 and w[:-3].sum() == 3 * k
   args = ["--method", "kpnerf", "--run", str(run), "--dyn", str(dyn), "--data", str(path)]
@@ -371,6 +386,12 @@ def test_kpnerf_robot_train_dyn_and_eval_mpc(tiny_dataset, tmp_path):
   assert res["method"] == "kpnerf" and res["trials"] == 3
   probe = res["robot_probe"]  # on the k learned keypoints; none of a 10-step run follows it
   assert len(probe["r2_to_hand"]) == k and probe["object_keypoints"] == list(range(k))
+
+
+def cfg_size(path):
+  """(S, S) of a dataset's images."""
+  S = load(path, verify=False).meta["image_size"]
+  return S, S
 
 
 @pytest.mark.slow

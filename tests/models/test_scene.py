@@ -232,3 +232,29 @@ def test_proposal_sampler_gradients_stay_apart(model):
   a = sm.apply(params, image, K, c2w, rays, None, robot)["fine"].rgb
   b = sm.apply(params, image, K, c2w, rays, None, robot)["fine"].rgb
   np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_mask_robot_encoder_sees_the_plate_where_the_robot_is():
+  """With mask_robot the keypoints do not depend on the masked pixels (whatever they show, the
+  encoder sees the plate there) and do on the others; without the mask it refuses."""
+  cfg = FieldConfig(
+    model="kpnerf", width=16, depth=2, encoder_features=(8,), encoder_strides=(2,), mask_robot=True
+  )
+  sm = SceneModel(cfg)
+  K, c2w = _camera(16)
+  k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(0), 4)
+  image = jax.random.uniform(k1, (16, 16, 3))
+  plate = jax.random.uniform(k2, (16, 16, 3))
+  mask = jnp.zeros((16, 16), bool).at[4:9, 2:7].set(True)
+  params = sm.init(k3, image, K, c2w, None, mask, plate, method=SceneModel.encode)
+  kp = lambda im: np.asarray(
+    sm.apply(params, im, K, c2w, None, mask, plate, method=SceneModel.encode)["keypoints"]
+  )
+  other = jax.random.uniform(k4, (16, 16, 3))
+  np.testing.assert_array_equal(kp(jnp.where(mask[..., None], other, image)), kp(image))
+  np.testing.assert_array_equal(
+    kp(jnp.where(mask[..., None], plate, other)), kp(jnp.where(mask[..., None], 0.0, other))
+  )
+  assert np.abs(kp(jnp.where(mask[..., None], image, other)) - kp(image)).max() > 1e-4
+  with pytest.raises(ValueError, match="robot_mask"):
+    sm.apply(params, image, K, c2w, method=SceneModel.encode)

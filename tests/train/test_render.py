@@ -441,3 +441,32 @@ def optax_lr(cfg, step):
   return optax.warmup_cosine_decay_schedule(
     0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1), cfg.lr * cfg.final_lr_fraction
   )(step - 1)
+
+
+def test_robot_plate_and_mask_match_numpy(tiny_dataset):
+  """The plate is each pixel's median over the training frames where no robot geom covers it
+  (over all of them where one always does); the mask is the robot geoms' pixels and the floor
+  pixels darker than the plate by SHADOW_RATIO in every channel."""
+  from kpnerf_jax.data.store import load
+
+  ds = load(tiny_dataset[0], verify=False)
+  names = ds.meta["geoms"]
+  robot_ids = [i for i, n in enumerate(names) if n in ("finger", "hand", "arm")]
+  idx = ds.split("train")
+  rgb = np.asarray(ds["fixed_rgb"][idx]).astype(np.float64) / 255.0
+  seg = np.asarray(ds["fixed_seg"][idx])
+  robot = np.isin(seg, robot_ids)
+  assert robot.any() and len(idx) <= 512  # every training frame goes into the plate
+  want = np.empty(rgb.shape[1:])
+  for y in range(rgb.shape[1]):
+    for x in range(rgb.shape[2]):
+      free = ~robot[:, y, x]
+      want[y, x] = np.median(rgb[free, y, x] if free.any() else rgb[:, y, x], axis=0)
+  plate = train_lib.robot_plate(ds, "train")
+  np.testing.assert_allclose(plate, want, atol=1e-6)
+  mask = train_lib.robot_pixels(ds, idx, plate=plate)
+  shadow = (seg == names.index("table")) & np.all(rgb < train_lib.SHADOW_RATIO * plate, axis=-1)
+  np.testing.assert_array_equal(mask, robot | shadow)
+  blocks = np.isin(seg, [names.index("block_target"), names.index("block_other")])
+  assert not (mask & blocks).any()
+  np.testing.assert_array_equal(train_lib.robot_pixels(ds, idx), robot)

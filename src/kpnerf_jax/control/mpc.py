@@ -79,8 +79,9 @@ class Method:
 
   name: str
   params: Any = None
-  # (params, image (S, S, 3) in [0, 1], hand_pos (3,)) -> z (D,); methods that do not use the
-  # robot's known fingertip position ignore it.
+  # (params, image (S, S, 3) in [0, 1], hand_pos (3,), seg (S, S) or None) -> z (D,); methods
+  # that do not use the robot's known fingertip position ignore it, and only an encoder that
+  # `needs_seg` (a --mask-robot run's) reads the image's segmentation.
   encode: Callable | None = None
   predict: Callable | None = None  # (params, z (D,), actions (H, A)) -> (H, D)
   encoder: Any = None  # the train.dynamics.Encoder (for pictures)
@@ -139,7 +140,7 @@ def _learned(name, run, dyn, ds) -> Method:
   return Method(
     name,
     params=params,
-    encode=lambda p, im, hand: enc.encode(p["enc"], im, hand),
+    encode=lambda p, im, hand, seg=None: enc.encode(p["enc"], im, hand, seg),
     predict=lambda p, z, a: rollout(dmodel, p["dyn"], p["norm"], z, a),
     encoder=enc,
     dim=int(saved["dim"]),
@@ -224,9 +225,16 @@ def _no_z(params, state, image=None):
 
 
 def _learned_controller(env, method, cfg, observe) -> Controller:
+  needs_seg = getattr(method.encoder, "needs_seg", False)
+
   def represent(params, state, image=None):
-    image = observe(state) if image is None else image
-    return method.encode(params, image, state.truth["hand_pos"])
+    seg = None
+    if needs_seg:  # the frame's segmentation, from the same render
+      observed, seg = observe(state, seg=True)
+      image = observed if image is None else image
+    elif image is None:
+      image = observe(state)
+    return method.encode(params, image, state.truth["hand_pos"], seg)
 
   rep_cost = representation_cost(method, cfg, method.dim)
 
@@ -405,13 +413,15 @@ GOAL_SCENES: dict[str, Callable[[Env, MPCConfig, State, jax.Array], State]] = {
 
 
 def make_observe(env: Env, size: int, render_cfg: RenderConfig) -> Callable:
-  """state -> the fixed-camera image (S, S, 3) in [0, 1], quantised like the datasets'."""
+  """observe(state) -> the fixed-camera image (S, S, 3) in [0, 1], quantised like the datasets';
+  observe(state, seg=True) -> (that image, its segmentation (S, S))."""
   rc = raycaster(env, render_cfg)
   cam = fixed_camera(env)
 
-  def observe(state):
-    rgb = rc.render(GeomPoses.of(state.data), cam, size, size).rgb
-    return to_uint8(rgb).astype(jnp.float32) / 255.0
+  def observe(state, seg: bool = False):
+    frame = rc.render(GeomPoses.of(state.data), cam, size, size)
+    image = to_uint8(frame.rgb).astype(jnp.float32) / 255.0
+    return (image, frame.seg) if seg else image
 
   return observe
 
@@ -616,12 +626,11 @@ def probe_keypoints(
       x.append(np.asarray(fn(jnp.asarray(ds["qpos"][idx[i]])))[:count, keep])
     x = np.concatenate(x)
   else:
-    fn = jax.jit(jax.vmap(method.encode, in_axes=(None, 0, 0)))
-    z = []
-    for _, count, i in padded_chunks(len(idx), 64):
-      im = jnp.asarray(ds["fixed_rgb"][idx[i]], jnp.float32) / 255.0
-      z.append(np.asarray(fn(method.params, im, jnp.asarray(hand[i])))[:count])
-    z = np.concatenate(z)
+    from kpnerf_jax.train.dynamics import encode_images
+
+    enc = method.encoder
+    segs = ds["fixed_seg"][idx] if enc.needs_seg else None
+    z = encode_images(enc, ds["fixed_rgb"][idx], hand, segs=segs)
     k = (z.shape[1] - method.robot_dims) // 3
     x = z[:, : 3 * k].reshape(len(z), k, 3)
   r2 = robot_probe(x, hand)

@@ -32,7 +32,7 @@ from kpnerf_jax.config import KEYPOINT_MODELS
 from kpnerf_jax.models.scene import SceneModel, final
 from kpnerf_jax.render.rays import make_rays
 from kpnerf_jax.errors import KpnerfError
-from kpnerf_jax.train.render import load_run
+from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
 
 
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -49,23 +49,47 @@ def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 def encode_frames(
-  model: SceneModel, params, images: np.ndarray, K, c2w, robot: np.ndarray, batch: int = 64
+  model: SceneModel,
+  params,
+  images: np.ndarray,
+  K,
+  c2w,
+  robot: np.ndarray,
+  batch: int = 64,
+  robot_mask: np.ndarray | None = None,
+  plate: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
   """`SceneModel.encode` of uint8 images (N, S, S, 3) with the robot's fingertip positions
   (N, 3) of those frames (read by kpnerf_robot only) in fixed-size batches (the last one padded),
-  all its outputs but the heatmaps."""
+  all its outputs but the heatmaps. A mask_robot model also takes the frames' robot pixels
+  `robot_mask` (N, S, S) and its run's `plate` (`train.render.load_plate`)."""
+  masked = model.cfg.mask_robot
+  if masked and (robot_mask is None or plate is None):
+    raise KpnerfError("a --mask-robot model encodes frames with their robot pixels and its plate")
+  plate = jnp.asarray(plate, jnp.float32) if masked else None
   fn = jax.jit(
     jax.vmap(
-      lambda p, im, r: model.apply(p, im, K, c2w, r, method=SceneModel.encode),
-      in_axes=(None, 0, 0),
+      lambda p, im, r, m: model.apply(p, im, K, c2w, r, m, plate, method=SceneModel.encode),
+      in_axes=(None, 0, 0, 0 if masked else None),
     )
   )
 
   def chunk(x):
-    out = fn(params, jnp.asarray(x[0], jnp.float32) / 255.0, jnp.asarray(x[1]))
+    m = jnp.asarray(x[2]) if masked else None
+    out = fn(params, jnp.asarray(x[0], jnp.float32) / 255.0, jnp.asarray(x[1]), m)
     return {k: v for k, v in out.items() if k != "heatmaps"}
 
-  return map_in_chunks(chunk, len(images), batch, (images, np.asarray(robot, np.float32)))
+  arrays = (images, np.asarray(robot, np.float32))
+  if masked:
+    arrays += (np.asarray(robot_mask, bool),)
+  return map_in_chunks(chunk, len(images), batch, arrays)
+
+
+def robot_inputs(model: SceneModel, plate, ds: store.Dataset, idx: np.ndarray) -> dict[str, Any]:
+  """`encode_frames`'s robot_mask and plate for frames `idx` of `ds` (none unless mask_robot)."""
+  if not model.cfg.mask_robot:
+    return {}
+  return {"robot_mask": robot_pixels(ds, idx, plate=plate), "plate": plate}
 
 
 def make_chunk_renderer(model: SceneModel):
@@ -181,12 +205,13 @@ def binding_scores(
   K,
   c2w,
   max_train: int = 2000,
+  plate: np.ndarray | None = None,
 ) -> dict[str, Any]:
   """How the learned keypoints `enc['keypoints']` of frames `idx` follow the task's moving bodies
   (`metrics.keypoint_binding`: per keypoint, the body whose displacements it follows best), each
   heatmap's spread, and a ridge probe's R^2 from the learned keypoints to each body's position,
   fitted on up to `max_train` train frames. A robot model's known points are not among them: what
-  the learned keypoints hold is measured."""
+  the learned keypoints hold is measured. `plate`: a mask_robot run's."""
   names, gid = list(env.tracked), env.tracked_geoms
   bodies = geom_poses_from_qpos(env, ds["qpos"][idx])[0][:, gid]
   spread = enc["spread"].mean(axis=0)  # 0 for a delta, 0.408 uniform: mass split over places
@@ -195,7 +220,13 @@ def binding_scores(
     np.linspace(0, len(train_idx) - 1, min(max_train, len(train_idx))).round().astype(int)
   ]
   enc_train = encode_frames(
-    model, params, ds["fixed_rgb"][train_idx], K, c2w, ds["hand_pos"][train_idx]
+    model,
+    params,
+    ds["fixed_rgb"][train_idx],
+    K,
+    c2w,
+    ds["hand_pos"][train_idx],
+    **robot_inputs(model, plate, ds, train_idx),
   )
   geo_train = geom_poses_from_qpos(env, ds["qpos"][train_idx])[0]
   flat = lambda a: a.reshape(len(a), -1)
@@ -242,7 +273,16 @@ def evaluate_render(
   K_m = jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32))
   c2w_m = np.asarray(ds["moving_c2w"][idx])
 
-  enc = encode_frames(model, params, ds["fixed_rgb"][idx], K_f, c2w_f, ds["hand_pos"][idx])
+  plate = load_plate(run) if cfg.field.mask_robot else None
+  enc = encode_frames(
+    model,
+    params,
+    ds["fixed_rgb"][idx],
+    K_f,
+    c2w_f,
+    ds["hand_pos"][idx],
+    **robot_inputs(model, plate, ds, idx),
+  )
   t0 = time.perf_counter()
   preds = render_views(
     make_chunk_renderer(model), params, enc["cond"], K_m, c2w_m, S, cfg.eval_chunk
@@ -265,7 +305,7 @@ def evaluate_render(
     "rays_per_s": idx.size * S * S / max(render_s, 1e-9),
   }
   if cfg.field.model in KEYPOINT_MODELS:
-    result.update(binding_scores(env, model, params, ds, idx, enc, K_f, c2w_f))
+    result.update(binding_scores(env, model, params, ds, idx, enc, K_f, c2w_f, plate=plate))
   if grid:
     from kpnerf_jax.eval.figures import render_grid
 

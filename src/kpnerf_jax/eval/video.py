@@ -42,7 +42,10 @@ def predict(enc, dmodel, dparams, norm, ds: store.Dataset, frames: np.ndarray):
   `lax.scan`), the first step being the encoded one."""
   E, H1 = frames.shape
   flat = frames.reshape(-1)
-  z_true = encode_images(enc, ds["fixed_rgb"][flat], ds["hand_pos"][flat]).reshape(E, H1, -1)
+  segs = ds["fixed_seg"][flat] if enc.needs_seg else None
+  z_true = encode_images(enc, ds["fixed_rgb"][flat], ds["hand_pos"][flat], segs=segs).reshape(
+    E, H1, -1
+  )
   actions = jnp.asarray(ds["action"][frames[:, :-1]])
   roll = jax.jit(jax.vmap(lambda z0, a: rollout(dmodel, dparams, norm, z0, a)))
   z_pred = np.concatenate(

@@ -99,11 +99,25 @@ class SceneModel(nn.Module):
     return (x - (lo + hi) / 2) / ((hi - lo) / 2)
 
   def encode(
-    self, image: jax.Array, K: jax.Array, c2w: jax.Array, robot: jax.Array | None = None
+    self,
+    image: jax.Array,
+    K: jax.Array,
+    c2w: jax.Array,
+    robot: jax.Array | None = None,
+    robot_mask: jax.Array | None = None,
+    plate: jax.Array | None = None,
   ) -> dict[str, jax.Array]:
     """image (H, W, 3) in [0, 1] -> {'cond', and 'keypoints', 'uv', 'depth' or 'embedding'};
     kpnerf_robot also takes the fingertip position `robot` (3,) and adds 'robot_points' (m, 3),
-    which follow the learned keypoints in 'cond'. Other models ignore `robot`."""
+    which follow the learned keypoints in 'cond'. Other models ignore `robot`. With
+    `cfg.mask_robot` the encoder sees the image with the robot's pixels `robot_mask` (H, W) bool
+    taken from `plate` (H, W, 3) in [0, 1], the scene without the robot (the training frames'
+    median, `train.render.robot_plate`), so neither the robot nor its outline is left to follow;
+    other models ignore both."""
+    if self.cfg.mask_robot:
+      if robot_mask is None or plate is None:
+        raise ValueError("a mask_robot model encodes an image with `robot_mask` and `plate`")
+      image = jnp.where(robot_mask[..., None], plate.astype(image.dtype), image)
     out = self.encoder(image, K, c2w)
     if self.cfg.model in ROBOT_MODELS:
       if robot is None:
@@ -177,9 +191,17 @@ class SceneModel(nn.Module):
     return {"fine": fine, "interlevel": interlevel_loss(edges, fine.weights, edges_p, w_p)}
 
   def __call__(
-    self, image, K, c2w, rays: Rays, key: jax.Array | None, robot: jax.Array | None = None
+    self,
+    image,
+    K,
+    c2w,
+    rays: Rays,
+    key: jax.Array | None,
+    robot: jax.Array | None = None,
+    robot_mask: jax.Array | None = None,
+    plate: jax.Array | None = None,
   ) -> dict[str, Any]:
-    enc = self.encode(image, K, c2w, robot)
+    enc = self.encode(image, K, c2w, robot, robot_mask, plate)
     return self.render(enc["cond"], rays, key)
 
 

@@ -86,8 +86,10 @@ def encode_fn(model: SceneModel) -> Callable:
   """(params, image (S, S, 3) float, K, c2w, robot (3,) or None) -> z (D,), unbatched; `robot`,
   the fingertip position, is read by kpnerf_robot only."""
   kind = model.cfg.model
-  return lambda params, image, K, c2w, robot=None: representation(
-    kind, model.apply(params, image, K, c2w, robot, method=SceneModel.encode), robot
+  return lambda params, image, K, c2w, robot=None, robot_mask=None, plate=None: representation(
+    kind,
+    model.apply(params, image, K, c2w, robot, robot_mask, plate, method=SceneModel.encode),
+    robot,
   )
 
 
@@ -128,6 +130,9 @@ class Encoder:
   scene: SceneModel | None = None  # the render model (None for the VAE)
   vae: Any = None
   cfg: Any = None  # the run's RenderTrainConfig or VAEConfig
+  # A --mask-robot run's encoder also takes each image's segmentation (S, S) (`seg`): it hides
+  # the robot's pixels (`train.render.robot_mask`) before encoding.
+  needs_seg: bool = False
 
   @property
   def robot_dims(self) -> int:
@@ -145,36 +150,59 @@ def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
     vcfg, vae, params, step, _ = load_vae(run)
     return Encoder(
       "vae",
-      lambda p, im, robot=None: vae.apply(p, im, method=type(vae).encode)[0],
+      lambda p, im, robot=None, seg=None: vae.apply(p, im, method=type(vae).encode)[0],
       params,
       step,
       size,
       vae=vae,
       cfg=vcfg,
     )
-  from kpnerf_jax.train.render import load_run
+  from kpnerf_jax.train.render import load_plate, load_run, robot_mask
 
   cfg, model, params, step = load_run(run, ds)
   K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   one = encode_fn(model)
+  if cfg.field.mask_robot:
+    plate, geoms = jnp.asarray(load_plate(run)), list(ds.meta["geoms"])
+
+    def encode(p, image, robot=None, seg=None):
+      if seg is None:
+        raise KpnerfError(f"{run} hides the robot (--mask-robot): its encoder needs `seg`")
+      return one(p, image, K, c2w, robot, robot_mask(image, seg, geoms, plate), plate)
+  else:
+    encode = lambda p, image, robot=None, seg=None: one(p, image, K, c2w, robot)
   return Encoder(
     cfg.field.model,
-    lambda p, image, robot=None: one(p, image, K, c2w, robot),
+    encode,
     params,
     step,
     size,
     scene=model,
     cfg=cfg,
+    needs_seg=cfg.field.mask_robot,
   )
 
 
 def encode_images(
-  enc: Encoder, images: Any, robot: Any, batch: int = 64, progress: bool = False
+  enc: Encoder,
+  images: Any,
+  robot: Any,
+  batch: int = 64,
+  progress: bool = False,
+  segs: Any = None,
 ) -> np.ndarray:
   """z (N, D) of uint8 fixed-camera images (N, S, S, 3) and the robot's fingertip positions
-  (N, 3) of those frames under `enc`: one jitted, vmapped call per chunk of `batch` images (the
-  last one padded, so any N compiles once)."""
-  fn = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0, 0)))
+  (N, 3) of those frames under `enc` (and their segmentations `segs` (N, S, S), which an encoder
+  that `needs_seg` reads): one jitted, vmapped call per chunk of `batch` images (the last one
+  padded, so any N compiles once)."""
+  if enc.needs_seg and segs is None:
+    raise KpnerfError("this encoder hides the robot (--mask-robot): pass the frames' `segs`")
+  arrays = (images, np.asarray(robot, np.float32))
+  if enc.needs_seg:
+    fn = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0, 0, 0)))
+    arrays += (segs,)
+  else:
+    fn = jax.jit(jax.vmap(enc.encode, in_axes=(None, 0, 0)))
   with tqdm(
     total=len(images),
     desc=f"encode {enc.kind}",
@@ -184,10 +212,12 @@ def encode_images(
     dynamic_ncols=True,
   ) as bar:
     return map_in_chunks(
-      lambda x: fn(enc.params, jnp.asarray(x[0], jnp.float32) / 255.0, jnp.asarray(x[1])),
+      lambda x: fn(
+        enc.params, jnp.asarray(x[0], jnp.float32) / 255.0, *(jnp.asarray(a) for a in x[1:])
+      ),
       len(images),
       batch,
-      (images, np.asarray(robot, np.float32)),
+      arrays,
       bar,
     ).astype(np.float32)
 
@@ -199,7 +229,8 @@ def encode_dataset(
   train-vae). Returns {'z' (N, D), 'action', 'episode', 'step', 'moved', truth arrays..., 'meta'}."""
   ds = store.load(data_dir)
   enc_ = load_encoder(run, ds)
-  z = encode_images(enc_, ds["fixed_rgb"], ds["hand_pos"], batch, progress)
+  segs = ds["fixed_seg"] if enc_.needs_seg else None
+  z = encode_images(enc_, ds["fixed_rgb"], ds["hand_pos"], batch, progress, segs)
   enc = {
     "z": z,
     "action": np.asarray(ds["action"]),
@@ -498,9 +529,10 @@ def check_dyn_matches(
   same checkpoint step."""
   dim = int(
     jax.eval_shape(
-      lambda im, robot: enc.encode(enc.params, im, robot),
+      lambda im, robot, seg: enc.encode(enc.params, im, robot, seg),
       jax.ShapeDtypeStruct((enc.size, enc.size, 3), jnp.float32),
       jax.ShapeDtypeStruct((3,), jnp.float32),
+      jax.ShapeDtypeStruct((enc.size, enc.size), jnp.int32),
     ).shape[-1]
   )
   if dyn_saved["model"] != enc.kind:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import warnings
 from typing import Any, Callable
 
 import jax
@@ -23,7 +24,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from kpnerf_jax import config as config_lib
-from kpnerf_jax._util import tree_norm
+from kpnerf_jax._util import atomic_path, tree_norm
 from kpnerf_jax.config import RenderTrainConfig
 from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
@@ -55,6 +56,8 @@ class RenderData:
   K_moving: jax.Array
   hand_pos: jax.Array  # (N, 3) the robot's fingertip (kpnerf_robot's known state)
   window_starts: jax.Array  # (M,) frames whose next `window - 1` frames are of their episode
+  fixed_robot: jax.Array | None = None  # (N, S, S) bool: the robot's pixels (mask_robot models)
+  plate: jax.Array | None = None  # (S, S, 3) float: the scene without the robot (`robot_plate`)
 
 
 @struct.dataclass
@@ -66,6 +69,7 @@ class Batch:
   rays: Rays  # (F, R)
   targets: jax.Array  # (F, R, 3)
   robot: jax.Array  # (F, 3)
+  robot_mask: jax.Array | None = None  # (F, S, S) bool (mask_robot models)
   moving_images: jax.Array | None = None  # (F, S, S, 3) float
   moving_c2w: jax.Array | None = None  # (F, 4, 4)
 
@@ -116,6 +120,71 @@ def change_masks(
   return out
 
 
+PLATE = "plate.npy"  # a mask_robot run's `robot_plate`, beside its config
+
+
+SHADOW_RATIO = 0.75  # a floor pixel this much darker than the plate in every channel: shadow
+
+
+def geom_ids(geoms: list[str], names: tuple[str, ...]) -> np.ndarray:
+  """The ids (positions in a dataset's `meta["geoms"]`, the env's geom order) of `names`."""
+  return np.asarray([i for i, n in enumerate(geoms) if n in names], np.int32)
+
+
+def robot_mask(
+  image: jax.Array, seg: jax.Array, geoms: list[str], plate: jax.Array | None = None
+) -> jax.Array:
+  """(..., S, S) bool, pure: the robot's pixels (its geoms, ROBOT_GEOMS) of images (..., S, S, 3)
+  in [0, 1] with their segmentations (..., S, S), and with a `plate` (`robot_plate`) also its
+  shadow: floor pixels darker than the plate's by SHADOW_RATIO in every channel (the blocks' own
+  shadows go with it; the blocks stay)."""
+  mask = jnp.isin(seg, geom_ids(geoms, config_lib.ROBOT_GEOMS))
+  if plate is not None:
+    dark = jnp.all(image < SHADOW_RATIO * plate, axis=-1)
+    mask |= jnp.isin(seg, geom_ids(geoms, config_lib.FLOOR_GEOMS)) & dark
+  return mask
+
+
+def robot_pixels(
+  ds: store.Dataset, idx: np.ndarray, view: str = "fixed", plate: np.ndarray | None = None
+) -> np.ndarray:
+  """`robot_mask` of frames `idx` of a view of `ds` (N, S, S) bool, in chunks."""
+  out = np.zeros((len(idx), *ds[f"{view}_seg"].shape[1:]), bool)
+  fn = jax.jit(
+    lambda im, seg: robot_mask(im.astype(jnp.float32) / 255.0, seg, ds.meta["geoms"], plate)
+  )
+  for start in range(0, len(idx), 1024):
+    sel = idx[start : start + 1024]
+    out[start : start + len(sel)] = np.asarray(
+      fn(jnp.asarray(ds[f"{view}_rgb"][sel]), jnp.asarray(ds[f"{view}_seg"][sel]))
+    )
+  return out
+
+
+def robot_plate(ds: store.Dataset, split: str = "train", max_frames: int = 512) -> np.ndarray:
+  """(S, S, 3) float32 in [0, 1]: the fixed view without the robot, each pixel the median of up
+  to `max_frames` evenly spaced frames of the split where the robot does not cover it (the
+  median of all of them where it always does)."""
+  idx = ds.split(split)
+  if idx.size == 0:
+    raise KpnerfError(f"{ds.path} has no frames in split {split!r}")
+  idx = idx[np.linspace(0, len(idx) - 1, min(max_frames, len(idx))).round().astype(int)]
+  frames = np.asarray(ds["fixed_rgb"][idx]).astype(np.float32) / 255.0
+  hidden = np.where(robot_pixels(ds, idx)[..., None], np.nan, frames)
+  with warnings.catch_warnings():
+    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: filled below
+    plate = np.nanmedian(hidden, axis=0)
+  return np.where(np.isnan(plate), np.median(frames, axis=0), plate).astype(np.float32)
+
+
+def load_plate(run: str | pathlib.Path) -> np.ndarray:
+  """A mask_robot run's plate (written when its training started)."""
+  path = pathlib.Path(run) / PLATE
+  if not path.exists():
+    raise KpnerfError(f"{run} is a mask_robot run without its {PLATE} (damaged run folder?)")
+  return np.load(path)
+
+
 def render_data(
   ds: store.Dataset,
   split: str,
@@ -123,6 +192,7 @@ def render_data(
   change_reference: str = "episode",
   window: int = 1,
   exclude_robot: bool = False,
+  mask_robot: bool = False,
 ) -> RenderData:
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; train-render needs --views multi")
@@ -134,8 +204,9 @@ def render_data(
   starts = window_starts(np.asarray(ds["episode"][idx]), np.asarray(ds["step"][idx]), window)
   change = change_masks(fixed, np.asarray(ds["episode"][idx]), change_threshold, change_reference)
   if exclude_robot:  # the robot's own pixels (its geoms in the fixed view) are not changes to chase
-    ids = [i for i, n in enumerate(ds.meta["geoms"]) if n in config_lib.ROBOT_GEOMS]
-    change &= ~np.isin(np.asarray(ds["fixed_seg"][idx]), ids)
+    change &= ~robot_pixels(ds, idx)
+  plate = robot_plate(ds, split) if mask_robot else None
+  robot = robot_pixels(ds, idx, plate=plate) if mask_robot else None
   if starts.size == 0:
     raise KpnerfError(f"{ds.path} has no {window} consecutive frames of one episode for --window")
   return RenderData(
@@ -148,6 +219,8 @@ def render_data(
     K_moving=jnp.asarray(np.asarray(ds.meta["cameras"]["moving"]["K"], np.float32)),
     hand_pos=jnp.asarray(ds["hand_pos"][idx], jnp.float32),
     window_starts=jnp.asarray(starts),
+    fixed_robot=None if robot is None else jnp.asarray(robot),
+    plate=None if plate is None else jnp.asarray(plate),
   )
 
 
@@ -179,8 +252,17 @@ def initial_state(
     far=jnp.ones((2,)),
     hit=jnp.ones((2,), bool),
   )
+  mask = jnp.zeros((size, size), bool)  # read by mask_robot models only
   params = model.init(
-    jax.random.PRNGKey(cfg.seed), image, K_fixed, c2w_fixed, rays, None, jnp.zeros((3,))
+    jax.random.PRNGKey(cfg.seed),
+    image,
+    K_fixed,
+    c2w_fixed,
+    rays,
+    None,
+    jnp.zeros((3,)),
+    mask,
+    image,
   )
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
@@ -256,6 +338,8 @@ def sample_batch(key: jax.Array, data: RenderData, cfg: RenderTrainConfig) -> Ba
 
   images, rays, targets = jax.vmap(one)(idx, pix, uv)
   batch = Batch(images=images, rays=rays, targets=targets, robot=data.hand_pos[idx])
+  if data.fixed_robot is not None:
+    batch = batch.replace(robot_mask=data.fixed_robot[idx])
   if cfg.multiview_consistency > 0:
     batch = batch.replace(
       moving_images=data.moving_rgb[idx].astype(jnp.float32) / 255.0,
@@ -302,15 +386,17 @@ def temporal_slowness(kp: jax.Array, window: int) -> jax.Array:
 
 
 def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
-  def encode(params, images, robot, K, c2w):  # c2w (4, 4) or one per image (F, 4, 4)
+  def encode(params, images, robot, K, c2w, mask=None, plate=None):  # c2w (4, 4) or (F, 4, 4)
     c2w_axis = 0 if c2w.ndim == 3 else None
     return jax.vmap(
-      lambda im, r, c: model.apply(params, im, K, c, r, method=SceneModel.encode),
-      in_axes=(0, 0, c2w_axis),
-    )(images, robot, c2w)
+      lambda im, r, c, m: model.apply(params, im, K, c, r, m, plate, method=SceneModel.encode),
+      in_axes=(0, 0, c2w_axis, None if mask is None else 0),
+    )(images, robot, c2w, mask)
 
   def loss_fn(params, batch: Batch, key, data: RenderData):
-    enc = encode(params, batch.images, batch.robot, data.K_fixed, data.c2w_fixed)
+    enc = encode(
+      params, batch.images, batch.robot, data.K_fixed, data.c2w_fixed, batch.robot_mask, data.plate
+    )
     keys = jax.random.split(key, batch.images.shape[0])
     outs = jax.vmap(lambda c, r, k: model.apply(params, c, r, k, method=SceneModel.render))(
       enc["cond"], batch.rays, keys
@@ -418,12 +504,21 @@ def train_render(
       f"frames_per_step {cfg.frames_per_step} is not divisible by the {n_dev} devices"
     )
   data = render_data(
-    ds, "train", cfg.change_threshold, cfg.change_reference, cfg.window, cfg.change_exclude_robot
+    ds,
+    "train",
+    cfg.change_threshold,
+    cfg.change_reference,
+    cfg.window,
+    cfg.change_exclude_robot,
+    cfg.field.mask_robot,
   )
   model = build_model(cfg, ds.meta)
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, data.fixed_rgb.shape[1], data.K_fixed, data.c2w_fixed)
   mgr, state, start = ckpt.open_run(out, resolved, state, resume)
+  if data.plate is not None:  # what the encoder sees where the robot is, kept with the run
+    with atomic_path(out / PLATE) as tmp:
+      np.save(tmp, np.asarray(data.plate))
 
   mesh = Mesh(np.array(jax.devices()), ("data",))
   data = jax.device_put(data, NamedSharding(mesh, P()))
