@@ -14,6 +14,11 @@ finished runs are kept and skipped) and one markdown table beside it.
       --seeds 0 1 --steps 6000 --out experiments/results/levers/binding.json
 
 `--variants` picks rows of VARIANTS; `--set NAME=MODEL:FIELD=VALUE,...` adds one for a trial.
+
+`--binding-data TASK=FOLDER` scores the binding on every frame of another dataset of the task
+(the same command with `--seed 1`): a test split of 2 episodes may hold no push of a block at
+all, and then no keypoint can show that it moves with it. The probe is still fitted on the
+training data's train frames; PSNR stays on the training data's test split.
 """
 
 from __future__ import annotations
@@ -109,6 +114,12 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     {**LEVERS, "field_mask_robot": True},
     "robot+levers, the encoder seeing the fixed image with the robot's pixels from the plate",
   ),
+  "robot+mask+levers+slow": (
+    "kpnerf_robot",
+    {**LEVERS, "field_mask_robot": True, "window": 4, "temporal_slowness": 1.0},
+    "robot+mask+levers, and slowness: 1 x the learned keypoints' mean squared step (m^2) over "
+    "4-frame windows",
+  ),
   "robot+all": (
     "kpnerf_robot",
     {
@@ -142,6 +153,38 @@ def score(res: dict, task: str) -> dict[str, Any]:
     "keypoints": res["keypoint_binding"]["keypoints"],
     "heatmap_spread": res["heatmap_spread"]["mean"],
   }
+
+
+def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str, Any]:
+  """`binding_scores` of a run on every frame of dataset `data` (the probe fitted on `train_data`'s
+  train frames): only the encoder runs, so hundreds of frames are cheap."""
+  import jax.numpy as jnp
+  import numpy as np
+
+  from kpnerf_jax.data import store
+  from kpnerf_jax.envs.base import make_env
+  from kpnerf_jax.eval.render_eval import binding_scores, encode_frames, robot_inputs
+  from kpnerf_jax.train.dynamics import check_compatible
+  from kpnerf_jax.train.render import load_plate, load_run
+
+  ds, tds = store.load(data), store.load(train_data)
+  check_compatible(run, ds)
+  cfg, model, params, _ = load_run(run, tds)
+  plate = load_plate(run) if cfg.field.mask_robot else None
+  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  idx = np.arange(len(ds["episode"]))
+  enc = encode_frames(
+    model,
+    params,
+    ds["fixed_rgb"][idx],
+    K,
+    c2w,
+    ds["hand_pos"][idx],
+    **robot_inputs(model, plate, ds, idx),
+  )
+  env = make_env(ds.meta["config"]["env"])
+  res = binding_scores(env, model, params, ds, idx, enc, K, c2w, plate=plate, probe_ds=tds)
+  return {**res, "frames": int(len(idx))}
 
 
 def markdown(results: dict, variants: dict) -> str:
@@ -183,6 +226,12 @@ def _main(argv=None) -> None:
     default=[],
     help="NAME=MODEL:FIELD=VALUE[,FIELD=VALUE...]: one more variant",
   )
+  p.add_argument(
+    "--binding-data",
+    nargs="+",
+    default=[],
+    help="TASK=DATASET: score the binding on every frame of this dataset (module docstring)",
+  )
   p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
   p.add_argument("--steps", type=int, default=6000)
   p.add_argument("--max-frames", type=int, default=40, help="test frames evaluated per run")
@@ -198,6 +247,12 @@ def _main(argv=None) -> None:
         f"--data wants TASK=FOLDER with TASK in {', '.join(config.TASKS)}, got {item!r}"
       )
     data[task] = path
+  binding_data = {}
+  for item in args.binding_data:
+    task, sep, path = item.partition("=")
+    if not sep or task not in data:
+      raise KpnerfError(f"--binding-data wants TASK=FOLDER with TASK of --data, got {item!r}")
+    binding_data[task] = path
   variants = {k: VARIANTS[k] for k in args.variants if k in VARIANTS}
   unknown = [k for k in args.variants if k not in VARIANTS]
   if unknown:
@@ -224,7 +279,10 @@ def _main(argv=None) -> None:
   results = doc.get("results", {})
   for (task, seed, name), cfg in cfgs.items():
     key = f"{task}/{name}/seed{seed}"
-    if key in results and results[key].get("config") == json.loads(json.dumps(config.to_dict(cfg))):
+    done = results.get(key, {})
+    if done.get("config") == json.loads(json.dumps(config.to_dict(cfg))) and done.get(
+      "binding_data"
+    ) == binding_data.get(task):
       continue
     run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
     t0 = time.time()
@@ -238,8 +296,14 @@ def _main(argv=None) -> None:
       progress=False,
       grid=run / "eval_test.png",
     )
+    if task in binding_data:  # the binding on the other dataset's frames, the images as before
+      b = binding_on(run, data[task], binding_data[task])
+      res = {**res, **{k: b[k] for k in ("keypoint_binding", "heatmap_spread", "linear_probe_r2")}}
+      res["binding_frames"] = b["frames"]
     results[key] = {
       "task": task,
+      "binding_data": binding_data.get(task),
+      "binding_frames": res.get("binding_frames", res.get("frames")),
       "variant": name,
       "seed": seed,
       "run": str(run),

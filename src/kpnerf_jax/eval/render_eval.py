@@ -206,29 +206,33 @@ def binding_scores(
   c2w,
   max_train: int = 2000,
   plate: np.ndarray | None = None,
+  probe_ds: store.Dataset | None = None,
 ) -> dict[str, Any]:
   """How the learned keypoints `enc['keypoints']` of frames `idx` follow the task's moving bodies
   (`metrics.keypoint_binding`: per keypoint, the body whose displacements it follows best), each
   heatmap's spread, and a ridge probe's R^2 from the learned keypoints to each body's position,
   fitted on up to `max_train` train frames. A robot model's known points are not among them: what
-  the learned keypoints hold is measured. `plate`: a mask_robot run's."""
+  the learned keypoints hold is measured. `plate`: a mask_robot run's. `probe_ds`: the dataset
+  whose train frames fit the probe (default `ds`; the run's training data when `idx` are frames of
+  another dataset, so the probe is tested on frames it was not fitted on)."""
   names, gid = list(env.tracked), env.tracked_geoms
   bodies = geom_poses_from_qpos(env, ds["qpos"][idx])[0][:, gid]
   spread = enc["spread"].mean(axis=0)  # 0 for a delta, 0.408 uniform: mass split over places
-  train_idx = ds.split("train")
+  pds = ds if probe_ds is None else probe_ds
+  train_idx = pds.split("train")
   train_idx = train_idx[
     np.linspace(0, len(train_idx) - 1, min(max_train, len(train_idx))).round().astype(int)
   ]
   enc_train = encode_frames(
     model,
     params,
-    ds["fixed_rgb"][train_idx],
+    pds["fixed_rgb"][train_idx],
     K,
     c2w,
-    ds["hand_pos"][train_idx],
-    **robot_inputs(model, plate, ds, train_idx),
+    pds["hand_pos"][train_idx],
+    **robot_inputs(model, plate, pds, train_idx),
   )
-  geo_train = geom_poses_from_qpos(env, ds["qpos"][train_idx])[0]
+  geo_train = geom_poses_from_qpos(env, pds["qpos"][train_idx])[0]
   flat = lambda a: a.reshape(len(a), -1)
   return {
     "keypoint_binding": metrics.keypoint_binding(
