@@ -163,7 +163,7 @@ def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str,
 
   from kpnerf_jax.data import store
   from kpnerf_jax.envs.base import make_env
-  from kpnerf_jax.eval.render_eval import binding_scores, encode_frames, robot_inputs
+  from kpnerf_jax.eval.render_eval import binding_scores, encode_dataset_frames
   from kpnerf_jax.train.dynamics import check_compatible
   from kpnerf_jax.train.render import load_plate, load_run
 
@@ -173,15 +173,7 @@ def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str,
   plate = load_plate(run) if cfg.field.mask_robot else None
   K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   idx = np.arange(len(ds["episode"]))
-  enc = encode_frames(
-    model,
-    params,
-    ds["fixed_rgb"][idx],
-    K,
-    c2w,
-    ds["hand_pos"][idx],
-    **robot_inputs(model, plate, ds, idx),
-  )
+  enc = encode_dataset_frames(model, params, ds, idx, K, c2w, plate)
   env = make_env(ds.meta["config"]["env"])
   res = binding_scores(env, model, params, ds, idx, enc, K, c2w, plate=plate, probe_ds=tds)
   return {**res, "frames": int(len(idx))}

@@ -92,6 +92,22 @@ def robot_inputs(model: SceneModel, plate, ds: store.Dataset, idx: np.ndarray) -
   return {"robot_mask": robot_pixels(ds, idx, plate=plate), "plate": plate}
 
 
+def encode_dataset_frames(
+  model: SceneModel, params, ds: store.Dataset, idx: np.ndarray, K, c2w, plate=None
+) -> dict[str, np.ndarray]:
+  """`encode_frames` of the fixed-camera frames `idx` of `ds`, with their fingertip positions
+  (and, for a mask_robot model with its run's `plate`, their robot pixels)."""
+  return encode_frames(
+    model,
+    params,
+    ds["fixed_rgb"][idx],
+    K,
+    c2w,
+    ds["hand_pos"][idx],
+    **robot_inputs(model, plate, ds, idx),
+  )
+
+
 def make_chunk_renderer(model: SceneModel):
   lo, hi = jnp.asarray(model.cfg.box_lo), jnp.asarray(model.cfg.box_hi)
 
@@ -223,15 +239,7 @@ def binding_scores(
   train_idx = train_idx[
     np.linspace(0, len(train_idx) - 1, min(max_train, len(train_idx))).round().astype(int)
   ]
-  enc_train = encode_frames(
-    model,
-    params,
-    pds["fixed_rgb"][train_idx],
-    K,
-    c2w,
-    pds["hand_pos"][train_idx],
-    **robot_inputs(model, plate, pds, train_idx),
-  )
+  enc_train = encode_dataset_frames(model, params, pds, train_idx, K, c2w, plate)
   geo_train = geom_poses_from_qpos(env, pds["qpos"][train_idx])[0]
   flat = lambda a: a.reshape(len(a), -1)
   return {
@@ -278,15 +286,7 @@ def evaluate_render(
   c2w_m = np.asarray(ds["moving_c2w"][idx])
 
   plate = load_plate(run) if cfg.field.mask_robot else None
-  enc = encode_frames(
-    model,
-    params,
-    ds["fixed_rgb"][idx],
-    K_f,
-    c2w_f,
-    ds["hand_pos"][idx],
-    **robot_inputs(model, plate, ds, idx),
-  )
+  enc = encode_dataset_frames(model, params, ds, idx, K_f, c2w_f, plate)
   t0 = time.perf_counter()
   preds = render_views(
     make_chunk_renderer(model), params, enc["cond"], K_m, c2w_m, S, cfg.eval_chunk
