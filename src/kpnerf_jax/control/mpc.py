@@ -79,9 +79,9 @@ class Method:
 
   name: str
   params: Any = None
-  # (params, image (S, S, 3) in [0, 1], hand_pos (3,), seg (S, S) or None) -> z (D,); methods
-  # that do not use the robot's known fingertip position ignore it, and only an encoder that
-  # `needs_seg` (a --mask-robot run's) reads the image's segmentation.
+  # (params, image (S, S, 3) in [0, 1], hand_pos (3,)) -> z (D,); methods that do not use the
+  # robot's known fingertip position ignore it. A method whose `encoder` `needs_seg` (a
+  # --mask-robot run's) is also given the image's segmentation (S, S), as a fourth argument.
   encode: Callable | None = None
   predict: Callable | None = None  # (params, z (D,), actions (H, A)) -> (H, D)
   encoder: Any = None  # the train.dynamics.Encoder (for pictures)
@@ -234,7 +234,10 @@ def _learned_controller(env, method, cfg, observe) -> Controller:
       image = observed if image is None else image
     elif image is None:
       image = observe(state)
-    return method.encode(params, image, state.truth["hand_pos"], seg)
+    hand = state.truth["hand_pos"]
+    return (
+      method.encode(params, image, hand) if seg is None else method.encode(params, image, hand, seg)
+    )
 
   rep_cost = representation_cost(method, cfg, method.dim)
 
