@@ -85,8 +85,17 @@ demo: install
 	  --data runs/demo/block_single --protocol paper --trials 4 --steps 10 --out runs/demo/mpc_block_kpnerf.json
 	@echo "demo done: pictures and JSON under runs/demo"
 
+# The suite runs as a few pytest processes, not one: every compiled XLA:CPU executable keeps
+# memory mappings, and one process of the whole suite passes Linux's default vm.max_map_count
+# (65,530) about three quarters of the way through (it then dies in a compile or a cache write).
+TEST_GROUPS := tests/control tests/data tests/envs tests/eval | tests/models tests/render tests/train | \
+  tests/test_cli.py | tests/test_reproduce.py | tests --ignore=tests/control --ignore=tests/data \
+  --ignore=tests/envs --ignore=tests/eval --ignore=tests/models --ignore=tests/render \
+  --ignore=tests/train --ignore=tests/test_cli.py --ignore=tests/test_reproduce.py
+
 test: install
-	$(PYRUN) -m pytest -q
+	@echo '$(TEST_GROUPS)' | tr '|' '\n' | while read -r group; do \
+	  echo "pytest $$group"; $(PYRUN) -m pytest -q $$group || exit 1; done
 
 test-fast: install
 	$(PYRUN) -m pytest -q -m "not slow"

@@ -2,7 +2,6 @@
 
 import json
 
-import jax
 import pytest
 
 from kpnerf_jax.cli import main
@@ -36,23 +35,6 @@ ARGS = [
   "2",
   "--quiet",
 ]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def no_persistent_cache():
-  """Three times on fresh clones (jax 0.10.2, 2-core CPU) the full suite died with a segfault
-  inside JAX's persistent-cache write (`executable.serialize()`) of this module's first rollout
-  compile; alone, the module passed. Its reproductions do not need the cache, so this module goes
-  without. JAX decides once per process whether the cache is used, so the flag alone does nothing
-  after the first compile: `reset_cache()` makes it decide again, before and after."""
-  from jax._src import compilation_cache
-
-  jax.config.update("jax_enable_compilation_cache", False)
-  compilation_cache.reset_cache()
-  assert not compilation_cache.is_cache_used(jax.devices()[0].client)
-  yield
-  jax.config.update("jax_enable_compilation_cache", True)
-  compilation_cache.reset_cache()
 
 
 @pytest.fixture(scope="module")
