@@ -21,6 +21,15 @@ from _helpers import DYN, ROOT, VAE, assert_same_curve, assert_same_tree, render
 # --------------------------------------------------------------------------- SIGTERM, SIGINT
 
 
+@pytest.fixture(autouse=True)
+def python_sigint_handler():
+  """Each test starts from Python's own SIGINT handler: a shell's background job inherits SIGINT
+  ignored, and StopSignals rightly leaves an ignored signal ignored (the second test's case)."""
+  before = signal.signal(signal.SIGINT, signal.default_int_handler)
+  yield
+  signal.signal(signal.SIGINT, before)
+
+
 def signal_during_step(monkeypatch, module, at: int, signum: int) -> None:
   """The trainer's next jitted step function sends `signum` to this process during its call
   number `at` (once): a real signal, handled by the loop's StopSignals."""
