@@ -88,10 +88,10 @@ demo: install
 # The suite runs as a few pytest processes, not one: every compiled XLA:CPU executable keeps
 # memory mappings, and one process of the whole suite passes Linux's default vm.max_map_count
 # (65,530) about three quarters of the way through (it then dies in a compile or a cache write).
-TEST_GROUPS := tests/control tests/data tests/envs tests/eval | tests/models tests/render tests/train | \
-  tests/test_cli.py | tests/test_reproduce.py | tests --ignore=tests/control --ignore=tests/data \
-  --ignore=tests/envs --ignore=tests/eval --ignore=tests/models --ignore=tests/render \
-  --ignore=tests/train --ignore=tests/test_cli.py --ignore=tests/test_reproduce.py
+# The last group is every test the named groups leave out.
+TEST_SPLIT := tests/control tests/data tests/envs tests/eval | tests/models tests/render tests/train | \
+  tests/test_cli.py | tests/test_reproduce.py
+TEST_GROUPS := $(TEST_SPLIT) | tests $(addprefix --ignore=,$(filter-out |,$(TEST_SPLIT)))
 
 test: install
 	@echo '$(TEST_GROUPS)' | tr '|' '\n' | while read -r group; do \
