@@ -629,11 +629,9 @@ def probe_keypoints(
       x.append(np.asarray(fn(jnp.asarray(ds["qpos"][idx[i]])))[:count, keep])
     x = np.concatenate(x)
   else:
-    from kpnerf_jax.train.dynamics import encode_images
+    from kpnerf_jax.train.dynamics import encode_dataset_images
 
-    enc = method.encoder
-    segs = ds["fixed_seg"][idx] if enc.needs_seg else None
-    z = encode_images(enc, ds["fixed_rgb"][idx], hand, segs=segs)
+    z = encode_dataset_images(method.encoder, ds, idx)
     k = (z.shape[1] - method.robot_dims) // 3
     x = z[:, : 3 * k].reshape(len(z), k, 3)
   r2 = robot_probe(x, hand)

@@ -30,7 +30,7 @@ from kpnerf_jax.config import KEYPOINT_MODELS
 from kpnerf_jax.train.dynamics import (
   check_dyn_matches,
   condition,
-  encode_images,
+  encode_dataset_images,
   load_dyn,
   load_encoder,
 )
@@ -42,10 +42,7 @@ def predict(enc, dmodel, dparams, norm, ds: store.Dataset, frames: np.ndarray):
   `lax.scan`), the first step being the encoded one."""
   E, H1 = frames.shape
   flat = frames.reshape(-1)
-  segs = ds["fixed_seg"][flat] if enc.needs_seg else None
-  z_true = encode_images(enc, ds["fixed_rgb"][flat], ds["hand_pos"][flat], segs=segs).reshape(
-    E, H1, -1
-  )
+  z_true = encode_dataset_images(enc, ds, flat).reshape(E, H1, -1)
   actions = jnp.asarray(ds["action"][frames[:, :-1]])
   roll = jax.jit(jax.vmap(lambda z0, a: rollout(dmodel, dparams, norm, z0, a)))
   z_pred = np.concatenate(

@@ -222,6 +222,16 @@ def encode_images(
     ).astype(np.float32)
 
 
+def encode_dataset_images(
+  enc: Encoder, ds: store.Dataset, idx: Any = None, batch: int = 64, progress: bool = False
+) -> np.ndarray:
+  """`encode_images` of the fixed-camera frames `idx` of `ds` (all of them where None) with their
+  fingertip positions, and their segmentations where the encoder `needs_seg`."""
+  sel = slice(None) if idx is None else idx
+  segs = ds["fixed_seg"][sel] if enc.needs_seg else None
+  return encode_images(enc, ds["fixed_rgb"][sel], ds["hand_pos"][sel], batch, progress, segs)
+
+
 def encode_dataset(
   run: str | os.PathLike, data_dir: str | os.PathLike, batch: int = 64, progress: bool = True
 ) -> dict[str, Any]:
@@ -229,8 +239,7 @@ def encode_dataset(
   train-vae). Returns {'z' (N, D), 'action', 'episode', 'step', 'moved', truth arrays..., 'meta'}."""
   ds = store.load(data_dir)
   enc_ = load_encoder(run, ds)
-  segs = ds["fixed_seg"] if enc_.needs_seg else None
-  z = encode_images(enc_, ds["fixed_rgb"], ds["hand_pos"], batch, progress, segs)
+  z = encode_dataset_images(enc_, ds, None, batch, progress)
   enc = {
     "z": z,
     "action": np.asarray(ds["action"]),
