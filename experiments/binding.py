@@ -39,7 +39,7 @@ from kpnerf_jax._util import (
   write_json,
   write_text,
 )
-from kpnerf_jax.errors import KpnerfError, exit_status
+from kpnerf_jax.errors import KpnerfError, end_process, exit_status
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import levers  # noqa: E402
@@ -344,4 +344,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  end_process(main())

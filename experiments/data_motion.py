@@ -12,7 +12,6 @@ the blocks.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 import jax
@@ -22,7 +21,7 @@ from kpnerf_jax import config
 from kpnerf_jax._util import enable_compilation_cache, provenance, write_json
 from kpnerf_jax.data.rollout import batched_rollout
 from kpnerf_jax.envs import make_env
-from kpnerf_jax.errors import exit_status
+from kpnerf_jax.errors import end_process, exit_status
 
 
 def bodies(truth: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -101,4 +100,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  end_process(main())

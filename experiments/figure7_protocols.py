@@ -30,7 +30,7 @@ import jax
 
 from kpnerf_jax import config
 from kpnerf_jax._util import enable_compilation_cache, provenance, write_json, write_text
-from kpnerf_jax.errors import KpnerfError, exit_status
+from kpnerf_jax.errors import KpnerfError, end_process, exit_status
 
 # A row's protocol: (planner, goal image, cost). Cost names: "eq9-{all|objects}[+reach[-behind]]-
 # {sum|final}" (config.cost_name), "true" (the oracle's), "-" (no planning).
@@ -242,4 +242,4 @@ def run(args) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  end_process(main())

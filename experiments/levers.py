@@ -33,7 +33,7 @@ from kpnerf_jax._util import (
   repo_relative,
   write_json,
 )
-from kpnerf_jax.errors import KpnerfError, exit_status
+from kpnerf_jax.errors import KpnerfError, end_process, exit_status
 
 
 RESERVED = {
@@ -172,4 +172,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  end_process(main())

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import pathlib
 import shutil
-import sys
 import time
 
 from kpnerf_jax import config, ensure_dataset, reproduce
 from kpnerf_jax._util import enable_compilation_cache, provenance, repo_relative_fields, write_text
 from kpnerf_jax.cli import add_render_options, render_overrides
-from kpnerf_jax.errors import KpnerfError, exit_status
+from kpnerf_jax.errors import KpnerfError, end_process, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
 
 MODELS, PAPER = reproduce.MODELS, reproduce.PAPER_TABLE1
@@ -122,4 +121,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  end_process(main())

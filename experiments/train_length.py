@@ -35,7 +35,7 @@ from kpnerf_jax._util import (
   write_json,
 )
 from kpnerf_jax.cli import add_render_options, render_overrides
-from kpnerf_jax.errors import KpnerfError, exit_status
+from kpnerf_jax.errors import KpnerfError, end_process, exit_status
 from kpnerf_jax.train import checkpoint as ckpt
 
 SUMMARY = ("psnr", "object_psnr", "static_floor_psnr", "static_floor_object_psnr", "ssim", "frames")
@@ -285,4 +285,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  end_process(main())

@@ -22,7 +22,7 @@ import re
 import sys
 from typing import Iterator, Sequence
 
-from kpnerf_jax.errors import Interrupted, KpnerfError, exit_status
+from kpnerf_jax.errors import Interrupted, KpnerfError, end_process, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
 from kpnerf_jax.config import (
   CHANGE_REFERENCES,
@@ -1162,5 +1162,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 130
 
 
+def entry() -> None:
+  """The `kpnerf` console script: `main` in a process of its own (see `errors.end_process`)."""
+  end_process(main())
+
+
 if __name__ == "__main__":
-  sys.exit(main())
+  entry()

@@ -3,8 +3,10 @@ a signal after saving its work (exit status 128 + the signal's number)."""
 
 from __future__ import annotations
 
+import logging
+import os
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, NoReturn
 
 
 class KpnerfError(ValueError):
@@ -42,3 +44,22 @@ def exit_status(prog: str, fn: Callable[..., int | None], *args: Any) -> int:
   except Interrupted as e:
     print(f"{prog}: {one_line(e)}", file=sys.stderr)
     return e.status
+
+
+def end_process(status: int) -> NoReturn:
+  """Ends a command-line process (`kpnerf`, an experiments/ script) with `status`. After bad input
+  (status 2) the process ends at once, once logging, stdout and stderr are flushed, so the
+  one-line message is the last thing it prints: a damaged checkpoint leaves orbax's unfinished
+  reads on tensorstore's threads, whose tracebacks ('Event loop is closed', 'Task exception was
+  never retrieved') would otherwise fill stderr during interpreter shutdown. Nothing of ours is
+  pending by then: the verb's context managers have closed, and outputs are written to a
+  temporary path and renamed, so none is left half-written."""
+  if status != 2:
+    sys.exit(status)
+  logging.shutdown()
+  for stream in (sys.stdout, sys.stderr):
+    try:
+      stream.flush()
+    except (OSError, ValueError):  # a closed pipe, a closed stream
+      pass
+  os._exit(status)

@@ -1,5 +1,9 @@
 """Damaged checkpoints (train/checkpoint.py): `--resume` falls back to the newest intact step and
-moves a damaged best step aside."""
+moves a damaged best step aside; a failed restore leaves nothing printed behind it."""
+
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -9,6 +13,7 @@ from kpnerf_jax.train import dynamics as dyn_lib
 
 from _helpers import (
   DYN,
+  ROOT,
   assert_same_curve,
   assert_same_tree,
   biggest_data_file,
@@ -58,3 +63,38 @@ def test_a_damaged_best_step_is_moved_aside_on_resume(world, tmp_path, capfd):
   assert (run / ckpt.DAMAGED / f"best-{best}").is_dir()
   # Nothing was left to train (the run was at its last step): the last step is used.
   assert dyn_lib.load_dyn(run)[4]["selected_by"] == "last step"
+
+
+STRAGGLERS = """
+import gc, sys, time
+from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.train import render
+for _ in range(3):  # the stragglers' timing varies from one restore to the next
+  try:
+    render.load_run(sys.argv[1])
+  except KpnerfError as e:
+    print(e)
+  time.sleep(0.5)
+gc.collect()
+time.sleep(1.0)
+"""
+
+
+@pytest.mark.slow
+def test_a_failed_restore_leaves_no_reports_behind(world):
+  """A step saved before checksums were recorded, with a truncated data file: orbax's restore
+  fails on one array while its other reads of the step go on and fail later in the background.
+  In a process of its own (pytest's hooks would catch what it prints), three failed restores and
+  the seconds after them print nothing: no 'Exception ignored in <coroutine ...>', 'Task
+  exception was never retrieved', 'Event loop is closed' or 'coroutine was never awaited'."""
+  res = subprocess.run(
+    [sys.executable, "-c", STRAGGLERS, str(world.r_legacy)],
+    capture_output=True,
+    text=True,
+    timeout=300,
+    env={**os.environ, "PYTHONPATH": str(ROOT / "src")},
+  )
+  assert res.returncode == 0, res.stderr[-3000:]
+  lines = res.stdout.strip().splitlines()
+  assert len(lines) == 3 and all("checkpoint step 30 in " in x for x in lines), res.stdout
+  assert res.stderr == "", res.stderr[:3000]

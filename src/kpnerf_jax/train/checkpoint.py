@@ -27,6 +27,7 @@ import os
 import pathlib
 import re
 import sys
+import warnings
 from typing import Any
 
 import numpy as np
@@ -159,7 +160,9 @@ def steps_of(folder: pathlib.Path) -> list[int]:
 @contextlib.contextmanager
 def quiet_orbax():
   """Keeps orbax's failure chatter (absl log lines, 'Exception ignored in coroutine' reports of
-  its reader tasks) off stderr while a restore runs; the caller reports a failure in one line."""
+  its reader tasks) off stderr while a restore runs, and its stragglers' reports after it (see
+  `_mute_orbax_stragglers`); the caller reports a failure in one line."""
+  _mute_orbax_stragglers()
   log = logging.getLogger("absl")
   level, hook = log.level, sys.unraisablehook
   log.setLevel(logging.CRITICAL)
@@ -169,6 +172,49 @@ def quiet_orbax():
   finally:
     log.setLevel(level)
     sys.unraisablehook = hook
+
+
+def _is_orbax_straggler(report: Any) -> bool:
+  """Whether an unraisable-exception report (or an asyncio log record) is about one of orbax's
+  array reads left running by a failed restore."""
+  if isinstance(report, logging.LogRecord):
+    text = report.getMessage()
+    return "never retrieved" in text and ("orbax" in text or "TensorStore" in text)
+  code = getattr(report.object, "cr_code", None)
+  if code is not None:
+    return "orbax" in code.co_filename
+  # tensorstore's callback of a finished read, on the event loop orbax has closed meanwhile
+  return report.object is None and str(report.exc_value) == "Event loop is closed"
+
+
+class _StragglerFilter(logging.Filter):
+  def filter(self, record: logging.LogRecord) -> bool:
+    return not _is_orbax_straggler(record)
+
+
+def _mute_orbax_stragglers() -> None:
+  """After a failed restore, orbax's other array reads of the step go on in the background and
+  fail one by one over the next seconds, each reported as an 'Exception ignored in: <coroutine
+  _read_array_index_and_device_put>', an asyncio 'Task exception was never retrieved' with a
+  TensorStore spec hundreds of lines long, tensorstore's 'Event loop is closed' or a 'coroutine
+  was never awaited' warning. The caller has already said in one line what is wrong, so once a
+  restore has begun this process drops those reports (and only those). Idempotent."""
+  log = logging.getLogger("asyncio")
+  if not any(isinstance(f, _StragglerFilter) for f in log.filters):
+    log.addFilter(_StragglerFilter())
+    warnings.filterwarnings(
+      "ignore", "coroutine '_read_array_index_and_device_put' was never awaited", RuntimeWarning
+    )
+  hook = sys.unraisablehook
+  if getattr(hook, "_drops_orbax_stragglers", False):
+    return
+
+  def drop_stragglers(report: Any) -> None:
+    if not _is_orbax_straggler(report):
+      hook(report)
+
+  drop_stragglers._drops_orbax_stragglers = True  # type: ignore[attr-defined]
+  sys.unraisablehook = drop_stragglers
 
 
 def _failure(e: BaseException, step_dir: pathlib.Path) -> str:
