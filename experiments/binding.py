@@ -120,6 +120,17 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+mask+levers, and slowness: 1 x the learned keypoints' mean squared step (m^2) over "
     "4-frame windows",
   ),
+  "robot+mask+cover": (
+    "kpnerf_robot",
+    {"field_mask_robot": True, "foreground_coverage": 1.0, "keypoint_concentration": 0.1},
+    "robot+mask, foreground coverage 1 (the nearest keypoint pulled onto each pixel off the "
+    "plate) and heatmap concentration 0.1",
+  ),
+  "robot+mask+levers+cover": (
+    "kpnerf_robot",
+    {**LEVERS, "field_mask_robot": True, "foreground_coverage": 1.0},
+    "robot+mask+levers, and foreground coverage 1",
+  ),
   "robot+all": (
     "kpnerf_robot",
     {

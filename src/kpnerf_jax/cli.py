@@ -232,6 +232,18 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "camera's (Chen et al. 2021; default 0: off)",
   )
   p.add_argument(
+    "--foreground-coverage",
+    type=float,
+    help=f"{prefix}weight of the loss pulling the nearest keypoint onto each foreground pixel (off "
+    "the robot-free plate), needs --mask-robot (default 0: off)",
+  )
+  p.add_argument(
+    "--foreground-threshold",
+    type=float,
+    help=f"{prefix}a pixel is foreground where a channel is off the plate by more than this "
+    "(default 0.15)",
+  )
+  p.add_argument(
     "--sampler",
     choices=list(SAMPLERS),
     help=f"{prefix}hierarchical (the paper's, default) or proposal (mip-NeRF 360's proposal MLP; "
@@ -265,6 +277,8 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     temporal_slowness=args.temporal_slowness,
     window=args.window,
     multiview_consistency=args.multiview_consistency,
+    foreground_coverage=args.foreground_coverage,
+    foreground_threshold=args.foreground_threshold,
     field_sampler=args.sampler,
     field_n_fine=args.n_fine,
     seed=getattr(args, "seed", None),

@@ -341,6 +341,13 @@ class RenderTrainConfig:
   # distance (scene units) between the keypoints encoded from the moving camera's image and those
   # from the fixed camera's.
   multiview_consistency: float = 0.0
+  # Foreground coverage (not in the paper; needs field.mask_robot, whose plate it uses): weight of
+  # the mean, over the fixed image's foreground pixels (some channel off the robot-free plate by
+  # more than foreground_threshold, the robot's pixels and shadow left out), of the squared image
+  # distance (in image widths) from the pixel to the nearest learned keypoint: whatever the robot
+  # moved carries a keypoint in every frame, so the keypoint moves with it.
+  foreground_coverage: float = 0.0
+  foreground_threshold: float = 0.15
   seed: int = 0
   log_every: int = 50
   ckpt_every: int = 500
@@ -373,6 +380,7 @@ KEYPOINT_LOSSES = (
   "temporal_separation",
   "temporal_slowness",
   "multiview_consistency",
+  "foreground_coverage",
 )
 # Overrides that only a model with keypoints has a use for: its losses and the keypoint count k.
 KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
@@ -381,6 +389,7 @@ KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
   "field_mask_robot",
   "window",
   "temporal_sigma",
+  "foreground_threshold",
 )
 
 
@@ -494,6 +503,13 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
       "--mask-robot paints the robot from the fixed view's plate, which the moving camera's "
       "images of --multiview-consistency have none of"
     )
+  if cfg.foreground_coverage and not f.mask_robot:
+    raise KpnerfError(
+      "--foreground-coverage finds the foreground against the robot-free plate of --mask-robot; "
+      "pass --mask-robot too"
+    )
+  if not 0 < cfg.foreground_threshold < 1:
+    raise KpnerfError(f"--foreground-threshold must be in (0, 1), got {cfg.foreground_threshold}")
   if model in ROBOT_MODELS and not f.robot_offsets:
     raise KpnerfError(f"model {model} needs at least one robot point (robot_offsets)")
   if cfg.window < 1 or cfg.frames_per_step % cfg.window:

@@ -470,3 +470,88 @@ def test_robot_plate_and_mask_match_numpy(tiny_dataset):
   blocks = np.isin(seg, [names.index("block_target"), names.index("block_other")])
   assert not (mask & blocks).any()
   np.testing.assert_array_equal(train_lib.robot_pixels(ds, idx), robot)
+
+
+def _foreground_coverage_numpy(uv, images, robot, plate, threshold):
+  """The foreground coverage loss pixel by pixel (train.render.foreground_coverage)."""
+  F, H, W = images.shape[:3]
+  total, count = 0.0, 0
+  for f in range(F):
+    for y in range(H):
+      for x in range(W):
+        if robot[f, y, x] or not (np.abs(images[f, y, x] - plate[y, x]) > threshold).any():
+          continue
+        d2 = ((uv[f] - np.array([x + 0.5, y + 0.5])) ** 2).sum(axis=-1) / W**2
+        total, count = total + d2.min(), count + 1
+  return total / max(count, 1)
+
+
+def test_foreground_coverage_matches_numpy_and_is_zero_on_covered_blobs():
+  rng = np.random.default_rng(2)
+  F, H, W, k = 3, 12, 16, 4
+  plate = rng.uniform(0.3, 0.6, size=(H, W, 3))
+  images = np.repeat(plate[None], F, axis=0)
+  images[:, 2:5, 3:7] += 0.3  # a block in every frame, a second one in frame 1
+  images[1, 8:10, 10:13, 0] -= 0.25
+  images += rng.uniform(-0.1, 0.1, size=images.shape)  # below the threshold
+  robot = np.zeros((F, H, W), bool)
+  robot[:, 2:4, 3:5] = True  # part of the block hidden by the robot
+  robot[2, :, :] = True  # a frame that is all robot: no foreground
+  uv = rng.uniform(0, 12, size=(F, k, 2))
+  args = [jnp.asarray(a, jnp.float32) for a in (uv, images)] + [jnp.asarray(robot)]
+  got = float(train_lib.foreground_coverage(*args, jnp.asarray(plate, jnp.float32), 0.15))
+  want = _foreground_coverage_numpy(uv, images, robot, plate, 0.15)
+  assert want > 0
+  np.testing.assert_allclose(got, want, rtol=1e-5)
+  # Without foreground the loss is 0, not a division by zero; gradients are finite.
+  allrobot = jnp.ones((F, H, W), bool)
+  plate_j = jnp.asarray(plate, jnp.float32)
+  assert float(train_lib.foreground_coverage(*args[:2], allrobot, plate_j, 0.15)) == 0.0
+  grad = jax.grad(lambda u: train_lib.foreground_coverage(u, args[1], args[2], plate_j, 0.15))(
+    args[0]
+  )
+  assert np.isfinite(np.asarray(grad)).all() and np.abs(np.asarray(grad)).sum() > 0
+  # One pixel-sized foreground blob per keypoint, each keypoint on its blob's centre: 0.
+  one = np.repeat(plate[None], 1, axis=0)
+  one[0, 6, 9] += 0.4
+  one[0, 1, 2] += 0.4
+  on = np.array([[[9.5, 6.5], [2.5, 1.5], [0.0, 0.0]]])
+  cover = train_lib.foreground_coverage(
+    jnp.asarray(on, jnp.float32),
+    jnp.asarray(one, jnp.float32),
+    jnp.zeros((1, H, W), bool),
+    plate_j,
+    0.15,
+  )
+  assert float(cover) == 0.0
+
+
+def test_foreground_coverage_adds_its_weight_times_its_value(tiny_dataset):
+  """loss(w) = loss(0) + w * term on one batch of a --mask-robot model; refused without it."""
+  from kpnerf_jax.data import store
+
+  ds = store.load(tiny_dataset[0])
+  base_cfg = small("kpnerf_robot", field_mask_robot=True)
+  data = train_lib.render_data(ds, "train", mask_robot=True)
+  model = train_lib.build_model(base_cfg, ds.meta)
+  state = train_lib.initial_state(
+    model,
+    base_cfg,
+    train_lib.make_optimizer(base_cfg),
+    ds.meta["image_size"],
+    data.K_fixed,
+    data.c2w_fixed,
+  )
+  batch = train_lib.sample_batch(jax.random.PRNGKey(0), data, base_cfg)
+  args = (state.params, batch, jax.random.PRNGKey(1), data)
+  base, _ = train_lib.make_loss(model, base_cfg)(*args)
+  cfg = small("kpnerf_robot", field_mask_robot=True, foreground_coverage=0.5)
+  loss, stats = train_lib.make_loss(model, cfg)(*args)
+  assert float(stats["train/foreground_coverage"]) > 0
+  np.testing.assert_allclose(
+    float(loss - base), 0.5 * float(stats["train/foreground_coverage"]), rtol=1e-4, atol=1e-7
+  )
+  with pytest.raises(KpnerfError, match="pass --mask-robot too"):
+    small("kpnerf_robot", foreground_coverage=0.5)
+  with pytest.raises(KpnerfError, match="--foreground-threshold must be in"):
+    small("kpnerf_robot", field_mask_robot=True, foreground_threshold=1.5)

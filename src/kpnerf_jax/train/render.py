@@ -385,6 +385,24 @@ def temporal_slowness(kp: jax.Array, window: int) -> jax.Array:
   return jnp.mean(jnp.sum((traj[:, 1:] - traj[:, :-1]) ** 2, axis=-1))
 
 
+def foreground_coverage(
+  uv: jax.Array, images: jax.Array, robot_mask: jax.Array, plate: jax.Array, threshold: float
+) -> jax.Array:
+  """The foreground coverage loss: keypoints' image positions uv (F, k, 2) in pixels (u right, v
+  down, pixel (0, 0)'s centre at (0.5, 0.5)), images (F, H, W, 3) in [0, 1], the robot's pixels
+  and shadow robot_mask (F, H, W) and the robot-free plate (H, W, 3). A pixel is foreground where
+  some channel differs from the plate's by more than `threshold` and it is not the robot's; the
+  loss is the mean over foreground pixels of the squared distance, in image widths, to the
+  nearest keypoint (0 for a frame without foreground)."""
+  F, H, W = images.shape[:3]
+  fg = jnp.any(jnp.abs(images - plate) > threshold, axis=-1) & ~robot_mask
+  v, u = jnp.meshgrid(jnp.arange(H) + 0.5, jnp.arange(W) + 0.5, indexing="ij")
+  pix = jnp.stack([u, v], axis=-1).reshape(H * W, 2)
+  d2 = jnp.sum((pix[None, :, None, :] - uv[:, None, :, :]) ** 2, axis=-1) / W**2  # (F, HW, k)
+  weight = fg.reshape(F, H * W).astype(jnp.float32)
+  return jnp.sum(weight * jnp.min(d2, axis=-1)) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
 def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
   def encode(params, images, robot, K, c2w, mask=None, plate=None):  # c2w (4, 4) or (F, 4, 4)
     c2w_axis = 0 if c2w.ndim == 3 else None
@@ -432,6 +450,12 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         slow = temporal_slowness(kp, cfg.window)
         loss = loss + cfg.temporal_slowness * slow
         stats["train/temporal_slowness"] = slow
+      if cfg.foreground_coverage > 0:
+        cover = foreground_coverage(
+          enc["uv"], batch.images, batch.robot_mask, data.plate, cfg.foreground_threshold
+        )
+        loss = loss + cfg.foreground_coverage * cover
+        stats["train/foreground_coverage"] = cover
       if cfg.multiview_consistency > 0:
         moving = encode(params, batch.moving_images, batch.robot, data.K_moving, batch.moving_c2w)
         gap = jnp.mean(
