@@ -126,6 +126,18 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+mask, foreground coverage 1 (the nearest keypoint pulled onto each pixel off the "
     "plate) and heatmap concentration 0.1",
   ),
+  "robot+mask+cover+slow": (
+    "kpnerf_robot",
+    {
+      "field_mask_robot": True,
+      "foreground_coverage": 1.0,
+      "keypoint_concentration": 0.1,
+      "window": 4,
+      "temporal_slowness": 10.0,
+    },
+    "robot+mask+cover, and slowness: 10 x the learned keypoints' mean squared step (m^2) over "
+    "4-frame windows (against the keypoints' jitter while nothing moves)",
+  ),
   "robot+mask+levers+cover": (
     "kpnerf_robot",
     {**LEVERS, "field_mask_robot": True, "foreground_coverage": 1.0},
