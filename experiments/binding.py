@@ -174,6 +174,7 @@ def score(res: dict, task: str) -> dict[str, Any]:
     "followed": followed,
     "objects_followed": all(followed[b] for b in OBJECTS[task] if b in followed),
     "keypoints": res["keypoint_binding"]["keypoints"],
+    "while_moving": res["keypoint_binding"].get("while_moving"),
     "heatmap_spread": res["heatmap_spread"]["mean"],
   }
 
@@ -204,7 +205,8 @@ def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str,
 
 def markdown(results: dict, variants: dict) -> str:
   lines = [
-    "| task | variant | seed | PSNR | object PSNR | best corr (R^2) per body | objects followed |",
+    "| task | variant | seed | PSNR | object PSNR | best corr (R^2; corr while it moves) per body "
+    "| objects followed |",
     "|---|---|---|---|---|---|---|",
   ]
   for key, r in sorted(
@@ -215,8 +217,11 @@ def markdown(results: dict, variants: dict) -> str:
       kv[1]["seed"],
     ),
   ):
+    moving = r.get("while_moving") or {}  # absent from tables scored before it existed
     bodies = ", ".join(
-      f"{b} {r['best_corr_per_body'][b]:.2f} ({r['linear_probe_r2'][b]:.2f})"
+      f"{b} {r['best_corr_per_body'][b]:.2f} ({r['linear_probe_r2'][b]:.2f}"
+      + (f"; {moving[b]['best_corr']:.2f} moving" if b in moving else "")
+      + ")"
       for b in r["best_corr_per_body"]
     )
     name = r["variant"] + (" (paper)" if r["variant"] == "paper" else "")

@@ -61,3 +61,42 @@ def test_ssim_window_is_cut_to_small_images():
   b = np.clip(a + 0.1 * rng.normal(size=a.shape), 0, 1).astype(np.float32)
   got = float(metrics.ssim(jnp.asarray(a), jnp.asarray(b)))
   assert got == pytest.approx(_ssim_numpy(a, b, size=8), abs=1e-5)
+
+
+def test_keypoint_binding_matches_a_loop_and_splits_moving_from_resting_steps():
+  """Two episodes; a block that moves on a few steps only, one keypoint on it that jitters while
+  it rests, one that sits still, one that moves opposite. The correlations against a step-by-step
+  re-derivation; `while_moving` finds the block's keypoint at correlation 1 where the overall
+  figure is pulled down by the resting steps' jitter."""
+  rng = np.random.default_rng(3)
+  N, k = 30, 3
+  episode = np.repeat([0, 1], N // 2)
+  block = np.zeros((N, 1, 3))
+  moves = np.zeros(N, bool)
+  moves[[4, 5, 6, 20, 21]] = True  # the step into frame t moves
+  for t in range(1, N):
+    block[t] = block[t - 1] + (rng.normal(scale=0.02, size=3) if moves[t] else 0.0)
+  kp = np.zeros((N, k, 3))
+  still = ~(moves | np.roll(moves, -1))  # frames on no moving step: the keypoint jitters there
+  kp[:, 0] = block[:, 0] + np.where(still[:, None], rng.normal(scale=0.012, size=(N, 3)), 0.0)
+  kp[:, 1] = 0.3
+  kp[:, 2] = -block[:, 0]
+  res = metrics.keypoint_binding(kp, block, episode, ["block"])
+  same = episode[1:] == episode[:-1]
+  for j, want_sign in ((0, 1), (2, -1)):
+    num = den_k = den_b = 0.0
+    for t in range(1, N):
+      if not same[t - 1]:
+        continue
+      a, b = kp[t, j] - kp[t - 1, j], block[t, 0] - block[t - 1, 0]
+      num, den_k, den_b = num + a @ b, den_k + a @ a, den_b + b @ b
+    want = num / np.sqrt(den_k * den_b)
+    assert np.sign(want) == want_sign
+    np.testing.assert_allclose(res["keypoints"][j]["corr"]["block"], want, rtol=1e-6)
+  assert res["keypoints"][1]["corr"]["block"] == 0.0  # a still keypoint: 0, not a division by 0
+  overall = res["best_corr_per_body"]["block"]
+  wm = res["while_moving"]["block"]
+  assert 0.2 < overall < 0.9 and wm["keypoint"] == 0 and wm["best_corr"] == pytest.approx(1.0)
+  # the step across the episodes' boundary (frame 15) is not counted
+  assert wm["moving_steps"] == int(moves[1:][same].sum()) and wm["resting_steps"] == same.sum() - 5
+  assert wm["keypoint_step_cm_resting"] > 0 and wm["keypoint_step_cm_moving"] > 1.0

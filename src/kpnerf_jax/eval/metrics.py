@@ -37,6 +37,16 @@ def ssim(
   return dm_pix.ssim(a, b, max_val=1.0, filter_size=size, filter_sigma=sigma, k1=k1, k2=k2)
 
 
+MOVING_STEP = 1e-3  # metres: a body whose frame-to-frame step is longer moves (keypoint_binding)
+
+
+def _corr(dk: np.ndarray, db: np.ndarray) -> np.ndarray:
+  """Displacement correlations (k,) of keypoint steps dk (M, k, 3) with one body's db (M, 3)."""
+  num = np.einsum("mkc,mc->k", dk, db)
+  den = np.sqrt(np.einsum("mkc,mkc->k", dk, dk) * np.einsum("mc,mc->", db, db))
+  return np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
+
+
 def keypoint_binding(
   kp: np.ndarray, bodies: np.ndarray, episode: np.ndarray, names: list[str]
 ) -> dict:
@@ -46,6 +56,12 @@ def keypoint_binding(
   keypoint and body: mean distance, and the correlation of their frame-to-frame displacements
   within episodes (sum dkp . dbody / sqrt(sum |dkp|^2 sum |dbody|^2), 1 = moves with it). The
   keypoint's spread is its std over frames. Each keypoint is assigned the body it follows best.
+
+  `while_moving` splits each body's steps at MOVING_STEP: per body, the best keypoint's
+  correlation over the steps where the body moves, and that keypoint's mean step (cm) on those
+  steps and on the steps where the body rests. A keypoint that moves with a block but jitters
+  while it rests scores high there and low in `best_corr_per_body`, whose sums the many resting
+  steps dominate.
   """
   same = episode[1:] == episode[:-1]
   dk = (kp[1:] - kp[:-1])[same]  # (M, k, 3)
@@ -70,9 +86,26 @@ def keypoint_binding(
       }
     )
   best = {n: float(corr[:, i].max()) for i, n in enumerate(names)}
+  step_kp = np.linalg.norm(dk, axis=-1)  # (M, k)
+  while_moving = {}
+  for i, n in enumerate(names):
+    moving = np.linalg.norm(db[:, i], axis=-1) > MOVING_STEP
+    c = _corr(dk[moving], db[moving, i]) if moving.any() else np.zeros(kp.shape[1])
+    j = int(np.argmax(c))
+    while_moving[n] = {
+      "best_corr": float(c[j]),
+      "keypoint": j,
+      "moving_steps": int(moving.sum()),
+      "resting_steps": int((~moving).sum()),
+      "keypoint_step_cm_moving": float(100 * step_kp[moving, j].mean()) if moving.any() else 0.0,
+      "keypoint_step_cm_resting": float(100 * step_kp[~moving, j].mean())
+      if (~moving).any()
+      else 0.0,
+    }
   return {
     "keypoints": rows,
     "best_corr_per_body": best,
+    "while_moving": while_moving,
     "bodies_followed": sorted({r["follows"] for r in rows if r["displacement_corr"] > 0.5}),
     "collapsed": int(np.sum(spread < 0.01)),
   }
