@@ -158,6 +158,17 @@ def test_train_render_bad_input(tiny_dataset, trained, tmp_path, capsys):
   assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
+def _one_batch(ds, cfg, data):
+  """(model, (params, batch, key, data)): an initial state's loss arguments on one batch of
+  `data`, for the tests that a loss adds its weight times its term."""
+  model = train_lib.build_model(cfg, ds.meta)
+  state = train_lib.initial_state(
+    model, cfg, train_lib.make_optimizer(cfg), ds.meta["image_size"], data.K_fixed, data.c2w_fixed
+  )
+  batch = train_lib.sample_batch(jax.random.PRNGKey(0), data, cfg)
+  return model, (state.params, batch, jax.random.PRNGKey(1), data)
+
+
 def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_dataset):
   """loss(w) = loss(0) + w * mean(spread^2) on one batch, with the spread of the encoder's heatmaps."""
   import jax
@@ -170,20 +181,15 @@ def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_da
   ds = store.load(path)
   cfg = small()
   data = train_lib.render_data(ds, "train")
-  model = train_lib.build_model(cfg, ds.meta)
-  state = train_lib.initial_state(
-    model, cfg, train_lib.make_optimizer(cfg), ds.meta["image_size"], data.K_fixed, data.c2w_fixed
-  )
-  batch = train_lib.sample_batch(jax.random.PRNGKey(0), data, cfg)
-  images = batch.images
-  args = (state.params, batch, jax.random.PRNGKey(1), data)
+  model, args = _one_batch(ds, cfg, data)
+  params, images = args[0], args[1].images
   base, stats = train_lib.make_loss(model, cfg)(*args)
   w = 0.5
   with_term, _ = train_lib.make_loss(model, small(keypoint_concentration=w))(*args)
   spread = jax.vmap(
-    lambda im: model.apply(
-      state.params, im, data.K_fixed, data.c2w_fixed, method=SceneModel.encode
-    )["spread"]
+    lambda im: model.apply(params, im, data.K_fixed, data.c2w_fixed, method=SceneModel.encode)[
+      "spread"
+    ]
   )(images)
   assert 0.0 < float(stats["train/heat_spread"]) < 0.41
   np.testing.assert_allclose(float(with_term - base), w * float(jnp.mean(spread**2)), rtol=1e-5)
@@ -315,17 +321,7 @@ def test_temporal_and_multiview_losses_add_their_weight_times_their_value(tiny_d
   # A tiny multi-view weight in both configs puts the moving images in the batch.
   base_cfg = small("kpnerf_robot", window=2, multiview_consistency=1e-9)
   data = train_lib.render_data(ds, "train", window=2)
-  model = train_lib.build_model(base_cfg, ds.meta)
-  state = train_lib.initial_state(
-    model,
-    base_cfg,
-    train_lib.make_optimizer(base_cfg),
-    ds.meta["image_size"],
-    data.K_fixed,
-    data.c2w_fixed,
-  )
-  batch = train_lib.sample_batch(jax.random.PRNGKey(0), data, base_cfg)
-  args = (state.params, batch, jax.random.PRNGKey(1), data)
+  model, args = _one_batch(ds, base_cfg, data)
   base, _ = train_lib.make_loss(model, base_cfg)(*args)
   for field, stat in (
     ("temporal_separation", "train/temporal_separation"),
@@ -533,17 +529,7 @@ def test_foreground_coverage_adds_its_weight_times_its_value(tiny_dataset):
   ds = store.load(tiny_dataset[0])
   base_cfg = small("kpnerf_robot", field_mask_robot=True)
   data = train_lib.render_data(ds, "train", mask_robot=True)
-  model = train_lib.build_model(base_cfg, ds.meta)
-  state = train_lib.initial_state(
-    model,
-    base_cfg,
-    train_lib.make_optimizer(base_cfg),
-    ds.meta["image_size"],
-    data.K_fixed,
-    data.c2w_fixed,
-  )
-  batch = train_lib.sample_batch(jax.random.PRNGKey(0), data, base_cfg)
-  args = (state.params, batch, jax.random.PRNGKey(1), data)
+  model, args = _one_batch(ds, base_cfg, data)
   base, _ = train_lib.make_loss(model, base_cfg)(*args)
   cfg = small("kpnerf_robot", field_mask_robot=True, foreground_coverage=0.5)
   loss, stats = train_lib.make_loss(model, cfg)(*args)
