@@ -66,9 +66,7 @@ def keypoint_binding(
   same = episode[1:] == episode[:-1]
   dk = (kp[1:] - kp[:-1])[same]  # (M, k, 3)
   db = (bodies[1:] - bodies[:-1])[same]  # (M, B, 3)
-  num = np.einsum("mkc,mbc->kb", dk, db)
-  den = np.sqrt(np.einsum("mkc,mkc->k", dk, dk)[:, None] * np.einsum("mbc,mbc->b", db, db)[None, :])
-  corr = np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
+  corr = np.stack([_corr(dk, db[:, i]) for i in range(db.shape[1])], axis=1)  # (k, B)
   dist = np.linalg.norm(kp[:, :, None, :] - bodies[:, None, :, :], axis=-1).mean(0)  # (k, B)
   spread = np.linalg.norm(kp.std(axis=0), axis=-1)  # (k,)
   rows = []
