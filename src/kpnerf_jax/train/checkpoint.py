@@ -178,8 +178,8 @@ def _is_orbax_straggler(report: Any) -> bool:
   """Whether an unraisable-exception report (or an asyncio log record) is about one of orbax's
   array reads left running by a failed restore."""
   if isinstance(report, logging.LogRecord):
-    text = report.getMessage()
-    return "never retrieved" in text and ("orbax" in text or "TensorStore" in text)
+    text = report.getMessage().lower()  # the future's repr, with its exception's message
+    return "never retrieved" in text and any(m in text for m in ("orbax", "tensorstore", "ocdbt"))
   code = getattr(report.object, "cr_code", None)
   if code is not None:
     return "orbax" in code.co_filename
