@@ -88,7 +88,7 @@ def keypoint_binding(
   while_moving = {}
   for i, n in enumerate(names):
     moving = np.linalg.norm(db[:, i], axis=-1) > MOVING_STEP
-    c = _corr(dk[moving], db[moving, i]) if moving.any() else np.zeros(kp.shape[1])
+    c = _corr(dk[moving], db[moving, i])  # 0 for every keypoint where the body never moves
     j = int(np.argmax(c))
     while_moving[n] = {
       "best_corr": float(c[j]),

@@ -30,7 +30,7 @@ from kpnerf_jax.envs.raycast import GeomPoses, raycaster
 from kpnerf_jax.eval import metrics
 from kpnerf_jax.config import KEYPOINT_MODELS
 from kpnerf_jax.models.scene import SceneModel, final
-from kpnerf_jax.render.rays import make_rays
+from kpnerf_jax.render.rays import make_rays, pixel_centres
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
 
@@ -121,8 +121,7 @@ def make_chunk_renderer(model: SceneModel):
 
 def render_image(render_chunk, params, cond, K, c2w, size: int, chunk: int) -> np.ndarray:
   """A full (size, size, 3) image by a host loop over fixed-size ray chunks."""
-  v, u = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5, indexing="ij")
-  uv = np.stack([u, v], -1).reshape(-1, 2).astype(np.float32)
+  uv = pixel_centres(size, size, np).astype(np.float32)
   out = np.empty((len(uv), 3), np.float32)
   for start, count, idx in padded_chunks(len(uv), chunk):
     rgb = render_chunk(params, cond, jnp.asarray(uv[idx]), K, c2w)

@@ -20,6 +20,13 @@ class Rays:
   hit: jax.Array  # (...,) bool: the ray crosses the scene box at all
 
 
+def pixel_centres(height: int, width: int, xp=jnp):
+  """Every pixel's centre (height * width, 2) as (u right, v down), row by row; pixel (0, 0)'s
+  centre is (0.5, 0.5). `xp`: jax.numpy or numpy."""
+  v, u = xp.meshgrid(xp.arange(height) + 0.5, xp.arange(width) + 0.5, indexing="ij")
+  return xp.stack([u, v], axis=-1).reshape(height * width, 2)
+
+
 def pixel_directions(uv: jax.Array, K: jax.Array, c2w: jax.Array) -> jax.Array:
   """Unit world directions (..., 3) through pixel coordinates uv (..., 2) (u right, v down)."""
   x = (uv[..., 0] - K[0, 2]) / K[0, 0]

@@ -30,7 +30,7 @@ from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.config import KEYPOINT_MODELS
 from kpnerf_jax.models.scene import SceneModel, final
-from kpnerf_jax.render.rays import Rays, make_rays
+from kpnerf_jax.render.rays import Rays, make_rays, pixel_centres
 from kpnerf_jax.render.volume import photometric_loss
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train.loop import check_run_folder, run_steps
@@ -396,8 +396,7 @@ def foreground_coverage(
   nearest keypoint (0 for a frame without foreground)."""
   F, H, W = images.shape[:3]
   fg = jnp.any(jnp.abs(images - plate) > threshold, axis=-1) & ~robot_mask
-  v, u = jnp.meshgrid(jnp.arange(H) + 0.5, jnp.arange(W) + 0.5, indexing="ij")
-  pix = jnp.stack([u, v], axis=-1).reshape(H * W, 2)
+  pix = pixel_centres(H, W)
   d2 = jnp.sum((pix[None, :, None, :] - uv[:, None, :, :]) ** 2, axis=-1) / W**2  # (F, HW, k)
   weight = fg.reshape(F, H * W).astype(jnp.float32)
   return jnp.sum(weight * jnp.min(d2, axis=-1)) / jnp.maximum(jnp.sum(weight), 1.0)
