@@ -138,6 +138,30 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+mask+cover, and slowness: 10 x the learned keypoints' mean squared step (m^2) over "
     "4-frame windows (against the keypoints' jitter while nothing moves)",
   ),
+  "robot+mask+cover+rest": (
+    "kpnerf_robot",
+    {
+      "field_mask_robot": True,
+      "foreground_coverage": 1.0,
+      "keypoint_concentration": 0.1,
+      "window": 4,
+      "rest_slowness": 100.0,
+    },
+    "robot+mask+cover, and rest slowness: 100 x the mean squared step (m^2) of the keypoints "
+    "near which the image does not change (within 0.15 image widths, robot left out), over "
+    "4-frame windows",
+  ),
+  "robot+mask+cover+rest1000": (
+    "kpnerf_robot",
+    {
+      "field_mask_robot": True,
+      "foreground_coverage": 1.0,
+      "keypoint_concentration": 0.1,
+      "window": 4,
+      "rest_slowness": 1000.0,
+    },
+    "robot+mask+cover+rest with rest slowness 1000",
+  ),
   "robot+mask+levers+cover": (
     "kpnerf_robot",
     {**LEVERS, "field_mask_robot": True, "foreground_coverage": 1.0},

@@ -244,6 +244,18 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "(default 0.15)",
   )
   p.add_argument(
+    "--rest-slowness",
+    type=float,
+    help=f"{prefix}weight of the keypoints' mean squared step (metres^2) where the image near them "
+    "does not change, needs --mask-robot and --window >= 2 (default 0: off)",
+  )
+  p.add_argument(
+    "--rest-radius",
+    type=float,
+    help=f"{prefix}how near (image widths) a change must be to count as the keypoint's (default "
+    "0.15)",
+  )
+  p.add_argument(
     "--sampler",
     choices=list(SAMPLERS),
     help=f"{prefix}hierarchical (the paper's, default) or proposal (mip-NeRF 360's proposal MLP; "
@@ -279,6 +291,8 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     multiview_consistency=args.multiview_consistency,
     foreground_coverage=args.foreground_coverage,
     foreground_threshold=args.foreground_threshold,
+    rest_slowness=args.rest_slowness,
+    rest_radius=args.rest_radius,
     field_sampler=args.sampler,
     field_n_fine=args.n_fine,
     seed=getattr(args, "seed", None),

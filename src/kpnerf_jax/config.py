@@ -348,6 +348,15 @@ class RenderTrainConfig:
   # moved carries a keypoint in every frame, so the keypoint moves with it.
   foreground_coverage: float = 0.0
   foreground_threshold: float = 0.15
+  # Rest slowness (not in the paper; needs field.mask_robot and window >= 2): weight of the mean
+  # squared step (metres^2) of the learned keypoints between consecutive frames of a window, over
+  # only the (keypoint, step) pairs where the keypoint rests: no pixel within rest_radius (image
+  # widths) of its image position in either frame changed by more than foreground_threshold, the
+  # robot's pixels and shadow left out. The step is measured at a fixed depth scale, so moving a
+  # keypoint towards the camera earns nothing. Against jitter while the object rests, where plain
+  # slowness also holds keypoints back while it moves.
+  rest_slowness: float = 0.0
+  rest_radius: float = 0.15
   seed: int = 0
   log_every: int = 50
   ckpt_every: int = 500
@@ -381,6 +390,7 @@ KEYPOINT_LOSSES = (
   "temporal_slowness",
   "multiview_consistency",
   "foreground_coverage",
+  "rest_slowness",
 )
 # Overrides that only a model with keypoints has a use for: its losses and the keypoint count k.
 KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
@@ -390,6 +400,7 @@ KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
   "window",
   "temporal_sigma",
   "foreground_threshold",
+  "rest_radius",
 )
 
 
@@ -517,7 +528,14 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
       f"--window must be a positive divisor of the {cfg.frames_per_step} frames per step, "
       f"got {cfg.window}"
     )
-  for name in ("temporal_separation", "temporal_slowness"):
+  if cfg.rest_slowness and not f.mask_robot:
+    raise KpnerfError(
+      "--rest-slowness leaves the robot's pixels out of the image change it looks at, which "
+      "--mask-robot provides; pass --mask-robot too"
+    )
+  if not 0 < cfg.rest_radius <= 1:
+    raise KpnerfError(f"--rest-radius must be in (0, 1] image widths, got {cfg.rest_radius}")
+  for name in ("temporal_separation", "temporal_slowness", "rest_slowness"):
     if getattr(cfg, name) and cfg.window < 2:
       raise KpnerfError(
         f"--{name.replace('_', '-')} needs --window of at least 2 consecutive frames"

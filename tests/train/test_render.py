@@ -541,3 +541,87 @@ def test_foreground_coverage_adds_its_weight_times_its_value(tiny_dataset):
     small("kpnerf_robot", foreground_coverage=0.5)
   with pytest.raises(KpnerfError, match="--foreground-threshold must be in"):
     small("kpnerf_robot", field_mask_robot=True, foreground_threshold=1.5)
+
+
+def _rest_slowness_numpy(uv, depth, images, robot, K, window, radius, threshold):
+  """train.render.rest_slowness step by step: pairs of consecutive frames of each run."""
+  F, H, W = images.shape[:3]
+  ys, xs = np.mgrid[0:H, 0:W]
+  pix = np.stack([xs + 0.5, ys + 0.5], axis=-1)
+  total, count, pairs = 0.0, 0, 0
+  for r in range(F // window):
+    for t in range(r * window, (r + 1) * window - 1):
+      changed = (np.abs(images[t + 1] - images[t]) > threshold).any(-1)
+      changed &= ~robot[t] & ~robot[t + 1]
+      for j in range(uv.shape[1]):
+        pairs += 1
+        near = [((pix - uv[s, j]) ** 2).sum(-1) < (radius * W) ** 2 for s in (t, t + 1)]
+        if (changed & (near[0] | near[1])).any():
+          continue
+        zbar = 0.5 * (depth[t, j] + depth[t + 1, j])
+        du = (uv[t + 1, j] - uv[t, j]) / np.array([K[0, 0], K[1, 1]])
+        total += zbar**2 * (du**2).sum() + (depth[t + 1, j] - depth[t, j]) ** 2
+        count += 1
+  return total / max(count, 1), count / pairs
+
+
+def test_rest_slowness_matches_numpy_and_counts_only_resting_keypoints():
+  rng = np.random.default_rng(3)
+  F, H, W, k, window = 6, 12, 16, 3, 3
+  images = np.repeat(rng.uniform(0.3, 0.6, size=(1, H, W, 3)), F, axis=0)
+  images += rng.uniform(-0.05, 0.05, size=images.shape)  # below the threshold
+  images[1:3, 2:4, 2:4] += 0.3  # a blob appears at frame 1 and leaves at frame 3, near (3, 3)
+  robot = np.zeros((F, H, W), bool)
+  robot[4:, 8:, 10:] = True
+  images[4:, 8:, 10:] = 0.0  # the robot's pixels change, and do not count
+  uv = rng.uniform(0, 12, size=(F, k, 2))
+  uv[:, 0] = [3.0, 3.0] + rng.normal(scale=0.5, size=(F, 2))  # keypoint 0 beside the blob
+  depth = 0.7 + rng.normal(scale=0.01, size=(F, k))
+  K = np.array([[20.0, 0, 8], [0, 22.0, 6], [0, 0, 1]])
+  args = [jnp.asarray(a, jnp.float32) for a in (uv, depth, images)]
+  args += [jnp.asarray(robot), jnp.asarray(K, jnp.float32)]
+  got, share = train_lib.rest_slowness(*args, window, 0.15, 0.15)
+  want, want_share = _rest_slowness_numpy(uv, depth, images, robot, K, window, 0.15, 0.15)
+  assert 0 < want_share < 1  # keypoint 0 moves beside the blob on frames 0-3: not resting there
+  np.testing.assert_allclose(float(got), want, rtol=1e-5)
+  np.testing.assert_allclose(float(share), want_share, rtol=1e-6)
+  # Held depth scale: with depth the same in every frame, the loss has no gradient on depth (a
+  # keypoint gains nothing by coming nearer the camera); the image positions get one.
+  flat = jnp.full((F, k), 0.7)
+  g_uv, g_z = jax.grad(
+    lambda u, z: train_lib.rest_slowness(u, z, *args[2:], window, 0.15, 0.15)[0], (0, 1)
+  )(args[0], flat)
+  assert np.abs(np.asarray(g_z)).max() == 0.0
+  assert np.isfinite(np.asarray(g_uv)).all() and np.abs(np.asarray(g_uv)).sum() > 0
+  # Keypoints that do not move: 0; everything changing everywhere: no pair rests, 0 as well.
+  still = jnp.broadcast_to(args[0][:1], args[0].shape)
+  assert float(train_lib.rest_slowness(still, flat, *args[2:], window, 0.15, 0.15)[0]) == 0.0
+  noisy = jnp.asarray(rng.uniform(0, 1, size=images.shape), jnp.float32)
+  loss, share = train_lib.rest_slowness(
+    args[0], args[1], noisy, args[3], args[4], window, 1.0, 0.01
+  )
+  assert float(loss) == 0.0 and float(share) == 0.0
+
+
+def test_rest_slowness_adds_its_weight_times_its_value(tiny_dataset):
+  """loss(w) = loss(0) + w * term on one batch of windows of a --mask-robot model; refused without
+  the mask, without a window, and with a radius outside (0, 1]."""
+  from kpnerf_jax.data import store
+
+  ds = store.load(tiny_dataset[0])
+  base_cfg = small("kpnerf_robot", field_mask_robot=True, window=2)
+  data = train_lib.render_data(ds, "train", window=2, mask_robot=True)
+  model, args = _one_batch(ds, base_cfg, data)
+  base, _ = train_lib.make_loss(model, base_cfg)(*args)
+  cfg = small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1e3)
+  loss, stats = train_lib.make_loss(model, cfg)(*args)
+  assert 0 < float(stats["train/rest_share"]) <= 1
+  np.testing.assert_allclose(
+    float(loss - base), 1e3 * float(stats["train/rest_slowness"]), rtol=1e-4, atol=1e-7
+  )
+  with pytest.raises(KpnerfError, match="pass --mask-robot too"):
+    small("kpnerf_robot", window=2, rest_slowness=1.0)
+  with pytest.raises(KpnerfError, match="--rest-slowness needs --window"):
+    small("kpnerf_robot", field_mask_robot=True, rest_slowness=1.0)
+  with pytest.raises(KpnerfError, match="--rest-radius must be in"):
+    small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1.0, rest_radius=0.0)

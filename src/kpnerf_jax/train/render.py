@@ -402,6 +402,51 @@ def foreground_coverage(
   return jnp.sum(weight * jnp.min(d2, axis=-1)) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
+def rest_slowness(
+  uv: jax.Array,
+  depth: jax.Array,
+  images: jax.Array,
+  robot_mask: jax.Array,
+  K: jax.Array,
+  window: int,
+  radius: float,
+  threshold: float,
+) -> tuple[jax.Array, jax.Array]:
+  """Slowness where nothing moves: keypoints' image positions uv (F, k, 2) in pixels and
+  viewing-axis depths (F, k) in metres, in F / window runs of `window` consecutive frames
+  (images (F, H, W, 3) in [0, 1], the robot's pixels and shadow robot_mask (F, H, W), the
+  camera's intrinsics K). Between consecutive frames a pixel changed where some channel differs
+  by more than `threshold` and neither frame's robot mask covers it; a keypoint rests on a step
+  where no changed pixel lies within radius * W pixels of its position in either frame. Its step
+  is measured at the pair's mean depth zbar, held fixed: (zbar du / fx)^2 + (zbar dv / fy)^2 +
+  dz^2 (metres^2; the 3-D step less the cross term, so a keypoint gains nothing by coming closer
+  to the camera). Returns (the mean squared step over resting pairs, 0 where none rests; the
+  share of pairs that rest)."""
+  F, H, W = images.shape[:3]
+  k = uv.shape[1]
+  runs = F // window
+  im = images.reshape(runs, window, H * W, 3)
+  rm = robot_mask.reshape(runs, window, H * W)
+  changed = jnp.any(jnp.abs(im[:, 1:] - im[:, :-1]) > threshold, axis=-1) & ~(
+    rm[:, 1:] | rm[:, :-1]
+  )
+  u = uv.reshape(runs, window, k, 2)
+  z = depth.reshape(runs, window, k)
+  pix = pixel_centres(H, W)  # (HW, 2)
+
+  def near(p):  # (runs, window - 1, k, 2) -> (runs, window - 1, k): a changed pixel within reach
+    d2 = jnp.sum((pix[:, None, :] - p[:, :, None, :, :]) ** 2, axis=-1)  # (runs, w-1, HW, k)
+    return jnp.any(changed[..., None] & (d2 < (radius * W) ** 2), axis=2)
+
+  still = jax.lax.stop_gradient(u)
+  rest = ~(near(still[:, :-1]) | near(still[:, 1:])).astype(bool)
+  zbar = jax.lax.stop_gradient(0.5 * (z[:, 1:] + z[:, :-1]))
+  duv = (u[:, 1:] - u[:, :-1]) / jnp.stack([K[0, 0], K[1, 1]])
+  step2 = zbar**2 * jnp.sum(duv**2, axis=-1) + (z[:, 1:] - z[:, :-1]) ** 2
+  g = rest.astype(jnp.float32)
+  return jnp.sum(g * step2) / jnp.maximum(jnp.sum(g), 1.0), jnp.mean(g)
+
+
 def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
   def encode(params, images, robot, K, c2w, mask=None, plate=None):  # c2w (4, 4) or (F, 4, 4)
     c2w_axis = 0 if c2w.ndim == 3 else None
@@ -455,6 +500,20 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         )
         loss = loss + cfg.foreground_coverage * cover
         stats["train/foreground_coverage"] = cover
+      if cfg.rest_slowness > 0:
+        rest, share = rest_slowness(
+          enc["uv"],
+          enc["depth"],
+          batch.images,
+          batch.robot_mask,
+          data.K_fixed,
+          cfg.window,
+          cfg.rest_radius,
+          cfg.foreground_threshold,
+        )
+        loss = loss + cfg.rest_slowness * rest
+        stats["train/rest_slowness"] = rest
+        stats["train/rest_share"] = share
       if cfg.multiview_consistency > 0:
         moving = encode(params, batch.moving_images, batch.robot, data.K_moving, batch.moving_c2w)
         gap = jnp.mean(
