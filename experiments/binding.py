@@ -162,6 +162,33 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     },
     "robot+mask+cover+rest with rest slowness 1000",
   ),
+  "robot+mask+cover+rest@half": (
+    "kpnerf_robot",
+    {
+      "field_mask_robot": True,
+      "foreground_coverage": 1.0,
+      "keypoint_concentration": 0.1,
+      "window": 4,
+      "rest_slowness": 100.0,
+      "rest_start": 0.5,
+    },
+    "robot+mask+cover+rest, the rest slowness acting from half way (the keypoints first find "
+    "the blocks)",
+  ),
+  "robot+chan+cover+rest@half": (
+    "kpnerf_robot",
+    {
+      "field_mask_robot": True,
+      "field_mask_channel": True,
+      "foreground_coverage": 1.0,
+      "keypoint_concentration": 0.1,
+      "window": 4,
+      "rest_slowness": 100.0,
+      "rest_start": 0.5,
+    },
+    "robot+mask+cover+rest@half, and the robot mask as the encoder's fourth channel (a block "
+    "under the hand is under its outline)",
+  ),
   "robot+mask+levers+cover": (
     "kpnerf_robot",
     {**LEVERS, "field_mask_robot": True, "foreground_coverage": 1.0},

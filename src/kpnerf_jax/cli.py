@@ -206,6 +206,12 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "the scene without it (keypoint models; default: off, the paper's)",
   )
   p.add_argument(
+    "--mask-channel",
+    action="store_true",
+    default=None,
+    help=f"{prefix}with --mask-robot, the encoder also sees the robot mask as a fourth channel",
+  )
+  p.add_argument(
     "--temporal-separation",
     type=float,
     help=f"{prefix}weight of the temporal separation loss on keypoint trajectories (Minderer et "
@@ -256,6 +262,11 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "0.15)",
   )
   p.add_argument(
+    "--rest-start",
+    type=float,
+    help=f"{prefix}share of the steps before rest slowness acts (default 0: from the start)",
+  )
+  p.add_argument(
     "--sampler",
     choices=list(SAMPLERS),
     help=f"{prefix}hierarchical (the paper's, default) or proposal (mip-NeRF 360's proposal MLP; "
@@ -284,6 +295,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     field_num_keypoints=args.num_keypoints,
     field_locality_radius=args.locality_radius,
     field_mask_robot=args.mask_robot,
+    field_mask_channel=args.mask_channel,
     temporal_separation=args.temporal_separation,
     temporal_sigma=args.temporal_sigma,
     temporal_slowness=args.temporal_slowness,
@@ -293,6 +305,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     foreground_threshold=args.foreground_threshold,
     rest_slowness=args.rest_slowness,
     rest_radius=args.rest_radius,
+    rest_start=args.rest_start,
     field_sampler=args.sampler,
     field_n_fine=args.n_fine,
     seed=getattr(args, "seed", None),

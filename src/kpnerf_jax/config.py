@@ -297,6 +297,10 @@ class FieldConfig:
   # the training frames (`train.render.robot_plate`), so its keypoints can only come from what the
   # robot is not; the field still renders the whole frame.
   mask_robot: bool = False
+  # With mask_robot, the encoder also sees the robot mask as a fourth input channel: where the
+  # robot hides something, not only the plate painted there (a block under the hand is then a
+  # block somewhere under the hand's outline, not a stretch of table). Not in the paper.
+  mask_channel: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -357,6 +361,9 @@ class RenderTrainConfig:
   # slowness also holds keypoints back while it moves.
   rest_slowness: float = 0.0
   rest_radius: float = 0.15
+  # The share of the steps before rest slowness acts: the keypoints first find what moves (a
+  # keypoint held still from the start stays where it began).
+  rest_start: float = 0.0
   seed: int = 0
   log_every: int = 50
   ckpt_every: int = 500
@@ -397,10 +404,12 @@ KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
   "field_num_keypoints",
   "field_locality_radius",
   "field_mask_robot",
+  "field_mask_channel",
   "window",
   "temporal_sigma",
   "foreground_threshold",
   "rest_radius",
+  "rest_start",
 )
 
 
@@ -514,6 +523,8 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
       "--mask-robot paints the robot from the fixed view's plate, which the moving camera's "
       "images of --multiview-consistency have none of"
     )
+  if f.mask_channel and not f.mask_robot:
+    raise KpnerfError("--mask-channel shows the encoder the mask of --mask-robot; pass it too")
   if cfg.foreground_coverage and not f.mask_robot:
     raise KpnerfError(
       "--foreground-coverage finds the foreground against the robot-free plate of --mask-robot; "
@@ -533,6 +544,8 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
       "--rest-slowness leaves the robot's pixels out of the image change it looks at, which "
       "--mask-robot provides; pass --mask-robot too"
     )
+  if not 0 <= cfg.rest_start < 1:
+    raise KpnerfError(f"--rest-start must be a share of the steps in [0, 1), got {cfg.rest_start}")
   if not 0 < cfg.rest_radius <= 1:
     raise KpnerfError(f"--rest-radius must be in (0, 1] image widths, got {cfg.rest_radius}")
   for name in ("temporal_separation", "temporal_slowness", "rest_slowness"):

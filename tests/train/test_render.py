@@ -619,9 +619,17 @@ def test_rest_slowness_adds_its_weight_times_its_value(tiny_dataset):
   np.testing.assert_allclose(
     float(loss - base), 1e3 * float(stats["train/rest_slowness"]), rtol=1e-4, atol=1e-7
   )
+  late = small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1e3, rest_start=0.5)
+  loss_fn = train_lib.make_loss(model, late)
+  before, _ = loss_fn(*args, late.steps // 2 - 1)
+  after, _ = loss_fn(*args, late.steps // 2)
+  np.testing.assert_allclose(float(before), float(base), rtol=1e-6)
+  np.testing.assert_allclose(float(after), float(loss), rtol=1e-6)
   with pytest.raises(KpnerfError, match="pass --mask-robot too"):
     small("kpnerf_robot", window=2, rest_slowness=1.0)
   with pytest.raises(KpnerfError, match="--rest-slowness needs --window"):
     small("kpnerf_robot", field_mask_robot=True, rest_slowness=1.0)
+  with pytest.raises(KpnerfError, match="--rest-start must be a share"):
+    small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1.0, rest_start=1.0)
   with pytest.raises(KpnerfError, match="--rest-radius must be in"):
     small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1.0, rest_radius=0.0)

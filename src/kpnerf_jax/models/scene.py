@@ -118,6 +118,8 @@ class SceneModel(nn.Module):
       if robot_mask is None or plate is None:
         raise ValueError("a mask_robot model encodes an image with `robot_mask` and `plate`")
       image = jnp.where(robot_mask[..., None], plate.astype(image.dtype), image)
+      if self.cfg.mask_channel:  # where the robot hides something, as a fourth channel
+        image = jnp.concatenate([image, robot_mask[..., None].astype(image.dtype)], axis=-1)
     out = self.encoder(image, K, c2w)
     if self.cfg.model in ROBOT_MODELS:
       if robot is None:

@@ -455,7 +455,7 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
       in_axes=(0, 0, c2w_axis, None if mask is None else 0),
     )(images, robot, c2w, mask)
 
-  def loss_fn(params, batch: Batch, key, data: RenderData):
+  def loss_fn(params, batch: Batch, key, data: RenderData, step: jax.Array | int = 0):
     enc = encode(
       params, batch.images, batch.robot, data.K_fixed, data.c2w_fixed, batch.robot_mask, data.plate
     )
@@ -511,7 +511,8 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
           cfg.rest_radius,
           cfg.foreground_threshold,
         )
-        loss = loss + cfg.rest_slowness * rest
+        on = jnp.asarray(step) >= int(round(cfg.rest_start * cfg.steps))  # after rest_start
+        loss = loss + jnp.where(on, cfg.rest_slowness, 0.0) * rest
         stats["train/rest_slowness"] = rest
         stats["train/rest_share"] = share
       if cfg.multiview_consistency > 0:
@@ -541,7 +542,7 @@ def make_train_step(
       batch = sample_batch(k_batch, data, cfg)
     batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-      state.params, batch, k_render, data
+      state.params, batch, k_render, data, state.step
     )
     with jax.named_scope("optimizer"):
       updates, opt_state = tx.update(grads, state.opt_state, state.params)
