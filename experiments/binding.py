@@ -226,6 +226,7 @@ def score(res: dict, task: str) -> dict[str, Any]:
     "objects_followed": all(followed[b] for b in OBJECTS[task] if b in followed),
     "keypoints": res["keypoint_binding"]["keypoints"],
     "while_moving": res["keypoint_binding"].get("while_moving"),
+    "unoccluded_rest": res["keypoint_binding"].get("unoccluded_rest"),
     "heatmap_spread": res["heatmap_spread"]["mean"],
   }
 
@@ -256,7 +257,8 @@ def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str,
 
 def markdown(results: dict, variants: dict) -> str:
   lines = [
-    "| task | variant | seed | PSNR | object PSNR | best corr (R^2; corr while it moves) per body "
+    "| task | variant | seed | PSNR | object PSNR | best corr (R^2; corr while it moves; corr "
+    "without the resting steps the robot may hide it) per body "
     "| objects followed |",
     "|---|---|---|---|---|---|---|",
   ]
@@ -269,9 +271,11 @@ def markdown(results: dict, variants: dict) -> str:
     ),
   ):
     moving = r.get("while_moving") or {}  # absent from tables scored before it existed
+    seen = r.get("unoccluded_rest") or {}
     bodies = ", ".join(
       f"{b} {r['best_corr_per_body'][b]:.2f} ({r['linear_probe_r2'][b]:.2f}"
       + (f"; {moving[b]['best_corr']:.2f} moving" if b in moving else "")
+      + (f"; {seen[b]['best_corr']:.2f} unoccluded" if b in seen else "")
       + ")"
       for b in r["best_corr_per_body"]
     )

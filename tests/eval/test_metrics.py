@@ -100,3 +100,37 @@ def test_keypoint_binding_matches_a_loop_and_splits_moving_from_resting_steps():
   # the step across the episodes' boundary (frame 15) is not counted
   assert wm["moving_steps"] == int(moves[1:][same].sum()) and wm["resting_steps"] == same.sum() - 5
   assert wm["keypoint_step_cm_resting"] > 0 and wm["keypoint_step_cm_moving"] > 1.0
+
+
+def test_unoccluded_rest_leaves_out_only_the_resting_steps_the_robot_may_hide():
+  """The same block as above, its keypoint jumping only on frames marked occluded: with those
+  resting steps left out its correlation is 1, every moving step kept (an occluded moving step
+  too), and `robot_borders` marks a body the robot touches or hides, not one apart from it."""
+  rng = np.random.default_rng(4)
+  N = 24
+  episode = np.zeros(N, int)
+  block = np.zeros((N, 1, 3))
+  moves = np.zeros(N, bool)
+  moves[[3, 4, 5, 15]] = True
+  for t in range(1, N):
+    block[t] = block[t - 1] + (rng.normal(scale=0.02, size=3) if moves[t] else 0.0)
+  occluded = np.zeros((N, 1), bool)
+  occluded[[10, 11, 5], 0] = True  # two resting frames, and the frame a moving step ends on
+  kp = block.copy()
+  kp[10:12, 0] += rng.normal(
+    scale=0.05, size=(2, 3)
+  )  # the keypoint jumps while the block is hidden
+  res = metrics.keypoint_binding(kp, block, episode, ["block"], occluded=occluded)
+  seen = res["unoccluded_rest"]["block"]
+  assert res["best_corr_per_body"]["block"] < 0.8
+  assert seen["best_corr"] == pytest.approx(1.0) and seen["keypoint"] == 0
+  # steps 9-10, 10-11, 11-12 and the resting 5-6; the moving step 4-5 into frame 5 stays
+  assert seen["steps_left_out"] == 4
+  assert "unoccluded_rest" not in metrics.keypoint_binding(kp, block, episode, ["block"])
+  seg = np.zeros((3, 10, 10), int)  # 0 floor, 1 robot, 2 a block
+  seg[:, 4:6, 4:6] = 2
+  seg[0, 0:2, 0:2] = 1  # far from the block
+  seg[1, 4:6, 7:9] = 1  # two pixels from it
+  seg[2, 4:6, 4:6] = 1  # hiding it entirely
+  got = metrics.robot_borders(seg, np.array([2]), np.array([1]), reach=2)
+  np.testing.assert_array_equal(got[:, 0], [False, True, True])

@@ -47,8 +47,31 @@ def _corr(dk: np.ndarray, db: np.ndarray) -> np.ndarray:
   return np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
 
 
+def robot_borders(seg: np.ndarray, body_ids: np.ndarray, robot_ids: np.ndarray, reach: int = 2):
+  """(N, B) bool: in which frames of segmentations seg (N, H, W) the robot's pixels (geom ids
+  robot_ids) lie within `reach` pixels (a square) of each body's pixels (geom id body_ids[b]), or
+  the body shows no pixel at all: where the robot may hide part of the body from the camera."""
+  robot = np.isin(seg, robot_ids)
+  near = np.zeros_like(robot)
+  H, W = seg.shape[1:]
+  for dy in range(-reach, reach + 1):  # robot pixels dilated by `reach`
+    for dx in range(-reach, reach + 1):
+      sy, sx = slice(max(dy, 0), H + min(dy, 0)), slice(max(dx, 0), W + min(dx, 0))
+      ty, tx = slice(max(-dy, 0), H + min(-dy, 0)), slice(max(-dx, 0), W + min(-dx, 0))
+      near[:, ty, tx] |= robot[:, sy, sx]
+  out = np.zeros((seg.shape[0], len(body_ids)), bool)
+  for b, g in enumerate(body_ids):
+    body = seg == g
+    out[:, b] = (body & near).any(axis=(1, 2)) | ~body.any(axis=(1, 2))
+  return out
+
+
 def keypoint_binding(
-  kp: np.ndarray, bodies: np.ndarray, episode: np.ndarray, names: list[str]
+  kp: np.ndarray,
+  bodies: np.ndarray,
+  episode: np.ndarray,
+  names: list[str],
+  occluded: np.ndarray | None = None,
 ) -> dict:
   """How well each keypoint follows a moving body.
 
@@ -62,6 +85,11 @@ def keypoint_binding(
   steps and on the steps where the body rests. A keypoint that moves with a block but jitters
   while it rests scores high there and low in `best_corr_per_body`, whose sums the many resting
   steps dominate.
+
+  `occluded` (N, B) bool (`robot_borders`: the robot may hide part of the body in that frame)
+  adds `unoccluded_rest`, a diagnostic: per body, the best correlation with the resting steps
+  that touch an occluded frame left out (every moving step kept), and how many were left out.
+  A keypoint that jumps when the robot hides its block, and is still otherwise, scores high there.
   """
   same = episode[1:] == episode[:-1]
   dk = (kp[1:] - kp[:-1])[same]  # (M, k, 3)
@@ -100,7 +128,21 @@ def keypoint_binding(
       if (~moving).any()
       else 0.0,
     }
+  out = {}
+  if occluded is not None:
+    occ = (occluded[1:] | occluded[:-1])[same]  # (M, B)
+    out["unoccluded_rest"] = {}
+    for i, n in enumerate(names):
+      keep = (np.linalg.norm(db[:, i], axis=-1) > MOVING_STEP) | ~occ[:, i]
+      c = _corr(dk[keep], db[keep, i])
+      j = int(np.argmax(c))
+      out["unoccluded_rest"][n] = {
+        "best_corr": float(c[j]),
+        "keypoint": j,
+        "steps_left_out": int((~keep).sum()),
+      }
   return {
+    **out,
     "keypoints": rows,
     "best_corr_per_body": best,
     "while_moving": while_moving,
