@@ -189,6 +189,19 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+mask+cover+rest@half, and the robot mask as the encoder's fourth channel (a block "
     "under the hand is under its outline)",
   ),
+  "robot+chan+cover+rest1000@half": (
+    "kpnerf_robot",
+    {
+      "field_mask_robot": True,
+      "field_mask_channel": True,
+      "foreground_coverage": 1.0,
+      "keypoint_concentration": 0.1,
+      "window": 4,
+      "rest_slowness": 1000.0,
+      "rest_start": 0.5,
+    },
+    "robot+chan+cover+rest@half with rest slowness 1000",
+  ),
   "robot+mask+levers+cover": (
     "kpnerf_robot",
     {**LEVERS, "field_mask_robot": True, "foreground_coverage": 1.0},
