@@ -62,6 +62,9 @@ def parse_overrides(text: str) -> dict[str, Any]:
 
 # The levers of the earlier CPU runs (REPORT.md, Table I with the levers).
 LEVERS = {"change_ray_fraction": 0.5, "change_reference": "dataset", "keypoint_concentration": 0.1}
+# Foreground coverage with the robot masked, and rest slowness over 4-frame windows.
+COVER = {"field_mask_robot": True, "foreground_coverage": 1.0, "keypoint_concentration": 0.1}
+REST = {"window": 4, "rest_slowness": 100.0}
 # name: (model, render_config overrides, what it is). "paper" is the faithful row.
 VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   "paper": ("kpnerf", {}, "KP-NeRF as in the paper (eq. 6), k = 6"),
@@ -122,84 +125,38 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   ),
   "robot+mask+cover": (
     "kpnerf_robot",
-    {"field_mask_robot": True, "foreground_coverage": 1.0, "keypoint_concentration": 0.1},
+    COVER,
     "robot+mask, foreground coverage 1 (the nearest keypoint pulled onto each pixel off the "
     "plate) and heatmap concentration 0.1",
   ),
   "robot+mask+cover+slow": (
     "kpnerf_robot",
-    {
-      "field_mask_robot": True,
-      "foreground_coverage": 1.0,
-      "keypoint_concentration": 0.1,
-      "window": 4,
-      "temporal_slowness": 10.0,
-    },
+    {**COVER, "window": 4, "temporal_slowness": 10.0},
     "robot+mask+cover, and slowness: 10 x the learned keypoints' mean squared step (m^2) over "
     "4-frame windows (against the keypoints' jitter while nothing moves)",
   ),
   "robot+mask+cover+rest": (
     "kpnerf_robot",
-    {
-      "field_mask_robot": True,
-      "foreground_coverage": 1.0,
-      "keypoint_concentration": 0.1,
-      "window": 4,
-      "rest_slowness": 100.0,
-    },
+    {**COVER, **REST},
     "robot+mask+cover, and rest slowness: 100 x the mean squared step (m^2) of the keypoints "
     "near which the image does not change (within 0.15 image widths, robot left out), over "
     "4-frame windows",
   ),
-  "robot+mask+cover+rest1000": (
-    "kpnerf_robot",
-    {
-      "field_mask_robot": True,
-      "foreground_coverage": 1.0,
-      "keypoint_concentration": 0.1,
-      "window": 4,
-      "rest_slowness": 1000.0,
-    },
-    "robot+mask+cover+rest with rest slowness 1000",
-  ),
   "robot+mask+cover+rest@half": (
     "kpnerf_robot",
-    {
-      "field_mask_robot": True,
-      "foreground_coverage": 1.0,
-      "keypoint_concentration": 0.1,
-      "window": 4,
-      "rest_slowness": 100.0,
-      "rest_start": 0.5,
-    },
+    {**COVER, **REST, "rest_start": 0.5},
     "robot+mask+cover+rest, the rest slowness acting from half way (the keypoints first find "
     "the blocks)",
   ),
   "robot+chan+cover+rest@half": (
     "kpnerf_robot",
-    {
-      "field_mask_robot": True,
-      "field_mask_channel": True,
-      "foreground_coverage": 1.0,
-      "keypoint_concentration": 0.1,
-      "window": 4,
-      "rest_slowness": 100.0,
-      "rest_start": 0.5,
-    },
+    {**COVER, "field_mask_channel": True, **REST, "rest_start": 0.5},
     "robot+mask+cover+rest@half, and the robot mask as the encoder's fourth channel (a block "
     "under the hand is under its outline)",
   ),
   "robot+chan+cover+rest1000@half": (
     "kpnerf_robot",
-    {
-      "field_mask_robot": True,
-      "field_mask_channel": True,
-      "foreground_coverage": 1.0,
-      "keypoint_concentration": 0.1,
-      "window": 4,
-      "rest_slowness": 1000.0,
-      "rest_start": 0.5,
-    },
+    {**COVER, "field_mask_channel": True, **REST, "rest_slowness": 1000.0, "rest_start": 0.5},
     "robot+chan+cover+rest@half with rest slowness 1000",
   ),
   "robot+mask+levers+cover": (
