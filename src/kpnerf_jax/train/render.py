@@ -439,7 +439,7 @@ def rest_slowness(
     return jnp.any(changed[..., None] & (d2 < (radius * W) ** 2), axis=2)
 
   still = jax.lax.stop_gradient(u)
-  rest = ~(near(still[:, :-1]) | near(still[:, 1:])).astype(bool)
+  rest = ~(near(still[:, :-1]) | near(still[:, 1:]))
   zbar = jax.lax.stop_gradient(0.5 * (z[:, 1:] + z[:, :-1]))
   duv = (u[:, 1:] - u[:, :-1]) / jnp.stack([K[0, 0], K[1, 1]])
   step2 = zbar**2 * jnp.sum(duv**2, axis=-1) + (z[:, 1:] - z[:, :-1]) ** 2
