@@ -117,9 +117,8 @@ def test_unoccluded_rest_leaves_out_only_the_resting_steps_the_robot_may_hide():
   occluded = np.zeros((N, 1), bool)
   occluded[[10, 11, 5], 0] = True  # two resting frames, and the frame a moving step ends on
   kp = block.copy()
-  kp[10:12, 0] += rng.normal(
-    scale=0.05, size=(2, 3)
-  )  # the keypoint jumps while the block is hidden
+  # the keypoint jumps while the block is hidden
+  kp[10:12, 0] += rng.normal(scale=0.05, size=(2, 3))
   res = metrics.keypoint_binding(kp, block, episode, ["block"], occluded=occluded)
   seen = res["unoccluded_rest"]["block"]
   assert res["best_corr_per_body"]["block"] < 0.8
@@ -132,5 +131,5 @@ def test_unoccluded_rest_leaves_out_only_the_resting_steps_the_robot_may_hide():
   seg[0, 0:2, 0:2] = 1  # far from the block
   seg[1, 4:6, 7:9] = 1  # two pixels from it
   seg[2, 4:6, 4:6] = 1  # hiding it entirely
-  got = metrics.robot_borders(seg, np.array([2]), np.array([1]), reach=2)
+  got = metrics.robot_borders(seg, np.array([2]), seg == 1, reach=2)
   np.testing.assert_array_equal(got[:, 0], [False, True, True])

@@ -47,11 +47,11 @@ def _corr(dk: np.ndarray, db: np.ndarray) -> np.ndarray:
   return np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
 
 
-def robot_borders(seg: np.ndarray, body_ids: np.ndarray, robot_ids: np.ndarray, reach: int = 2):
-  """(N, B) bool: in which frames of segmentations seg (N, H, W) the robot's pixels (geom ids
-  robot_ids) lie within `reach` pixels (a square) of each body's pixels (geom id body_ids[b]), or
-  the body shows no pixel at all: where the robot may hide part of the body from the camera."""
-  robot = np.isin(seg, robot_ids)
+def robot_borders(seg: np.ndarray, body_ids: np.ndarray, robot: np.ndarray, reach: int = 2):
+  """(N, B) bool: in which frames of segmentations seg (N, H, W) the robot's pixels robot (N, H,
+  W) bool (`train.render.robot_pixels`) lie within `reach` pixels (a square) of each body's pixels
+  (geom id body_ids[b]), or the body shows no pixel at all: where the robot may hide part of the
+  body from the camera."""
   near = np.zeros_like(robot)
   H, W = seg.shape[1:]
   for dy in range(-reach, reach + 1):  # robot pixels dilated by `reach`

@@ -28,11 +28,11 @@ from kpnerf_jax.envs.camera import Camera, project
 from kpnerf_jax.data.rollout import make_frame_renderer
 from kpnerf_jax.envs.raycast import GeomPoses, raycaster
 from kpnerf_jax.eval import metrics
-from kpnerf_jax.config import KEYPOINT_MODELS, ROBOT_GEOMS
+from kpnerf_jax.config import KEYPOINT_MODELS
 from kpnerf_jax.models.scene import SceneModel, final
 from kpnerf_jax.render.rays import make_rays, pixel_centres
 from kpnerf_jax.errors import KpnerfError
-from kpnerf_jax.train.render import geom_ids, load_plate, load_run, robot_pixels
+from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
 
 
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -248,9 +248,7 @@ def binding_scores(
       ds["episode"][idx],
       names,
       occluded=metrics.robot_borders(
-        np.asarray(ds["fixed_seg"][idx]),
-        np.asarray(gid),
-        geom_ids(ds.meta["geoms"], ROBOT_GEOMS),
+        np.asarray(ds["fixed_seg"][idx]), np.asarray(gid), robot_pixels(ds, idx)
       ),
     ),
     "heatmap_spread": {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())},

@@ -434,12 +434,10 @@ def rest_slowness(
   z = depth.reshape(runs, window, k)
   pix = pixel_centres(H, W)  # (HW, 2)
 
-  def near(p):  # (runs, window - 1, k, 2) -> (runs, window - 1, k): a changed pixel within reach
-    d2 = jnp.sum((pix[:, None, :] - p[:, :, None, :, :]) ** 2, axis=-1)  # (runs, w-1, HW, k)
-    return jnp.any(changed[..., None] & (d2 < (radius * W) ** 2), axis=2)
-
   still = jax.lax.stop_gradient(u)
-  rest = ~(near(still[:, :-1]) | near(still[:, 1:]))
+  d2 = jnp.sum((pix[:, None, :] - still[:, :, None, :, :]) ** 2, axis=-1)  # (runs, window, HW, k)
+  reach = d2 < (radius * W) ** 2  # each frame's pixels within reach of each keypoint
+  rest = ~jnp.any(changed[..., None] & (reach[:, :-1] | reach[:, 1:]), axis=2)
   zbar = jax.lax.stop_gradient(0.5 * (z[:, 1:] + z[:, :-1]))
   duv = (u[:, 1:] - u[:, :-1]) / jnp.stack([K[0, 0], K[1, 1]])
   step2 = zbar**2 * jnp.sum(duv**2, axis=-1) + (z[:, 1:] - z[:, :-1]) ** 2
