@@ -7,29 +7,41 @@
 #     --out data/bind_${t}64; kpnerf data --env $t --preset tiny --episodes 24 --steps 20 \
 #     --size 64 --seed 1 --out data/bind_${t}64_s1; done
 #   mkdir -p .gpu && tar czf .gpu/bind_data.tgz data/bind_*64 data/bind_*64_s1
-#   git rev-parse HEAD > .gpu/COMMIT
-# Run there: LIMIT=540 bash experiments/binding_gpu.sh (timeout_s 600); results under $OUT.
+#   git rev-parse HEAD > .gpu/COMMIT; git archive -o .gpu/code.tgz HEAD src experiments
+# (the code that runs is .gpu/code.tgz's, so edits made here while a call starts do not travel).
+# Run there: LIMIT=540 bash experiments/binding_gpu.sh (timeout_s 600). At most 8 files come back
+# from $OUT: results.tgz (tables, logs, grids, curves) and per task and seed ckpt_TASK_sSEED.tgz
+# (each run's config, plate and newest checkpoint, to score again here).
 set -u
 LIMIT=${LIMIT:-540}
 STEPS=${STEPS:-6000}
-A=${A:-"robot+chan+cover+rest@half paper robot+mask+cover robot"}
-B=${B:-"robot+mask+cover+rest@half robot+mask+cover+slow robot+mask"}
+A=${A:-"robot+chan+cover+rest@half paper robot"}
+B=${B:-"robot+mask+cover+rest@half robot+mask+cover robot+mask"}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site wheelhouse/*.whl || exit 3
-export PYTHONPATH=/tmp/site:$PWD/src MUJOCO_GL=egl JAX_DEFAULT_MATMUL_PRECISION=highest
+C=$PWD
+[ -f .gpu/code.tgz ] && C=/tmp/code && mkdir -p $C && tar xzf .gpu/code.tgz -C $C
+export PYTHONPATH=/tmp/site:$C/src MUJOCO_GL=egl JAX_DEFAULT_MATMUL_PRECISION=highest
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 tar xzf .gpu/bind_data.tgz
-nvidia-smi -L > $OUT/gpu.txt; cat .gpu/COMMIT >> $OUT/gpu.txt 2>/dev/null
-python3 -c "import jax; print(jax.__version__, jax.devices())" >> $OUT/gpu.txt 2>&1
-(nvidia-smi dmon -s u -d 5 > $OUT/dmon.txt 2>&1 &)
+R=/tmp/res && mkdir -p $R
+nvidia-smi -L > $R/gpu.txt; cat .gpu/COMMIT >> $R/gpu.txt 2>/dev/null
+python3 -c "import jax; print(jax.__version__, jax.devices())" >> $R/gpu.txt 2>&1
+(nvidia-smi dmon -s u -d 5 > $R/dmon.txt 2>&1 &)
 for task in block door; do for seed in 0 1; do for half in A B; do
-  out=$OUT/bind_${task}_s${seed}_${half}.json
-  [ -f .gpu/prev/$(basename $out) ] && cp .gpu/prev/$(basename $out) $out
+  name=bind_${task}_s${seed}_${half}
+  [ -f .gpu/prev/$name.json ] && cp .gpu/prev/$name.json $R/$name.json
   [ $half = A ] && vs=$A || vs=$B
-  (timeout $LIMIT python3 experiments/binding.py --data $task=data/bind_${task}64 \
+  (timeout $LIMIT python3 $C/experiments/binding.py --data $task=data/bind_${task}64 \
      --binding-data $task=data/bind_${task}64_s1 --seeds $seed --steps $STEPS --variants $vs \
-     --runs /tmp/runs --out $out > $OUT/log_${task}_s${seed}_${half}.txt 2>&1; echo "rc $?" >> $OUT/log_${task}_s${seed}_${half}.txt) &
+     --runs /tmp/runs --out $R/$name.json > $R/log_$name.txt 2>&1; echo "rc $?" >> $R/log_$name.txt) &
 done; done; done
 wait
-for f in /tmp/runs/*/*/eval_test.png; do r=${f#/tmp/runs/}; cp $f $OUT/$(echo ${r%/eval_test.png} | tr '/+' '__').png; done
-for f in /tmp/runs/*/*/metrics.jsonl; do r=${f#/tmp/runs/}; cp $f $OUT/$(echo ${r%/metrics.jsonl} | tr '/+' '__').jsonl; done
-ls $OUT | wc -l
+(cd /tmp/runs && find . -name eval_test.png -o -name metrics.jsonl | tar cf $R/grids_curves.tar -T -)
+tar czf $OUT/results.tgz -C $R .
+for task in block door; do for seed in 0 1; do
+  (cd /tmp/runs && for r in $task/*_seed$seed; do [ -d $r/checkpoints ] || continue
+     last=$(ls $r/checkpoints | grep -E '^[0-9]+$' | sort -n | tail -1)
+     echo $r/config.json $r/plate.npy $r/checkpoints/checksums.json $r/checkpoints/$last
+   done | xargs -r tar czf $OUT/ckpt_${task}_s${seed}.tgz)
+done; done
+ls -la $OUT
