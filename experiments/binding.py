@@ -159,6 +159,24 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     {**COVER, "field_mask_channel": True, **REST, "rest_slowness": 1000.0, "rest_start": 0.5},
     "robot+chan+cover+rest@half with rest slowness 1000",
   ),
+  "robot+chan+cover+rest@half+reach": (
+    "kpnerf_robot",
+    {**COVER, "field_mask_channel": True, **REST, "rest_start": 0.5, "rest_reach": 2},
+    "robot+chan+cover+rest@half, pixels within 2 px of the robot's not counted as changed (the "
+    "steps where the hand covers a block rest too)",
+  ),
+  "robot+chan+rest@half": (
+    "kpnerf_robot",
+    {
+      "field_mask_robot": True,
+      "keypoint_concentration": 0.1,
+      "field_mask_channel": True,
+      **REST,
+      "rest_start": 0.5,
+    },
+    "robot+chan+cover+rest@half without foreground coverage (on the door its foreground holds "
+    "the table where the panel stands in the plate)",
+  ),
   "robot+mask+levers+cover": (
     "kpnerf_robot",
     {**LEVERS, "field_mask_robot": True, "foreground_coverage": 1.0},

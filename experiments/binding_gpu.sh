@@ -15,8 +15,8 @@
 set -u
 LIMIT=${LIMIT:-540}
 STEPS=${STEPS:-6000}
-A=${A:-"robot+chan+cover+rest@half paper robot"}
-B=${B:-"robot+mask+cover+rest@half robot+mask+cover robot+mask"}
+A=${A:-"robot+chan+cover+rest@half+reach paper robot"}
+B=${B:-"robot+chan+cover+rest@half robot+mask+cover robot+mask"}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site wheelhouse/*.whl || exit 3
 C=$PWD
 [ -f .gpu/code.tgz ] && C=/tmp/code && mkdir -p $C && tar xzf .gpu/code.tgz -C $C

@@ -262,6 +262,12 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "0.15)",
   )
   p.add_argument(
+    "--rest-reach",
+    type=int,
+    help=f"{prefix}pixels this near the robot's do not count as changed for rest slowness "
+    "(default 0)",
+  )
+  p.add_argument(
     "--rest-start",
     type=float,
     help=f"{prefix}share of the steps before rest slowness acts (default 0: from the start)",
@@ -305,6 +311,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     foreground_threshold=args.foreground_threshold,
     rest_slowness=args.rest_slowness,
     rest_radius=args.rest_radius,
+    rest_reach=args.rest_reach,
     rest_start=args.rest_start,
     field_sampler=args.sampler,
     field_n_fine=args.n_fine,

@@ -361,6 +361,10 @@ class RenderTrainConfig:
   # slowness also holds keypoints back while it moves.
   rest_slowness: float = 0.0
   rest_radius: float = 0.15
+  # Pixels within rest_reach pixels of the robot's (either frame) do not count as changed either:
+  # the rim of a hand that covers a block (anti-aliased edges, the block's last visible pixels)
+  # otherwise makes every occluding step a moving one, and the keypoint free to jump there.
+  rest_reach: int = 0
   # The share of the steps before rest slowness acts: the keypoints first find what moves (a
   # keypoint held still from the start stays where it began).
   rest_start: float = 0.0
@@ -409,6 +413,7 @@ KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
   "temporal_sigma",
   "foreground_threshold",
   "rest_radius",
+  "rest_reach",
   "rest_start",
 )
 
@@ -548,6 +553,8 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
     raise KpnerfError(f"--rest-start must be a share of the steps in [0, 1), got {cfg.rest_start}")
   if not 0 < cfg.rest_radius <= 1:
     raise KpnerfError(f"--rest-radius must be in (0, 1] image widths, got {cfg.rest_radius}")
+  if cfg.rest_reach < 0:
+    raise KpnerfError(f"--rest-reach must be a number of pixels >= 0, got {cfg.rest_reach}")
   for name in ("temporal_separation", "temporal_slowness", "rest_slowness"):
     if getattr(cfg, name) and cfg.window < 2:
       raise KpnerfError(

@@ -543,9 +543,13 @@ def test_foreground_coverage_adds_its_weight_times_its_value(tiny_dataset):
     small("kpnerf_robot", field_mask_robot=True, foreground_threshold=1.5)
 
 
-def _rest_slowness_numpy(uv, depth, images, robot, K, window, radius, threshold):
+def _rest_slowness_numpy(uv, depth, images, robot, K, window, radius, threshold, reach=0):
   """train.render.rest_slowness step by step: pairs of consecutive frames of each run."""
   F, H, W = images.shape[:3]
+  grown = robot.copy()
+  for f, y, x in zip(*np.nonzero(robot)):  # each robot pixel's square of side 2 reach + 1
+    grown[f, max(y - reach, 0) : y + reach + 1, max(x - reach, 0) : x + reach + 1] = True
+  robot = grown
   ys, xs = np.mgrid[0:H, 0:W]
   pix = np.stack([xs + 0.5, ys + 0.5], axis=-1)
   total, count, pairs = 0.0, 0, 0
@@ -576,6 +580,8 @@ def test_rest_slowness_matches_numpy_and_counts_only_resting_keypoints():
   images[4:, 8:, 10:] = 0.0  # the robot's pixels change, and do not count
   uv = rng.uniform(0, 12, size=(F, k, 2))
   uv[:, 0] = [3.0, 3.0] + rng.normal(scale=0.5, size=(F, 2))  # keypoint 0 beside the blob
+  images[5, 7, 10:] += 0.3  # the robot's rim (row 7) changes at frame 5, near keypoint 1
+  uv[3:, 1] = [12.0, 6.5] + rng.normal(scale=0.3, size=(3, 2))
   depth = 0.7 + rng.normal(scale=0.01, size=(F, k))
   K = np.array([[20.0, 0, 8], [0, 22.0, 6], [0, 0, 1]])
   args = [jnp.asarray(a, jnp.float32) for a in (uv, depth, images)]
@@ -585,6 +591,12 @@ def test_rest_slowness_matches_numpy_and_counts_only_resting_keypoints():
   assert 0 < want_share < 1  # keypoint 0 moves beside the blob on frames 0-3: not resting there
   np.testing.assert_allclose(float(got), want, rtol=1e-5)
   np.testing.assert_allclose(float(share), want_share, rtol=1e-6)
+  # Grown by one pixel, the robot's mask covers its rim: keypoint 1 rests on frames 4-5 as well.
+  got1, share1 = train_lib.rest_slowness(*args, window, 0.15, 0.15, reach=1)
+  want1, want_share1 = _rest_slowness_numpy(uv, depth, images, robot, K, window, 0.15, 0.15, 1)
+  assert want_share1 > want_share
+  np.testing.assert_allclose(float(got1), want1, rtol=1e-5)
+  np.testing.assert_allclose(float(share1), want_share1, rtol=1e-6)
   # Held depth scale: with depth the same in every frame, the loss has no gradient on depth (a
   # keypoint gains nothing by coming nearer the camera); the image positions get one.
   flat = jnp.full((F, k), 0.7)
@@ -633,3 +645,5 @@ def test_rest_slowness_adds_its_weight_times_its_value(tiny_dataset):
     small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1.0, rest_start=1.0)
   with pytest.raises(KpnerfError, match="--rest-radius must be in"):
     small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1.0, rest_radius=0.0)
+  with pytest.raises(KpnerfError, match="--rest-reach must be"):
+    small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1.0, rest_reach=-1)

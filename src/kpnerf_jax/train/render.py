@@ -411,12 +411,14 @@ def rest_slowness(
   window: int,
   radius: float,
   threshold: float,
+  reach: int = 0,
 ) -> tuple[jax.Array, jax.Array]:
   """Slowness where nothing moves: keypoints' image positions uv (F, k, 2) in pixels and
   viewing-axis depths (F, k) in metres, in F / window runs of `window` consecutive frames
   (images (F, H, W, 3) in [0, 1], the robot's pixels and shadow robot_mask (F, H, W), the
   camera's intrinsics K). Between consecutive frames a pixel changed where some channel differs
-  by more than `threshold` and neither frame's robot mask covers it; a keypoint rests on a step
+  by more than `threshold` and neither frame's robot mask, grown by `reach` pixels (a square),
+  covers it; a keypoint rests on a step
   where no changed pixel lies within radius * W pixels of its position in either frame. Its step
   is measured at the pair's mean depth zbar, held fixed: (zbar du / fx)^2 + (zbar dv / fy)^2 +
   dz^2 (metres^2; the 3-D step less the cross term, so a keypoint gains nothing by coming closer
@@ -426,6 +428,11 @@ def rest_slowness(
   k = uv.shape[1]
   runs = F // window
   im = images.reshape(runs, window, H * W, 3)
+  if reach > 0:
+    size = (1, 2 * reach + 1, 2 * reach + 1)
+    robot_mask = jax.lax.reduce_window(
+      robot_mask, False, jax.lax.bitwise_or, size, (1, 1, 1), "SAME"
+    )
   rm = robot_mask.reshape(runs, window, H * W)
   changed = jnp.any(jnp.abs(im[:, 1:] - im[:, :-1]) > threshold, axis=-1) & ~(
     rm[:, 1:] | rm[:, :-1]
@@ -508,6 +515,7 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
           cfg.window,
           cfg.rest_radius,
           cfg.foreground_threshold,
+          cfg.rest_reach,
         )
         on = jnp.asarray(step) >= int(round(cfg.rest_start * cfg.steps))  # after rest_start
         loss = loss + jnp.where(on, cfg.rest_slowness, 0.0) * rest
