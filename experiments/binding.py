@@ -165,6 +165,19 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+chan+cover+rest@half, pixels within 2 px of the robot's not counted as changed (the "
     "steps where the hand covers a block rest too)",
   ),
+  "robot+chan+cover+rest@half+reach+surface": (
+    "kpnerf_robot",
+    {
+      **COVER,
+      "field_mask_channel": True,
+      **REST,
+      "rest_start": 0.5,
+      "rest_reach": 2,
+      "keypoint_surface": 1.0,
+    },
+    "robot+chan+cover+rest@half+reach, each keypoint's depth pulled onto the field's rendered "
+    "surface at its pixel (weight 1, m^2)",
+  ),
   "robot+chan+rest@half": (
     "kpnerf_robot",
     {

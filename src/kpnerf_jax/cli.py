@@ -268,6 +268,12 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "(default 0)",
   )
   p.add_argument(
+    "--keypoint-surface",
+    type=float,
+    help=f"{prefix}weight pulling each keypoint's depth onto the field's rendered surface at its "
+    "pixel (default 0)",
+  )
+  p.add_argument(
     "--rest-start",
     type=float,
     help=f"{prefix}share of the steps before rest slowness acts (default 0: from the start)",
@@ -313,6 +319,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     rest_radius=args.rest_radius,
     rest_reach=args.rest_reach,
     rest_start=args.rest_start,
+    keypoint_surface=args.keypoint_surface,
     field_sampler=args.sampler,
     field_n_fine=args.n_fine,
     seed=getattr(args, "seed", None),

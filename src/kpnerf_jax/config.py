@@ -368,6 +368,13 @@ class RenderTrainConfig:
   # The share of the steps before rest slowness acts: the keypoints first find what moves (a
   # keypoint held still from the start stays where it began).
   rest_start: float = 0.0
+  # Keypoint surface (not in the paper): weight of the mean squared gap (metres^2) between each
+  # learned keypoint's depth and the depth of the field's own surface on the fixed camera's ray
+  # through the keypoint's pixel (rendered with the field and its condition held fixed, weighted
+  # by the ray's opacity; keypoints on robot pixels left out where the robot mask is known). The
+  # depth head is otherwise set only through the field's conditioning, and a keypoint whose depth
+  # stays put while its object moves towards the camera loses that part of the motion.
+  keypoint_surface: float = 0.0
   seed: int = 0
   log_every: int = 50
   ckpt_every: int = 500
@@ -402,6 +409,7 @@ KEYPOINT_LOSSES = (
   "multiview_consistency",
   "foreground_coverage",
   "rest_slowness",
+  "keypoint_surface",
 )
 # Overrides that only a model with keypoints has a use for: its losses and the keypoint count k.
 KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (

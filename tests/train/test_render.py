@@ -647,3 +647,68 @@ def test_rest_slowness_adds_its_weight_times_its_value(tiny_dataset):
     small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1.0, rest_radius=0.0)
   with pytest.raises(KpnerfError, match="--rest-reach must be"):
     small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1.0, rest_reach=-1)
+
+
+def _surface_gap_numpy(depth, distance, opacity, directions, c2w, on_robot):
+  total = weight = 0.0
+  for f in range(depth.shape[0]):
+    for j in range(depth.shape[1]):
+      if on_robot[f, j]:
+        continue
+      z = distance[f, j] / max(opacity[f, j], 1e-6) * float(directions[f, j] @ -c2w[:3, 2])
+      total += opacity[f, j] * (depth[f, j] - z) ** 2
+      weight += opacity[f, j]
+  return total / max(weight, 1e-6)
+
+
+def test_keypoint_surface_gap_matches_numpy_and_moves_only_the_depth():
+  """The gap between keypoint depths and the surface's viewing-axis depth on their rays, against a
+  loop over (frame, keypoint); zero where the depth is the surface's; no gradient to the surface."""
+  rng = np.random.default_rng(0)
+  F, k = 3, 4
+  c2w = np.eye(4)
+  c2w[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+  d = rng.normal(size=(F, k, 3)) + 3 * -c2w[:3, 2]
+  d /= np.linalg.norm(d, axis=-1, keepdims=True)
+  opacity = rng.uniform(0.2, 1.0, (F, k))
+  distance = rng.uniform(0.4, 1.0, (F, k)) * opacity
+  depth = rng.uniform(0.5, 0.9, (F, k))
+  on_robot = rng.uniform(size=(F, k)) < 0.3
+  args = [jnp.asarray(a, jnp.float32) for a in (depth, distance, opacity, d, c2w)]
+  got = train_lib.keypoint_surface_gap(*args, jnp.asarray(on_robot))
+  np.testing.assert_allclose(
+    float(got), _surface_gap_numpy(depth, distance, opacity, d, c2w, on_robot), rtol=1e-5
+  )
+  surface = distance / opacity * np.einsum("fkc,c->fk", d, -c2w[:3, 2])
+  at = train_lib.keypoint_surface_gap(jnp.asarray(surface, jnp.float32), *args[1:])
+  assert float(at) < 1e-10
+  g_depth, g_dist = jax.grad(train_lib.keypoint_surface_gap, (0, 1))(*args)
+  assert np.abs(np.asarray(g_depth)).sum() > 0 and np.abs(np.asarray(g_dist)).max() == 0.0
+
+
+def test_keypoint_surface_adds_its_weight_times_its_value_and_trains_only_the_encoder(tiny_dataset):
+  """loss(w) = loss(0) + w * gap on one batch of a --mask-robot model, with the field's own depth
+  on the keypoints' rays; the term's gradient reaches the encoder, never the field."""
+  from kpnerf_jax.data import store
+
+  ds = store.load(tiny_dataset[0])
+  base_cfg = small("kpnerf_robot", field_mask_robot=True)
+  data = train_lib.render_data(ds, "train", mask_robot=True)
+  model, args = _one_batch(ds, base_cfg, data)
+  base, _ = train_lib.make_loss(model, base_cfg)(*args)
+  cfg = small("kpnerf_robot", field_mask_robot=True, keypoint_surface=10.0)
+  loss, stats = train_lib.make_loss(model, cfg)(*args)
+  gap = (float(stats["train/surface_gap_cm"]) / 100.0) ** 2
+  assert gap > 0
+  np.testing.assert_allclose(float(loss - base), 10.0 * gap, rtol=1e-4, atol=1e-8)
+  term = lambda p: (
+    train_lib.make_loss(model, cfg)(p, *args[1:])[0]
+    - train_lib.make_loss(model, base_cfg)(p, *args[1:])[0]
+  )
+  grads = jax.grad(term)(args[0])["params"]
+  norms = {name: float(sum(jnp.sum(x**2) for x in jax.tree.leaves(g))) for name, g in grads.items()}
+  encoder = [n for n in norms if "encoder" in n.lower()]
+  assert encoder and sum(norms[n] for n in encoder) > 0, norms
+  assert all(norms[n] < 1e-12 for n in norms if n not in encoder), norms
+  with pytest.raises(KpnerfError, match="--keypoint-surface must be non-negative"):
+    small("kpnerf_robot", keypoint_surface=-1.0)

@@ -452,6 +452,29 @@ def rest_slowness(
   return jnp.sum(g * step2) / jnp.maximum(jnp.sum(g), 1.0), jnp.mean(g)
 
 
+def keypoint_surface_gap(
+  depth: jax.Array,
+  distance: jax.Array,
+  opacity: jax.Array,
+  directions: jax.Array,
+  c2w: jax.Array,
+  on_robot: jax.Array | None = None,
+) -> jax.Array:
+  """Keypoints' viewing-axis depths (F, k) against the field's surface on the rays through their
+  pixels: the rays' rendered expected distance `distance` (F, k) (sum_i w_i s_i along unit
+  `directions` (F, k, 3) of the camera c2w) and `opacity` (F, k). The surface's viewing-axis depth
+  is distance / opacity times the direction's component along the camera's view axis (-z). The
+  mean squared gap (metres^2), weighted by the opacity (a ray that hits nothing sets no depth),
+  keypoints on robot pixels `on_robot` (F, k) bool left out. The surface is held fixed."""
+  forward = -c2w[:3, 2]
+  cos = jnp.einsum("fkc,c->fk", directions, forward, precision="highest")
+  surface = jax.lax.stop_gradient(distance / jnp.maximum(opacity, 1e-6) * cos)
+  g = jax.lax.stop_gradient(opacity)
+  if on_robot is not None:
+    g = jnp.where(on_robot, 0.0, g)
+  return jnp.sum(g * (depth - surface) ** 2) / jnp.maximum(jnp.sum(g), 1e-6)
+
+
 def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
   def encode(params, images, robot, K, c2w, mask=None, plate=None):  # c2w (4, 4) or (F, 4, 4)
     c2w_axis = 0 if c2w.ndim == 3 else None
@@ -521,6 +544,26 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         loss = loss + jnp.where(on, cfg.rest_slowness, 0.0) * rest
         stats["train/rest_slowness"] = rest
         stats["train/rest_share"] = share
+      if cfg.keypoint_surface > 0:  # the field's depth on each keypoint's ray, the field held fixed
+        lo, hi = jnp.asarray(cfg.field.box_lo), jnp.asarray(cfg.field.box_hi)
+        uv_k = jax.lax.stop_gradient(enc["uv"])  # (F, k, 2)
+        rays_k = make_rays(uv_k, data.K_fixed, data.c2w_fixed, lo, hi)
+        fixed = jax.lax.stop_gradient((params, enc["cond"]))
+        surf = final(
+          jax.vmap(lambda c, r: model.apply(fixed[0], c, r, None, method=SceneModel.render))(
+            fixed[1], rays_k
+          )
+        )
+        on_robot = None
+        if batch.robot_mask is not None:
+          H, W = batch.robot_mask.shape[1:]
+          px = jnp.clip(jnp.floor(uv_k).astype(jnp.int32), 0, jnp.array([W - 1, H - 1]))
+          on_robot = jax.vmap(lambda m, p: m[p[:, 1], p[:, 0]])(batch.robot_mask, px)
+        gap = keypoint_surface_gap(
+          enc["depth"], surf.depth, surf.opacity, rays_k.directions, data.c2w_fixed, on_robot
+        )
+        loss = loss + cfg.keypoint_surface * gap
+        stats["train/surface_gap_cm"] = 100.0 * jnp.sqrt(gap)
       if cfg.multiview_consistency > 0:
         moving = encode(params, batch.moving_images, batch.robot, data.K_moving, batch.moving_c2w)
         gap = jnp.mean(
