@@ -522,15 +522,21 @@ def test_foreground_coverage_matches_numpy_and_is_zero_on_covered_blobs():
   assert float(cover) == 0.0
 
 
-def test_foreground_coverage_adds_its_weight_times_its_value(tiny_dataset):
-  """loss(w) = loss(0) + w * term on one batch of a --mask-robot model; refused without it."""
+def _mask_robot_losses(path):
+  """(model, loss arguments, base loss): one batch of a --mask-robot kpnerf_robot model and its
+  loss with no extra term, for the tests that a term adds its weight times its value."""
   from kpnerf_jax.data import store
 
-  ds = store.load(tiny_dataset[0])
+  ds = store.load(path)
   base_cfg = small("kpnerf_robot", field_mask_robot=True)
   data = train_lib.render_data(ds, "train", mask_robot=True)
   model, args = _one_batch(ds, base_cfg, data)
-  base, _ = train_lib.make_loss(model, base_cfg)(*args)
+  return model, args, train_lib.make_loss(model, base_cfg)(*args)[0]
+
+
+def test_foreground_coverage_adds_its_weight_times_its_value(tiny_dataset):
+  """loss(w) = loss(0) + w * term on one batch of a --mask-robot model; refused without it."""
+  model, args, base = _mask_robot_losses(tiny_dataset[0])
   cfg = small("kpnerf_robot", field_mask_robot=True, foreground_coverage=0.5)
   loss, stats = train_lib.make_loss(model, cfg)(*args)
   assert float(stats["train/foreground_coverage"]) > 0
@@ -689,13 +695,8 @@ def test_keypoint_surface_gap_matches_numpy_and_moves_only_the_depth():
 def test_keypoint_surface_adds_its_weight_times_its_value_and_trains_only_the_encoder(tiny_dataset):
   """loss(w) = loss(0) + w * gap on one batch of a --mask-robot model, with the field's own depth
   on the keypoints' rays; the term's gradient reaches the encoder, never the field."""
-  from kpnerf_jax.data import store
-
-  ds = store.load(tiny_dataset[0])
+  model, args, base = _mask_robot_losses(tiny_dataset[0])
   base_cfg = small("kpnerf_robot", field_mask_robot=True)
-  data = train_lib.render_data(ds, "train", mask_robot=True)
-  model, args = _one_batch(ds, base_cfg, data)
-  base, _ = train_lib.make_loss(model, base_cfg)(*args)
   cfg = small("kpnerf_robot", field_mask_robot=True, keypoint_surface=10.0)
   loss, stats = train_lib.make_loss(model, cfg)(*args)
   gap = (float(stats["train/surface_gap_cm"]) / 100.0) ** 2
