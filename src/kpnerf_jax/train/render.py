@@ -443,8 +443,8 @@ def rest_slowness(
 
   still = jax.lax.stop_gradient(u)
   d2 = jnp.sum((pix[:, None, :] - still[:, :, None, :, :]) ** 2, axis=-1)  # (runs, window, HW, k)
-  reach = d2 < (radius * W) ** 2  # each frame's pixels within reach of each keypoint
-  rest = ~jnp.any(changed[..., None] & (reach[:, :-1] | reach[:, 1:]), axis=2)
+  near = d2 < (radius * W) ** 2  # each frame's pixels within reach of each keypoint
+  rest = ~jnp.any(changed[..., None] & (near[:, :-1] | near[:, 1:]), axis=2)
   zbar = jax.lax.stop_gradient(0.5 * (z[:, 1:] + z[:, :-1]))
   duv = (u[:, 1:] - u[:, :-1]) / jnp.stack([K[0, 0], K[1, 1]])
   step2 = zbar**2 * jnp.sum(duv**2, axis=-1) + (z[:, 1:] - z[:, :-1]) ** 2
