@@ -548,12 +548,9 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         lo, hi = jnp.asarray(cfg.field.box_lo), jnp.asarray(cfg.field.box_hi)
         uv_k = jax.lax.stop_gradient(enc["uv"])  # (F, k, 2)
         rays_k = make_rays(uv_k, data.K_fixed, data.c2w_fixed, lo, hi)
-        fixed = jax.lax.stop_gradient((params, enc["cond"]))
-        surf = final(
-          jax.vmap(lambda c, r: model.apply(fixed[0], c, r, None, method=SceneModel.render))(
-            fixed[1], rays_k
-          )
-        )
+        held, cond = jax.lax.stop_gradient((params, enc["cond"]))
+        render = lambda c, r: model.apply(held, c, r, None, method=SceneModel.render)
+        surf = final(jax.vmap(render)(cond, rays_k))
         on_robot = None
         if batch.robot_mask is not None:
           H, W = batch.robot_mask.shape[1:]
