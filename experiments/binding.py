@@ -312,6 +312,11 @@ def _main(argv=None) -> None:
   p.add_argument("--steps", type=int, default=6000)
   p.add_argument("--max-frames", type=int, default=40, help="test frames evaluated per run")
   p.add_argument("--preset", default="tiny")
+  p.add_argument(
+    "--bf16",
+    action="store_true",
+    help="bfloat16 matmuls in every variant's field and encoder (kpnerf train-render --bf16)",
+  )
   p.add_argument("--runs", default="runs/binding", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a .md table is written beside it)")
   args = p.parse_args(argv)
@@ -340,9 +345,10 @@ def _main(argv=None) -> None:
       raise KpnerfError(f"--set wants NAME=MODEL:FIELD=VALUE,..., got {text!r}")
     over = parse_overrides(fields) if fields else {}
     variants[name] = (model, over, f"{model} {fields}")
+  bf16 = {"field_bf16": True, "field_encoder_bf16": True} if args.bf16 else {}
   cfgs = {
     (task, seed, name): config.render_config(
-      model, args.preset, steps=args.steps, seed=seed, **over
+      model, args.preset, steps=args.steps, seed=seed, **{**over, **bf16}
     )
     for task in data
     for seed in args.seeds
@@ -404,6 +410,8 @@ def _main(argv=None) -> None:
       "bar": {"corr": FOLLOW_CORR, "probe_r2": FOLLOW_R2},
       "data": {t: repo_relative(d) for t, d in data.items()},
       "steps": args.steps,
+      "preset": args.preset,
+      "bf16": args.bf16,
       "max_frames": args.max_frames,
       "variants": {
         k: {"model": m, "overrides": o, "describe": d} for k, (m, o, d) in variants.items()
