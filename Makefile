@@ -175,7 +175,7 @@ wheelhouse:
 	$(PY) -m pip download -q --no-deps --only-binary=:all: --python-version $(PY_WHEELS) --implementation cp \
 	  --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
 	  --platform manylinux2014_x86_64 -d $(WHEELHOUSE) \
-	  "mujoco>=4.0,<4.1" "mujoco-core>=4.0,<4.1" "mujoco-mjx>=3.17,<4.1" "trimesh>=4" "tqdm>=4.66" "imageio>=2.34"
+	  "mujoco>=4.0,<4.1" "mujoco-core>=4.0,<4.1" "mujoco-mjx>=3.17,<4.1" "trimesh>=4" "tqdm>=4.66" "imageio>=2.34" "dm-pix>=0.4"
 	@ls $(WHEELHOUSE)
 
 clean:

@@ -6,7 +6,8 @@ is evaluated on the test split: PSNR, object-pixel PSNR, and, per moving body, t
 keypoint's displacement correlation and a linear probe's R^2 from the learned keypoints to that
 body's position (`eval.render_eval.binding_scores`). A body counts as followed when its best
 correlation is >= 0.8 and its probe R^2 >= 0.9 (issue 30's bar). One JSON (every run, resumable:
-finished runs are kept and skipped) and one markdown table beside it.
+finished runs are kept and skipped; a finished run scored before the occlusion hold existed is
+scored again from its run folder) and one markdown table beside it.
 
   kpnerf data --env block --preset tiny --episodes 24 --steps 20 --size 64 --out data/bind_block64
   kpnerf data --env door --preset tiny --episodes 24 --steps 20 --size 64 --out data/bind_door64
@@ -228,6 +229,7 @@ def score(res: dict, task: str) -> dict[str, Any]:
     "keypoints": res["keypoint_binding"]["keypoints"],
     "while_moving": res["keypoint_binding"].get("while_moving"),
     "unoccluded_rest": res["keypoint_binding"].get("unoccluded_rest"),
+    "held": res.get("held_binding"),
     "heatmap_spread": res["heatmap_spread"]["mean"],
   }
 
@@ -259,7 +261,8 @@ def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str,
 def markdown(results: dict, variants: dict) -> str:
   lines = [
     "| task | variant | seed | PSNR | object PSNR | best corr (R^2; corr while it moves; corr "
-    "without the resting steps the robot may hide it) per body "
+    "without the resting steps the robot may hide it; corr of the keypoints held where the robot "
+    "covers their pixel) per body "
     "| objects followed |",
     "|---|---|---|---|---|---|---|",
   ]
@@ -273,10 +276,12 @@ def markdown(results: dict, variants: dict) -> str:
   ):
     moving = r.get("while_moving") or {}  # absent from tables scored before it existed
     seen = r.get("unoccluded_rest") or {}
+    held = (r.get("held") or {}).get("best_corr_per_body", {})
     bodies = ", ".join(
       f"{b} {r['best_corr_per_body'][b]:.2f} ({r['linear_probe_r2'][b]:.2f}"
       + (f"; {moving[b]['best_corr']:.2f} moving" if b in moving else "")
       + (f"; {seen[b]['best_corr']:.2f} unoccluded" if b in seen else "")
+      + (f"; {held[b]:.2f} held" if b in held else "")
       + ")"
       for b in r["best_corr_per_body"]
     )
@@ -362,14 +367,17 @@ def _main(argv=None) -> None:
   for (task, seed, name), cfg in cfgs.items():
     key = f"{task}/{name}/seed{seed}"
     done = results.get(key, {})
-    if done.get("config") == json.loads(json.dumps(config.to_dict(cfg))) and done.get(
+    same = done.get("config") == json.loads(json.dumps(config.to_dict(cfg))) and done.get(
       "binding_data"
-    ) == binding_data.get(task):
+    ) == binding_data.get(task)
+    if same and done.get("held"):
       continue
     run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
+    if same and pathlib.Path(done.get("run", "")).is_dir():
+      run = pathlib.Path(done["run"])  # scored before the hold existed: scored again, not trained
     t0 = time.time()
     train_render(cfg, data[task], run, resume=(run / "config.json").exists(), progress=False)
-    train_s = time.time() - t0
+    train_s = done["train_s"] if same and "train_s" in done else time.time() - t0
     res = evaluate_render(
       run,
       data[task],
@@ -380,7 +388,12 @@ def _main(argv=None) -> None:
     )
     if task in binding_data:  # the binding on the other dataset's frames, the images as before
       b = binding_on(run, data[task], binding_data[task])
-      res = {**res, **{k: b[k] for k in ("keypoint_binding", "heatmap_spread", "linear_probe_r2")}}
+      res = {
+        **res,
+        **{
+          k: b[k] for k in ("keypoint_binding", "heatmap_spread", "linear_probe_r2", "held_binding")
+        },
+      }
       res["binding_frames"] = b["frames"]
     results[key] = {
       "task": task,

@@ -14,7 +14,7 @@
 # (the code that runs is .gpu/code.tgz's, so edits made here while a call starts do not travel).
 # Run there: TASKS=block LIMIT=480 bash experiments/binding_gpu.sh (timeout_s 600). At most 8
 # files come back from $OUT: results.tgz (tables, logs, grids, curves, the precision bench) and
-# per task and seed ckpt_TASK_sSEED.tgz (each run's config, plate and newest checkpoint).
+# up to 7 ckpt_N.tgz, one per run. The wheelhouse holds dm-pix (SSIM) since the eval needs it.
 set -u
 LIMIT=${LIMIT:-480}
 STEPS=${STEPS:-6000}
@@ -48,11 +48,13 @@ for task in $TASKS; do for seed in $SEEDS; do for half in A B; do
 done; done; done
 wait
 (cd /tmp/runs && find . -name eval_test.png -o -name metrics.jsonl | tar cf $R/grids_curves.tar -T -)
+# each run's config, plate and newest checkpoint in ckpt_N.tgz (under 16 MiB each; ckpt_index.txt
+# names them), to score again here; at most 7 come back beside results.tgz
+n=0; (cd /tmp/runs && ls -d */*_seed* 2>/dev/null) | while read -r r; do
+  [ -d /tmp/runs/$r/checkpoints ] || continue; n=$((n + 1)); [ $n -le 7 ] || break
+  last=$(ls /tmp/runs/$r/checkpoints | grep -E '^[0-9]+$' | sort -n | tail -1)
+  (cd /tmp/runs && tar czf $OUT/ckpt_$n.tgz $(ls -d $r/config.json $r/plate.npy 2>/dev/null) \
+     $r/checkpoints/checksums.json $r/checkpoints/$last) && echo "ckpt_$n.tgz $r" >> $R/ckpt_index.txt
+done
 tar czf $OUT/results.tgz -C $R .
-for task in $TASKS; do for seed in $SEEDS; do
-  (cd /tmp/runs && for r in $task/*_seed$seed; do [ -d $r/checkpoints ] || continue
-     last=$(ls $r/checkpoints | grep -E '^[0-9]+$' | sort -n | tail -1)
-     echo $r/config.json $r/plate.npy $r/checkpoints/checksums.json $r/checkpoints/$last
-   done | xargs -r tar czf $OUT/ckpt_${task}_s${seed}.tgz)
-done; done
 ls -la $OUT

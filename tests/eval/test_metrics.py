@@ -133,3 +133,35 @@ def test_unoccluded_rest_leaves_out_only_the_resting_steps_the_robot_may_hide():
   seg[2, 4:6, 4:6] = 1  # hiding it entirely
   got = metrics.robot_borders(seg, np.array([2]), seg == 1, reach=2)
   np.testing.assert_array_equal(got[:, 0], [False, True, True])
+
+
+def test_hold_covered_keeps_a_hidden_keypoint_where_it_was_and_nothing_else():
+  """A keypoint whose pixel the robot covers keeps its last uncovered position (carried over two
+  covered frames), an uncovered one is untouched, and a new episode starts from its own frame;
+  holding the jumps a covered block's keypoint makes brings its correlation back to 1."""
+  rng = np.random.default_rng(5)
+  N, S = 8, 10
+  episode = np.array([0, 0, 0, 0, 0, 1, 1, 1])
+  kp = rng.normal(size=(N, 2, 3))
+  uv = np.full((N, 2, 2), 7.5)
+  uv[:, 0] = [2.3, 3.9]  # keypoint 0 sits on pixel (row 3, column 2)
+  robot = np.zeros((N, S, S), bool)
+  robot[[2, 3, 5], 3, 2] = True  # covered in frames 2, 3 (carried) and 5 (an episode's first)
+  robot[4, 3, 3] = True  # a neighbouring pixel: not its own
+  held, covered = metrics.hold_covered(kp, uv, robot, episode)
+  np.testing.assert_array_equal(covered[:, 0], [0, 0, 1, 1, 0, 1, 0, 0])
+  assert not covered[:, 1].any()
+  np.testing.assert_array_equal(held[:, 1], kp[:, 1])
+  want = kp[:, 0].copy()
+  want[2] = want[3] = kp[1, 0]
+  np.testing.assert_array_equal(held[:, 0], want)
+  # a resting block whose keypoint jumps where the robot hides it, then moves uncovered
+  block = np.zeros((N, 1, 3))
+  block[6:] += np.array([0.03, 0.01, 0.0])
+  block[7:] += np.array([0.02, -0.01, 0.0])
+  kb = block.copy()
+  kb[[2, 3]] += rng.normal(scale=0.05, size=(2, 1, 3))
+  before = metrics.keypoint_binding(kb, block, episode, ["block"])["best_corr_per_body"]["block"]
+  fixed, _ = metrics.hold_covered(kb, uv[:, :1], robot, episode)
+  after = metrics.keypoint_binding(fixed, block, episode, ["block"])["best_corr_per_body"]["block"]
+  assert before < 0.8 and after == pytest.approx(1.0)

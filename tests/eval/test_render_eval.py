@@ -27,6 +27,11 @@ def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_
     "block_other",
   }
   assert set(res["linear_probe_r2"]) == {"hand", "block_target", "block_other"}
+  held = res["held_binding"]  # the occlusion hold: the same bodies, a fraction of keypoints held
+  assert (
+    set(held["best_corr_per_body"]) == set(held["while_moving"]) == set(kb["best_corr_per_body"])
+  )
+  assert 0.0 <= held["covered_fraction"] <= 1.0
   spread = res["heatmap_spread"]
   assert len(spread["per_keypoint"]) == 6 and 0.0 < spread["mean"] < 0.41
   assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"

@@ -66,6 +66,27 @@ def robot_borders(seg: np.ndarray, body_ids: np.ndarray, robot: np.ndarray, reac
   return out
 
 
+def hold_covered(
+  kp: np.ndarray, uv: np.ndarray, robot: np.ndarray, episode: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+  """Object permanence for a per-frame encoder (a diagnostic, not in the paper): keypoints (N, k,
+  3) of consecutive frames, their pixels uv (N, k, 2) and the frames' robot pixels robot (N, H, W)
+  bool. A keypoint whose pixel the robot covers in a frame keeps its position of the frame before
+  (held positions carry on), within runs of equal `episode` (N,): where the robot hides what a
+  keypoint marks, no single frame shows where that is. Returns the held keypoints and which were
+  covered (N, k)."""
+  kp = np.asarray(kp)
+  N, H, W = robot.shape
+  u = np.clip(np.floor(uv[..., 0]).astype(int), 0, W - 1)
+  v = np.clip(np.floor(uv[..., 1]).astype(int), 0, H - 1)
+  covered = robot[np.arange(N)[:, None], v, u]  # (N, k)
+  out = kp.copy()
+  for t in range(1, N):
+    if episode[t] == episode[t - 1]:
+      out[t] = np.where(covered[t][:, None], out[t - 1], kp[t])
+  return out, covered
+
+
 def keypoint_binding(
   kp: np.ndarray,
   bodies: np.ndarray,

@@ -226,8 +226,9 @@ def binding_scores(
   """How the learned keypoints `enc['keypoints']` of frames `idx` follow the task's moving bodies
   (`metrics.keypoint_binding`: per keypoint, the body whose displacements it follows best), each
   heatmap's spread, and a ridge probe's R^2 from the learned keypoints to each body's position,
-  fitted on up to `max_train` train frames. A robot model's known points are not among them: what
-  the learned keypoints hold is measured. `plate`: a mask_robot run's. `probe_ds`: the dataset
+  fitted on up to `max_train` train frames; `held_binding`: the binding of the keypoints held
+  where the robot covers their pixel (`metrics.hold_covered`). A robot model's known points are
+  not among them: what the learned keypoints hold is measured. `plate`: a mask_robot run's. `probe_ds`: the dataset
   whose train frames fit the probe (default `ds`; the run's training data when `idx` are frames of
   another dataset, so the probe is tested on frames it was not fitted on)."""
   names, gid = list(env.tracked), env.tracked_geoms
@@ -241,16 +242,25 @@ def binding_scores(
   enc_train = encode_dataset_frames(model, params, pds, train_idx, K, c2w, plate)
   geo_train = geom_poses_from_qpos(env, pds["qpos"][train_idx])[0]
   flat = lambda a: a.reshape(len(a), -1)
+  robot = robot_pixels(ds, idx)
+  # runs of consecutive frames of one episode, for the hold (a subsample breaks them)
+  runs = np.cumsum(np.r_[True, (np.diff(idx) != 1) | (np.diff(ds["episode"][idx]) != 0)])
+  held, covered = metrics.hold_covered(enc["keypoints"], enc["uv"], robot, runs)
+  held_binding = metrics.keypoint_binding(held, bodies, runs, names)
   return {
     "keypoint_binding": metrics.keypoint_binding(
       enc["keypoints"],
       bodies,
       ds["episode"][idx],
       names,
-      occluded=metrics.robot_borders(
-        np.asarray(ds["fixed_seg"][idx]), np.asarray(gid), robot_pixels(ds, idx)
-      ),
+      occluded=metrics.robot_borders(np.asarray(ds["fixed_seg"][idx]), np.asarray(gid), robot),
     ),
+    # the same keypoints held where the robot covers their pixel (metrics.hold_covered)
+    "held_binding": {
+      "best_corr_per_body": held_binding["best_corr_per_body"],
+      "while_moving": {n: w["best_corr"] for n, w in held_binding["while_moving"].items()},
+      "covered_fraction": float(covered.mean()),
+    },
     "heatmap_spread": {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())},
     "linear_probe_r2": {
       n: metrics.linear_probe_r2(
