@@ -24,6 +24,7 @@ TASKS=${TASKS:-"block door"}
 SEEDS=${SEEDS:-"0 1"}
 A=${A:-"robot+chan+cover+rest@half+reach"}
 B=${B:-"paper"}
+PRECISION=${PRECISION:-1}  # 0: no precision bench
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site wheelhouse/*.whl || exit 3
 C=$PWD
 [ -f .gpu/code.tgz ] && C=/tmp/code && mkdir -p $C && tar xzf .gpu/code.tgz -C $C
@@ -33,7 +34,7 @@ R=/tmp/res && mkdir -p $R
 nvidia-smi -L > $R/gpu.txt; cat .gpu/COMMIT >> $R/gpu.txt 2>/dev/null
 python3 -c "import jax; print(jax.__version__, jax.devices())" >> $R/gpu.txt 2>&1
 (nvidia-smi dmon -s u -d 5 > $R/dmon.txt 2>&1 &)
-(timeout $LIMIT python3 -m kpnerf_jax.cli bench precision --sizes 64 --out $R/bench_precision.json \
+[ "$PRECISION" = 1 ] && (timeout $LIMIT python3 -m kpnerf_jax.cli bench precision --sizes 64 --out $R/bench_precision.json \
    > $R/log_precision.txt 2>&1; echo "rc $?" >> $R/log_precision.txt) &
 flag=""; [ "$BF16" = 1 ] && flag="--bf16"
 for task in $TASKS; do for seed in $SEEDS; do for half in A B; do
