@@ -179,6 +179,46 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+chan+cover+rest@half+reach, each keypoint's depth pulled onto the field's rendered "
     "surface at its pixel (weight 1, m^2)",
   ),
+  "robot+chan+cover+rest@half+reach+coords": (
+    "kpnerf_robot",
+    {
+      **COVER,
+      "field_mask_channel": True,
+      **REST,
+      "rest_start": 0.5,
+      "rest_reach": 2,
+      "field_depth_coords": True,
+    },
+    "robot+chan+cover+rest@half+reach, the depth head seeing each pixel's image coordinates "
+    "(without them a block has one depth wherever it stands)",
+  ),
+  "robot+chan+cover+rest@half+reach+coords+surface": (
+    "kpnerf_robot",
+    {
+      **COVER,
+      "field_mask_channel": True,
+      **REST,
+      "rest_start": 0.5,
+      "rest_reach": 2,
+      "field_depth_coords": True,
+      "keypoint_surface": 1.0,
+    },
+    "robot+chan+cover+rest@half+reach+coords, each keypoint's depth pulled onto the field's "
+    "rendered surface at its pixel (weight 1, m^2): the rendering alone does not ask for depth",
+  ),
+  "robot+chan+cover+rest@half+reach+coords+surface10": (
+    "kpnerf_robot",
+    {
+      **COVER,
+      "field_mask_channel": True,
+      **REST,
+      "rest_start": 0.5,
+      "rest_reach": 2,
+      "field_depth_coords": True,
+      "keypoint_surface": 10.0,
+    },
+    "robot+chan+cover+rest@half+reach+coords+surface with the surface weight 10",
+  ),
   "robot+chan+rest@half": (
     "kpnerf_robot",
     {

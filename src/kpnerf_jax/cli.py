@@ -199,6 +199,13 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "(kpnerf, kpnerf_robot; default 0: off, the paper's)",
   )
   p.add_argument(
+    "--depth-coords",
+    action="store_true",
+    default=None,
+    help=f"{prefix}the keypoint depth head also sees each pixel's image coordinates (CoordConv; "
+    "keypoint models; not in the paper)",
+  )
+  p.add_argument(
     "--mask-robot",
     action="store_true",
     default=None,
@@ -307,6 +314,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     field_num_keypoints=args.num_keypoints,
     field_locality_radius=args.locality_radius,
     field_mask_robot=args.mask_robot,
+    field_depth_coords=args.depth_coords,
     field_mask_channel=args.mask_channel,
     temporal_separation=args.temporal_separation,
     temporal_sigma=args.temporal_sigma,

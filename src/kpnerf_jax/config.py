@@ -263,6 +263,11 @@ class FieldConfig:
   encoder_strides: tuple[int, ...] = (1, 2, 1, 1)
   softmax_temperature: float = 1.0
   depth_scale: float = 0.2
+  # Depth from where (keypoint models; not in the paper): the depth head also sees each map
+  # pixel's normalised image coordinates (CoordConv, Liu et al. 2018) through a hidden 1x1 layer
+  # of 32. Without them the head is translation-equivariant, so a block has one depth wherever it
+  # stands on the table and the keypoints' motion along the view axis is lost.
+  depth_coords: bool = False
   # How the points along a ray are chosen (SAMPLERS). "hierarchical" (the paper's, NeRF's): the
   # field at n_samples stratified points (the coarse pass), then at those and n_fine more drawn
   # from the coarse weights (the fine pass; n_fine 0: the coarse pass alone). "proposal"

@@ -87,3 +87,29 @@ def test_bf16_encoder_keypoints_within_a_pixel_of_float32():
   dz = np.abs(np.asarray(a["depth"]) - np.asarray(b["depth"])).max()
   assert 0 < du < 0.05 and dz < 1e-3, (du, dz)
   assert b["keypoints"].dtype == jnp.float32
+
+
+def test_depth_coords_let_the_depth_map_depend_on_where_a_pixel_is():
+  """Without `depth_coords` the depth head is translation-equivariant: on a plain image its depth
+  map is one value at every interior pixel (a block has one depth wherever it stands). With it
+  (the head's last layer made nonzero, as training would) the map varies across the image, and
+  the keypoints still project back onto their pixels and depths."""
+  K, c2w = _camera(32)
+  image = jnp.full((32, 32, 3), 0.4)
+  for coords in (False, True):
+    enc = KeypointEncoder(num_keypoints=2, features=(8, 8), strides=(1, 2), depth_coords=coords)
+    params = enc.init(jax.random.PRNGKey(1), image, K, c2w)
+    params = jax.tree_util.tree_map_with_path(
+      lambda path, p: p + 0.05 if "'depth'" in jax.tree_util.keystr(path) else p, params
+    )
+    out, inter = enc.apply(
+      params, image, K, c2w, capture_intermediates=lambda m, _: m.name == "depth"
+    )
+    dmap = np.asarray(inter["intermediates"]["depth"]["__call__"][0])[2:-2, 2:-2]  # interior
+    if coords:
+      assert np.ptp(dmap[:, :, 0]) > 1e-2
+      uv, depth = project(out["keypoints"], K, c2w)
+      np.testing.assert_allclose(np.asarray(uv), np.asarray(out["uv"]), atol=1e-3)
+      np.testing.assert_allclose(np.asarray(depth), np.asarray(out["depth"]), atol=1e-5)
+    else:
+      assert np.ptp(dmap[:, :, 0]) < 1e-6 and np.abs(dmap).max() > 1e-3

@@ -83,6 +83,7 @@ class KeypointEncoder(nn.Module):
   temperature: float = 1.0
   depth_center: float = 0.7  # metres: the fixed camera's distance to the workspace centre
   depth_scale: float = 0.2  # metres per unit of the depth head (linear, unbounded)
+  depth_coords: bool = False  # the depth head sees each map pixel's coordinates (FieldConfig)
   dtype: Any = jnp.float32  # the backbone's convolutions; the heads and the softmax stay float32
 
   @nn.compact
@@ -91,9 +92,17 @@ class KeypointEncoder(nn.Module):
     feat = Backbone(self.features, self.strides, self.dtype)(image * 2.0 - 1.0)
     feat = feat.astype(jnp.float32)
     logits = nn.Conv(self.num_keypoints, (1, 1), name="heat")(feat)
+    depth_in = feat
+    if self.depth_coords:  # CoordConv: (u, v) in [-1, 1] beside the features, one hidden layer
+      h, w = feat.shape[-3], feat.shape[-2]
+      v, u = jnp.meshgrid(jnp.linspace(-1.0, 1.0, h), jnp.linspace(-1.0, 1.0, w), indexing="ij")
+      coords = jnp.broadcast_to(jnp.stack([u, v], axis=-1), feat.shape[:-1] + (2,))
+      depth_in = nn.relu(
+        nn.Conv(32, (1, 1), name="depth_hidden")(jnp.concatenate([feat, coords], -1))
+      )
     depth_map = nn.Conv(
       self.num_keypoints, (1, 1), name="depth", kernel_init=nn.initializers.zeros
-    )(feat)
+    )(depth_in)
     heat, uv_map = spatial_softmax(logits, self.temperature)
     h, w = logits.shape[-3], logits.shape[-2]
     uv = uv_map * jnp.array([W / w, H / h])  # map pixels -> image pixels

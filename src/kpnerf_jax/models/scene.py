@@ -69,6 +69,7 @@ class SceneModel(nn.Module):
         temperature=c.softmax_temperature,
         depth_center=self.depth_center,
         depth_scale=c.depth_scale,
+        depth_coords=c.depth_coords,
         dtype=jnp.bfloat16 if c.encoder_bf16 else jnp.float32,
       )
     else:
