@@ -407,7 +407,9 @@ def _main(argv=None) -> None:
   for (task, seed, name), cfg in cfgs.items():
     key = f"{task}/{name}/seed{seed}"
     done = results.get(key, {})
-    same = done.get("config") == json.loads(json.dumps(config.to_dict(cfg))) and done.get(
+    saved = done.get("config")  # fields added since it ran take their defaults
+    saved = config.fill_defaults(config.RenderTrainConfig, saved) if saved else None
+    same = saved == json.loads(json.dumps(config.to_dict(cfg))) and done.get(
       "binding_data"
     ) == binding_data.get(task)
     if same and done.get("held"):
