@@ -30,7 +30,7 @@ C=$PWD
 [ -f .gpu/code.tgz ] && C=/tmp/code && mkdir -p $C && tar xzf .gpu/code.tgz -C $C
 export PYTHONPATH=/tmp/site:$C/src MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
 tar xzf .gpu/bind_data.tgz
-R=/tmp/res && mkdir -p $R
+R=runs/gpu_res && mkdir -p $R && RA=$PWD/$R  # relative: the JSONs record no absolute path
 nvidia-smi -L > $R/gpu.txt; cat .gpu/COMMIT >> $R/gpu.txt 2>/dev/null
 python3 -c "import jax; print(jax.__version__, jax.devices())" >> $R/gpu.txt 2>&1
 (nvidia-smi dmon -s u -d 5 > $R/dmon.txt 2>&1 &)
@@ -44,18 +44,18 @@ for task in $TASKS; do for seed in $SEEDS; do for half in A B; do
   [ -f .gpu/prev/$name.json ] && cp .gpu/prev/$name.json $R/$name.json
   (timeout $LIMIT python3 $C/experiments/binding.py --data $task=data/bind_${task}64 \
      --binding-data $task=data/bind_${task}64_s1 --seeds $seed --steps $STEPS --variants $vs \
-     --preset $PRESET $flag --runs /tmp/runs --out $R/$name.json > $R/log_$name.txt 2>&1
+     --preset $PRESET $flag --runs runs/gpu_runs --out $R/$name.json > $R/log_$name.txt 2>&1
    echo "rc $?" >> $R/log_$name.txt) &
 done; done; done
 wait
-(cd /tmp/runs && find . -name eval_test.png -o -name metrics.jsonl | tar cf $R/grids_curves.tar -T -)
+(cd runs/gpu_runs && find . -name eval_test.png -o -name metrics.jsonl | tar cf $RA/grids_curves.tar -T -)
 # each run's config, plate and newest checkpoint in ckpt_N.tgz (under 16 MiB each; ckpt_index.txt
 # names them), to score again here; at most 7 come back beside results.tgz
-n=0; (cd /tmp/runs && ls -d */*_seed* 2>/dev/null) | while read -r r; do
-  [ -d /tmp/runs/$r/checkpoints ] || continue; n=$((n + 1)); [ $n -le 7 ] || break
-  last=$(ls /tmp/runs/$r/checkpoints | grep -E '^[0-9]+$' | sort -n | tail -1)
-  (cd /tmp/runs && tar czf $OUT/ckpt_$n.tgz $(ls -d $r/config.json $r/plate.npy 2>/dev/null) \
-     $r/checkpoints/checksums.json $r/checkpoints/$last) && echo "ckpt_$n.tgz $r" >> $R/ckpt_index.txt
+n=0; (cd runs/gpu_runs && ls -d */*_seed* 2>/dev/null) | while read -r r; do
+  [ -d runs/gpu_runs/$r/checkpoints ] || continue; n=$((n + 1)); [ $n -le 7 ] || break
+  last=$(ls runs/gpu_runs/$r/checkpoints | grep -E '^[0-9]+$' | sort -n | tail -1)
+  (cd runs/gpu_runs && tar czf $OUT/ckpt_$n.tgz $(ls -d $r/config.json $r/plate.npy 2>/dev/null) \
+     $r/checkpoints/checksums.json $r/checkpoints/$last) && echo "ckpt_$n.tgz $r" >> $RA/ckpt_index.txt
 done
 tar czf $OUT/results.tgz -C $R .
 ls -la $OUT
