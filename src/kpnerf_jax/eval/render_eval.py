@@ -227,9 +227,10 @@ def binding_scores(
   (`metrics.keypoint_binding`: per keypoint, the body whose displacements it follows best), each
   heatmap's spread, and a ridge probe's R^2 from the learned keypoints to each body's position,
   fitted on up to `max_train` train frames; `held_binding`: the binding of the keypoints held
-  where the robot covers their pixel (`metrics.hold_covered`). A robot model's known points are
-  not among them: what the learned keypoints hold is measured. `plate`: a mask_robot run's. `probe_ds`: the dataset
-  whose train frames fit the probe (default `ds`; the run's training data when `idx` are frames of
+  where the robot covers their pixel (`metrics.hold_covered`; for the objects: a keypoint on the
+  robot is held wherever it sits). A robot model's known points are not among them: what the
+  learned keypoints hold is measured. `plate`: a mask_robot run's. `probe_ds`: the dataset whose
+  train frames fit the probe (default `ds`; the run's training data when `idx` are frames of
   another dataset, so the probe is tested on frames it was not fitted on)."""
   names, gid = list(env.tracked), env.tracked_geoms
   bodies = geom_poses_from_qpos(env, ds["qpos"][idx])[0][:, gid]
