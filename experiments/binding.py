@@ -66,6 +66,8 @@ LEVERS = {"change_ray_fraction": 0.5, "change_reference": "dataset", "keypoint_c
 # Foreground coverage with the robot masked, and rest slowness over 4-frame windows.
 COVER = {"field_mask_robot": True, "foreground_coverage": 1.0, "keypoint_concentration": 0.1}
 REST = {"window": 4, "rest_slowness": 100.0}
+# robot+chan+cover+rest@half+reach, which the later variants build on.
+REACH = {**COVER, "field_mask_channel": True, **REST, "rest_start": 0.5, "rest_reach": 2}
 # name: (model, render_config overrides, what it is). "paper" is the faithful row.
 VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   "paper": ("kpnerf", {}, "KP-NeRF as in the paper (eq. 6), k = 6"),
@@ -162,18 +164,14 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   ),
   "robot+chan+cover+rest@half+reach": (
     "kpnerf_robot",
-    {**COVER, "field_mask_channel": True, **REST, "rest_start": 0.5, "rest_reach": 2},
+    REACH,
     "robot+chan+cover+rest@half, pixels within 2 px of the robot's not counted as changed (the "
     "steps where the hand covers a block rest too)",
   ),
   "robot+chan+cover+rest@half+reach+surface": (
     "kpnerf_robot",
     {
-      **COVER,
-      "field_mask_channel": True,
-      **REST,
-      "rest_start": 0.5,
-      "rest_reach": 2,
+      **REACH,
       "keypoint_surface": 1.0,
     },
     "robot+chan+cover+rest@half+reach, each keypoint's depth pulled onto the field's rendered "
@@ -182,11 +180,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   "robot+chan+cover+rest@half+reach+coords": (
     "kpnerf_robot",
     {
-      **COVER,
-      "field_mask_channel": True,
-      **REST,
-      "rest_start": 0.5,
-      "rest_reach": 2,
+      **REACH,
       "field_depth_coords": True,
     },
     "robot+chan+cover+rest@half+reach, the depth head seeing each pixel's image coordinates "
@@ -195,11 +189,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   "robot+chan+cover+rest@half+reach+coords+surface": (
     "kpnerf_robot",
     {
-      **COVER,
-      "field_mask_channel": True,
-      **REST,
-      "rest_start": 0.5,
-      "rest_reach": 2,
+      **REACH,
       "field_depth_coords": True,
       "keypoint_surface": 1.0,
     },
@@ -209,11 +199,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   "robot+chan+cover+rest@half+reach+coords+surface10": (
     "kpnerf_robot",
     {
-      **COVER,
-      "field_mask_channel": True,
-      **REST,
-      "rest_start": 0.5,
-      "rest_reach": 2,
+      **REACH,
       "field_depth_coords": True,
       "keypoint_surface": 10.0,
     },

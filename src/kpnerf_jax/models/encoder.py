@@ -92,9 +92,9 @@ class KeypointEncoder(nn.Module):
     feat = Backbone(self.features, self.strides, self.dtype)(image * 2.0 - 1.0)
     feat = feat.astype(jnp.float32)
     logits = nn.Conv(self.num_keypoints, (1, 1), name="heat")(feat)
+    h, w = logits.shape[-3], logits.shape[-2]
     depth_in = feat
     if self.depth_coords:  # CoordConv: (u, v) in [-1, 1] beside the features, one hidden layer
-      h, w = feat.shape[-3], feat.shape[-2]
       v, u = jnp.meshgrid(jnp.linspace(-1.0, 1.0, h), jnp.linspace(-1.0, 1.0, w), indexing="ij")
       coords = jnp.broadcast_to(jnp.stack([u, v], axis=-1), feat.shape[:-1] + (2,))
       depth_in = nn.relu(
@@ -104,7 +104,6 @@ class KeypointEncoder(nn.Module):
       self.num_keypoints, (1, 1), name="depth", kernel_init=nn.initializers.zeros
     )(depth_in)
     heat, uv_map = spatial_softmax(logits, self.temperature)
-    h, w = logits.shape[-3], logits.shape[-2]
     uv = uv_map * jnp.array([W / w, H / h])  # map pixels -> image pixels
     depth = self.depth_center + self.depth_scale * jnp.einsum(
       "...hwk,...hwk->...k", heat, depth_map
