@@ -165,3 +165,62 @@ def test_hold_covered_keeps_a_hidden_keypoint_where_it_was_and_nothing_else():
   fixed, _ = metrics.hold_covered(kb, uv[:, :1], robot, episode)
   after = metrics.keypoint_binding(fixed, block, episode, ["block"])["best_corr_per_body"]["block"]
   assert before < 0.8 and after == pytest.approx(1.0)
+
+
+def test_dilate_grows_a_mask_by_its_reach_without_wrapping():
+  """Against a direct re-derivation: a pixel is set where some pixel within the square of
+  `reach` is; a pixel at the border does not wrap to the far side."""
+  rng = np.random.default_rng(3)
+  m = rng.random((2, 7, 9)) < 0.08
+  m[0, 0, 0] = True
+  for reach in (0, 1, 2):
+    want = np.zeros_like(m)
+    for n, y, x in zip(*np.nonzero(m)):
+      want[n, max(y - reach, 0) : y + reach + 1, max(x - reach, 0) : x + reach + 1] = True
+    np.testing.assert_array_equal(metrics.dilate(m, reach), want)
+  edge = np.zeros((1, 3, 9), bool)
+  edge[..., 0] = True
+  np.testing.assert_array_equal(metrics.dilate(edge, 1)[0, 0], [1, 1, 0, 0, 0, 0, 0, 0, 0])
+
+
+def test_track_changed_moves_a_keypoint_only_where_the_image_changes_near_it():
+  """Keypoint 0 sits where a patch of the image changes in frames 2 and 3: it takes those frames'
+  positions (the pixel it was last taken at decides); keypoint 1, far from any change, keeps its
+  first position through the episode's jitter; a change on the robot's pixels moves nothing; a
+  new episode starts from its own frame. A resting block's keypoint that jitters and jumps, and
+  moves only with the block, scores 1 once tracked."""
+  rng = np.random.default_rng(7)
+  N, S = 8, 12
+  episode = np.array([0, 0, 0, 0, 0, 1, 1, 1])
+  images = np.zeros((N, S, S, 3), np.uint8)
+  images[2:, 2:4, 2:4] = 200  # changes at frame 2 near keypoint 0's pixel (row 3, column 3)
+  images[3:, 4:5, 4:5] = 90  # frame 3: within 2 pixels of where keypoint 0 was taken at frame 2
+  robot = np.zeros((N, S, S), bool)
+  images[4:, 9:11, 0:2] = 255  # frame 4: a change near keypoint 1, but on robot pixels
+  robot[4, 9:11, 0:2] = True
+  uv = np.zeros((N, 2, 2))
+  uv[:, 0] = [3.5, 3.5]
+  uv[2:, 0] = [4.2, 3.6]
+  uv[:, 1] = [1.5, 9.5] + rng.normal(scale=0.3, size=(N, 2))
+  kp = rng.normal(size=(N, 2, 3))
+  out, took = metrics.track_changed(kp, uv, images, robot, episode)
+  np.testing.assert_array_equal(took[:, 0], [1, 0, 1, 1, 0, 1, 0, 0])
+  np.testing.assert_array_equal(took[:, 1], [1, 0, 0, 0, 0, 1, 0, 0])
+  want = kp.copy()
+  want[1] = kp[0]
+  want[4, 0] = kp[3, 0]
+  want[2:5, 1] = kp[0, 1]
+  want[6:] = kp[5]
+  np.testing.assert_array_equal(out, want)
+  # floats in [0, 1] read the same as uint8
+  out_f, _ = metrics.track_changed(kp, uv, images / 255.0, robot, episode)
+  np.testing.assert_array_equal(out_f, out)
+  # a block that rests, then moves (its pixels change): the keypoint's jitter at rest is held
+  block = np.zeros((N, 1, 3))
+  block[3:5] += np.array([0.03, 0.01, 0.0])
+  kb = block + rng.normal(scale=0.01, size=(N, 1, 3)) * (np.arange(N) % 3 != 0)[:, None, None]
+  kb[[2, 3]] = block[[2, 3]]  # the frames where the image changes near it are seen exactly
+  before = metrics.keypoint_binding(kb, block, episode, ["block"])["best_corr_per_body"]["block"]
+  fixed, _ = metrics.track_changed(kb, uv[:, :1], images, robot, episode)
+  after = metrics.keypoint_binding(fixed, block, episode, ["block"])["best_corr_per_body"]["block"]
+  assert before < 0.8 and after == pytest.approx(1.0)

@@ -47,18 +47,24 @@ def _corr(dk: np.ndarray, db: np.ndarray) -> np.ndarray:
   return np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
 
 
+def dilate(mask: np.ndarray, reach: int) -> np.ndarray:
+  """Masks (..., H, W) bool grown by `reach` pixels (a square), without wrapping at the border."""
+  out = mask.copy()
+  H, W = mask.shape[-2:]
+  for dy in range(-reach, reach + 1):
+    for dx in range(-reach, reach + 1):
+      sy, sx = slice(max(dy, 0), H + min(dy, 0)), slice(max(dx, 0), W + min(dx, 0))
+      ty, tx = slice(max(-dy, 0), H + min(-dy, 0)), slice(max(-dx, 0), W + min(-dx, 0))
+      out[..., ty, tx] |= mask[..., sy, sx]
+  return out
+
+
 def robot_borders(seg: np.ndarray, body_ids: np.ndarray, robot: np.ndarray, reach: int = 2):
   """(N, B) bool: in which frames of segmentations seg (N, H, W) the robot's pixels robot (N, H,
   W) bool (`train.render.robot_pixels`) lie within `reach` pixels (a square) of each body's pixels
   (geom id body_ids[b]), or the body shows no pixel at all: where the robot may hide part of the
   body from the camera."""
-  near = np.zeros_like(robot)
-  H, W = seg.shape[1:]
-  for dy in range(-reach, reach + 1):  # robot pixels dilated by `reach`
-    for dx in range(-reach, reach + 1):
-      sy, sx = slice(max(dy, 0), H + min(dy, 0)), slice(max(dx, 0), W + min(dx, 0))
-      ty, tx = slice(max(-dy, 0), H + min(-dy, 0)), slice(max(-dx, 0), W + min(-dx, 0))
-      near[:, ty, tx] |= robot[:, sy, sx]
+  near = dilate(robot, reach)
   out = np.zeros((seg.shape[0], len(body_ids)), bool)
   for b, g in enumerate(body_ids):
     body = seg == g
@@ -85,6 +91,47 @@ def hold_covered(
     if episode[t] == episode[t - 1]:
       out[t] = np.where(covered[t][:, None], out[t - 1], kp[t])
   return out, covered
+
+
+def track_changed(
+  kp: np.ndarray,
+  uv: np.ndarray,
+  images: np.ndarray,
+  robot: np.ndarray,
+  episode: np.ndarray,
+  radius: int = 2,
+  threshold: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
+  """A change-gated tracker over a per-frame encoder's keypoints (not in the paper): keypoints
+  (N, k, 3) of consecutive frames, their pixels uv (N, k, 2), the frames' images (N, H, W, C)
+  (uint8, or floats in [0, 1]) and robot pixels robot (N, H, W) bool. A keypoint takes its frame's
+  position only where the image changed (some channel by more than `threshold`) within `radius`
+  pixels of the pixel it was last taken at, robot pixels of either frame left out; elsewhere it
+  keeps its position of the frame before, within runs of equal `episode` (N,). Where nothing near
+  a keypoint changed, its block has not moved, so the encoder's jitter there and its jumps where
+  the robot hides the block are both held; the images alone decide (and the robot's pixels, which
+  the encoder of a mask_robot run sees too). Returns the tracked keypoints and where they took the
+  frame's position (N, k) bool (True in an episode's first frame)."""
+  kp, uv = np.asarray(kp), np.asarray(uv)
+  N, H, W = robot.shape
+  img = np.asarray(images, np.float32)
+  if np.asarray(images).dtype == np.uint8:
+    img = img / 255.0
+  changed = np.zeros((N, H, W), bool)
+  changed[1:] = np.abs(img[1:] - img[:-1]).max(axis=-1) > threshold
+  changed[1:] &= ~(robot[1:] | robot[:-1])
+  near = dilate(changed, radius)
+  out, last = kp.copy(), uv.copy()
+  took = np.ones(kp.shape[:2], bool)
+  for t in range(1, N):
+    if episode[t] != episode[t - 1]:
+      continue
+    u = np.clip(np.floor(last[t - 1, :, 0]).astype(int), 0, W - 1)
+    v = np.clip(np.floor(last[t - 1, :, 1]).astype(int), 0, H - 1)
+    took[t] = near[t, v, u]
+    out[t] = np.where(took[t][:, None], kp[t], out[t - 1])
+    last[t] = np.where(took[t][:, None], uv[t], last[t - 1])
+  return out, took
 
 
 def keypoint_binding(
