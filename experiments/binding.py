@@ -6,8 +6,8 @@ is evaluated on the test split: PSNR, object-pixel PSNR, and, per moving body, t
 keypoint's displacement correlation and a linear probe's R^2 from the learned keypoints to that
 body's position (`eval.render_eval.binding_scores`). A body counts as followed when its best
 correlation is >= 0.8 and its probe R^2 >= 0.9 (issue 30's bar). One JSON (every run, resumable:
-finished runs are kept and skipped; a finished run scored before the occlusion hold existed is
-scored again from its run folder) and one markdown table beside it.
+finished runs are kept and skipped; a finished run scored before the occlusion hold or the
+tracker existed is scored again from its run folder) and one markdown table beside it.
 
   kpnerf data --env block --preset tiny --episodes 24 --steps 20 --size 64 --out data/bind_block64
   kpnerf data --env door --preset tiny --episodes 24 --steps 20 --size 64 --out data/bind_door64
@@ -235,6 +235,14 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
   ),
 }
 FOLLOW_CORR, FOLLOW_R2 = 0.8, 0.9
+# what binding_on gives (the binding on another dataset's frames)
+BINDING_KEYS = (
+  "keypoint_binding",
+  "heatmap_spread",
+  "linear_probe_r2",
+  "held_binding",
+  "tracked_binding",
+)
 OBJECTS = {"block": ("block_target", "block_other"), "door": ("door_panel", "door_handle")}
 
 
@@ -243,6 +251,7 @@ def score(res: dict, task: str) -> dict[str, Any]:
   corr = res["keypoint_binding"]["best_corr_per_body"]
   r2 = res["linear_probe_r2"]
   followed = {b: bool(corr[b] >= FOLLOW_CORR and r2[b] >= FOLLOW_R2) for b in corr}
+  tracked = res.get("tracked_binding") or {}
   return {
     "psnr": res["psnr"],
     "object_psnr": res["object_psnr"],
@@ -252,10 +261,17 @@ def score(res: dict, task: str) -> dict[str, Any]:
     "linear_probe_r2": r2,
     "followed": followed,
     "objects_followed": all(followed[b] for b in OBJECTS[task] if b in followed),
+    "objects_tracked": bool(tracked)
+    and all(
+      tracked["best_corr_per_body"][b] >= FOLLOW_CORR and tracked["linear_probe_r2"][b] >= FOLLOW_R2
+      for b in OBJECTS[task]
+      if b in tracked["best_corr_per_body"]
+    ),
     "keypoints": res["keypoint_binding"]["keypoints"],
     "while_moving": res["keypoint_binding"].get("while_moving"),
     "unoccluded_rest": res["keypoint_binding"].get("unoccluded_rest"),
     "held": res.get("held_binding"),
+    "tracked": res.get("tracked_binding"),
     "heatmap_spread": res["heatmap_spread"]["mean"],
   }
 
@@ -288,9 +304,9 @@ def markdown(results: dict, variants: dict) -> str:
   lines = [
     "| task | variant | seed | PSNR | object PSNR | best corr (R^2; corr while it moves; corr "
     "without the resting steps the robot may hide it; corr of the keypoints held where the robot "
-    "covers their pixel) per body "
-    "| objects followed |",
-    "|---|---|---|---|---|---|---|",
+    "covers their pixel; corr/R^2 of the keypoints moved only where the image changes near them) "
+    "per body | objects followed | tracked |",
+    "|---|---|---|---|---|---|---|---|",
   ]
   for key, r in sorted(
     results.items(),
@@ -303,18 +319,22 @@ def markdown(results: dict, variants: dict) -> str:
     moving = r.get("while_moving") or {}  # absent from tables scored before it existed
     seen = r.get("unoccluded_rest") or {}
     held = (r.get("held") or {}).get("best_corr_per_body", {})
+    tracked = r.get("tracked") or {}
+    t_corr, t_r2 = tracked.get("best_corr_per_body", {}), tracked.get("linear_probe_r2", {})
     bodies = ", ".join(
       f"{b} {r['best_corr_per_body'][b]:.2f} ({r['linear_probe_r2'][b]:.2f}"
       + (f"; {moving[b]['best_corr']:.2f} moving" if b in moving else "")
       + (f"; {seen[b]['best_corr']:.2f} unoccluded" if b in seen else "")
       + (f"; {held[b]:.2f} held" if b in held else "")
+      + (f"; {t_corr[b]:.2f}/{t_r2[b]:.2f} tracked" if b in t_corr else "")
       + ")"
       for b in r["best_corr_per_body"]
     )
     name = r["variant"] + (" (paper)" if r["variant"] == "paper" else "")
     lines.append(
       f"| {r['task']} | {name} | {r['seed']} | {r['psnr']:.2f} | {r['object_psnr']:.2f} | "
-      f"{bodies} | {'yes' if r['objects_followed'] else 'no'} |"
+      f"{bodies} | {'yes' if r['objects_followed'] else 'no'} | "
+      f"{'-' if not tracked else 'yes' if r.get('objects_tracked') else 'no'} |"
     )
   return "\n".join(lines) + "\n"
 
@@ -398,11 +418,21 @@ def _main(argv=None) -> None:
     same = saved == json.loads(json.dumps(config.to_dict(cfg))) and done.get(
       "binding_data"
     ) == binding_data.get(task)
-    if same and done.get("held"):
+    folder = pathlib.Path(done.get("run", ""))
+    if same and done.get("held") and not done.get("tracked") and folder.is_dir():
+      if task in binding_data:  # scored before the tracker existed: its binding scored again
+        b = binding_on(folder, data[task], binding_data[task])
+        images = {k: done[k] for k in ("psnr", "object_psnr", "ssim", "static_floor_psnr")}
+        results[key] = {**done, **score({**images, **{k: b[k] for k in BINDING_KEYS}}, task)}
+        print(f"{key}: scored again with the tracker", flush=True)
+        doc["results"] = results
+        write_json(out, doc)
+        continue
+    elif same and done.get("held"):
       continue
     run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
-    if same and pathlib.Path(done.get("run", "")).is_dir():
-      run = pathlib.Path(done["run"])  # scored before the hold existed: scored again, not trained
+    if same and folder.is_dir():
+      run = folder  # scored before the hold or the tracker existed: scored again, not trained
     t0 = time.time()
     train_render(cfg, data[task], run, resume=(run / "config.json").exists(), progress=False)
     train_s = done["train_s"] if same and "train_s" in done else time.time() - t0
@@ -418,9 +448,7 @@ def _main(argv=None) -> None:
       b = binding_on(run, data[task], binding_data[task])
       res = {
         **res,
-        **{
-          k: b[k] for k in ("keypoint_binding", "heatmap_spread", "linear_probe_r2", "held_binding")
-        },
+        **{k: b[k] for k in BINDING_KEYS},
       }
       res["binding_frames"] = b["frames"]
     results[key] = {

@@ -32,6 +32,13 @@ def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_
     set(held["best_corr_per_body"]) == set(held["while_moving"]) == set(kb["best_corr_per_body"])
   )
   assert 0.0 <= held["covered_fraction"] <= 1.0
+  tracked = res["tracked_binding"]  # the change-gated tracker: the same bodies, and a probe
+  assert (
+    set(tracked["best_corr_per_body"])
+    == set(tracked["linear_probe_r2"])
+    == set(held["while_moving"])
+  )
+  assert 0.0 <= tracked["held_fraction"] < 1.0
   spread = res["heatmap_spread"]
   assert len(spread["per_keypoint"]) == 6 and 0.0 < spread["mean"] < 0.41
   assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"

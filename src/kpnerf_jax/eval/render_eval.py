@@ -228,7 +228,9 @@ def binding_scores(
   heatmap's spread, and a ridge probe's R^2 from the learned keypoints to each body's position,
   fitted on up to `max_train` train frames; `held_binding`: the binding of the keypoints held
   where the robot covers their pixel (`metrics.hold_covered`; for the objects: a keypoint on the
-  robot is held wherever it sits). A robot model's known points are not among them: what the
+  robot is held wherever it sits); `tracked_binding`: the binding, and the probe's R^2 on them
+  (the probe fitted as before), of the keypoints moved only where the image changes near them
+  (`metrics.track_changed`). A robot model's known points are not among them: what the
   learned keypoints hold is measured. `plate`: a mask_robot run's. `probe_ds`: the dataset whose
   train frames fit the probe (default `ds`; the run's training data when `idx` are frames of
   another dataset, so the probe is tested on frames it was not fitted on)."""
@@ -248,6 +250,9 @@ def binding_scores(
   runs = np.cumsum(np.r_[True, (np.diff(idx) != 1) | (np.diff(ds["episode"][idx]) != 0)])
   held, covered = metrics.hold_covered(enc["keypoints"], enc["uv"], robot, runs)
   held_binding = metrics.keypoint_binding(held, bodies, runs, names)
+  images = np.asarray(ds["fixed_rgb"][idx])
+  tracked, took = metrics.track_changed(enc["keypoints"], enc["uv"], images, robot, runs)
+  tracked_binding = metrics.keypoint_binding(tracked, bodies, runs, names)
   return {
     "keypoint_binding": metrics.keypoint_binding(
       enc["keypoints"],
@@ -261,6 +266,18 @@ def binding_scores(
       "best_corr_per_body": held_binding["best_corr_per_body"],
       "while_moving": {n: w["best_corr"] for n, w in held_binding["while_moving"].items()},
       "covered_fraction": float(covered.mean()),
+    },
+    # the keypoints moved only where the image changed near them (metrics.track_changed)
+    "tracked_binding": {
+      "best_corr_per_body": tracked_binding["best_corr_per_body"],
+      "while_moving": {n: w["best_corr"] for n, w in tracked_binding["while_moving"].items()},
+      "held_fraction": float(1.0 - took.mean()),
+      "linear_probe_r2": {
+        n: metrics.linear_probe_r2(
+          flat(enc_train["keypoints"]), geo_train[:, g], flat(tracked), bodies[:, b]
+        )
+        for b, (n, g) in enumerate(zip(names, gid))
+      },
     },
     "heatmap_spread": {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())},
     "linear_probe_r2": {
