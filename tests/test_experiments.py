@@ -289,3 +289,16 @@ def test_train_length_continues_a_results_file_saved_before_a_config_field():
   changed["configs"]["kpnerf"]["lr"] = 0.5
   with pytest.raises(KpnerfError, match=r"other settings \(kpnerf config\)"):
     train_length.merge_settings(copy.deepcopy(old), changed, pathlib.Path("x.json"))
+
+
+def test_depth_lift_of_a_missing_run_is_one_line_and_writes_nothing(tmp_path, capsys):
+  import depth_lift
+
+  out = tmp_path / "lift.json"
+  code = depth_lift.main(
+    ["--run", str(tmp_path / "none"), "--train-data", str(tmp_path), "--data", str(tmp_path)]
+    + ["--out", str(out)]
+  )
+  err = capsys.readouterr().err.strip()
+  assert code != 0 and len(err.splitlines()) == 1 and err.startswith("depth_lift")
+  assert not out.exists()

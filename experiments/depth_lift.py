@@ -1,0 +1,138 @@
+"""Would a depth camera fix the keypoints' depth? A trained run's keypoints lifted by true depth.
+
+For every frame of a dataset: the run's learned keypoints (their pixels from its heatmaps) are
+lifted to 3-D by the simulator's depth image, as an RGB-D camera would give it (the depth under
+each heatmap, its expectation at the map's resolution; robot pixels take the robot-free median
+depth, as the mask_robot encoder sees the robot-free plate there), and scored beside the run's
+own keypoints by the binding measure: the best displacement correlation per object over all
+steps and while it moves, with the occlusion hold (`metrics.hold_covered`) and the change-gated
+tracker (`metrics.track_changed`). A diagnostic of issue 30, not a trained variant: the field
+was conditioned on the run's own keypoints.
+
+  python experiments/depth_lift.py --run runs/bx6k/block/robot+chan+cover+rest@half+reach_seed0 \\
+      --train-data data/bind_block64 --data data/bind_block64_s1 --out depth_lift.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+from kpnerf_jax._util import (
+  command_line,
+  enable_compilation_cache,
+  provenance,
+  repo_relative,
+  write_json,
+)
+from kpnerf_jax.errors import end_process, exit_status
+
+
+def lift(run: str, train_data: str, data: str) -> dict:
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from kpnerf_jax.config import RenderConfig
+  from kpnerf_jax.data import store
+  from kpnerf_jax.data.rollout import fixed_camera
+  from kpnerf_jax.envs.base import make_env
+  from kpnerf_jax.envs.camera import unproject
+  from kpnerf_jax.envs.raycast import GeomPoses, raycaster
+  from kpnerf_jax.eval import metrics
+  from kpnerf_jax.eval.render_eval import geom_poses_from_qpos
+  from kpnerf_jax.models.scene import SceneModel
+  from kpnerf_jax.train.dynamics import check_compatible
+  from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
+
+  ds, tds = store.load(data), store.load(train_data)
+  check_compatible(run, ds)
+  cfg, model, params, step = load_run(run, tds)
+  plate = load_plate(run) if cfg.field.mask_robot else None
+  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  env = make_env(ds.meta["config"]["env"])
+  N, S = len(ds["episode"]), int(ds.meta["image_size"])
+  xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][:])
+  rc, cam = raycaster(env, RenderConfig()), fixed_camera(env)
+  render = jax.jit(jax.vmap(lambda p: rc.render(p, cam, S, S).depth))
+  depth = np.concatenate(
+    [
+      np.asarray(
+        render(GeomPoses(xpos=jnp.asarray(xpos[s : s + 64]), xmat=jnp.asarray(xmat[s : s + 64])))
+      )
+      for s in range(0, N, 64)
+    ]
+  )
+  far = depth[np.isfinite(depth)].max()
+  depth = np.where(np.isfinite(depth), depth, far)  # background: the farthest surface seen
+  robot = robot_pixels(ds, np.arange(N))
+  seen = np.nanmedian(np.where(robot, np.nan, depth), axis=0)  # all-nan where always covered
+  plate_depth = np.where(np.isnan(seen), np.median(depth, axis=0), seen)
+  depth = np.where(robot, plate_depth, depth)
+  mask = robot_pixels(ds, np.arange(N), plate=plate) if plate is not None else robot
+  plate_j = None if plate is None else jnp.asarray(plate)
+  encode = jax.jit(
+    jax.vmap(
+      lambda im, r, m: model.apply(params, im, K, c2w, r, m, plate_j, method=SceneModel.encode)
+    )
+  )
+  parts = []
+  for s in range(0, N, 64):
+    sl = slice(s, s + 64)
+    im = jnp.asarray(ds["fixed_rgb"][sl], jnp.float32) / 255.0
+    o = encode(im, jnp.asarray(ds["hand_pos"][sl]), jnp.asarray(mask[sl]))
+    parts.append({k: np.asarray(o[k]) for k in ("keypoints", "uv", "heatmaps")})
+  enc = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+  h, w = enc["heatmaps"].shape[1:3]
+  pooled = depth.reshape(N, h, S // h, w, S // w).mean(axis=(2, 4))
+  z = np.einsum("nhwk,nhw->nk", enc["heatmaps"], pooled)
+  lifted = np.asarray(unproject(jnp.asarray(enc["uv"]), jnp.asarray(z), K, c2w))
+  names, gid = list(env.tracked), env.tracked_geoms
+  bodies, episode = xpos[:, gid], np.asarray(ds["episode"][:])
+  images = np.asarray(ds["fixed_rgb"][:])
+  out = {}
+  for label, kp in (("own", enc["keypoints"]), ("depth_camera", lifted)):
+    held = metrics.hold_covered(kp, enc["uv"], robot, episode)[0]
+    tracked = metrics.track_changed(kp, enc["uv"], images, robot, episode)[0]
+    scores = {}
+    for what, k in (("as_is", kp), ("held", held), ("tracked", tracked)):
+      b = metrics.keypoint_binding(k, bodies, episode, names)
+      scores[what] = {
+        n: {"corr": b["best_corr_per_body"][n], "while_moving": b["while_moving"][n]["best_corr"]}
+        for n in names
+        if n != "hand"
+      }
+    out[label] = scores
+  return {"run": repo_relative(run), "run_step": int(step), "data": repo_relative(data), **out}
+
+
+def _main(argv=None) -> None:
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--run", required=True, help="a train-render run of a keypoint model")
+  p.add_argument("--train-data", required=True, help="the run's training data")
+  p.add_argument("--data", required=True, help="the frames to score (another dataset of the task)")
+  p.add_argument("--out", required=True, help="results JSON")
+  args = p.parse_args(argv)
+  res = lift(args.run, args.train_data, args.data)
+  res["command"] = command_line("experiments/depth_lift.py", list(argv or sys.argv[1:]))
+  res["provenance"] = provenance()
+  write_json(pathlib.Path(args.out), res)
+  for label in ("own", "depth_camera"):
+    print(
+      label,
+      "; ".join(
+        f"{what}: "
+        + ", ".join(f"{n} {v['corr']:.2f} ({v['while_moving']:.2f} moving)" for n, v in s.items())
+        for what, s in res[label].items()
+      ),
+    )
+
+
+def main(argv=None) -> int:
+  enable_compilation_cache()
+  return exit_status("depth_lift", _main, argv)
+
+
+if __name__ == "__main__":
+  end_process(main())
