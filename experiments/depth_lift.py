@@ -3,11 +3,14 @@
 For every frame of a dataset: the run's learned keypoints (their pixels from its heatmaps) are
 lifted to 3-D by the simulator's depth image, as an RGB-D camera would give it (the depth under
 each heatmap, its expectation at the map's resolution; robot pixels take the robot-free median
-depth, as the mask_robot encoder sees the robot-free plate there), and scored beside the run's
+depth, as the mask_robot encoder sees the robot-free plate there; and the same over the heatmap's
+mass on object pixels only, those nearer than the empty scene), and scored beside the run's
 own keypoints by the binding measure: the best displacement correlation per object over all
 steps and while it moves, with the occlusion hold (`metrics.hold_covered`) and the change-gated
-tracker (`metrics.track_changed`). A diagnostic of issue 30, not a trained variant: the field
-was conditioned on the run's own keypoints.
+tracker (`metrics.track_changed`). Beside them, the moving steps' correlation in the image plane
+and with each keypoint at the body's own depth (an oracle): how much of the gap is depth. A
+diagnostic of issue 30, not a trained variant: the field was conditioned on the run's own
+keypoints.
 
   python experiments/depth_lift.py --run runs/bx6k/block/robot+chan+cover+rest@half+reach_seed0 \\
       --train-data data/bind_block64 --data data/bind_block64_s1 --out depth_lift.json
@@ -38,7 +41,7 @@ def lift(run: str, train_data: str, data: str) -> dict:
   from kpnerf_jax.data import store
   from kpnerf_jax.data.rollout import fixed_camera
   from kpnerf_jax.envs.base import make_env
-  from kpnerf_jax.envs.camera import unproject
+  from kpnerf_jax.envs.camera import project, unproject
   from kpnerf_jax.envs.raycast import GeomPoses, raycaster
   from kpnerf_jax.eval import metrics
   from kpnerf_jax.eval.render_eval import geom_poses_from_qpos
@@ -86,13 +89,42 @@ def lift(run: str, train_data: str, data: str) -> dict:
   enc = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
   h, w = enc["heatmaps"].shape[1:3]
   pooled = depth.reshape(N, h, S // h, w, S // w).mean(axis=(2, 4))
-  z = np.einsum("nhwk,nhw->nk", enc["heatmaps"], pooled)
-  lifted = np.asarray(unproject(jnp.asarray(enc["uv"]), jnp.asarray(z), K, c2w))
+  heat, uv = enc["heatmaps"], enc["uv"]
+  up = lambda z: np.asarray(unproject(jnp.asarray(uv), jnp.asarray(z), K, c2w))
+  z = np.einsum("nhwk,nhw->nk", heat, pooled)
+  # the depth camera on the objects only: the heatmap's mass on pixels nearer than the empty
+  # scene (each pixel's farthest depth over the frames) by 1 cm, where it has any
+  near = depth < depth.max(axis=0) - 0.01
+  obj = near.reshape(N, h, S // h, w, S // w).mean(axis=(2, 4))
+  on_obj = np.einsum("nhwk,nhw->nk", heat, obj)
+  z_obj = np.where(
+    on_obj > 1e-3, np.einsum("nhwk,nhw->nk", heat, obj * pooled) / np.maximum(on_obj, 1e-9), z
+  )
   names, gid = list(env.tracked), env.tracked_geoms
   bodies, episode = xpos[:, gid], np.asarray(ds["episode"][:])
   images = np.asarray(ds["fixed_rgb"][:])
-  out = {}
-  for label, kp in (("own", enc["keypoints"]), ("depth_camera", lifted)):
+  # where depth is the whole story: the moving steps' correlation in the image plane (keypoint
+  # pixels against the body's projected pixels), and in 3-D with each keypoint at the body's own
+  # depth (an oracle, per body)
+  same = episode[1:] == episode[:-1]
+  diff = lambda a: (a[1:] - a[:-1])[same]
+  body_uv, body_z = (np.asarray(a) for a in project(jnp.asarray(bodies), K, c2w))
+  moving_steps = {}
+  for b, n in enumerate(names):
+    if n == "hand":
+      continue
+    mov = np.linalg.norm(diff(bodies)[:, b], axis=-1) > metrics.MOVING_STEP
+    oracle = up(np.repeat(body_z[:, b : b + 1], uv.shape[1], axis=1))
+    moving_steps[n] = {
+      "image_plane": float(metrics._corr(diff(uv)[mov], diff(body_uv)[mov, b]).max()),
+      "body_depth": float(metrics._corr(diff(oracle)[mov], diff(bodies)[mov, b]).max()),
+    }
+  out = {"moving_steps": moving_steps}
+  for label, kp in (
+    ("own", enc["keypoints"]),
+    ("depth_camera", up(z)),
+    ("depth_camera_objects", up(z_obj)),
+  ):
     held = metrics.hold_covered(kp, enc["uv"], robot, episode)[0]
     tracked = metrics.track_changed(kp, enc["uv"], images, robot, episode)[0]
     scores = {}
@@ -118,7 +150,8 @@ def _main(argv=None) -> None:
   res["command"] = command_line("experiments/depth_lift.py", list(argv or sys.argv[1:]))
   res["provenance"] = provenance()
   write_json(pathlib.Path(args.out), res)
-  for label in ("own", "depth_camera"):
+  print("moving steps:", res["moving_steps"])
+  for label in ("own", "depth_camera", "depth_camera_objects"):
     print(
       label,
       "; ".join(
