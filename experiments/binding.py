@@ -15,6 +15,8 @@ tracker existed is scored again from its run folder) and one markdown table besi
       --seeds 0 1 --steps 6000 --out experiments/results/levers/binding.json
 
 `--variants` picks rows of VARIANTS; `--set NAME=MODEL:FIELD=VALUE,...` adds one for a trial.
+`--binding-only` scores the binding of runs as they stand (no training, no images evaluated: their
+PSNR columns are blank), for runs that a GPU call's time limit stopped short of their steps.
 
 `--binding-data TASK=FOLDER` scores the binding on every frame of another dataset of the task
 (the same command with `--seed 1`): a test split of 2 episodes may hold no push of a block at
@@ -290,14 +292,28 @@ def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str,
 
   ds, tds = store.load(data), store.load(train_data)
   check_compatible(run, ds)
-  cfg, model, params, _ = load_run(run, tds)
+  cfg, model, params, step = load_run(run, tds)
   plate = load_plate(run) if cfg.field.mask_robot else None
   K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
   idx = np.arange(len(ds["episode"]))
   enc = encode_dataset_frames(model, params, ds, idx, K, c2w, plate)
   env = make_env(ds.meta["config"]["env"])
   res = binding_scores(env, model, params, ds, idx, enc, K, c2w, plate=plate, probe_ds=tds)
-  return {**res, "frames": int(len(idx))}
+  return {**res, "frames": int(len(idx)), "run_step": int(step)}
+
+
+def _db(x: float | None) -> str:
+  return "-" if x is None else f"{x:.2f}"  # None: a --binding-only row, no images evaluated
+
+
+def last_train_psnr(run: pathlib.Path) -> float | None:
+  """The last train/psnr a run's metrics.jsonl logged (None without one)."""
+  path = run / "metrics.jsonl"
+  if not path.exists():
+    return None
+  rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+  psnr = [r["train/psnr"] for r in rows if "train/psnr" in r]
+  return float(psnr[-1]) if psnr else None
 
 
 def markdown(results: dict, variants: dict) -> str:
@@ -332,7 +348,7 @@ def markdown(results: dict, variants: dict) -> str:
     )
     name = r["variant"] + (" (paper)" if r["variant"] == "paper" else "")
     lines.append(
-      f"| {r['task']} | {name} | {r['seed']} | {r['psnr']:.2f} | {r['object_psnr']:.2f} | "
+      f"| {r['task']} | {name} | {r['seed']} | {_db(r['psnr'])} | {_db(r['object_psnr'])} | "
       f"{bodies} | {'yes' if r['objects_followed'] else 'no'} | "
       f"{'-' if not tracked else 'yes' if r.get('objects_tracked') else 'no'} |"
     )
@@ -367,6 +383,12 @@ def _main(argv=None) -> None:
     "--bf16",
     action="store_true",
     help="bfloat16 matmuls in every variant's field and encoder (kpnerf train-render --bf16)",
+  )
+  p.add_argument(
+    "--binding-only",
+    action="store_true",
+    help="score the binding (--binding-data) of the runs under --runs as they stand: no training "
+    "and no image evaluation (runs a GPU call's time limit stopped short)",
   )
   p.add_argument("--runs", default="runs/binding", help="folder for the run folders")
   p.add_argument("--out", required=True, help="results JSON (a .md table is written beside it)")
@@ -410,9 +432,59 @@ def _main(argv=None) -> None:
   if out.exists():
     doc = json.loads(out.read_text())
   results = doc.get("results", {})
+  if args.binding_only:
+    missing = [t for t in data if t not in binding_data]
+    if missing:
+      raise KpnerfError(
+        f"--binding-only scores --binding-data: none given for {', '.join(missing)}"
+      )
+    for task, seed, name in cfgs:
+      run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
+      if not (run / "config.json").exists():
+        raise KpnerfError(f"--binding-only: {run} is not a run folder (no config.json)")
   for (task, seed, name), cfg in cfgs.items():
     key = f"{task}/{name}/seed{seed}"
     done = results.get(key, {})
+    if args.binding_only:
+      run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
+      saved = config.fill_defaults(
+        config.RenderTrainConfig, json.loads((run / "config.json").read_text())["config"]
+      )
+      if saved != json.loads(json.dumps(config.to_dict(cfg))):
+        raise KpnerfError(f"--binding-only: {run} was trained with another configuration")
+      b = binding_on(run, data[task], binding_data[task])
+      images = {k: None for k in ("psnr", "object_psnr", "ssim", "static_floor_psnr")}
+      results[key] = {
+        "task": task,
+        "binding_data": binding_data[task],
+        "binding_frames": b["frames"],
+        "variant": name,
+        "seed": seed,
+        "run": str(run),
+        "run_step": b["run_step"],
+        "binding_only": True,
+        "train_psnr": last_train_psnr(run),
+        "config": config.to_dict(cfg),
+        "describe": variants[name][2],
+        **score({**images, **{k: b[k] for k in BINDING_KEYS}}, task),
+      }
+      print(f"{key}: binding of step {b['run_step']} scored", flush=True)
+      doc.update(
+        {
+          "what": __doc__.split("\n")[0],
+          "bar": {"corr": FOLLOW_CORR, "probe_r2": FOLLOW_R2},
+          "steps": args.steps,
+          "preset": args.preset,
+          "bf16": args.bf16,
+          "results": results,
+        }
+      )
+      doc.setdefault("variants", {}).update(
+        {k: {"model": m, "overrides": o, "describe": d} for k, (m, o, d) in variants.items()}
+      )
+      doc["data"] = {t: repo_relative(d) for t, d in data.items()}
+      write_json(out, doc)
+      continue
     saved = done.get("config")  # fields added since it ran take their defaults
     saved = config.fill_defaults(config.RenderTrainConfig, saved) if saved else None
     same = saved == json.loads(json.dumps(config.to_dict(cfg))) and done.get(

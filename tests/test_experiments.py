@@ -302,3 +302,18 @@ def test_depth_lift_of_a_missing_run_is_one_line_and_writes_nothing(tmp_path, ca
   err = capsys.readouterr().err.strip()
   assert code != 0 and len(err.splitlines()) == 1 and err.startswith("depth_lift")
   assert not out.exists()
+
+
+def test_binding_only_wants_binding_data_and_finished_folders(tmp_path, capsys):
+  import binding
+
+  out = tmp_path / "b.json"
+  base = ["--data", f"door={tmp_path}", "--seeds", "0", "--variants", "paper", "--binding-only"]
+  base += ["--runs", str(tmp_path / "runs"), "--out", str(out)]
+  assert binding.main(base) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "none given for door" in err
+  assert binding.main(base + ["--binding-data", f"door={tmp_path}"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "is not a run folder" in err
+  assert not out.exists()
