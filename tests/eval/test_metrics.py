@@ -224,3 +224,24 @@ def test_track_changed_moves_a_keypoint_only_where_the_image_changes_near_it():
   fixed, _ = metrics.track_changed(kb, uv[:, :1], images, robot, episode)
   after = metrics.keypoint_binding(fixed, block, episode, ["block"])["best_corr_per_body"]["block"]
   assert before < 0.8 and after == pytest.approx(1.0)
+
+
+def test_track_changed_reads_the_last_taken_pixel_both_robot_frames_and_levels():
+  """The gate reads the pixel a keypoint was last taken at (not its jittering pixel of the frame
+  before), as (row v, column u); a change where the robot was in the frame before does not count
+  (it uncovers what it hid); a uint8 change of 20 levels (0.08) stays under the 0.1 threshold."""
+  N, S = 6, 16
+  episode = np.zeros(N, int)
+  images = np.zeros((N, S, S, 3), np.uint8)
+  robot = np.zeros((N, S, S), bool)
+  uv = np.zeros((N, 1, 2))
+  uv[:, 0] = [2.5, 12.5]  # column 2, row 12: taken at frame 0
+  uv[1:3, 0] = [12.5, 2.5]  # held frames 1-2 with the pixel swapped: must not be read
+  images[2:, 2, 12] = 255  # frame 2: a change at (row 2, column 12), frame 1's swapped pixel
+  images[2:, 12, 3] = 20  # frame 2: 20 levels beside the last-taken pixel: under the threshold
+  robot[2, 11, 2] = True  # frame 3: the robot leaves (row 11, column 2), which changes
+  images[3:, 11, 2] = 255
+  images[4:, 13, 1] = 255  # frame 4: a change within 2 pixels of (row 12, column 2)
+  kp = np.arange(N * 3, dtype=float).reshape(N, 1, 3)
+  _, took = metrics.track_changed(kp, uv, images, robot, episode)
+  np.testing.assert_array_equal(took[:, 0], [1, 0, 0, 0, 1, 0])

@@ -109,8 +109,9 @@ def track_changed(
   pixels of the pixel it was last taken at, robot pixels of either frame left out; elsewhere it
   keeps its position of the frame before, within runs of equal `episode` (N,). Where nothing near
   a keypoint changed, its block has not moved, so the encoder's jitter there and its jumps where
-  the robot hides the block are both held; the images alone decide (and the robot's pixels, which
-  the encoder of a mask_robot run sees too). Returns the tracked keypoints and where they took the
+  the robot hides the block are both held; the images and the robot's pixels decide
+  (`binding_scores` passes its geometry's, `train.render.robot_pixels` without a plate, so its
+  shadow counts as a change). Returns the tracked keypoints and where they took the
   frame's position (N, k) bool (True in an episode's first frame)."""
   kp, uv = np.asarray(kp), np.asarray(uv)
   N, H, W = robot.shape
