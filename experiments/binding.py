@@ -446,6 +446,9 @@ def _main(argv=None) -> None:
     key = f"{task}/{name}/seed{seed}"
     done = results.get(key, {})
     if args.binding_only:
+      if done and not done.get("binding_only"):
+        print(f"{key}: finished and evaluated, kept", flush=True)
+        continue
       run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
       saved = config.fill_defaults(
         config.RenderTrainConfig, json.loads((run / "config.json").read_text())["config"]
@@ -500,8 +503,8 @@ def _main(argv=None) -> None:
         doc["results"] = results
         write_json(out, doc)
         continue
-    elif same and done.get("held"):
-      continue
+    elif same and done.get("held") and not done.get("binding_only"):
+      continue  # finished (a --binding-only row is not: it trains on and is evaluated)
     run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
     if same and folder.is_dir():
       run = folder  # scored before the hold or the tracker existed: scored again, not trained
