@@ -95,10 +95,11 @@ def lift(run: str, train_data: str, data: str) -> dict:
   # the depth camera on the objects only: the heatmap's mass on pixels nearer than the empty
   # scene (each pixel's farthest depth over the frames) by 1 cm, where it has any
   near = depth < depth.max(axis=0) - 0.01
-  obj = near.reshape(N, h, S // h, w, S // w).mean(axis=(2, 4))
+  cells = lambda a: a.reshape(N, h, S // h, w, S // w).mean(axis=(2, 4))
+  obj, obj_depth = cells(near), cells(near * depth)  # per map cell: object share, its depth sum
   on_obj = np.einsum("nhwk,nhw->nk", heat, obj)
   z_obj = np.where(
-    on_obj > 1e-3, np.einsum("nhwk,nhw->nk", heat, obj * pooled) / np.maximum(on_obj, 1e-9), z
+    on_obj > 1e-3, np.einsum("nhwk,nhw->nk", heat, obj_depth) / np.maximum(on_obj, 1e-9), z
   )
   names, gid = list(env.tracked), env.tracked_geoms
   bodies, episode = xpos[:, gid], np.asarray(ds["episode"][:])
