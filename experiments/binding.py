@@ -245,6 +245,8 @@ BINDING_KEYS = (
   "held_binding",
   "tracked_binding",
 )
+# what evaluate_render gives of the images (None in a --binding-only row)
+IMAGE_KEYS = ("psnr", "object_psnr", "ssim", "static_floor_psnr")
 OBJECTS = {"block": ("block_target", "block_other"), "door": ("door_panel", "door_handle")}
 
 
@@ -300,6 +302,29 @@ def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str,
   env = make_env(ds.meta["config"]["env"])
   res = binding_scores(env, model, params, ds, idx, enc, K, c2w, plate=plate, probe_ds=tds)
   return {**res, "frames": int(len(idx)), "run_step": int(step)}
+
+
+def header(args, data: dict, variants: dict) -> dict[str, Any]:
+  """The results JSON's fields beside `results` and `calls`."""
+  return {
+    "what": __doc__.split("\n")[0],
+    "bar": {"corr": FOLLOW_CORR, "probe_r2": FOLLOW_R2},
+    "data": {t: repo_relative(d) for t, d in data.items()},
+    "steps": args.steps,
+    "preset": args.preset,
+    "bf16": args.bf16,
+    "variants": {
+      k: {"model": m, "overrides": o, "describe": d} for k, (m, o, d) in variants.items()
+    },
+  }
+
+
+def same_config(saved: dict | None, cfg) -> bool:
+  """Whether a saved config (fields added since it ran take their defaults) is `cfg`."""
+  if not saved:
+    return False
+  saved = config.fill_defaults(config.RenderTrainConfig, saved)
+  return saved == json.loads(json.dumps(config.to_dict(cfg)))
 
 
 def _db(x: float | None) -> str:
@@ -450,13 +475,10 @@ def _main(argv=None) -> None:
         print(f"{key}: finished and evaluated, kept", flush=True)
         continue
       run = pathlib.Path(args.runs) / task / f"{name}_seed{seed}"
-      saved = config.fill_defaults(
-        config.RenderTrainConfig, json.loads((run / "config.json").read_text())["config"]
-      )
-      if saved != json.loads(json.dumps(config.to_dict(cfg))):
+      if not same_config(json.loads((run / "config.json").read_text())["config"], cfg):
         raise KpnerfError(f"--binding-only: {run} was trained with another configuration")
       b = binding_on(run, data[task], binding_data[task])
-      images = {k: None for k in ("psnr", "object_psnr", "ssim", "static_floor_psnr")}
+      images = dict.fromkeys(IMAGE_KEYS)
       results[key] = {
         "task": task,
         "binding_data": binding_data[task],
@@ -472,32 +494,19 @@ def _main(argv=None) -> None:
         **score({**images, **{k: b[k] for k in BINDING_KEYS}}, task),
       }
       print(f"{key}: binding of step {b['run_step']} scored", flush=True)
-      doc.update(
-        {
-          "what": __doc__.split("\n")[0],
-          "bar": {"corr": FOLLOW_CORR, "probe_r2": FOLLOW_R2},
-          "steps": args.steps,
-          "preset": args.preset,
-          "bf16": args.bf16,
-          "results": results,
-        }
-      )
-      doc.setdefault("variants", {}).update(
-        {k: {"model": m, "overrides": o, "describe": d} for k, (m, o, d) in variants.items()}
-      )
-      doc["data"] = {t: repo_relative(d) for t, d in data.items()}
+      head = header(args, data, variants)
+      head["variants"] = {**doc.get("variants", {}), **head["variants"]}
+      doc.update({**head, "results": results})
       write_json(out, doc)
       continue
-    saved = done.get("config")  # fields added since it ran take their defaults
-    saved = config.fill_defaults(config.RenderTrainConfig, saved) if saved else None
-    same = saved == json.loads(json.dumps(config.to_dict(cfg))) and done.get(
-      "binding_data"
-    ) == binding_data.get(task)
+    same = same_config(done.get("config"), cfg) and done.get("binding_data") == binding_data.get(
+      task
+    )
     folder = pathlib.Path(done.get("run", ""))
     if same and done.get("held") and not done.get("tracked") and folder.is_dir():
       if task in binding_data:  # scored before the tracker existed: its binding scored again
         b = binding_on(folder, data[task], binding_data[task])
-        images = {k: done[k] for k in ("psnr", "object_psnr", "ssim", "static_floor_psnr")}
+        images = {k: done[k] for k in IMAGE_KEYS}
         results[key] = {**done, **score({**images, **{k: b[k] for k in BINDING_KEYS}}, task)}
         print(f"{key}: scored again with the tracker", flush=True)
         doc["results"] = results
@@ -550,16 +559,8 @@ def _main(argv=None) -> None:
     )
     calls = doc.get("calls", [])
     doc = {
-      "what": __doc__.split("\n")[0],
-      "bar": {"corr": FOLLOW_CORR, "probe_r2": FOLLOW_R2},
-      "data": {t: repo_relative(d) for t, d in data.items()},
-      "steps": args.steps,
-      "preset": args.preset,
-      "bf16": args.bf16,
+      **header(args, data, variants),
       "max_frames": args.max_frames,
-      "variants": {
-        k: {"model": m, "overrides": o, "describe": d} for k, (m, o, d) in variants.items()
-      },
       "calls": calls,
       "results": results,
     }
