@@ -44,8 +44,7 @@ def lift(run: str, train_data: str, data: str) -> dict:
   from kpnerf_jax.envs.camera import project, unproject
   from kpnerf_jax.envs.raycast import GeomPoses, raycaster
   from kpnerf_jax.eval import metrics
-  from kpnerf_jax.eval.render_eval import geom_poses_from_qpos
-  from kpnerf_jax.models.scene import SceneModel
+  from kpnerf_jax.eval.render_eval import encode_dataset_frames, geom_poses_from_qpos
   from kpnerf_jax.train.dynamics import check_compatible
   from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
 
@@ -73,20 +72,7 @@ def lift(run: str, train_data: str, data: str) -> dict:
   seen = np.nanmedian(np.where(robot, np.nan, depth), axis=0)  # all-nan where always covered
   plate_depth = np.where(np.isnan(seen), np.median(depth, axis=0), seen)
   depth = np.where(robot, plate_depth, depth)
-  mask = robot_pixels(ds, np.arange(N), plate=plate) if plate is not None else robot
-  plate_j = None if plate is None else jnp.asarray(plate)
-  encode = jax.jit(
-    jax.vmap(
-      lambda im, r, m: model.apply(params, im, K, c2w, r, m, plate_j, method=SceneModel.encode)
-    )
-  )
-  parts = []
-  for s in range(0, N, 64):
-    sl = slice(s, s + 64)
-    im = jnp.asarray(ds["fixed_rgb"][sl], jnp.float32) / 255.0
-    o = encode(im, jnp.asarray(ds["hand_pos"][sl]), jnp.asarray(mask[sl]))
-    parts.append({k: np.asarray(o[k]) for k in ("keypoints", "uv", "heatmaps")})
-  enc = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+  enc = encode_dataset_frames(model, params, ds, np.arange(N), K, c2w, plate, heatmaps=True)
   h, w = enc["heatmaps"].shape[1:3]
   pooled = depth.reshape(N, h, S // h, w, S // w).mean(axis=(2, 4))
   heat, uv = enc["heatmaps"], enc["uv"]

@@ -58,11 +58,12 @@ def encode_frames(
   batch: int = 64,
   robot_mask: np.ndarray | None = None,
   plate: np.ndarray | None = None,
+  heatmaps: bool = False,
 ) -> dict[str, np.ndarray]:
   """`SceneModel.encode` of uint8 images (N, S, S, 3) with the robot's fingertip positions
   (N, 3) of those frames (read by kpnerf_robot only) in fixed-size batches (the last one padded),
-  all its outputs but the heatmaps. A mask_robot model also takes the frames' robot pixels
-  `robot_mask` (N, S, S) and its run's `plate` (`train.render.load_plate`)."""
+  all its outputs but the heatmaps (those too with `heatmaps`). A mask_robot model also takes the
+  frames' robot pixels `robot_mask` (N, S, S) and its run's `plate` (`train.render.load_plate`)."""
   masked = model.cfg.mask_robot
   if masked and (robot_mask is None or plate is None):
     raise KpnerfError("a --mask-robot model encodes frames with their robot pixels and its plate")
@@ -77,7 +78,7 @@ def encode_frames(
   def chunk(x):
     m = jnp.asarray(x[2]) if masked else None
     out = fn(params, jnp.asarray(x[0], jnp.float32) / 255.0, jnp.asarray(x[1]), m)
-    return {k: v for k, v in out.items() if k != "heatmaps"}
+    return {k: v for k, v in out.items() if heatmaps or k != "heatmaps"}
 
   arrays = (images, np.asarray(robot, np.float32))
   if masked:
@@ -93,7 +94,7 @@ def robot_inputs(model: SceneModel, plate, ds: store.Dataset, idx: np.ndarray) -
 
 
 def encode_dataset_frames(
-  model: SceneModel, params, ds: store.Dataset, idx: np.ndarray, K, c2w, plate=None
+  model: SceneModel, params, ds: store.Dataset, idx: np.ndarray, K, c2w, plate=None, heatmaps=False
 ) -> dict[str, np.ndarray]:
   """`encode_frames` of the fixed-camera frames `idx` of `ds`, with their fingertip positions
   (and, for a mask_robot model with its run's `plate`, their robot pixels)."""
@@ -105,6 +106,7 @@ def encode_dataset_frames(
     c2w,
     ds["hand_pos"][idx],
     **robot_inputs(model, plate, ds, idx),
+    heatmaps=heatmaps,
   )
 
 
