@@ -251,10 +251,22 @@ def binding_scores(
   # runs of consecutive frames of one episode, for the hold (a subsample breaks them)
   runs = np.cumsum(np.r_[True, (np.diff(idx) != 1) | (np.diff(ds["episode"][idx]) != 0)])
   held, covered = metrics.hold_covered(enc["keypoints"], enc["uv"], robot, runs)
-  held_binding = metrics.keypoint_binding(held, bodies, runs, names)
   images = np.asarray(ds["fixed_rgb"][idx])
   tracked, took = metrics.track_changed(enc["keypoints"], enc["uv"], images, robot, runs)
-  tracked_binding = metrics.keypoint_binding(tracked, bodies, runs, names)
+
+  def probe(kp):  # R^2 per body of the probe fitted on the train frames' keypoints, on kp
+    return {
+      n: metrics.linear_probe_r2(
+        flat(enc_train["keypoints"]), geo_train[:, g], flat(kp), bodies[:, b]
+      )
+      for b, (n, g) in enumerate(zip(names, gid))
+    }
+
+  def summary(kp):  # best correlation per body over all steps and while it moves
+    b = metrics.keypoint_binding(kp, bodies, runs, names)
+    moving = {n: w["best_corr"] for n, w in b["while_moving"].items()}
+    return {"best_corr_per_body": b["best_corr_per_body"], "while_moving": moving}
+
   return {
     "keypoint_binding": metrics.keypoint_binding(
       enc["keypoints"],
@@ -264,30 +276,15 @@ def binding_scores(
       occluded=metrics.robot_borders(np.asarray(ds["fixed_seg"][idx]), np.asarray(gid), robot),
     ),
     # the same keypoints held where the robot covers their pixel (metrics.hold_covered)
-    "held_binding": {
-      "best_corr_per_body": held_binding["best_corr_per_body"],
-      "while_moving": {n: w["best_corr"] for n, w in held_binding["while_moving"].items()},
-      "covered_fraction": float(covered.mean()),
-    },
+    "held_binding": {**summary(held), "covered_fraction": float(covered.mean())},
     # the keypoints moved only where the image changed near them (metrics.track_changed)
     "tracked_binding": {
-      "best_corr_per_body": tracked_binding["best_corr_per_body"],
-      "while_moving": {n: w["best_corr"] for n, w in tracked_binding["while_moving"].items()},
+      **summary(tracked),
       "held_fraction": float(1.0 - took.mean()),
-      "linear_probe_r2": {
-        n: metrics.linear_probe_r2(
-          flat(enc_train["keypoints"]), geo_train[:, g], flat(tracked), bodies[:, b]
-        )
-        for b, (n, g) in enumerate(zip(names, gid))
-      },
+      "linear_probe_r2": probe(tracked),
     },
     "heatmap_spread": {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())},
-    "linear_probe_r2": {
-      n: metrics.linear_probe_r2(
-        flat(enc_train["keypoints"]), geo_train[:, g], flat(enc["keypoints"]), bodies[:, b]
-      )
-      for b, (n, g) in enumerate(zip(names, gid))
-    },
+    "linear_probe_r2": probe(enc["keypoints"]),
   }
 
 
