@@ -47,6 +47,13 @@ def _corr(dk: np.ndarray, db: np.ndarray) -> np.ndarray:
   return np.where(den > 1e-12, num / np.maximum(den, 1e-12), 0.0)
 
 
+def pixel_of(uv: np.ndarray, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+  """Columns u and rows v (int) of the pixels holding image positions uv (..., 2), clipped to
+  an H x W image (pixel (0, 0)'s centre at (0.5, 0.5))."""
+  u = np.clip(np.floor(uv[..., 0]).astype(int), 0, W - 1)
+  return u, np.clip(np.floor(uv[..., 1]).astype(int), 0, H - 1)
+
+
 def dilate(mask: np.ndarray, reach: int) -> np.ndarray:
   """Masks (..., H, W) bool grown by `reach` pixels (a square), without wrapping at the border."""
   out = mask.copy()
@@ -83,8 +90,7 @@ def hold_covered(
   covered (N, k)."""
   kp = np.asarray(kp)
   N, H, W = robot.shape
-  u = np.clip(np.floor(uv[..., 0]).astype(int), 0, W - 1)
-  v = np.clip(np.floor(uv[..., 1]).astype(int), 0, H - 1)
+  u, v = pixel_of(uv, H, W)
   covered = robot[np.arange(N)[:, None], v, u]  # (N, k)
   out = kp.copy()
   for t in range(1, N):
@@ -127,8 +133,7 @@ def track_changed(
   for t in range(1, N):
     if episode[t] != episode[t - 1]:
       continue
-    u = np.clip(np.floor(last[t - 1, :, 0]).astype(int), 0, W - 1)
-    v = np.clip(np.floor(last[t - 1, :, 1]).astype(int), 0, H - 1)
+    u, v = pixel_of(last[t - 1], H, W)
     took[t] = near[t, v, u]
     out[t] = np.where(took[t][:, None], kp[t], out[t - 1])
     last[t] = np.where(took[t][:, None], uv[t], last[t - 1])
