@@ -170,6 +170,17 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+chan+cover+rest@half, pixels within 2 px of the robot's not counted as changed (the "
     "steps where the hand covers a block rest too)",
   ),
+  "robot+chan+cover+rest@half+reach+plane": (
+    "kpnerf_robot",
+    {**REACH, "field_keypoint_plane": True},
+    "robot+chan+cover+rest@half+reach with planar keypoints: no depth head, each keypoint where "
+    "its pixel's ray meets a horizontal plane at a learned height of its own",
+  ),
+  "robot+plane": (
+    "kpnerf_robot",
+    {"field_keypoint_plane": True},
+    "robot with planar keypoints (no other lever)",
+  ),
   "robot+chan+cover+rest@half+reach+surface": (
     "kpnerf_robot",
     {

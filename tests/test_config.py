@@ -97,3 +97,16 @@ def test_mask_robot_needs_a_keypoint_encoder_and_no_moving_view_loss():
   assert not config.shared_render_config(
     "nerf", "tiny", {"field_mask_robot": True}
   ).field.mask_robot
+
+
+def test_keypoint_plane_needs_a_keypoint_encoder_and_no_depth_head_option():
+  assert render_config("kpnerf_robot", "tiny", field_keypoint_plane=True).field.keypoint_plane
+  with pytest.raises(KpnerfError, match="--keypoint-plane places a keypoint encoder's points"):
+    render_config("nerf", "tiny", field_keypoint_plane=True)
+  with pytest.raises(KpnerfError, match="no depth head for --depth-coords"):
+    render_config("kpnerf", "tiny", field_keypoint_plane=True, field_depth_coords=True)
+  with pytest.raises(KpnerfError, match="--keypoint-plane has no depth head"):
+    render_config("kpnerf", "tiny", field_keypoint_plane=True, keypoint_surface=1.0)
+  assert not config.shared_render_config(
+    "nerf", "tiny", {"field_keypoint_plane": True}
+  ).field.keypoint_plane

@@ -206,6 +206,20 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "keypoint models; not in the paper)",
   )
   p.add_argument(
+    "--keypoint-plane",
+    action="store_true",
+    default=None,
+    help=f"{prefix}no depth head: each keypoint lies where its pixel's ray meets a horizontal "
+    "plane at a learned height (objects that slide or turn on the table; keypoint models; not in "
+    "the paper)",
+  )
+  p.add_argument(
+    "--plane-height",
+    type=float,
+    help=f"{prefix}metres above the table of --keypoint-plane's planes before their learned "
+    "offsets (default 0)",
+  )
+  p.add_argument(
     "--mask-robot",
     action="store_true",
     default=None,
@@ -315,6 +329,8 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     field_locality_radius=args.locality_radius,
     field_mask_robot=args.mask_robot,
     field_depth_coords=args.depth_coords,
+    field_keypoint_plane=args.keypoint_plane,
+    field_plane_height=args.plane_height,
     field_mask_channel=args.mask_channel,
     temporal_separation=args.temporal_separation,
     temporal_sigma=args.temporal_sigma,

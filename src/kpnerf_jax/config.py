@@ -268,6 +268,14 @@ class FieldConfig:
   # of 32. Without them the head is translation-equivariant, so a block has one depth wherever it
   # stands on the table and the keypoints' motion along the view axis is lost.
   depth_coords: bool = False
+  # Planar keypoints (keypoint models; not in the paper): no depth head; each learned keypoint
+  # lies where its pixel's ray meets a horizontal plane, z = plane_height (world metres, the
+  # table's top at 0) plus a learned offset of its own, the same in every frame. A scene prior for
+  # objects that slide or turn on the table (pushed blocks, a door on a vertical hinge): a point
+  # of such an object keeps its height, so its image position alone gives its 3-D motion, and a
+  # heatmap's shift over a block's top and sides no longer becomes centimetres of depth.
+  keypoint_plane: bool = False
+  plane_height: float = 0.0
   # How the points along a ray are chosen (SAMPLERS). "hierarchical" (the paper's, NeRF's): the
   # field at n_samples stratified points (the coarse pass), then at those and n_fine more drawn
   # from the coarse weights (the fine pass; n_fine 0: the coarse pass alone). "proposal"
@@ -422,6 +430,8 @@ KEYPOINT_SETTINGS = KEYPOINT_LOSSES + (
   "field_locality_radius",
   "field_mask_robot",
   "field_mask_channel",
+  "field_keypoint_plane",
+  "field_plane_height",
   "window",
   "temporal_sigma",
   "foreground_threshold",
@@ -540,6 +550,15 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
     raise KpnerfError(
       "--mask-robot paints the robot from the fixed view's plate, which the moving camera's "
       "images of --multiview-consistency have none of"
+    )
+  if f.keypoint_plane and model not in KEYPOINT_MODELS:
+    raise KpnerfError(f"--keypoint-plane places a keypoint encoder's points; {model} has none")
+  if f.keypoint_plane and f.depth_coords:
+    raise KpnerfError("--keypoint-plane has no depth head for --depth-coords to feed; pass one")
+  if f.keypoint_plane and cfg.keypoint_surface:
+    raise KpnerfError(
+      "--keypoint-surface pulls the depth head onto the field's surface; --keypoint-plane has "
+      "no depth head (pass one of them)"
     )
   if f.mask_channel and not f.mask_robot:
     raise KpnerfError("--mask-channel shows the encoder the mask of --mask-robot; pass it too")

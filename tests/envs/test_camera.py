@@ -30,6 +30,48 @@ def test_project_unproject_are_inverses(xp):
   np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-6)
 
 
+@pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])
+def test_ray_plane_depth_puts_the_pixel_on_the_plane(xp):
+  """At `ray_plane_depth`, a pixel's point is on the plane z = height and on its pixel's ray (a
+  direct re-derivation: the camera centre plus t times the world ray, t solved for z in float64);
+  a ray that rises away from a plane below the camera, or one parallel to it, gets a finite,
+  clipped depth instead of a negative or infinite one."""
+  rng = np.random.default_rng(1)
+  pos = np.array([0.2, -0.6, 0.5])
+  cam = cam_lib.Camera(
+    pos=xp.asarray(pos),
+    xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray([0.0, 0.0, 0.05]), xp=xp),
+    fovy=xp.asarray(45.0),
+  )
+  K, c2w = camera_matrices(cam, 64, 48, xp=xp)
+  uv = rng.uniform(0, [64, 48], (50, 2))
+  height = rng.uniform(-0.02, 0.2, 50)
+  depth = cam_lib.ray_plane_depth(xp.asarray(uv), xp.asarray(height), K, c2w, xp=xp)
+  pts = np.asarray(cam_lib.unproject(xp.asarray(uv), depth, K, c2w, xp=xp))
+  Kn, c = np.asarray(K, np.float64), np.asarray(c2w, np.float64)
+  ray = (
+    np.stack(
+      [(uv[:, 0] - Kn[0, 2]) / Kn[0, 0], -(uv[:, 1] - Kn[1, 2]) / Kn[1, 1], -np.ones(50)], -1
+    )
+    @ c[:3, :3].T
+  )
+  t = (height - c[2, 3]) / ray[:, 2]
+  np.testing.assert_allclose(pts, c[:3, 3] + t[:, None] * ray, atol=1e-5)
+  np.testing.assert_allclose(pts[:, 2], height, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(depth), t, rtol=1e-5)
+  # a ray above the horizon (the top of a camera looking level) never meets the table
+  level = cam_lib.Camera(
+    pos=xp.asarray(pos),
+    xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray([0.2, 1.0, 0.5]), xp=xp),
+    fovy=xp.asarray(45.0),
+  )
+  K, c2w = camera_matrices(level, 64, 48, xp=xp)
+  far = np.asarray(
+    cam_lib.ray_plane_depth(xp.asarray([[32.0, 0.5], [32.0, 24.0]]), 0.0, K, c2w, xp=xp)
+  )
+  assert np.all(np.isfinite(far)) and np.all(far > 0) and np.all(far <= 1e3), far
+
+
 def test_pixel_rays_pass_through_pixel_centres():
   pos = jnp.array([0.0, -0.6, 0.5])
   cam = cam_lib.Camera(pos=pos, xmat=cam_lib.look_at(pos, jnp.zeros(3)), fovy=jnp.asarray(40.0))

@@ -113,3 +113,29 @@ def test_depth_coords_let_the_depth_map_depend_on_where_a_pixel_is():
       np.testing.assert_allclose(np.asarray(depth), np.asarray(out["depth"]), atol=1e-5)
     else:
       assert np.ptp(dmap[:, :, 0]) < 1e-6 and np.abs(dmap).max() > 1e-3
+
+
+def test_keypoint_plane_puts_each_keypoint_on_its_plane_through_its_pixel():
+  """With `keypoint_plane` the encoder has no depth head; keypoint i projects back onto its
+  pixel and lies at the height plane_height + depth_scale * plane_offset_i in every image; the
+  rendering's gradient reaches the offsets (finite, nonzero), so the heights are learned."""
+  K, c2w = _camera(32)
+  images = jax.random.uniform(jax.random.PRNGKey(2), (3, 32, 32, 3))
+  enc = KeypointEncoder(
+    num_keypoints=3, features=(8, 8), strides=(1, 2), keypoint_plane=True, plane_height=0.02
+  )
+  params = enc.init(jax.random.PRNGKey(1), images[0], K, c2w)
+  assert "depth" not in params["params"] and params["params"]["plane_offset"].shape == (3,)
+  params = {"params": {**params["params"], "plane_offset": jnp.array([0.0, 0.1, -0.05])}}
+  out = jax.vmap(lambda im: enc.apply(params, im, K, c2w))(images)
+  np.testing.assert_allclose(
+    np.asarray(out["keypoints"][..., 2]),
+    np.broadcast_to([0.02, 0.02 + 0.2 * 0.1, 0.02 - 0.2 * 0.05], (3, 3)),
+    atol=1e-5,
+  )
+  uv, depth = project(out["keypoints"], K, c2w)
+  np.testing.assert_allclose(np.asarray(uv), np.asarray(out["uv"]), atol=1e-3)
+  np.testing.assert_allclose(np.asarray(depth), np.asarray(out["depth"]), rtol=1e-5)
+  g = jax.grad(lambda p: jnp.sum(enc.apply(p, images[0], K, c2w)["keypoints"] ** 2))(params)
+  go = np.asarray(g["params"]["plane_offset"])
+  assert np.all(np.isfinite(go)) and np.all(np.abs(go) > 1e-6), go

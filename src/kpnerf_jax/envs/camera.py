@@ -131,6 +131,27 @@ def unproject(uv: Any, depth: Any, K: Any, c2w: Any, xp: Any = jnp) -> Any:
   return _matmul(local, c2w[:3, :3].T, xp) + c2w[:3, 3]
 
 
+def ray_plane_depth(uv: Any, height: Any, K: Any, c2w: Any, xp: Any = jnp) -> Any:
+  """The viewing-axis depth (...,) at which the ray through pixel uv (..., 2) meets the horizontal
+  plane z = height (world metres, broadcast against uv's batch): `unproject(uv, depth)` then lies
+  on that plane. Rays that never reach it (parallel to it, or the plane behind the camera) get
+  the depth of a ray 1e-3 below horizontal, clipped to [1e-3, 1e3]: finite, so gradients stay so.
+  """
+  local = xp.stack(
+    [
+      (uv[..., 0] - K[0, 2]) / K[0, 0],
+      -(uv[..., 1] - K[1, 2]) / K[1, 1],
+      -xp.ones_like(uv[..., 0]),
+    ],
+    axis=-1,
+  )  # the ray's direction at unit viewing-axis depth, camera frame
+  dz = _matmul(local, c2w[:3, :3].T, xp)[..., 2]  # its world z per unit depth
+  drop = height - c2w[2, 3]  # the plane's height below the camera, negative when below
+  # a ray that falls (dz < 0) meets a plane below the camera at drop / dz > 0
+  dz = xp.where(drop < 0, xp.minimum(dz, -1e-3), xp.maximum(dz, 1e-3))
+  return xp.clip(drop / dz, 1e-3, 1e3)
+
+
 def named_camera(mj_model: Any, mj_data: Any, name: str) -> Camera:
   """The camera `name` of a MuJoCo model, posed as in `mj_data` (after mj_forward)."""
   import mujoco

@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from kpnerf_jax.envs.camera import unproject
+from kpnerf_jax.envs.camera import ray_plane_depth, unproject
 
 
 def spatial_softmax(
@@ -84,6 +84,11 @@ class KeypointEncoder(nn.Module):
   depth_center: float = 0.7  # metres: the fixed camera's distance to the workspace centre
   depth_scale: float = 0.2  # metres per unit of the depth head (linear, unbounded)
   depth_coords: bool = False  # the depth head sees each map pixel's coordinates (FieldConfig)
+  # Planar keypoints (FieldConfig.keypoint_plane): no depth head; keypoint i lies where its
+  # pixel's ray meets the horizontal plane z = plane_height + depth_scale * a_i, a_i a learned
+  # scalar per keypoint (0 at init), the same in every frame.
+  keypoint_plane: bool = False
+  plane_height: float = 0.0
   dtype: Any = jnp.float32  # the backbone's convolutions; the heads and the softmax stay float32
 
   @nn.compact
@@ -93,21 +98,25 @@ class KeypointEncoder(nn.Module):
     feat = feat.astype(jnp.float32)
     logits = nn.Conv(self.num_keypoints, (1, 1), name="heat")(feat)
     h, w = logits.shape[-3], logits.shape[-2]
-    depth_in = feat
-    if self.depth_coords:  # CoordConv: (u, v) in [-1, 1] beside the features, one hidden layer
-      v, u = jnp.meshgrid(jnp.linspace(-1.0, 1.0, h), jnp.linspace(-1.0, 1.0, w), indexing="ij")
-      coords = jnp.broadcast_to(jnp.stack([u, v], axis=-1), feat.shape[:-1] + (2,))
-      depth_in = nn.relu(
-        nn.Conv(32, (1, 1), name="depth_hidden")(jnp.concatenate([feat, coords], -1))
-      )
-    depth_map = nn.Conv(
-      self.num_keypoints, (1, 1), name="depth", kernel_init=nn.initializers.zeros
-    )(depth_in)
     heat, uv_map = spatial_softmax(logits, self.temperature)
     uv = uv_map * jnp.array([W / w, H / h])  # map pixels -> image pixels
-    depth = self.depth_center + self.depth_scale * jnp.einsum(
-      "...hwk,...hwk->...k", heat, depth_map
-    )
+    if self.keypoint_plane:
+      offset = self.param("plane_offset", nn.initializers.zeros, (self.num_keypoints,))
+      depth = ray_plane_depth(uv, self.plane_height + self.depth_scale * offset, K, c2w)
+    else:
+      depth_in = feat
+      if self.depth_coords:  # CoordConv: (u, v) in [-1, 1] beside the features, one hidden layer
+        v, u = jnp.meshgrid(jnp.linspace(-1.0, 1.0, h), jnp.linspace(-1.0, 1.0, w), indexing="ij")
+        coords = jnp.broadcast_to(jnp.stack([u, v], axis=-1), feat.shape[:-1] + (2,))
+        depth_in = nn.relu(
+          nn.Conv(32, (1, 1), name="depth_hidden")(jnp.concatenate([feat, coords], -1))
+        )
+      depth_map = nn.Conv(
+        self.num_keypoints, (1, 1), name="depth", kernel_init=nn.initializers.zeros
+      )(depth_in)
+      depth = self.depth_center + self.depth_scale * jnp.einsum(
+        "...hwk,...hwk->...k", heat, depth_map
+      )
     keypoints = unproject(uv, depth, K, c2w)
     return {
       "keypoints": keypoints,

@@ -70,6 +70,8 @@ class SceneModel(nn.Module):
         depth_center=self.depth_center,
         depth_scale=c.depth_scale,
         depth_coords=c.depth_coords,
+        keypoint_plane=c.keypoint_plane,
+        plane_height=c.plane_height,
         dtype=jnp.bfloat16 if c.encoder_bf16 else jnp.float32,
       )
     else:
