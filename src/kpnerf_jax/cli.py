@@ -563,10 +563,16 @@ def cmd_encode(args) -> int:
   _dataset(args.data, "--data")
   _output_file(out, "--out")
   enc = encode_dataset(args.run, args.data, batch=args.batch, progress=not args.quiet)
+  if args.track:
+    from kpnerf_jax.eval.render_eval import track_encoding
+
+    enc = track_encoding(enc, args.data)
   save_encoding(out, enc)
   m = enc["meta"]
+  held = f", tracked ({m['tracked']['held']:.0%} of keypoint steps held)" if args.track else ""
   print(
-    f"wrote {out}: {len(enc['z'])} frames of {m['env']} as {m['model']} representations (dim {m['dim']})"
+    f"wrote {out}: {len(enc['z'])} frames of {m['env']} as {m['model']} representations "
+    f"(dim {m['dim']}){held}"
   )
   return 0
 
@@ -930,6 +936,13 @@ def build_parser() -> argparse.ArgumentParser:
   c.add_argument("--out", required=True, help="output .npz path")
   c.add_argument("--batch", type=int, default=256, help="frames per jitted call (default 256)")
   c.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+  c.add_argument(
+    "--track",
+    action="store_true",
+    help="keypoint models: each learned keypoint takes its frame's position only where the image "
+    "changed near it, off the robot's pixels, and keeps its last one elsewhere (the change-gated "
+    "tracker of eval-render's tracked_binding; not in the paper)",
+  )
   c.add_argument("--quiet", action="store_true", help="no progress bar")
   c.set_defaults(fn=cmd_encode)
 

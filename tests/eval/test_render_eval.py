@@ -81,3 +81,63 @@ def test_eval_render_bad_input(trained, tiny_dataset, tmp_path, capsys):
   )
   assert "is not a train-render run" in capsys.readouterr().err
   assert not (tmp_path / "e.json").exists()
+
+
+def test_encode_track_holds_each_keypoint_where_nothing_changed_near_it(
+  trained, vae_run, tiny_dataset, tmp_path, capsys
+):
+  """`kpnerf encode --track`: the tracked z is the plain encoding's where a keypoint took its
+  frame's position (and in each episode's first frame), and the frame before's elsewhere; which
+  steps take is `metrics.track_changed`'s on the keypoints' own pixels (projected back), the
+  robot's pixels from the segmentation. A model without keypoints gets a one-line error."""
+  from kpnerf_jax.data import store
+  from kpnerf_jax.envs.camera import project
+  from kpnerf_jax.eval import metrics
+  from kpnerf_jax.train.dynamics import load_encoding
+  from kpnerf_jax.train.render import robot_pixels
+
+  path, _ = tiny_dataset
+  plain, tracked = tmp_path / "plain.npz", tmp_path / "tracked.npz"
+  for out, extra in ((plain, []), (tracked, ["--track"])):
+    args = ["encode", "--run", str(trained), "--data", str(path), "--out", str(out), "--quiet"]
+    assert main(args + extra) == 0
+  assert "tracked (" in capsys.readouterr().out
+  a, b = load_encoding(plain), load_encoding(tracked)
+  za, zb, took, ep = a["z"], b["z"], b["took"], a["episode"]
+  n, k = took.shape
+  assert zb.shape == za.shape and k == za.shape[1] // 3 and "tracked" in b["meta"]
+  assert 0 < took.mean() < 1, took.mean()  # some keypoint steps held, some taken
+  kb = zb.reshape(n, k, 3)
+  first = np.r_[True, ep[1:] != ep[:-1]]
+  np.testing.assert_array_equal(kb[first], za.reshape(n, k, 3)[first])
+  for t in np.nonzero(~first)[0]:
+    np.testing.assert_array_equal(kb[t][took[t]], za.reshape(n, k, 3)[t][took[t]])
+    np.testing.assert_array_equal(kb[t][~took[t]], kb[t - 1][~took[t]])
+  ds = store.load(path)
+  K, c2w = ds.camera_matrices("fixed")
+  uv = np.asarray(project(za.reshape(n, k, 3), K, c2w, xp=np)[0])
+  ref, ref_took = metrics.track_changed(
+    za.reshape(n, k, 3), uv, ds["fixed_rgb"][:], robot_pixels(ds, np.arange(n)), ep
+  )
+  np.testing.assert_array_equal(took, ref_took)
+  np.testing.assert_allclose(kb, ref, atol=1e-6)
+  assert (
+    main(
+      [
+        "encode",
+        "--run",
+        str(vae_run),
+        "--data",
+        str(path),
+        "--out",
+        str(tmp_path / "v.npz"),
+        "--track",
+        "--quiet",
+      ]
+    )
+    == 2
+  )
+  err = capsys.readouterr().err
+  assert (
+    err.count("\n") == 1 and "--track holds a keypoint model's keypoints; vae has none" in err
+  ), err

@@ -110,6 +110,34 @@ def encode_dataset_frames(
   )
 
 
+def track_encoding(enc: dict[str, Any], data_dir: Any) -> dict[str, Any]:
+  """`kpnerf encode --track`: an encoding (`train.dynamics.encode_dataset`) of a keypoint model
+  with its learned keypoints passed through the change-gated tracker (`metrics.track_changed`,
+  not in the paper) over each episode's frames of `data_dir` (the encoded dataset), the robot's
+  known state at z's end left as it is; train-dyn then fits the keypoints a robot with memory of
+  the last frames would see. Adds `took` (N, k) (where a keypoint took its frame's position) and
+  meta["tracked"]."""
+  model = enc["meta"]["model"]
+  if model not in KEYPOINT_MODELS:
+    raise KpnerfError(f"--track holds a keypoint model's keypoints; {model} has none")
+  ds = store.load(data_dir)
+  episode, step = np.asarray(enc["episode"]), np.asarray(enc["step"])
+  same = episode[1:] == episode[:-1]
+  if np.any(same & (step[1:] != step[:-1] + 1)):
+    raise KpnerfError(f"{data_dir}: --track needs each episode's frames in step order")
+  z, r = np.asarray(enc["z"]), int(enc["meta"]["robot_dims"])
+  n = len(z)
+  learned = z[:, : z.shape[1] - r].reshape(n, -1, 3)
+  K, c2w = ds.camera_matrices("fixed")
+  uv = project(learned, np.asarray(K), np.asarray(c2w), xp=np)[0]
+  robot = robot_pixels(ds, np.arange(n))
+  tracked, took = metrics.track_changed(learned, uv, ds["fixed_rgb"][:], robot, episode)
+  z = z.copy()
+  z[:, : z.shape[1] - r] = tracked.reshape(n, -1)
+  meta = {**enc["meta"], "tracked": {"radius": 2, "threshold": 0.1, "held": float(1 - took.mean())}}
+  return {**enc, "z": z.astype(np.float32), "took": took, "meta": meta}
+
+
 def make_chunk_renderer(model: SceneModel):
   lo, hi = jnp.asarray(model.cfg.box_lo), jnp.asarray(model.cfg.box_hi)
 
