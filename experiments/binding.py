@@ -176,6 +176,26 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+chan+cover+rest@half+reach with planar keypoints: no depth head, each keypoint where "
     "its pixel's ray meets a horizontal plane at a learned height of its own",
   ),
+  "robot+chan+cover+rest@half+reach+plane+k10": (
+    "kpnerf_robot",
+    {**REACH, "field_keypoint_plane": True, "field_num_keypoints": 10},
+    "robot+chan+cover+rest@half+reach+plane with k = 10 learned keypoints (at k = 6 a keypoint "
+    "or two park off the table, where no block ever is)",
+  ),
+  "robot+chan+rest@half+plane": (
+    "kpnerf_robot",
+    {
+      "field_mask_robot": True,
+      "keypoint_concentration": 0.1,
+      "field_mask_channel": True,
+      **REST,
+      "rest_start": 0.5,
+      "rest_reach": 2,
+      "field_keypoint_plane": True,
+    },
+    "robot+chan+rest@half with planar keypoints and the rest reach of 2 px (no foreground "
+    "coverage: on the door the plate's foreground holds the table where the panel stands)",
+  ),
   "robot+plane": (
     "kpnerf_robot",
     {"field_keypoint_plane": True},

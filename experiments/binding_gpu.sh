@@ -24,6 +24,7 @@ TASKS=${TASKS:-"block door"}
 SEEDS=${SEEDS:-"0 1"}
 A=${A:-"robot+chan+cover+rest@half+reach"}
 B=${B:-"paper"}
+# A_block, B_door, ...: the variants of one task's half, where they differ from A and B
 PRECISION=${PRECISION:-1}  # 0: no precision bench
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site wheelhouse/*.whl || exit 3
 C=$PWD
@@ -40,6 +41,7 @@ flag=""; [ "$BF16" = 1 ] && flag="--bf16"
 for task in $TASKS; do for seed in $SEEDS; do for half in A B; do
   name=bind_${task}_s${seed}_${half}
   [ $half = A ] && vs=$A || vs=$B
+  own=${half}_${task}; vs=${!own-$vs}
   [ -n "$vs" ] || continue
   [ -f .gpu/prev/$name.json ] && cp .gpu/prev/$name.json $R/$name.json
   (timeout $LIMIT python3 $C/experiments/binding.py --data $task=data/bind_${task}64 \
