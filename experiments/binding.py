@@ -182,6 +182,26 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+chan+cover+rest@half+reach+plane with k = 10 learned keypoints (at k = 6 a keypoint "
     "or two park off the table, where no block ever is)",
   ),
+  "robot+chan+cover+rest@half+reach+plane+k8": (
+    "kpnerf_robot",
+    {**REACH, "field_keypoint_plane": True, "field_num_keypoints": 8},
+    "robot+chan+cover+rest@half+reach+plane with k = 8 learned keypoints",
+  ),
+  "robot+chan+cover+rest@half+reach+plane+k12": (
+    "kpnerf_robot",
+    {**REACH, "field_keypoint_plane": True, "field_num_keypoints": 12},
+    "robot+chan+cover+rest@half+reach+plane with k = 12 learned keypoints",
+  ),
+  "robot+plane+k10": (
+    "kpnerf_robot",
+    {"field_keypoint_plane": True, "field_num_keypoints": 10},
+    "robot+plane with k = 10 learned keypoints",
+  ),
+  "robot+plane+conc": (
+    "kpnerf_robot",
+    {"field_keypoint_plane": True, "keypoint_concentration": 0.1},
+    "robot+plane with heatmap concentration 0.1 (each keypoint's mass pulled to one place)",
+  ),
   "robot+chan+rest@half+plane": (
     "kpnerf_robot",
     {
