@@ -4,7 +4,9 @@ For every frame of a dataset: the run's learned keypoints (their pixels from its
 lifted to 3-D by the simulator's depth image, as an RGB-D camera would give it (the depth under
 each heatmap, its expectation at the map's resolution; robot pixels take the robot-free median
 depth, as the mask_robot encoder sees the robot-free plate there; and the same over the heatmap's
-mass on object pixels only, those nearer than the empty scene), and scored beside the run's
+mass on object pixels only, those nearer than the empty scene; and, with no depth at all, each
+keypoint where its pixel's ray meets the horizontal plane at its own median height, as
+`--keypoint-plane` places them), and scored beside the run's
 own keypoints by the binding measure: the best displacement correlation per object over all
 steps and while it moves, with the occlusion hold (`metrics.hold_covered`) and the change-gated
 tracker (`metrics.track_changed`). Beside them, the moving steps' correlation in the image plane
@@ -41,7 +43,7 @@ def lift(run: str, train_data: str, data: str) -> dict:
   from kpnerf_jax.data import store
   from kpnerf_jax.data.rollout import fixed_camera
   from kpnerf_jax.envs.base import make_env
-  from kpnerf_jax.envs.camera import project, unproject
+  from kpnerf_jax.envs.camera import project, ray_plane_depth, unproject
   from kpnerf_jax.envs.raycast import GeomPoses, raycaster
   from kpnerf_jax.eval import metrics
   from kpnerf_jax.eval.render_eval import encode_dataset_frames, geom_poses_from_qpos
@@ -107,10 +109,15 @@ def lift(run: str, train_data: str, data: str) -> dict:
       "body_depth": float(metrics._corr(diff(oracle)[mov], diff(bodies)[mov, b]).max()),
     }
   out = {"moving_steps": moving_steps}
+  # planar keypoints without retraining: each keypoint where its pixel's ray meets the horizontal
+  # plane at its own median height over the frames (what --keypoint-plane trains with)
+  height = np.median(np.asarray(enc["keypoints"])[..., 2], axis=0)
+  planar = up(np.asarray(ray_plane_depth(jnp.asarray(uv), jnp.asarray(height), K, c2w)))
   for label, kp in (
     ("own", enc["keypoints"]),
     ("depth_camera", up(z)),
     ("depth_camera_objects", up(z_obj)),
+    ("plane", planar),
   ):
     held = metrics.hold_covered(kp, enc["uv"], robot, episode)[0]
     tracked = metrics.track_changed(kp, enc["uv"], images, robot, episode)[0]
@@ -138,7 +145,7 @@ def _main(argv=None) -> None:
   res["provenance"] = provenance()
   write_json(pathlib.Path(args.out), res)
   print("moving steps:", res["moving_steps"])
-  for label in ("own", "depth_camera", "depth_camera_objects"):
+  for label in ("own", "depth_camera", "depth_camera_objects", "plane"):
     print(
       label,
       "; ".join(
