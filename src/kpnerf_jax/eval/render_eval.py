@@ -35,6 +35,11 @@ from kpnerf_jax.errors import KpnerfError
 from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
 
 
+# The change-gated tracker's (metrics.track_changed) reach in pixels and change threshold, as
+# eval-render scores it (tracked_binding) and `kpnerf encode --track` applies it.
+TRACK = (2, 0.1)
+
+
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """World geom positions (N, G, 3) and rotations (N, G, 3, 3) by MuJoCo C kinematics."""
   m = env.mj_model
@@ -131,10 +136,14 @@ def track_encoding(enc: dict[str, Any], data_dir: Any) -> dict[str, Any]:
   K, c2w = ds.camera_matrices("fixed")
   uv = project(learned, np.asarray(K), np.asarray(c2w), xp=np)[0]
   robot = robot_pixels(ds, np.arange(n))
-  tracked, took = metrics.track_changed(learned, uv, ds["fixed_rgb"][:], robot, episode)
+  radius, threshold = TRACK
+  tracked, took = metrics.track_changed(
+    learned, uv, ds["fixed_rgb"][:], robot, episode, radius, threshold
+  )
   z = z.copy()
   z[:, : z.shape[1] - r] = tracked.reshape(n, -1)
-  meta = {**enc["meta"], "tracked": {"radius": 2, "threshold": 0.1, "held": float(1 - took.mean())}}
+  held = float(1 - took.mean())
+  meta = {**enc["meta"], "tracked": {"radius": radius, "threshold": threshold, "held": held}}
   return {**enc, "z": z.astype(np.float32), "took": took, "meta": meta}
 
 
@@ -280,7 +289,7 @@ def binding_scores(
   runs = np.cumsum(np.r_[True, (np.diff(idx) != 1) | (np.diff(ds["episode"][idx]) != 0)])
   held, covered = metrics.hold_covered(enc["keypoints"], enc["uv"], robot, runs)
   images = np.asarray(ds["fixed_rgb"][idx])
-  tracked, took = metrics.track_changed(enc["keypoints"], enc["uv"], images, robot, runs)
+  tracked, took = metrics.track_changed(enc["keypoints"], enc["uv"], images, robot, runs, *TRACK)
 
   def probe(kp):  # R^2 per body of the probe fitted on the train frames' keypoints, on kp
     return {
