@@ -10,16 +10,20 @@ from kpnerf_jax.config import CameraConfig
 from kpnerf_jax.envs import camera as cam_lib
 
 
+def _matrices(xp, pos, target=(0.0, 0.0, 0.05)):
+  """K and c2w of a 45-degree camera at `pos` looking at `target`, 64 x 48 pixels."""
+  cam = cam_lib.Camera(
+    pos=xp.asarray(pos),
+    xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray(target), xp=xp),
+    fovy=xp.asarray(45.0),
+  )
+  return camera_matrices(cam, 64, 48, xp=xp)
+
+
 @pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])
 def test_project_unproject_are_inverses(xp):
   rng = np.random.default_rng(0)
-  pos = np.array([0.3, -0.5, 0.4])
-  cam = cam_lib.Camera(
-    pos=xp.asarray(pos),
-    xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray([0.0, 0.0, 0.05]), xp=xp),
-    fovy=xp.asarray(45.0),
-  )
-  K, c2w = camera_matrices(cam, 64, 48, xp=xp)
+  K, c2w = _matrices(xp, [0.3, -0.5, 0.4])
   uv = xp.asarray(rng.uniform(0, 64, (100, 2)))
   depth = xp.asarray(rng.uniform(0.2, 2.0, 100))
   pts = cam_lib.unproject(uv, depth, K, c2w, xp=xp)
@@ -37,13 +41,8 @@ def test_ray_plane_depth_puts_the_pixel_on_the_plane(xp):
   a ray that rises away from a plane below the camera, or one parallel to it, gets a finite,
   clipped depth instead of a negative or infinite one."""
   rng = np.random.default_rng(1)
-  pos = np.array([0.2, -0.6, 0.5])
-  cam = cam_lib.Camera(
-    pos=xp.asarray(pos),
-    xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray([0.0, 0.0, 0.05]), xp=xp),
-    fovy=xp.asarray(45.0),
-  )
-  K, c2w = camera_matrices(cam, 64, 48, xp=xp)
+  pos = [0.2, -0.6, 0.5]
+  K, c2w = _matrices(xp, pos)
   uv = rng.uniform(0, [64, 48], (50, 2))
   height = rng.uniform(-0.02, 0.2, 50)
   depth = cam_lib.ray_plane_depth(xp.asarray(uv), xp.asarray(height), K, c2w, xp=xp)
@@ -60,12 +59,7 @@ def test_ray_plane_depth_puts_the_pixel_on_the_plane(xp):
   np.testing.assert_allclose(pts[:, 2], height, atol=1e-5)
   np.testing.assert_allclose(np.asarray(depth), t, rtol=1e-5)
   # a ray above the horizon (the top of a camera looking level) never meets the table
-  level = cam_lib.Camera(
-    pos=xp.asarray(pos),
-    xmat=cam_lib.look_at(xp.asarray(pos), xp.asarray([0.2, 1.0, 0.5]), xp=xp),
-    fovy=xp.asarray(45.0),
-  )
-  K, c2w = camera_matrices(level, 64, 48, xp=xp)
+  K, c2w = _matrices(xp, pos, target=(0.2, 1.0, 0.5))
   far = np.asarray(
     cam_lib.ray_plane_depth(xp.asarray([[32.0, 0.5], [32.0, 24.0]]), 0.0, K, c2w, xp=xp)
   )
