@@ -123,11 +123,16 @@ def project(points: Any, K: Any, c2w: Any, xp: Any = jnp) -> tuple[Any, Any]:
   return uv, depth
 
 
+def _pixel_ray(uv: Any, K: Any, xp: Any) -> Any:
+  """The camera-frame ray (..., 3) through pixels uv (..., 2), at unit viewing-axis depth."""
+  x = (uv[..., 0] - K[0, 2]) / K[0, 0]
+  y = -(uv[..., 1] - K[1, 2]) / K[1, 1]
+  return xp.stack([x, y, -xp.ones_like(x)], axis=-1)
+
+
 def unproject(uv: Any, depth: Any, K: Any, c2w: Any, xp: Any = jnp) -> Any:
   """Pixel coordinates (..., 2) at viewing-axis depth (...,) -> world points (..., 3)."""
-  x = (uv[..., 0] - K[0, 2]) / K[0, 0] * depth
-  y = -(uv[..., 1] - K[1, 2]) / K[1, 1] * depth
-  local = xp.stack([x, y, -depth], axis=-1)
+  local = _pixel_ray(uv, K, xp) * depth[..., None]
   return _matmul(local, c2w[:3, :3].T, xp) + c2w[:3, 3]
 
 
@@ -137,15 +142,7 @@ def ray_plane_depth(uv: Any, height: Any, K: Any, c2w: Any, xp: Any = jnp) -> An
   on that plane. Rays that never reach it (parallel to it, or the plane behind the camera) get
   the depth of a ray 1e-3 below horizontal, clipped to [1e-3, 1e3]: finite, so gradients stay so.
   """
-  local = xp.stack(
-    [
-      (uv[..., 0] - K[0, 2]) / K[0, 0],
-      -(uv[..., 1] - K[1, 2]) / K[1, 1],
-      -xp.ones_like(uv[..., 0]),
-    ],
-    axis=-1,
-  )  # the ray's direction at unit viewing-axis depth, camera frame
-  dz = _matmul(local, c2w[:3, :3].T, xp)[..., 2]  # its world z per unit depth
+  dz = _matmul(_pixel_ray(uv, K, xp), c2w[:3, :3].T, xp)[..., 2]  # world z per unit depth
   drop = height - c2w[2, 3]  # the plane's height below the camera, negative when below
   # a ray that falls (dz < 0) meets a plane below the camera at drop / dz > 0
   dz = xp.where(drop < 0, xp.minimum(dz, -1e-3), xp.maximum(dz, 1e-3))
