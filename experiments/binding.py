@@ -378,6 +378,28 @@ def same_config(saved: dict | None, cfg) -> bool:
   return saved == json.loads(json.dumps(config.to_dict(cfg)))
 
 
+def with_binding(images: dict, b: dict) -> dict:
+  """An evaluation's image figures with `binding_on`'s binding (BINDING_KEYS) and frame count."""
+  return {**images, **{k: b[k] for k in BINDING_KEYS}, "binding_frames": b["frames"]}
+
+
+def row(task, name, seed, run, cfg, variants, res, binding_data, **extra) -> dict[str, Any]:
+  """One results row: what ran (`extra` after the run folder: train_s, or --binding-only's
+  run_step, flag and last training PSNR), its config, and `score` of its evaluation `res`."""
+  return {
+    "task": task,
+    "binding_data": binding_data,
+    "binding_frames": res.get("binding_frames", res.get("frames")),
+    "variant": name,
+    "seed": seed,
+    "run": str(run),
+    **extra,
+    "config": config.to_dict(cfg),
+    "describe": variants[name][2],
+    **score(res, task),
+  }
+
+
 def _db(x: float | None) -> str:
   return "-" if x is None else f"{x:.2f}"  # None: a --binding-only row, no images evaluated
 
@@ -529,21 +551,20 @@ def _main(argv=None) -> None:
       if not same_config(json.loads((run / "config.json").read_text())["config"], cfg):
         raise KpnerfError(f"--binding-only: {run} was trained with another configuration")
       b = binding_on(run, data[task], binding_data[task])
-      images = dict.fromkeys(IMAGE_KEYS)
-      results[key] = {
-        "task": task,
-        "binding_data": binding_data[task],
-        "binding_frames": b["frames"],
-        "variant": name,
-        "seed": seed,
-        "run": str(run),
-        "run_step": b["run_step"],
-        "binding_only": True,
-        "train_psnr": last_train_psnr(run),
-        "config": config.to_dict(cfg),
-        "describe": variants[name][2],
-        **score({**images, **{k: b[k] for k in BINDING_KEYS}}, task),
-      }
+      res = with_binding(dict.fromkeys(IMAGE_KEYS), b)
+      results[key] = row(
+        task,
+        name,
+        seed,
+        run,
+        cfg,
+        variants,
+        res,
+        binding_data[task],
+        run_step=b["run_step"],
+        binding_only=True,
+        train_psnr=last_train_psnr(run),
+      )
       print(f"{key}: binding of step {b['run_step']} scored", flush=True)
       head = header(args, data, variants)
       head["variants"] = {**doc.get("variants", {}), **head["variants"]}
@@ -558,7 +579,7 @@ def _main(argv=None) -> None:
       if task in binding_data:  # scored before the tracker existed: its binding scored again
         b = binding_on(folder, data[task], binding_data[task])
         images = {k: done[k] for k in IMAGE_KEYS}
-        results[key] = {**done, **score({**images, **{k: b[k] for k in BINDING_KEYS}}, task)}
+        results[key] = {**done, **score(with_binding(images, b), task)}
         print(f"{key}: scored again with the tracker", flush=True)
         doc["results"] = results
         write_json(out, doc)
@@ -580,24 +601,10 @@ def _main(argv=None) -> None:
       grid=run / "eval_test.png",
     )
     if task in binding_data:  # the binding on the other dataset's frames, the images as before
-      b = binding_on(run, data[task], binding_data[task])
-      res = {
-        **res,
-        **{k: b[k] for k in BINDING_KEYS},
-      }
-      res["binding_frames"] = b["frames"]
-    results[key] = {
-      "task": task,
-      "binding_data": binding_data.get(task),
-      "binding_frames": res.get("binding_frames", res.get("frames")),
-      "variant": name,
-      "seed": seed,
-      "run": str(run),
-      "train_s": round(train_s, 1),
-      "config": config.to_dict(cfg),
-      "describe": variants[name][2],
-      **score(res, task),
-    }
+      res = with_binding(res, binding_on(run, data[task], binding_data[task]))
+    results[key] = row(
+      task, name, seed, run, cfg, variants, res, binding_data.get(task), train_s=round(train_s, 1)
+    )
     r = results[key]
     print(
       f"{key}: PSNR {r['psnr']:.2f} object {r['object_psnr']:.2f}; "
