@@ -182,6 +182,17 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+chan+cover+rest@half+reach+plane with k = 10 learned keypoints (at k = 6 a keypoint "
     "or two park off the table, where no block ever is)",
   ),
+  "robot+chan+cover+rest@half+reach+plane+k10+presence": (
+    "kpnerf_robot",
+    {
+      **REACH,
+      "field_keypoint_plane": True,
+      "field_num_keypoints": 10,
+      "foreground_presence": 1.0,
+    },
+    "robot+chan+cover+rest@half+reach+plane+k10 with foreground presence 1 (each keypoint pulled "
+    "onto its nearest foreground pixel: none parks off the table)",
+  ),
   "robot+chan+cover+rest@half+reach+plane+k8": (
     "kpnerf_robot",
     {**REACH, "field_keypoint_plane": True, "field_num_keypoints": 8},

@@ -265,6 +265,12 @@ def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool 
     "the robot-free plate), needs --mask-robot (default 0: off)",
   )
   p.add_argument(
+    "--foreground-presence",
+    type=float,
+    help=f"{prefix}weight of the loss pulling each keypoint onto its nearest foreground pixel, "
+    "needs --mask-robot (default 0: off)",
+  )
+  p.add_argument(
     "--foreground-threshold",
     type=float,
     help=f"{prefix}a pixel is foreground where a channel is off the plate by more than this "
@@ -338,6 +344,7 @@ def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
     window=args.window,
     multiview_consistency=args.multiview_consistency,
     foreground_coverage=args.foreground_coverage,
+    foreground_presence=args.foreground_presence,
     foreground_threshold=args.foreground_threshold,
     rest_slowness=args.rest_slowness,
     rest_radius=args.rest_radius,

@@ -364,6 +364,12 @@ class RenderTrainConfig:
   # distance (in image widths) from the pixel to the nearest learned keypoint: whatever the robot
   # moved carries a keypoint in every frame, so the keypoint moves with it.
   foreground_coverage: float = 0.0
+  # Foreground presence (not in the paper; needs field.mask_robot): weight of the mean, over the
+  # learned keypoints of the frames with foreground, of the squared image distance (in image
+  # widths) from the keypoint to the nearest foreground pixel: coverage's other direction. It
+  # pulls every keypoint onto what moved, so none parks off the table where nothing ever moves
+  # (coverage alone moves only the keypoint nearest each pixel).
+  foreground_presence: float = 0.0
   foreground_threshold: float = 0.15
   # Rest slowness (not in the paper; needs field.mask_robot and window >= 2): weight of the mean
   # squared step (metres^2) of the learned keypoints between consecutive frames of a window, over
@@ -421,6 +427,7 @@ KEYPOINT_LOSSES = (
   "temporal_slowness",
   "multiview_consistency",
   "foreground_coverage",
+  "foreground_presence",
   "rest_slowness",
   "keypoint_surface",
 )
@@ -562,11 +569,13 @@ def render_config(model: str, preset: str = "tiny", **overrides: Any) -> RenderT
     )
   if f.mask_channel and not f.mask_robot:
     raise KpnerfError("--mask-channel shows the encoder the mask of --mask-robot; pass it too")
-  if cfg.foreground_coverage and not f.mask_robot:
-    raise KpnerfError(
-      "--foreground-coverage finds the foreground against the robot-free plate of --mask-robot; "
-      "pass --mask-robot too"
-    )
+  for name in ("foreground_coverage", "foreground_presence"):
+    if getattr(cfg, name) and not f.mask_robot:
+      flag = "--" + name.replace("_", "-")
+      raise KpnerfError(
+        f"{flag} finds the foreground against the robot-free plate of --mask-robot; pass "
+        "--mask-robot too"
+      )
   if not 0 < cfg.foreground_threshold < 1:
     raise KpnerfError(f"--foreground-threshold must be in (0, 1), got {cfg.foreground_threshold}")
   if model in ROBOT_MODELS and not f.robot_offsets:

@@ -522,6 +522,53 @@ def test_foreground_coverage_matches_numpy_and_is_zero_on_covered_blobs():
   assert float(cover) == 0.0
 
 
+def _foreground_presence_numpy(uv, images, robot, plate, threshold):
+  """The foreground presence loss keypoint by keypoint (train.render.foreground_presence)."""
+  F, H, W = images.shape[:3]
+  total, count = 0.0, 0
+  for f in range(F):
+    fg = [
+      (x + 0.5, y + 0.5)
+      for y in range(H)
+      for x in range(W)
+      if not robot[f, y, x] and (np.abs(images[f, y, x] - plate[y, x]) > threshold).any()
+    ]
+    if not fg:
+      continue
+    for j in range(uv.shape[1]):
+      total += min(((uv[f, j] - np.array(c)) ** 2).sum() for c in fg) / W**2
+      count += 1
+  return total / max(count, 1)
+
+
+def test_foreground_presence_matches_numpy_and_is_zero_with_every_keypoint_on_foreground():
+  rng = np.random.default_rng(4)
+  F, H, W, k = 3, 12, 16, 4
+  plate = rng.uniform(0.3, 0.6, size=(H, W, 3))
+  images = np.repeat(plate[None], F, axis=0) + rng.uniform(-0.1, 0.1, size=(F, H, W, 3))
+  images[:2, 2:5, 3:7] += 0.3  # a block in frames 0 and 1, a second one in frame 1
+  images[1, 8:10, 10:13, 0] -= 0.25
+  robot = np.zeros((F, H, W), bool)
+  robot[:, 2:4, 3:5] = True  # part of the block hidden by the robot
+  uv = rng.uniform(0, 12, size=(F, k, 2))  # frame 2 holds no foreground: left out
+  plate_j = jnp.asarray(plate, jnp.float32)
+  args = [jnp.asarray(a, jnp.float32) for a in (uv, images)] + [jnp.asarray(robot), plate_j]
+  got = float(train_lib.foreground_presence(*args, 0.15))
+  want = _foreground_presence_numpy(uv, images, robot, plate, 0.15)
+  assert want > 0
+  np.testing.assert_allclose(got, want, rtol=1e-5)
+  grad = jax.grad(lambda u: train_lib.foreground_presence(u, *args[1:], 0.15))(args[0])
+  assert np.isfinite(np.asarray(grad)).all() and np.abs(np.asarray(grad[:2])).sum() > 0
+  assert float(np.abs(np.asarray(grad[2])).sum()) == 0.0  # no foreground, no pull
+  # Without foreground in any frame the loss is 0; every keypoint on a foreground pixel: 0.
+  allrobot = jnp.ones((F, H, W), bool)
+  assert float(train_lib.foreground_presence(*args[:2], allrobot, plate_j, 0.15)) == 0.0
+  on = np.repeat(np.array([[[5.5, 3.5], [6.5, 4.5], [4.5, 4.5], [3.5, 4.5]]]), F, axis=0)
+  on[1, 3] = [11.5, 8.5]  # on the second block
+  present = train_lib.foreground_presence(jnp.asarray(on, jnp.float32), *args[1:], 0.15)
+  assert float(present) == 0.0
+
+
 def _mask_robot_losses(path):
   """(model, loss arguments, base loss): one batch of a --mask-robot kpnerf_robot model and its
   loss with no extra term, for the tests that a term adds its weight times its value."""
@@ -534,17 +581,19 @@ def _mask_robot_losses(path):
   return model, args, train_lib.make_loss(model, base_cfg)(*args)[0]
 
 
-def test_foreground_coverage_adds_its_weight_times_its_value(tiny_dataset):
+@pytest.mark.parametrize("term", ["foreground_coverage", "foreground_presence"])
+def test_foreground_term_adds_its_weight_times_its_value(tiny_dataset, term):
   """loss(w) = loss(0) + w * term on one batch of a --mask-robot model; refused without it."""
   model, args, base = _mask_robot_losses(tiny_dataset[0])
-  cfg = small("kpnerf_robot", field_mask_robot=True, foreground_coverage=0.5)
+  cfg = small("kpnerf_robot", field_mask_robot=True, **{term: 0.5})
   loss, stats = train_lib.make_loss(model, cfg)(*args)
-  assert float(stats["train/foreground_coverage"]) > 0
+  assert float(stats[f"train/{term}"]) > 0
   np.testing.assert_allclose(
-    float(loss - base), 0.5 * float(stats["train/foreground_coverage"]), rtol=1e-4, atol=1e-7
+    float(loss - base), 0.5 * float(stats[f"train/{term}"]), rtol=1e-4, atol=1e-7
   )
-  with pytest.raises(KpnerfError, match="pass --mask-robot too"):
-    small("kpnerf_robot", foreground_coverage=0.5)
+  flag = "--" + term.replace("_", "-")
+  with pytest.raises(KpnerfError, match=f"{flag} finds the foreground .* pass --mask-robot too"):
+    small("kpnerf_robot", **{term: 0.5})
   with pytest.raises(KpnerfError, match="--foreground-threshold must be in"):
     small("kpnerf_robot", field_mask_robot=True, foreground_threshold=1.5)
 

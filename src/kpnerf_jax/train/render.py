@@ -385,6 +385,19 @@ def temporal_slowness(kp: jax.Array, window: int) -> jax.Array:
   return jnp.mean(jnp.sum((traj[:, 1:] - traj[:, :-1]) ** 2, axis=-1))
 
 
+def _foreground_distances(
+  uv: jax.Array, images: jax.Array, robot_mask: jax.Array, plate: jax.Array, threshold: float
+) -> tuple[jax.Array, jax.Array]:
+  """Foreground pixels (F, H*W) float (some channel off the plate by more than `threshold`, not
+  the robot's) and the squared distances (F, H*W, k), in image widths, from each pixel's centre to
+  each keypoint's image position uv (F, k, 2)."""
+  F, H, W = images.shape[:3]
+  fg = jnp.any(jnp.abs(images - plate) > threshold, axis=-1) & ~robot_mask
+  pix = pixel_centres(H, W)
+  d2 = jnp.sum((pix[None, :, None, :] - uv[:, None, :, :]) ** 2, axis=-1) / W**2  # (F, HW, k)
+  return fg.reshape(F, H * W).astype(jnp.float32), d2
+
+
 def foreground_coverage(
   uv: jax.Array, images: jax.Array, robot_mask: jax.Array, plate: jax.Array, threshold: float
 ) -> jax.Array:
@@ -394,12 +407,20 @@ def foreground_coverage(
   some channel differs from the plate's by more than `threshold` and it is not the robot's; the
   loss is the mean over foreground pixels of the squared distance, in image widths, to the
   nearest keypoint (0 for a frame without foreground)."""
-  F, H, W = images.shape[:3]
-  fg = jnp.any(jnp.abs(images - plate) > threshold, axis=-1) & ~robot_mask
-  pix = pixel_centres(H, W)
-  d2 = jnp.sum((pix[None, :, None, :] - uv[:, None, :, :]) ** 2, axis=-1) / W**2  # (F, HW, k)
-  weight = fg.reshape(F, H * W).astype(jnp.float32)
+  weight, d2 = _foreground_distances(uv, images, robot_mask, plate, threshold)
   return jnp.sum(weight * jnp.min(d2, axis=-1)) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def foreground_presence(
+  uv: jax.Array, images: jax.Array, robot_mask: jax.Array, plate: jax.Array, threshold: float
+) -> jax.Array:
+  """Coverage's other direction (arguments as `foreground_coverage`'s): the mean, over the
+  keypoints of the frames that hold foreground, of the squared distance in image widths from the
+  keypoint to its nearest foreground pixel (0 where no frame holds any)."""
+  weight, d2 = _foreground_distances(uv, images, robot_mask, plate, threshold)
+  far = jnp.min(jnp.where(weight[..., None] > 0, d2, 2.0), axis=1)  # (F, k); 2: the diagonal's
+  has = (jnp.sum(weight, axis=1) > 0).astype(jnp.float32)  # (F,)
+  return jnp.sum(has[:, None] * far) / jnp.maximum(jnp.sum(has) * uv.shape[1], 1.0)
 
 
 def rest_slowness(
@@ -528,6 +549,12 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
         )
         loss = loss + cfg.foreground_coverage * cover
         stats["train/foreground_coverage"] = cover
+      if cfg.foreground_presence > 0:
+        present = foreground_presence(
+          enc["uv"], batch.images, batch.robot_mask, data.plate, cfg.foreground_threshold
+        )
+        loss = loss + cfg.foreground_presence * present
+        stats["train/foreground_presence"] = present
       if cfg.rest_slowness > 0:
         rest, share = rest_slowness(
           enc["uv"],
