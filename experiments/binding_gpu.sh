@@ -10,6 +10,8 @@
 #     --out data/bind_${t}64; kpnerf data --env $t --preset tiny --episodes 24 --steps 20 \
 #     --size 64 --seed 1 --out data/bind_${t}64_s1; done
 #   mkdir -p .gpu && tar czf .gpu/bind_data.tgz data/bind_*64 data/bind_*64_s1
+# (more training data: `--episodes 48 --out data/bind_${t}64_e48`, tar czf .gpu/bind_e48.tgz
+# data/bind_*64_e48, and SUFFIX=_e48 trains on it; the binding is still scored on data/bind_*64_s1)
 #   git rev-parse HEAD > .gpu/COMMIT; git archive -o .gpu/code.tgz HEAD src experiments
 # (the code that runs is .gpu/code.tgz's, so edits made here while a call starts do not travel).
 # Run there: TASKS=block LIMIT=480 bash experiments/binding_gpu.sh (timeout_s 600). At most 8
@@ -26,11 +28,12 @@ A=${A:-"robot+chan+cover+rest@half+reach"}
 B=${B:-"paper"}
 # A_block, B_door, ...: the variants of one task's half, where they differ from A and B
 PRECISION=${PRECISION:-1}  # 0: no precision bench
+SUFFIX=${SUFFIX:-}  # the training data: data/bind_${task}64${SUFFIX}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site wheelhouse/*.whl || exit 3
 C=$PWD
 [ -f .gpu/code.tgz ] && C=/tmp/code && mkdir -p $C && tar xzf .gpu/code.tgz -C $C
 export PYTHONPATH=/tmp/site:$C/src MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
-tar xzf .gpu/bind_data.tgz
+for f in .gpu/bind_*.tgz; do tar xzf $f; done
 R=runs/gpu_res && mkdir -p $R && RA=$PWD/$R  # relative: the JSONs record no absolute path
 nvidia-smi -L > $R/gpu.txt; cat .gpu/COMMIT >> $R/gpu.txt 2>/dev/null
 python3 -c "import jax; print(jax.__version__, jax.devices())" >> $R/gpu.txt 2>&1
@@ -39,12 +42,12 @@ python3 -c "import jax; print(jax.__version__, jax.devices())" >> $R/gpu.txt 2>&
    > $R/log_precision.txt 2>&1; echo "rc $?" >> $R/log_precision.txt) &
 flag=""; [ "$BF16" = 1 ] && flag="--bf16"
 for task in $TASKS; do for seed in $SEEDS; do for half in A B; do
-  name=bind_${task}_s${seed}_${half}
+  name=bind_${task}${SUFFIX}_s${seed}_${half}
   [ $half = A ] && vs=$A || vs=$B
   own=${half}_${task}; vs=${!own-$vs}
   [ -n "$vs" ] || continue
   [ -f .gpu/prev/$name.json ] && cp .gpu/prev/$name.json $R/$name.json
-  (timeout $LIMIT python3 $C/experiments/binding.py --data $task=data/bind_${task}64 \
+  (timeout $LIMIT python3 $C/experiments/binding.py --data $task=data/bind_${task}64${SUFFIX} \
      --binding-data $task=data/bind_${task}64_s1 --seeds $seed --steps $STEPS --variants $vs \
      --preset $PRESET $flag --runs runs/gpu_runs --out $R/$name.json > $R/log_$name.txt 2>&1
    echo "rc $?" >> $R/log_$name.txt) &
