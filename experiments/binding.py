@@ -193,6 +193,17 @@ VARIANTS: dict[str, tuple[str, dict[str, Any], str]] = {
     "robot+chan+cover+rest@half+reach+plane+k10 with foreground presence 1 (each keypoint pulled "
     "onto its nearest foreground pixel: none parks off the table)",
   ),
+  "robot+chan+cover+rest@half+reach+plane+k10+conc1": (
+    "kpnerf_robot",
+    {
+      **REACH,
+      "field_keypoint_plane": True,
+      "field_num_keypoints": 10,
+      "keypoint_concentration": 1.0,
+    },
+    "robot+chan+cover+rest@half+reach+plane+k10 with heatmap concentration 1 (not 0.1): the "
+    "heatmaps that spread where the hand covers a block made the jumps",
+  ),
   "robot+chan+cover+rest@half+reach+plane+k8": (
     "kpnerf_robot",
     {**REACH, "field_keypoint_plane": True, "field_num_keypoints": 8},

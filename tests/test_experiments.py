@@ -304,6 +304,37 @@ def test_depth_lift_of_a_missing_run_is_one_line_and_writes_nothing(tmp_path, ca
   assert not out.exists()
 
 
+def test_jumps_of_a_missing_run_is_one_line_and_writes_nothing(tmp_path, capsys):
+  import jumps
+
+  out = tmp_path / "jumps.json"
+  code = jumps.main(
+    ["--run", str(tmp_path / "none"), "--train-data", str(tmp_path), "--data", str(tmp_path)]
+    + ["--out", str(out)]
+  )
+  err = capsys.readouterr().err.strip()
+  assert code != 0 and len(err.splitlines()) == 1 and err.startswith("jumps")
+  assert not out.exists()
+
+
+def test_jumps_hold_unsure_keeps_the_last_sure_position_within_an_episode():
+  import jumps
+
+  rng = np.random.default_rng(0)
+  N, k = 6, 2
+  kp, uv = rng.normal(size=(N, k, 3)), rng.uniform(0, 32, size=(N, k, 2))
+  spread = np.full((N, k), 0.02)
+  spread[2:4, 0] = 0.2  # keypoint 0 unsure on frames 2-3: held at frame 1's position
+  spread[4, 1] = 0.2  # keypoint 1 unsure on frame 4, the first of episode 1: nothing to hold
+  episode = np.array([0, 0, 0, 0, 1, 1])
+  held_kp, held_uv = jumps.hold_unsure(kp, uv, spread, episode, 3.0)
+  for t in (2, 3):
+    np.testing.assert_array_equal(held_kp[t, 0], kp[1, 0])
+    np.testing.assert_array_equal(held_uv[t, 0], uv[1, 0])
+  np.testing.assert_array_equal(np.delete(held_kp, [2, 3], axis=0), np.delete(kp, [2, 3], axis=0))
+  np.testing.assert_array_equal(held_kp[:, 1], kp[:, 1])
+
+
 def test_binding_only_wants_binding_data_and_finished_folders(tmp_path, capsys):
   import binding
 
