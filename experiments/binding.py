@@ -356,25 +356,18 @@ def score(res: dict, task: str) -> dict[str, Any]:
 def binding_on(run: str | pathlib.Path, train_data: str, data: str) -> dict[str, Any]:
   """`binding_scores` of a run on every frame of dataset `data` (the probe fitted on `train_data`'s
   train frames): only the encoder runs, so hundreds of frames are cheap."""
-  import jax.numpy as jnp
   import numpy as np
 
-  from kpnerf_jax.data import store
   from kpnerf_jax.envs.base import make_env
-  from kpnerf_jax.eval.render_eval import binding_scores, encode_dataset_frames
-  from kpnerf_jax.train.dynamics import check_compatible
-  from kpnerf_jax.train.render import load_plate, load_run
+  from kpnerf_jax.eval.render_eval import binding_scores, encode_run_frames
 
-  ds, tds = store.load(data), store.load(train_data)
-  check_compatible(run, ds)
-  cfg, model, params, step = load_run(run, tds)
-  plate = load_plate(run) if cfg.field.mask_robot else None
-  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
-  idx = np.arange(len(ds["episode"]))
-  enc = encode_dataset_frames(model, params, ds, idx, K, c2w, plate)
-  env = make_env(ds.meta["config"]["env"])
-  res = binding_scores(env, model, params, ds, idx, enc, K, c2w, plate=plate, probe_ds=tds)
-  return {**res, "frames": int(len(idx)), "run_step": int(step)}
+  r = encode_run_frames(run, train_data, data)
+  idx = np.arange(len(r.ds["episode"]))
+  env = make_env(r.ds.meta["config"]["env"])
+  res = binding_scores(
+    env, r.model, r.params, r.ds, idx, r.enc, r.K, r.c2w, plate=r.plate, probe_ds=r.train_ds
+  )
+  return {**res, "frames": int(len(idx)), "run_step": r.step}
 
 
 def header(args, data: dict, variants: dict) -> dict[str, Any]:

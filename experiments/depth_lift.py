@@ -40,21 +40,16 @@ def lift(run: str, train_data: str, data: str) -> dict:
   import numpy as np
 
   from kpnerf_jax.config import RenderConfig
-  from kpnerf_jax.data import store
   from kpnerf_jax.data.rollout import fixed_camera
   from kpnerf_jax.envs.base import make_env
   from kpnerf_jax.envs.camera import project, ray_plane_depth, unproject
   from kpnerf_jax.envs.raycast import GeomPoses, raycaster
   from kpnerf_jax.eval import metrics
-  from kpnerf_jax.eval.render_eval import encode_dataset_frames, geom_poses_from_qpos
-  from kpnerf_jax.train.dynamics import check_compatible
-  from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
+  from kpnerf_jax.eval.render_eval import encode_run_frames, geom_poses_from_qpos
+  from kpnerf_jax.train.render import robot_pixels
 
-  ds, tds = store.load(data), store.load(train_data)
-  check_compatible(run, ds)
-  cfg, model, params, step = load_run(run, tds)
-  plate = load_plate(run) if cfg.field.mask_robot else None
-  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  r = encode_run_frames(run, train_data, data, heatmaps=True)
+  ds, K, c2w, enc = r.ds, r.K, r.c2w, r.enc
   env = make_env(ds.meta["config"]["env"])
   N, S = len(ds["episode"]), int(ds.meta["image_size"])
   xpos, xmat = geom_poses_from_qpos(env, ds["qpos"][:])
@@ -74,7 +69,6 @@ def lift(run: str, train_data: str, data: str) -> dict:
   seen = np.nanmedian(np.where(robot, np.nan, depth), axis=0)  # all-nan where always covered
   plate_depth = np.where(np.isnan(seen), np.median(depth, axis=0), seen)
   depth = np.where(robot, plate_depth, depth)
-  enc = encode_dataset_frames(model, params, ds, np.arange(N), K, c2w, plate, heatmaps=True)
   h, w = enc["heatmaps"].shape[1:3]
   pooled = depth.reshape(N, h, S // h, w, S // w).mean(axis=(2, 4))
   heat, uv = enc["heatmaps"], enc["uv"]
@@ -130,7 +124,7 @@ def lift(run: str, train_data: str, data: str) -> dict:
         if n != "hand"
       }
     out[label] = scores
-  return {"run": repo_relative(run), "run_step": int(step), "data": repo_relative(data), **out}
+  return {"run": repo_relative(run), "run_step": r.step, "data": repo_relative(data), **out}
 
 
 def _main(argv=None) -> None:

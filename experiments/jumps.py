@@ -48,25 +48,18 @@ def hold_unsure(kp, uv, spread, episode, factor: float):
 
 
 def jumps(run: str, train_data: str, data: str, jump_cm: float = 2.5) -> dict:
-  import jax.numpy as jnp
   import numpy as np
 
-  from kpnerf_jax.data import store
   from kpnerf_jax.envs.base import make_env
   from kpnerf_jax.eval import metrics, render_eval
-  from kpnerf_jax.train.dynamics import check_compatible
-  from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
+  from kpnerf_jax.train.render import robot_pixels
 
-  ds, tds = store.load(data), store.load(train_data)
-  check_compatible(run, ds)
-  cfg, model, params, step = load_run(run, tds)
-  plate = load_plate(run) if cfg.field.mask_robot else None
-  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  r = render_eval.encode_run_frames(run, train_data, data)
+  ds, enc = r.ds, r.enc
   env = make_env(ds.meta["config"]["env"])
   names, gid = list(env.tracked), env.tracked_geoms
   N = len(ds["episode"])
   idx = np.arange(N)
-  enc = render_eval.encode_dataset_frames(model, params, ds, idx, K, c2w, plate)
   kp, uv, spread = (np.asarray(enc[k]) for k in ("keypoints", "uv", "spread"))
   bodies = render_eval.geom_poses_from_qpos(env, ds["qpos"][idx])[0][:, gid]
   ep = np.asarray(ds["episode"])
@@ -120,7 +113,7 @@ def jumps(run: str, train_data: str, data: str, jump_cm: float = 2.5) -> dict:
     )["best_corr_per_body"]
   return {
     "run": repo_relative(run),
-    "run_step": int(step),
+    "run_step": r.step,
     "data": repo_relative(data),
     "jump_cm": jump_cm,
     "objects": objects,

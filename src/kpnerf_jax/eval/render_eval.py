@@ -115,6 +115,37 @@ def encode_dataset_frames(
   )
 
 
+@dataclasses.dataclass(frozen=True)
+class RunFrames:
+  """A trained run and every fixed-camera frame of a dataset encoded by it (`encode_run_frames`)."""
+
+  ds: store.Dataset  # the frames' dataset
+  train_ds: store.Dataset  # the run's training data
+  cfg: RenderConfig
+  model: SceneModel
+  params: Any
+  step: int
+  plate: np.ndarray | None  # a mask_robot run's plate
+  K: jax.Array
+  c2w: jax.Array
+  enc: dict[str, np.ndarray]  # `encode_dataset_frames` of every frame of ds
+
+
+def encode_run_frames(run: Any, train_data: Any, data: Any, heatmaps: bool = False) -> RunFrames:
+  """Run `run` (rebuilt against its training data `train_data`) encoding every fixed-camera frame
+  of dataset `data` (another dataset of the task: same task, image size and fixed camera)."""
+  from kpnerf_jax.train.dynamics import check_compatible
+
+  ds, tds = store.load(data), store.load(train_data)
+  check_compatible(run, ds)
+  cfg, model, params, step = load_run(run, tds)
+  plate = load_plate(run) if cfg.field.mask_robot else None
+  K, c2w = (jnp.asarray(a) for a in ds.camera_matrices("fixed"))
+  idx = np.arange(len(ds["episode"]))
+  enc = encode_dataset_frames(model, params, ds, idx, K, c2w, plate, heatmaps=heatmaps)
+  return RunFrames(ds, tds, cfg, model, params, int(step), plate, K, c2w, enc)
+
+
 def track_encoding(enc: dict[str, Any], data_dir: Any) -> dict[str, Any]:
   """`kpnerf encode --track`: an encoding (`train.dynamics.encode_dataset`) of a keypoint model
   with its learned keypoints passed through the change-gated tracker (`metrics.track_changed`,
