@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from kpnerf_jax import KpnerfError
 from kpnerf_jax.cli import main
 
 
@@ -141,3 +142,25 @@ def test_encode_track_holds_each_keypoint_where_nothing_changed_near_it(
   assert (
     err.count("\n") == 1 and "--track holds a keypoint model's keypoints; vae has none" in err
   ), err
+
+
+def test_encode_run_frames_matches_kpnerf_encode_and_refuses_another_task(
+  trained, tiny_dataset, single_door_dataset, tmp_path
+):
+  """`render_eval.encode_run_frames` (the experiments' loader) encodes every frame as `kpnerf
+  encode` does, and a dataset of another task is one KpnerfError before any encoding."""
+  from kpnerf_jax.eval.render_eval import encode_run_frames
+  from kpnerf_jax.train.dynamics import load_encoding
+
+  path, _ = tiny_dataset
+  out = tmp_path / "z.npz"
+  assert (
+    main(["encode", "--run", str(trained), "--data", str(path), "--out", str(out), "--quiet"]) == 0
+  )
+  z = load_encoding(out)["z"]
+  r = encode_run_frames(trained, path, path)
+  n = len(r.ds["episode"])
+  assert r.enc["keypoints"].shape[0] == n == z.shape[0] and r.step > 0
+  np.testing.assert_allclose(r.enc["keypoints"].reshape(n, -1), z, atol=1e-5)
+  with pytest.raises(KpnerfError, match="does not match the run's training data"):
+    encode_run_frames(trained, path, single_door_dataset[0])
