@@ -38,13 +38,10 @@ def hold_unsure(kp, uv, spread, episode, factor: float):
   wherever a keypoint's heatmap spread (N, k) exceeds `factor` times its median over the frames."""
   import numpy as np
 
-  sure = spread <= factor * np.median(spread, axis=0)
-  kp, uv = kp.copy(), uv.copy()
-  for t in range(1, len(kp)):
-    if episode[t] == episode[t - 1]:
-      kp[t] = np.where(sure[t][:, None], kp[t], kp[t - 1])
-      uv[t] = np.where(sure[t][:, None], uv[t], uv[t - 1])
-  return kp, uv
+  from kpnerf_jax.eval.metrics import hold_where
+
+  unsure = spread > factor * np.median(spread, axis=0)
+  return hold_where(kp, unsure, episode), hold_where(uv, unsure, episode)
 
 
 def jumps(run: str, train_data: str, data: str, jump_cm: float = 2.5) -> dict:

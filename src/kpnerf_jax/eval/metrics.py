@@ -92,11 +92,19 @@ def hold_covered(
   N, H, W = robot.shape
   u, v = pixel_of(uv, H, W)
   covered = robot[np.arange(N)[:, None], v, u]  # (N, k)
-  out = kp.copy()
-  for t in range(1, N):
+  return hold_where(kp, covered, episode), covered
+
+
+def hold_where(x: np.ndarray, hold: np.ndarray, episode: np.ndarray) -> np.ndarray:
+  """Values x (N, k, ...) of consecutive frames, each (frame, k) where `hold` (N, k) is True
+  replaced by its value of the frame before (held values carry on), within runs of equal
+  `episode` (N,); an episode's first frame keeps its own."""
+  out = np.array(x, copy=True)
+  mask = np.asarray(hold).reshape(hold.shape + (1,) * (out.ndim - 2))
+  for t in range(1, len(out)):
     if episode[t] == episode[t - 1]:
-      out[t] = np.where(covered[t][:, None], out[t - 1], kp[t])
-  return out, covered
+      out[t] = np.where(mask[t], out[t - 1], out[t])
+  return out
 
 
 def track_changed(
