@@ -32,6 +32,7 @@ from kpnerf_jax.config import KEYPOINT_MODELS
 from kpnerf_jax.models.scene import SceneModel, final
 from kpnerf_jax.render.rays import make_rays, pixel_centres
 from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.train.dynamics import check_compatible
 from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
 
 
@@ -134,8 +135,6 @@ class RunFrames:
 def encode_run_frames(run: Any, train_data: Any, data: Any, heatmaps: bool = False) -> RunFrames:
   """Run `run` (rebuilt against its training data `train_data`) encoding every fixed-camera frame
   of dataset `data` (another dataset of the task: same task, image size and fixed camera)."""
-  from kpnerf_jax.train.dynamics import check_compatible
-
   ds, tds = store.load(data), store.load(train_data)
   check_compatible(run, ds)
   cfg, model, params, step = load_run(run, tds)
