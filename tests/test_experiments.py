@@ -291,29 +291,18 @@ def test_train_length_continues_a_results_file_saved_before_a_config_field():
     train_length.merge_settings(copy.deepcopy(old), changed, pathlib.Path("x.json"))
 
 
-def test_depth_lift_of_a_missing_run_is_one_line_and_writes_nothing(tmp_path, capsys):
-  import depth_lift
+@pytest.mark.parametrize("script", ["depth_lift", "jumps"])
+def test_run_diagnostic_of_a_missing_run_is_one_line_and_writes_nothing(tmp_path, capsys, script):
+  """depth_lift.py and jumps.py, which load a run and a dataset the same way."""
+  import importlib
 
-  out = tmp_path / "lift.json"
-  code = depth_lift.main(
+  out = tmp_path / "out.json"
+  code = importlib.import_module(script).main(
     ["--run", str(tmp_path / "none"), "--train-data", str(tmp_path), "--data", str(tmp_path)]
     + ["--out", str(out)]
   )
   err = capsys.readouterr().err.strip()
-  assert code != 0 and len(err.splitlines()) == 1 and err.startswith("depth_lift")
-  assert not out.exists()
-
-
-def test_jumps_of_a_missing_run_is_one_line_and_writes_nothing(tmp_path, capsys):
-  import jumps
-
-  out = tmp_path / "jumps.json"
-  code = jumps.main(
-    ["--run", str(tmp_path / "none"), "--train-data", str(tmp_path), "--data", str(tmp_path)]
-    + ["--out", str(out)]
-  )
-  err = capsys.readouterr().err.strip()
-  assert code != 0 and len(err.splitlines()) == 1 and err.startswith("jumps")
+  assert code != 0 and len(err.splitlines()) == 1 and err.startswith(script)
   assert not out.exists()
 
 
