@@ -317,6 +317,8 @@ BINDING_KEYS = (
   "linear_probe_r2",
   "held_binding",
   "tracked_binding",
+  "sure_binding",
+  "sure_tracked_binding",
 )
 # what evaluate_render gives of the images (None in a --binding-only row)
 IMAGE_KEYS = ("psnr", "object_psnr", "ssim", "static_floor_psnr")
@@ -328,7 +330,14 @@ def score(res: dict, task: str) -> dict[str, Any]:
   corr = res["keypoint_binding"]["best_corr_per_body"]
   r2 = res["linear_probe_r2"]
   followed = {b: bool(corr[b] >= FOLLOW_CORR and r2[b] >= FOLLOW_R2) for b in corr}
-  tracked = res.get("tracked_binding") or {}
+
+  def meets(entry: dict) -> bool:  # every object of the task over the bar in this read-out
+    return bool(entry) and all(
+      entry["best_corr_per_body"][b] >= FOLLOW_CORR and entry["linear_probe_r2"][b] >= FOLLOW_R2
+      for b in OBJECTS[task]
+      if b in entry["best_corr_per_body"]
+    )
+
   return {
     "psnr": res["psnr"],
     "object_psnr": res["object_psnr"],
@@ -338,17 +347,16 @@ def score(res: dict, task: str) -> dict[str, Any]:
     "linear_probe_r2": r2,
     "followed": followed,
     "objects_followed": all(followed[b] for b in OBJECTS[task] if b in followed),
-    "objects_tracked": bool(tracked)
-    and all(
-      tracked["best_corr_per_body"][b] >= FOLLOW_CORR and tracked["linear_probe_r2"][b] >= FOLLOW_R2
-      for b in OBJECTS[task]
-      if b in tracked["best_corr_per_body"]
-    ),
+    "objects_tracked": meets(res.get("tracked_binding")),
+    "objects_sure": meets(res.get("sure_binding")),
+    "objects_sure_tracked": meets(res.get("sure_tracked_binding")),
     "keypoints": res["keypoint_binding"]["keypoints"],
     "while_moving": res["keypoint_binding"].get("while_moving"),
     "unoccluded_rest": res["keypoint_binding"].get("unoccluded_rest"),
     "held": res.get("held_binding"),
     "tracked": res.get("tracked_binding"),
+    "sure": res.get("sure_binding"),
+    "sure_tracked": res.get("sure_tracked_binding"),
     "heatmap_spread": res["heatmap_spread"]["mean"],
   }
 
@@ -433,9 +441,10 @@ def markdown(results: dict, variants: dict) -> str:
   lines = [
     "| task | variant | seed | PSNR | object PSNR | best corr (R^2; corr while it moves; corr "
     "without the resting steps the robot may hide it; corr of the keypoints held where the robot "
-    "covers their pixel; corr/R^2 of the keypoints moved only where the image changes near them) "
-    "per body | objects followed | tracked |",
-    "|---|---|---|---|---|---|---|---|",
+    "covers their pixel; corr/R^2 of the keypoints moved only where the image changes near them; "
+    "corr/R^2 of the keypoints held where their heatmap is spread, without and with the tracker) "
+    "per body | objects followed | tracked | sure | sure+tracked |",
+    "|---|---|---|---|---|---|---|---|---|---|",
   ]
   for key, r in sorted(
     results.items(),
@@ -450,12 +459,17 @@ def markdown(results: dict, variants: dict) -> str:
     held = (r.get("held") or {}).get("best_corr_per_body", {})
     tracked = r.get("tracked") or {}
     t_corr, t_r2 = tracked.get("best_corr_per_body", {}), tracked.get("linear_probe_r2", {})
+    sure, sure_t = r.get("sure") or {}, r.get("sure_tracked") or {}
+    s_corr, s_r2 = sure.get("best_corr_per_body", {}), sure.get("linear_probe_r2", {})
+    st_corr, st_r2 = sure_t.get("best_corr_per_body", {}), sure_t.get("linear_probe_r2", {})
     bodies = ", ".join(
       f"{b} {r['best_corr_per_body'][b]:.2f} ({r['linear_probe_r2'][b]:.2f}"
       + (f"; {moving[b]['best_corr']:.2f} moving" if b in moving else "")
       + (f"; {seen[b]['best_corr']:.2f} unoccluded" if b in seen else "")
       + (f"; {held[b]:.2f} held" if b in held else "")
       + (f"; {t_corr[b]:.2f}/{t_r2[b]:.2f} tracked" if b in t_corr else "")
+      + (f"; {s_corr[b]:.2f}/{s_r2[b]:.2f} sure" if b in s_corr else "")
+      + (f"; {st_corr[b]:.2f}/{st_r2[b]:.2f} sure+tracked" if b in st_corr else "")
       + ")"
       for b in r["best_corr_per_body"]
     )
@@ -463,7 +477,9 @@ def markdown(results: dict, variants: dict) -> str:
     lines.append(
       f"| {r['task']} | {name} | {r['seed']} | {_db(r['psnr'])} | {_db(r['object_psnr'])} | "
       f"{bodies} | {'yes' if r['objects_followed'] else 'no'} | "
-      f"{'-' if not tracked else 'yes' if r.get('objects_tracked') else 'no'} |"
+      f"{'-' if not tracked else 'yes' if r.get('objects_tracked') else 'no'} | "
+      f"{'-' if not sure else 'yes' if r.get('objects_sure') else 'no'} | "
+      f"{'-' if not sure_t else 'yes' if r.get('objects_sure_tracked') else 'no'} |"
     )
   return "\n".join(lines) + "\n"
 
@@ -590,12 +606,12 @@ def _main(argv=None) -> None:
       task
     )
     folder = pathlib.Path(done.get("run", ""))
-    if same and done.get("held") and not done.get("tracked") and folder.is_dir():
-      if task in binding_data:  # scored before the tracker existed: its binding scored again
+    if same and done.get("held") and not done.get("sure_tracked") and folder.is_dir():
+      if task in binding_data:  # scored before the tracker or the sure gate: scored again
         b = binding_on(folder, data[task], binding_data[task])
         images = {k: done[k] for k in IMAGE_KEYS}
         results[key] = {**done, **score(with_binding(images, b), task)}
-        print(f"{key}: scored again with the tracker", flush=True)
+        print(f"{key}: scored again with the tracker and the sure gate", flush=True)
         doc["results"] = results
         write_json(out, doc)
         continue

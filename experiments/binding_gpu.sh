@@ -26,7 +26,8 @@ TASKS=${TASKS:-"block door"}
 SEEDS=${SEEDS:-"0 1"}
 A=${A:-"robot+chan+cover+rest@half+reach"}
 B=${B:-"paper"}
-# A_block, B_door, ...: the variants of one task's half, where they differ from A and B
+HALVES=${HALVES:-"A B"}  # one stream per task x seed x half; C, D, ... take their variants as A
+# A_block, B_door, C_block, ...: the variants of one task's half, where they differ from A and B
 PRECISION=${PRECISION:-1}  # 0: no precision bench
 SUFFIX=${SUFFIX:-}  # the training data: data/bind_${task}64${SUFFIX}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site wheelhouse/*.whl || exit 3
@@ -41,9 +42,9 @@ python3 -c "import jax; print(jax.__version__, jax.devices())" >> $R/gpu.txt 2>&
 [ "$PRECISION" = 1 ] && (timeout $LIMIT python3 -m kpnerf_jax.cli bench precision --sizes 64 --out $R/bench_precision.json \
    > $R/log_precision.txt 2>&1; echo "rc $?" >> $R/log_precision.txt) &
 flag=""; [ "$BF16" = 1 ] && flag="--bf16"
-for task in $TASKS; do for seed in $SEEDS; do for half in A B; do
+for task in $TASKS; do for seed in $SEEDS; do for half in $HALVES; do
   name=bind_${task}${SUFFIX}_s${seed}_${half}
-  [ $half = A ] && vs=$A || vs=$B
+  vs=${!half-}
   own=${half}_${task}; vs=${!own-$vs}
   [ -n "$vs" ] || continue
   [ -f .gpu/prev/$name.json ] && cp .gpu/prev/$name.json $R/$name.json

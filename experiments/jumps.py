@@ -38,9 +38,9 @@ def hold_unsure(kp, uv, spread, episode, factor: float):
   wherever a keypoint's heatmap spread (N, k) exceeds `factor` times its median over the frames."""
   import numpy as np
 
-  from kpnerf_jax.eval.metrics import hold_where
+  from kpnerf_jax.eval.metrics import hold_where, unsure_where
 
-  unsure = spread > factor * np.median(spread, axis=0)
+  unsure = unsure_where(spread, np.median(spread, axis=0), factor)
   return hold_where(kp, unsure, episode), hold_where(uv, unsure, episode)
 
 

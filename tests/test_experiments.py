@@ -337,3 +337,38 @@ def test_binding_only_wants_binding_data_and_finished_folders(tmp_path, capsys):
   err = capsys.readouterr().err.strip()
   assert len(err.splitlines()) == 1 and "is not a run folder" in err
   assert not out.exists()
+
+
+def test_binding_score_reads_each_read_out_against_the_bar():
+  """A task's objects count as followed in a read-out (per frame, tracked, sure, sure+tracked)
+  only when each object's best correlation >= 0.8 and probe R^2 >= 0.9 there (the hand is not
+  asked), and the markdown row says so per read-out."""
+  import binding
+
+  def entry(panel, handle, r2=0.95):
+    return {
+      "best_corr_per_body": {"door_panel": panel, "door_handle": handle, "hand": 0.1},
+      "linear_probe_r2": {"door_panel": r2, "door_handle": r2, "hand": -1.0},
+      "while_moving": {},
+    }
+
+  base = entry(0.79, 0.9)
+  res = {
+    "psnr": 22.0,
+    "object_psnr": 18.0,
+    "ssim": 0.8,
+    "static_floor_psnr": 25.0,
+    "keypoint_binding": {"best_corr_per_body": base["best_corr_per_body"], "keypoints": []},
+    "linear_probe_r2": base["linear_probe_r2"],
+    "heatmap_spread": {"mean": 0.05},
+    "tracked_binding": entry(0.85, 0.8, r2=0.89),  # the probe under its bar
+    "sure_binding": entry(0.8, 0.81),
+    "sure_tracked_binding": entry(0.9, 0.7),
+  }
+  s = binding.score(res, "door")
+  assert (s["objects_followed"], s["objects_tracked"]) == (False, False)
+  assert (s["objects_sure"], s["objects_sure_tracked"]) == (True, False)
+  row = {"task": "door", "variant": "paper", "seed": 0, **s}
+  line = binding.markdown({"door/paper/seed0": row}, binding.VARIANTS).splitlines()[-1]
+  assert line.endswith("| no | no | yes | no |") and "0.80/0.95 sure;" in line
+  assert binding.score({**res, "sure_binding": None}, "door")["objects_sure"] is False

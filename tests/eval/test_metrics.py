@@ -226,6 +226,42 @@ def test_track_changed_moves_a_keypoint_only_where_the_image_changes_near_it():
   assert before < 0.8 and after == pytest.approx(1.0)
 
 
+def test_unsure_where_and_the_sure_gate_inside_the_tracker():
+  """`unsure_where` marks a keypoint's frames whose heatmap spread exceeds factor x its reference
+  (strictly); `track_changed(hold=...)` keeps such a keypoint where it was even where the image
+  changed near it, and with no frame held it is the plain tracker. A block's keypoint that jumps
+  in the frames its heatmap spreads (the hand over the block, pixels changing) follows the block
+  again once gated, where the change-gated tracker alone takes the jumps."""
+  spread = np.array([[0.02, 0.10], [0.061, 0.10], [0.06, 0.31]])
+  np.testing.assert_array_equal(
+    metrics.unsure_where(spread, np.array([0.02, 0.1]), 3.0), [[0, 0], [1, 0], [0, 1]]
+  )
+  rng = np.random.default_rng(3)
+  N, S = 10, 12
+  episode = np.zeros(N, int)
+  images = rng.integers(0, 255, size=(N, S, S, 3)).astype(np.uint8)  # every pixel changes
+  robot = np.zeros((N, S, S), bool)
+  block = np.zeros((N, 1, 3))
+  block[6:] = np.cumsum(rng.normal(scale=0.03, size=(4, 1, 3)), axis=0)  # rests, then is pushed
+  kp = block.copy()
+  jumps = np.array([2, 3, 5])
+  kp[jumps] += rng.normal(scale=0.2, size=(len(jumps), 1, 3))  # 20 cm off: the hand over it
+  uv = np.full((N, 1, 2), 6.5)
+  hold = np.zeros((N, 1), bool)
+  plain, took = metrics.track_changed(kp, uv, images, robot, episode)
+  none_held, took0 = metrics.track_changed(kp, uv, images, robot, episode, hold=hold)
+  np.testing.assert_array_equal(none_held, plain)
+  np.testing.assert_array_equal(took0, took)
+  assert took.all()  # the tracker alone takes every frame: the image changes everywhere
+  hold[jumps] = True
+  gated, took_g = metrics.track_changed(kp, uv, images, robot, episode, hold=hold)
+  np.testing.assert_array_equal(took_g[:, 0], ~hold[:, 0])
+  np.testing.assert_array_equal(gated[[2, 3]], kp[[1, 1]])  # held through both frames
+  np.testing.assert_array_equal(gated[5], kp[4])
+  score = lambda k: metrics.keypoint_binding(k, block, episode, ["block"])["best_corr_per_body"]
+  assert score(plain)["block"] < 0.5 and score(gated)["block"] == pytest.approx(1.0)
+
+
 def test_track_changed_reads_the_last_taken_pixel_both_robot_frames_and_levels():
   """The gate reads the pixel a keypoint was last taken at (not its jittering pixel of the frame
   before), as (row v, column u); a change where the robot was in the frame before does not count

@@ -40,6 +40,14 @@ def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_
     == set(held["while_moving"])
   )
   assert 0.0 <= tracked["held_fraction"] < 1.0
+  sure, sure_tracked = res["sure_binding"], res["sure_tracked_binding"]  # the sure gate
+  for entry in (sure, sure_tracked):
+    assert (
+      set(entry["best_corr_per_body"]) == set(entry["linear_probe_r2"]) == set(held["while_moving"])
+    )
+    assert entry["factor"] == 3.0
+  assert 0.0 <= sure["unsure_fraction"] < 0.5  # over the median x 3: a few frames at most
+  assert tracked["held_fraction"] <= sure_tracked["held_fraction"] < 1.0  # the gate holds more
   spread = res["heatmap_spread"]
   assert len(spread["per_keypoint"]) == 6 and 0.0 < spread["mean"] < 0.41
   assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"

@@ -107,6 +107,13 @@ def hold_where(x: np.ndarray, hold: np.ndarray, episode: np.ndarray) -> np.ndarr
   return out
 
 
+def unsure_where(spread: np.ndarray, reference: np.ndarray, factor: float) -> np.ndarray:
+  """(N, k) bool: where a keypoint's heatmap spread (N, k) (`encoder.heatmap_spread`) exceeds
+  `factor` times its reference spread (k,) (its median over the training frames): its mass split
+  over places, as where the hand covers the block it marks, so its frame's position is a guess."""
+  return np.asarray(spread) > factor * np.asarray(reference)[None, :]
+
+
 def track_changed(
   kp: np.ndarray,
   uv: np.ndarray,
@@ -115,6 +122,7 @@ def track_changed(
   episode: np.ndarray,
   radius: int = 2,
   threshold: float = 0.1,
+  hold: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
   """A change-gated tracker over a per-frame encoder's keypoints (not in the paper): keypoints
   (N, k, 3) of consecutive frames, their pixels uv (N, k, 2), the frames' images (N, H, W, C)
@@ -125,8 +133,10 @@ def track_changed(
   a keypoint changed, its block has not moved, so the encoder's jitter there and its jumps where
   the robot hides the block are both held; the images and the robot's pixels decide
   (`binding_scores` passes its geometry's, `train.render.robot_pixels` without a plate, so its
-  shadow counts as a change). Returns the tracked keypoints and where they took the
-  frame's position (N, k) bool (True in an episode's first frame)."""
+  shadow counts as a change). `hold` (N, k) bool: where True a keypoint keeps its position of the
+  frame before whatever changed near it (`unsure_where`: its heatmap is spread). Returns the
+  tracked keypoints and where they took the frame's position (N, k) bool (True in an episode's
+  first frame)."""
   kp, uv = np.asarray(kp), np.asarray(uv)
   N, H, W = robot.shape
   img = np.asarray(images, np.float32)
@@ -142,7 +152,7 @@ def track_changed(
     if episode[t] != episode[t - 1]:
       continue
     u, v = pixel_of(last[t - 1], H, W)
-    took[t] = near[t, v, u]
+    took[t] = near[t, v, u] if hold is None else near[t, v, u] & ~hold[t]
     out[t] = np.where(took[t][:, None], kp[t], out[t - 1])
     last[t] = np.where(took[t][:, None], uv[t], last[t - 1])
   return out, took

@@ -39,6 +39,12 @@ from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
 # The change-gated tracker's (metrics.track_changed) reach in pixels and change threshold, as
 # eval-render scores it (tracked_binding) and `kpnerf encode --track` applies it.
 TRACK = (2, 0.1)
+# The sure gate (`metrics.unsure_where`, not in the paper): a keypoint whose heatmap spread exceeds
+# SURE times its median over the run's training frames is unsure in that frame and held. Declared
+# from `experiments/jumps.py` on three runs of issue 30 (every jump of a block's keypoint came with
+# its heatmap spread 5-6 fold), before any run it is scored on in `sure_binding` and
+# `sure_tracked_binding`.
+SURE = 3.0
 
 
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -299,7 +305,9 @@ def binding_scores(
   where the robot covers their pixel (`metrics.hold_covered`; for the objects: a keypoint on the
   robot is held wherever it sits); `tracked_binding`: the binding, and the probe's R^2 on them
   (the probe fitted as before), of the keypoints moved only where the image changes near them
-  (`metrics.track_changed`). A robot model's known points are not among them: what the
+  (`metrics.track_changed`); `sure_binding` and `sure_tracked_binding`: the same of the keypoints
+  held where their heatmap's spread exceeds SURE times its median over the train frames, without
+  and with the tracker. A robot model's known points are not among them: what the
   learned keypoints hold is measured. `plate`: a mask_robot run's. `probe_ds`: the dataset whose
   train frames fit the probe (default `ds`; the run's training data when `idx` are frames of
   another dataset, so the probe is tested on frames it was not fitted on)."""
@@ -320,6 +328,12 @@ def binding_scores(
   held, covered = metrics.hold_covered(enc["keypoints"], enc["uv"], robot, runs)
   images = np.asarray(ds["fixed_rgb"][idx])
   tracked, took = metrics.track_changed(enc["keypoints"], enc["uv"], images, robot, runs, *TRACK)
+  reference = np.median(np.asarray(enc_train["spread"]), axis=0)  # (k,) over the train frames
+  unsure = metrics.unsure_where(enc["spread"], reference, SURE)
+  sure = metrics.hold_where(enc["keypoints"], unsure, runs)
+  sure_tracked, sure_took = metrics.track_changed(
+    enc["keypoints"], enc["uv"], images, robot, runs, *TRACK, hold=unsure
+  )
 
   def probe(kp):  # R^2 per body of the probe fitted on the train frames' keypoints, on kp
     return {
@@ -349,6 +363,20 @@ def binding_scores(
       **summary(tracked),
       "held_fraction": float(1.0 - took.mean()),
       "linear_probe_r2": probe(tracked),
+    },
+    # the keypoints held where their heatmap is spread (metrics.unsure_where at SURE), and that
+    # gate inside the tracker: a keypoint moves where the image changed near it and it is sure
+    "sure_binding": {
+      **summary(sure),
+      "unsure_fraction": float(unsure.mean()),
+      "factor": SURE,
+      "linear_probe_r2": probe(sure),
+    },
+    "sure_tracked_binding": {
+      **summary(sure_tracked),
+      "held_fraction": float(1.0 - sure_took.mean()),
+      "factor": SURE,
+      "linear_probe_r2": probe(sure_tracked),
     },
     "heatmap_spread": {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())},
     "linear_probe_r2": probe(enc["keypoints"]),
