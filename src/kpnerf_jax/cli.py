@@ -573,7 +573,7 @@ def cmd_encode(args) -> int:
   if args.track:
     from kpnerf_jax.eval.render_eval import track_encoding
 
-    enc = track_encoding(enc, args.data)
+    enc = track_encoding(enc, args.data, args.track)
   save_encoding(out, enc)
   m = enc["meta"]
   held = f", tracked ({m['tracked']['held']:.0%} of keypoint steps held)" if args.track else ""
@@ -945,10 +945,13 @@ def build_parser() -> argparse.ArgumentParser:
   c.add_argument("--overwrite", action="store_true", help="replace an existing --out")
   c.add_argument(
     "--track",
-    action="store_true",
+    nargs="?",
+    const="change",
+    choices=("change", "sure"),
     help="keypoint models: each learned keypoint takes its frame's position only where the image "
     "changed near it, off the robot's pixels, and keeps its last one elsewhere (the change-gated "
-    "tracker of eval-render's tracked_binding; not in the paper)",
+    "tracker of eval-render's tracked_binding; not in the paper); --track sure also holds it "
+    "where its heatmap's spread exceeds 3x its median over the train frames (sure_tracked_binding)",
   )
   c.add_argument("--quiet", action="store_true", help="no progress bar")
   c.set_defaults(fn=cmd_encode)

@@ -106,8 +106,8 @@ def test_encode_track_holds_each_keypoint_where_nothing_changed_near_it(
   from kpnerf_jax.train.render import robot_pixels
 
   path, _ = tiny_dataset
-  plain, tracked = tmp_path / "plain.npz", tmp_path / "tracked.npz"
-  for out, extra in ((plain, []), (tracked, ["--track"])):
+  plain, tracked, sure = (tmp_path / f"{n}.npz" for n in ("plain", "tracked", "sure"))
+  for out, extra in ((plain, []), (tracked, ["--track"]), (sure, ["--track", "sure"])):
     args = ["encode", "--run", str(trained), "--data", str(path), "--out", str(out), "--quiet"]
     assert main(args + extra) == 0
   assert "tracked (" in capsys.readouterr().out
@@ -130,6 +130,23 @@ def test_encode_track_holds_each_keypoint_where_nothing_changed_near_it(
   )
   np.testing.assert_array_equal(took, ref_took)
   np.testing.assert_allclose(kb, ref, atol=1e-6)
+  assert b["meta"]["tracked"]["gate"] == "change"
+  # --track sure: the same tracker, also holding where a heatmap spreads over 3x its median on the
+  # train frames (this tiny run's never do; over 1x their median some do: track_encoding's factor)
+  from kpnerf_jax.eval.render_eval import encode_run_frames, track_encoding
+
+  spread = encode_run_frames(trained, path, path).enc["spread"]
+  reference = np.median(spread[ds.split("train")], axis=0)
+  for factor, c in ((3.0, load_encoding(sure)), (1.0, track_encoding(a, path, "sure", 1.0))):
+    unsure = metrics.unsure_where(spread, reference, factor)
+    assert c["meta"]["tracked"]["unsure"] == pytest.approx(unsure.mean())
+    assert c["meta"]["tracked"]["gate"] == "sure" and (factor == 3.0 or unsure[~first].any())
+    ref_s, ref_s_took = metrics.track_changed(
+      za.reshape(n, k, 3), uv, ds["fixed_rgb"][:], robot_pixels(ds, np.arange(n)), ep, hold=unsure
+    )
+    np.testing.assert_array_equal(c["took"], ref_s_took)
+    assert not (c["took"] & unsure & ~first[:, None]).any()
+    np.testing.assert_allclose(c["z"].reshape(n, k, 3), ref_s, atol=1e-6)
   assert (
     main(
       [

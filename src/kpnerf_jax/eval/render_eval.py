@@ -45,6 +45,7 @@ TRACK = (2, 0.1)
 # its heatmap spread 5-6 fold), before any run it is scored on in `sure_binding` and
 # `sure_tracked_binding`.
 SURE = 3.0
+TRACK_GATES = ("change", "sure")  # `kpnerf encode --track`'s: the tracker alone, or with SURE
 
 
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -151,13 +152,19 @@ def encode_run_frames(run: Any, train_data: Any, data: Any, heatmaps: bool = Fal
   return RunFrames(ds, tds, cfg, model, params, int(step), plate, K, c2w, enc)
 
 
-def track_encoding(enc: dict[str, Any], data_dir: Any) -> dict[str, Any]:
+def track_encoding(
+  enc: dict[str, Any], data_dir: Any, gate: str = "change", factor: float = SURE
+) -> dict[str, Any]:
   """`kpnerf encode --track`: an encoding (`train.dynamics.encode_dataset`) of a keypoint model
   with its learned keypoints passed through the change-gated tracker (`metrics.track_changed`,
   not in the paper) over each episode's frames of `data_dir` (the encoded dataset), the robot's
   known state at z's end left as it is; train-dyn then fits the keypoints a robot with memory of
-  the last frames would see. Adds `took` (N, k) (where a keypoint took its frame's position) and
-  meta["tracked"]."""
+  the last frames would see. `gate="sure"` adds the sure gate of `sure_tracked_binding`: a
+  keypoint is also held where its heatmap's spread exceeds `factor` (SURE) times its median over
+  the dataset's train frames (the run encodes the frames once more for the spreads). Adds `took`
+  (N, k) (where a keypoint took its frame's position) and meta["tracked"]."""
+  if gate not in TRACK_GATES:
+    raise KpnerfError(f"--track is one of {', '.join(TRACK_GATES)}, got {gate!r}")
   model = enc["meta"]["model"]
   if model not in KEYPOINT_MODELS:
     raise KpnerfError(f"--track holds a keypoint model's keypoints; {model} has none")
@@ -173,13 +180,20 @@ def track_encoding(enc: dict[str, Any], data_dir: Any) -> dict[str, Any]:
   uv = project(learned, np.asarray(K), np.asarray(c2w), xp=np)[0]
   robot = robot_pixels(ds, np.arange(n))
   radius, threshold = TRACK
+  about: dict[str, Any] = {"gate": gate}
+  hold = None
+  if gate == "sure":
+    spread = encode_run_frames(enc["meta"]["run"], data_dir, data_dir).enc["spread"]
+    hold = metrics.unsure_where(spread, np.median(spread[ds.split("train")], axis=0), factor)
+    about.update(factor=factor, unsure=float(hold.mean()))
   tracked, took = metrics.track_changed(
-    learned, uv, ds["fixed_rgb"][:], robot, episode, radius, threshold
+    learned, uv, ds["fixed_rgb"][:], robot, episode, radius, threshold, hold=hold
   )
   z = z.copy()
   z[:, : z.shape[1] - r] = tracked.reshape(n, -1)
   held = float(1 - took.mean())
-  meta = {**enc["meta"], "tracked": {"radius": radius, "threshold": threshold, "held": held}}
+  about.update(radius=radius, threshold=threshold, held=held)
+  meta = {**enc["meta"], "tracked": about}
   return {**enc, "z": z.astype(np.float32), "took": took, "meta": meta}
 
 
