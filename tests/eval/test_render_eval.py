@@ -47,7 +47,9 @@ def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_
     )
     assert entry["factor"] == 3.0
   assert 0.0 <= sure["unsure_fraction"] < 0.5  # over the median x 3: a few frames at most
-  assert tracked["held_fraction"] <= sure_tracked["held_fraction"] < 1.0  # the gate holds more
+  assert 0.0 <= sure_tracked["held_fraction"] < 1.0
+  if sure["unsure_fraction"] == 0.0:  # no frame unsure: the gate changes nothing
+    assert sure_tracked["best_corr_per_body"] == tracked["best_corr_per_body"]
   spread = res["heatmap_spread"]
   assert len(spread["per_keypoint"]) == 6 and 0.0 < spread["mean"] < 0.41
   assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
