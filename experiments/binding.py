@@ -323,6 +323,9 @@ BINDING_KEYS = (
 # what evaluate_render gives of the images (None in a --binding-only row)
 IMAGE_KEYS = ("psnr", "object_psnr", "ssim", "static_floor_psnr")
 OBJECTS = {"block": ("block_target", "block_other"), "door": ("door_panel", "door_handle")}
+# the read-outs beside per frame that the bar is also read in: a row's KEY (binding_scores'
+# KEY_binding) and objects_KEY, and the markdown's label
+READ_OUTS = (("tracked", "tracked"), ("sure", "sure"), ("sure_tracked", "sure+tracked"))
 
 
 def score(res: dict, task: str) -> dict[str, Any]:
@@ -347,16 +350,12 @@ def score(res: dict, task: str) -> dict[str, Any]:
     "linear_probe_r2": r2,
     "followed": followed,
     "objects_followed": all(followed[b] for b in OBJECTS[task] if b in followed),
-    "objects_tracked": meets(res.get("tracked_binding")),
-    "objects_sure": meets(res.get("sure_binding")),
-    "objects_sure_tracked": meets(res.get("sure_tracked_binding")),
+    **{f"objects_{k}": meets(res.get(f"{k}_binding")) for k, _ in READ_OUTS},
     "keypoints": res["keypoint_binding"]["keypoints"],
     "while_moving": res["keypoint_binding"].get("while_moving"),
     "unoccluded_rest": res["keypoint_binding"].get("unoccluded_rest"),
     "held": res.get("held_binding"),
-    "tracked": res.get("tracked_binding"),
-    "sure": res.get("sure_binding"),
-    "sure_tracked": res.get("sure_tracked_binding"),
+    **{k: res.get(f"{k}_binding") for k, _ in READ_OUTS},
     "heatmap_spread": res["heatmap_spread"]["mean"],
   }
 
@@ -457,29 +456,27 @@ def markdown(results: dict, variants: dict) -> str:
     moving = r.get("while_moving") or {}  # absent from tables scored before it existed
     seen = r.get("unoccluded_rest") or {}
     held = (r.get("held") or {}).get("best_corr_per_body", {})
-    tracked = r.get("tracked") or {}
-    t_corr, t_r2 = tracked.get("best_corr_per_body", {}), tracked.get("linear_probe_r2", {})
-    sure, sure_t = r.get("sure") or {}, r.get("sure_tracked") or {}
-    s_corr, s_r2 = sure.get("best_corr_per_body", {}), sure.get("linear_probe_r2", {})
-    st_corr, st_r2 = sure_t.get("best_corr_per_body", {}), sure_t.get("linear_probe_r2", {})
+    outs = [(r.get(k) or {}, k, label) for k, label in READ_OUTS]  # absent from older tables
     bodies = ", ".join(
       f"{b} {r['best_corr_per_body'][b]:.2f} ({r['linear_probe_r2'][b]:.2f}"
       + (f"; {moving[b]['best_corr']:.2f} moving" if b in moving else "")
       + (f"; {seen[b]['best_corr']:.2f} unoccluded" if b in seen else "")
       + (f"; {held[b]:.2f} held" if b in held else "")
-      + (f"; {t_corr[b]:.2f}/{t_r2[b]:.2f} tracked" if b in t_corr else "")
-      + (f"; {s_corr[b]:.2f}/{s_r2[b]:.2f} sure" if b in s_corr else "")
-      + (f"; {st_corr[b]:.2f}/{st_r2[b]:.2f} sure+tracked" if b in st_corr else "")
+      + "".join(
+        f"; {o['best_corr_per_body'][b]:.2f}/{o['linear_probe_r2'][b]:.2f} {label}"
+        for o, _, label in outs
+        if b in o.get("best_corr_per_body", {})
+      )
       + ")"
       for b in r["best_corr_per_body"]
     )
     name = r["variant"] + (" (paper)" if r["variant"] == "paper" else "")
+    flags = " | ".join(
+      "-" if not o else "yes" if r.get(f"objects_{k}") else "no" for o, k, _ in outs
+    )
     lines.append(
       f"| {r['task']} | {name} | {r['seed']} | {_db(r['psnr'])} | {_db(r['object_psnr'])} | "
-      f"{bodies} | {'yes' if r['objects_followed'] else 'no'} | "
-      f"{'-' if not tracked else 'yes' if r.get('objects_tracked') else 'no'} | "
-      f"{'-' if not sure else 'yes' if r.get('objects_sure') else 'no'} | "
-      f"{'-' if not sure_t else 'yes' if r.get('objects_sure_tracked') else 'no'} |"
+      f"{bodies} | {'yes' if r['objects_followed'] else 'no'} | {flags} |"
     )
   return "\n".join(lines) + "\n"
 
