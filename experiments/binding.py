@@ -442,8 +442,8 @@ def markdown(results: dict, variants: dict) -> str:
     "without the resting steps the robot may hide it; corr of the keypoints held where the robot "
     "covers their pixel; corr/R^2 of the keypoints moved only where the image changes near them; "
     "corr/R^2 of the keypoints held where their heatmap is spread, without and with the tracker) "
-    "per body | objects followed | tracked | sure | sure+tracked |",
-    "|---|---|---|---|---|---|---|---|---|---|",
+    "per body | objects followed | " + " | ".join(label for _, label in READ_OUTS) + " |",
+    "|---|---|---|---|---|---|---|" + "---|" * len(READ_OUTS),
   ]
   for key, r in sorted(
     results.items(),
