@@ -1,0 +1,197 @@
+"""Where the suite's time goes: wall time and XLA compilations per test and per fixture.
+
+A pytest plugin (conftest.py registers it) that listens to JAX's monitoring events while each
+fixture is set up and each test runs, and books what it hears to that fixture or test:
+
+  compiles   XLA backend compilations (`/jax/core/compile/backend_compile_duration`; persistent
+             cache hits are counted apart, as `cache_hits`)
+  compile_s  their seconds, plus the seconds spent tracing to a jaxpr and lowering to MLIR
+
+With KPNERF_TEST_PROFILE=DIR set, every pytest process writes DIR/profile-<pid>.json at its end
+(`make test-profile` sets it), and
+
+  python tests/_profile.py DIR [--top 30]
+
+prints the most expensive items over all of them, and their sums. Compiles inside subprocesses
+(the CLI's `python -m kpnerf_jax` tests) are not heard: their time shows as wall time only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+import pytest
+
+BACKEND = "/jax/core/compile/backend_compile_duration"
+TRACE = (
+  "/jax/core/compile/jaxpr_trace_duration",
+  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+)
+CACHE_HIT = "/jax/compilation_cache/cache_hits"
+
+
+class Profile:
+  """Per item {wall_s, compiles, compile_s, cache_hits}; the open items are a stack, since a
+  fixture's setup can run inside another's or inside a test's."""
+
+  def __init__(self):
+    self.items: dict[str, dict] = {}
+    self._open: list[str] = []
+    self._hits = 0  # cache hits since the last backend compile event
+
+  # --- the JAX side
+  def install(self):
+    from jax import monitoring
+
+    monitoring.register_event_duration_secs_listener(self._on_duration)
+    monitoring.register_event_listener(self._on_event)
+
+  def _on_event(self, event, **_):
+    if event == CACHE_HIT:
+      self._hits += 1
+
+  def _on_duration(self, event, duration, **_):
+    if not self._open:
+      return
+    row = self.items[self._open[-1]]
+    if event == BACKEND:
+      if self._hits:  # this "compile" was a read from the persistent cache
+        row["cache_hits"] += 1
+        self._hits = 0
+      else:
+        row["compiles"] += 1
+      row["compile_s"] += duration
+    elif event in TRACE:
+      row["compile_s"] += duration
+
+  # --- the pytest side
+  def begin(self, name: str, kind: str):
+    self.items.setdefault(
+      name, dict(kind=kind, wall_s=0.0, compiles=0, compile_s=0.0, cache_hits=0)
+    )
+    self._open.append(name)
+    return time.perf_counter()
+
+  def end(self, name: str, start: float):
+    self.items[name]["wall_s"] += time.perf_counter() - start
+    self._open.remove(name)
+
+
+PROFILE = Profile()
+
+
+def pytest_configure(config):
+  PROFILE.install()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_fixture_setup(fixturedef, request):
+  name = f"fixture {fixturedef.argname} ({fixturedef.baseid or 'conftest'})"
+  start = PROFILE.begin(name, "fixture")
+  outer = list(PROFILE._open[:-1])
+  try:
+    yield
+  finally:
+    PROFILE.end(name, start)
+    # A fixture's setup inside a test's setup phase is not also the test's time.
+    for n in outer:
+      PROFILE.items[n]["wall_s"] -= time.perf_counter() - start
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_setup(item):
+  start = PROFILE.begin(item.nodeid, "test")
+  yield
+  PROFILE.end(item.nodeid, start)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+  start = PROFILE.begin(item.nodeid, "test")
+  yield
+  PROFILE.end(item.nodeid, start)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item, nextitem):
+  start = PROFILE.begin(item.nodeid, "test")
+  yield
+  PROFILE.end(item.nodeid, start)
+
+
+def pytest_sessionfinish(session, exitstatus):
+  folder = os.environ.get("KPNERF_TEST_PROFILE")
+  if not folder:
+    return
+  out = pathlib.Path(folder)
+  out.mkdir(parents=True, exist_ok=True)
+  tmp = out / f".profile-{os.getpid()}.json.tmp"
+  maps = (
+    len(pathlib.Path("/proc/self/maps").read_text().splitlines())
+    if sys.platform == "linux"
+    else None
+  )
+  record = {
+    "args": sys.argv[1:],
+    "worker": os.environ.get("PYTEST_XDIST_WORKER", ""),
+    "memory_mappings": maps,  # against vm.max_map_count (Makefile: why the suite is split)
+    "items": PROFILE.items,
+  }
+  tmp.write_text(json.dumps(record, indent=1))
+  tmp.rename(out / f"profile-{os.getpid()}.json")
+
+
+# --------------------------------------------------------------------------- the summary
+
+
+def summarize(folder: pathlib.Path, top: int) -> str:
+  items: dict[str, dict] = {}
+  files = sorted(folder.glob("profile-*.json"))
+  if not files:
+    raise SystemExit(
+      f"no profile-*.json in {folder}: run the suite with KPNERF_TEST_PROFILE={folder}"
+    )
+  maps = []
+  for f in files:
+    record = json.loads(f.read_text())
+    maps.append(record.get("memory_mappings") or 0)
+    for name, row in record["items"].items():  # a session fixture builds once per process
+      if name in items:
+        items[name] = {k: (v + row[k] if k != "kind" else v) for k, v in items[name].items()}
+      else:
+        items[name] = row
+  rows = sorted(items.items(), key=lambda kv: -kv[1]["wall_s"])
+  tests = [r for _, r in rows if r["kind"] == "test"]
+  fixtures = [r for _, r in rows if r["kind"] == "fixture"]
+  lines = [
+    f"{len(tests)} tests, {len(fixtures)} fixture setups in {len(files)} processes",
+    "wall {:.0f} s; {} XLA compiles, {:.0f} s compiling and lowering; {} cache reads".format(
+      sum(r["wall_s"] for _, r in rows),
+      sum(r["compiles"] for _, r in rows),
+      sum(r["compile_s"] for _, r in rows),
+      sum(r["cache_hits"] for _, r in rows),
+    ),
+    f"most memory mappings in one process: {max(maps)}",
+    "",
+    f"{'wall s':>7} {'compiles':>8} {'compile s':>9}  item",
+  ]
+  for name, r in rows[:top]:
+    lines.append(f"{r['wall_s']:7.1f} {r['compiles']:8d} {r['compile_s']:9.1f}  {name}")
+  return "\n".join(lines)
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description="the most expensive tests and fixtures of a profiled run")
+  p.add_argument("folder", type=pathlib.Path)
+  p.add_argument("--top", type=int, default=30)
+  a = p.parse_args(argv)
+  print(summarize(a.folder, a.top))
+
+
+if __name__ == "__main__":
+  main()
