@@ -622,8 +622,12 @@ def probe_keypoints(
   hand = np.asarray(ds["hand_pos"][idx], np.float32)
   if method.name == "oracle_keypoints":
     keep = _keep_tracked(env, cfg)
-    state = env.reset(jax.random.PRNGKey(0))
-    fn = jax.jit(jax.vmap(lambda q: env.tracked_positions(env.set_configuration(state, q).data)))
+
+    @jax.jit
+    def fn(qs):  # the reset inside the jit: run eagerly, MJX's reset is a thousand small compiles
+      state = env.reset(jax.random.PRNGKey(0))
+      return jax.vmap(lambda q: env.tracked_positions(env.set_configuration(state, q).data))(qs)
+
     x = []
     for _, count, i in padded_chunks(len(idx), 256):
       x.append(np.asarray(fn(jnp.asarray(ds["qpos"][idx[i]])))[:count, keep])

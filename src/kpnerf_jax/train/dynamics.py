@@ -369,12 +369,17 @@ def initial_state(
   norm: Normaliser,
   action_dim: int = 3,
 ) -> DynState:
-  params = model.init(
-    jax.random.PRNGKey(cfg.seed), jnp.zeros((model.dim,)), jnp.zeros((action_dim,))
-  )
-  return DynState(
-    step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), norm=norm
-  )
+  """Step 0 under one jit (an eager `init` compiles op by op)."""
+
+  def init(norm):
+    params = model.init(
+      jax.random.PRNGKey(cfg.seed), jnp.zeros((model.dim,)), jnp.zeros((action_dim,))
+    )
+    return DynState(
+      step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), norm=norm
+    )
+
+  return jax.jit(init)(norm)
 
 
 def batch_loss(model: Dynamics, params: Any, norm: Normaliser, z0, actions, targets):

@@ -243,28 +243,34 @@ def initial_state(
   K_fixed: jax.Array,
   c2w_fixed: jax.Array,
 ) -> TrainState:
-  """Step 0: fresh parameters for fixed images of side `size`, and the optimiser state."""
-  image = jnp.zeros((size, size, 3))
-  rays = Rays(
-    origins=jnp.zeros((2, 3)),
-    directions=jnp.ones((2, 3)) / jnp.sqrt(3.0),
-    near=jnp.full((2,), 0.1),
-    far=jnp.ones((2,)),
-    hit=jnp.ones((2,), bool),
-  )
-  mask = jnp.zeros((size, size), bool)  # read by mask_robot models only
-  params = model.init(
-    jax.random.PRNGKey(cfg.seed),
-    image,
-    K_fixed,
-    c2w_fixed,
-    rays,
-    None,
-    jnp.zeros((3,)),
-    mask,
-    image,
-  )
-  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  """Step 0: fresh parameters for fixed images of side `size`, and the optimiser state. One jit
+  (one compile), not the op-by-op dispatch of an eager `init`: hundreds of small compiles on a
+  CPU, and bit for bit the same parameters."""
+
+  def init(K_fixed, c2w_fixed):
+    image = jnp.zeros((size, size, 3))
+    rays = Rays(
+      origins=jnp.zeros((2, 3)),
+      directions=jnp.ones((2, 3)) / jnp.sqrt(3.0),
+      near=jnp.full((2,), 0.1),
+      far=jnp.ones((2,)),
+      hit=jnp.ones((2,), bool),
+    )
+    mask = jnp.zeros((size, size), bool)  # read by mask_robot models only
+    params = model.init(
+      jax.random.PRNGKey(cfg.seed),
+      image,
+      K_fixed,
+      c2w_fixed,
+      rays,
+      None,
+      jnp.zeros((3,)),
+      mask,
+      image,
+    )
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+
+  return jax.jit(init)(K_fixed, c2w_fixed)
 
 
 def make_optimizer(cfg: RenderTrainConfig) -> optax.GradientTransformation:

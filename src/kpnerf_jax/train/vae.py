@@ -57,9 +57,14 @@ def make_optimizer(cfg: VAEConfig) -> optax.GradientTransformation:
 
 
 def initial_state(model: VAE, cfg: VAEConfig, tx: optax.GradientTransformation) -> VAEState:
-  img = jnp.zeros((model.size, model.size, 3))
-  params = model.init(jax.random.PRNGKey(cfg.seed), img, jax.random.PRNGKey(0))
-  return VAEState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  """Step 0 under one jit (an eager `init` compiles op by op)."""
+
+  def init():
+    img = jnp.zeros((model.size, model.size, 3))
+    params = model.init(jax.random.PRNGKey(cfg.seed), img, jax.random.PRNGKey(0))
+    return VAEState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+
+  return jax.jit(init)()
 
 
 def elbo_loss(model: VAE, cfg: VAEConfig, params: Any, images: jax.Array, key: jax.Array):
