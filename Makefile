@@ -23,7 +23,7 @@ MPC_DYN ?= runs/$(ENV)_$(METHOD)_$(PRESET)_dyn
 PY_WHEELS ?= 3.12
 WHEELHOUSE ?= wheelhouse
 
-.PHONY: install demo test test-fast format lint data bench bench-render train-render eval-render table1 train-dyn eval-video \
+.PHONY: install demo test test-fast test-profile format lint data bench bench-render train-render eval-render table1 train-dyn eval-video \
         figure4 train-vae eval-mpc figure7 reproduce wheelhouse clean help
 
 help:
@@ -69,6 +69,7 @@ KPNERF := $(BIN)/kpnerf
 install: $(STAMP)
 endif
 
+demo: export XLA_FLAGS ?= --xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0
 demo: install
 	$(KPNERF) data --env block --preset tiny --out runs/demo/block --overwrite
 	$(KPNERF) show-data runs/demo/block --out runs/demo/block_contact_sheet.png
@@ -88,17 +89,33 @@ demo: install
 # The suite runs as a few pytest processes, not one: every compiled XLA:CPU executable keeps
 # memory mappings, and one process of the whole suite passes Linux's default vm.max_map_count
 # (65,530) about three quarters of the way through (it then dies in a compile or a cache write).
-# The last group is every test the named groups leave out.
-TEST_SPLIT := tests/control tests/data tests/envs tests/eval | tests/models tests/render tests/train | \
-  tests/test_cli.py | tests/test_reproduce.py
+# Each process spreads its tests over TEST_WORKERS xdist workers (auto: one per core), a module's
+# tests on one worker so that its module fixtures build once. The last group is every test the
+# named groups leave out. One folder for the whole run (KPNERF_TEST_RUN), made here and removed
+# after: the compilation cache its processes share, so that every run starts cold.
+TEST_SPLIT := tests/control tests/data tests/envs tests/eval tests/test_cli.py | \
+  tests/models tests/render tests/train tests/test_reproduce.py
 TEST_GROUPS := $(TEST_SPLIT) | tests $(addprefix --ignore=,$(filter-out |,$(TEST_SPLIT)))
+TEST_WORKERS ?= auto
+PYTEST = $(PYRUN) -m pytest -q -n $(TEST_WORKERS) --dist loadscope
+define in_a_run_folder
+	@run=$$(mktemp -d "$${TMPDIR:-/tmp}/kpnerf-test-XXXXXX") && trap 'rm -rf "$$run"' EXIT && \
+	export KPNERF_TEST_RUN="$$run" && start=$$(date +%s) && $(1) && \
+	echo "$@: $$(( $$(date +%s) - start )) s"
+endef
 
 test: install
-	@echo '$(TEST_GROUPS)' | tr '|' '\n' | while read -r group; do \
-	  echo "pytest $$group"; $(PYRUN) -m pytest -q $$group || exit 1; done
+	$(call in_a_run_folder,echo '$(TEST_GROUPS)' | tr '|' '\n' | while read -r group; do \
+	  echo "pytest $$group"; $(PYTEST) $$group || exit 1; done)
 
 test-fast: install
-	$(PYRUN) -m pytest -q -m "not slow"
+	$(call in_a_run_folder,$(PYTEST) -m "not slow")
+
+# Where the time goes: wall time and XLA compiles per test and fixture (tests/_profile.py).
+test-profile: install
+	rm -rf runs/test-profile
+	KPNERF_TEST_PROFILE=$(CURDIR)/runs/test-profile $(MAKE) test
+	$(PYRUN) tests/_profile.py runs/test-profile --top 30 | tee runs/test-profile/top.txt
 
 format: install
 	$(BIN)/ruff format src tests experiments

@@ -2,19 +2,38 @@
 trained runs that test files of several modules use (the CLI's world of runs and broken copies,
 a train-render run, a kpnerf run with its train-dyn run, a train-vae run).
 
-JAX's persistent compilation cache lives in .cache/jax-tests at the repository root (for the CLI
-calls too, through KPNERF_JAX_CACHE), so a second run of the suite skips most of the MJX compiles
-(10-20 s each on a CPU).
+One run of the suite (`make test`: several pytest processes, each with xdist workers) shares one
+folder, KPNERF_TEST_RUN, that the run makes and removes: JAX's persistent compilation cache in it
+(also for the CLI's subprocesses, through KPNERF_JAX_CACHE), so a program compiled by one process
+is read by the others, while every run starts cold, as a new user's does. A pytest started by hand
+makes its own folder. XLA compiles for speed of compiling (below; README has the measurements).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import json
 import os
 import pathlib
 import shutil
+import tempfile
 from types import SimpleNamespace
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# XLA:CPU compiles dominate the suite, and its programs run a few steps each: compile them fast.
+# The fusion emitters off and LLVM at -O0 compile MJX's reset and step 2-3x faster (the step then
+# runs 2x slower); a flag already in XLA_FLAGS wins.
+for _flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0"):
+  if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
+# The controller (or a plain pytest) makes the run's folder; xdist workers and subprocesses inherit
+# it through the environment.
+_OWN_RUN_FOLDER = "KPNERF_TEST_RUN" not in os.environ
+if _OWN_RUN_FOLDER:
+  os.environ["KPNERF_TEST_RUN"] = tempfile.mkdtemp(prefix="kpnerf-test-")
+RUN_FOLDER = pathlib.Path(os.environ["KPNERF_TEST_RUN"])
+os.environ["KPNERF_JAX_CACHE"] = str(RUN_FOLDER / "jax-cache")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -22,10 +41,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-jax.config.update("jax_compilation_cache_dir", str(ROOT / ".cache" / "jax-tests"))
-# The CLI's entry points (main() in-process, and `python -m kpnerf_jax` subprocesses) set the cache
-# from KPNERF_JAX_CACHE: the same folder, never the user's ~/.cache that other runs may share.
-os.environ["KPNERF_JAX_CACHE"] = str(ROOT / ".cache" / "jax-tests")
+jax.config.update("jax_compilation_cache_dir", os.environ["KPNERF_JAX_CACHE"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 from _helpers import (  # noqa: E402
@@ -47,6 +63,18 @@ from kpnerf_jax.train import dynamics as dyn_lib  # noqa: E402
 from kpnerf_jax.train import render as render_lib  # noqa: E402
 from kpnerf_jax.train import render as train_lib  # noqa: E402
 from kpnerf_jax.train import vae as vae_lib  # noqa: E402
+
+
+def pytest_configure(config):
+  if os.environ.get("KPNERF_TEST_PROFILE"):  # where the time goes (tests/_profile.py)
+    import _profile
+
+    config.pluginmanager.register(_profile, "kpnerf-profile")
+
+
+def pytest_unconfigure(config):
+  if _OWN_RUN_FOLDER and not os.environ.get("PYTEST_XDIST_WORKER"):
+    shutil.rmtree(RUN_FOLDER, ignore_errors=True)
 
 
 class Sim:
@@ -93,21 +121,36 @@ def tiny_data_cfg():
   return data_config("block", "tiny", episodes=4, steps=6, size=16)
 
 
-@pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory, tiny_data_cfg):
-  out = tmp_path_factory.mktemp("data") / "block"
-  meta = generate(tiny_data_cfg, out, progress=False)
-  return out, meta
+@contextlib.contextmanager
+def _locked(path: pathlib.Path):
+  with open(path, "w") as f:
+    fcntl.flock(f, fcntl.LOCK_EX)
+    yield
+
+
+def dataset_once(name: str, cfg) -> tuple[pathlib.Path, dict]:
+  """The dataset of `cfg`, generated once per run of the suite by whichever process asks first
+  (the others wait for it, then read it): (path, meta). Datasets are read-only to the tests."""
+  root = RUN_FOLDER / "datasets"
+  root.mkdir(exist_ok=True)
+  out = root / name
+  with _locked(root / f"{name}.lock"):
+    if not (out / "meta.json").exists():  # generate writes the folder atomically
+      generate(cfg, out, progress=False)
+  return out, json.loads((out / "meta.json").read_text())
 
 
 @pytest.fixture(scope="session")
-def single_door_dataset(tmp_path_factory):
+def tiny_dataset(tiny_data_cfg):
+  return dataset_once("block", tiny_data_cfg)
+
+
+@pytest.fixture(scope="session")
+def single_door_dataset():
   """A tiny single-view door dataset (fixed camera only): (path, meta)."""
-  out = tmp_path_factory.mktemp("data") / "door_single"
-  meta = generate(
-    data_config("door", "tiny", views="single", episodes=4, steps=24, size=16), out, progress=False
+  return dataset_once(
+    "door_single", data_config("door", "tiny", views="single", episodes=4, steps=24, size=16)
   )
-  return out, meta
 
 
 @pytest.fixture(scope="session")
