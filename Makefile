@@ -90,14 +90,14 @@ demo: install
 # memory mappings, and one process of the whole suite passes Linux's default vm.max_map_count
 # (65,530) about three quarters of the way through (it then dies in a compile or a cache write).
 # Each process spreads its tests over TEST_WORKERS xdist workers (auto: one per core), a module's
-# tests on one worker so that its module fixtures build once. The last group is every test the
+# tests on one worker so that its module fixtures build once (conftest.py: the groups). The last group is every test the
 # named groups leave out. One folder for the whole run (KPNERF_TEST_RUN), made here and removed
 # after: the compilation cache its processes share, so that every run starts cold.
 TEST_SPLIT := tests/control tests/data tests/envs tests/eval tests/test_cli.py | \
   tests/models tests/render tests/train tests/test_reproduce.py
 TEST_GROUPS := $(TEST_SPLIT) | tests $(addprefix --ignore=,$(filter-out |,$(TEST_SPLIT)))
 TEST_WORKERS ?= auto
-PYTEST = $(PYRUN) -m pytest -q -n $(TEST_WORKERS) --dist loadscope
+PYTEST = $(PYRUN) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 define in_a_run_folder
 	@run=$$(mktemp -d "$${TMPDIR:-/tmp}/kpnerf-test-XXXXXX") && trap 'rm -rf "$$run"' EXIT && \
 	export KPNERF_TEST_RUN="$$run" && start=$$(date +%s) && $(1) && \

@@ -72,6 +72,32 @@ def pytest_configure(config):
     config.pluginmanager.register(_profile, "kpnerf-profile")
 
 
+def pytest_collection_modifyitems(config, items):
+  """xdist's groups (make test runs `--dist loadgroup`): a module's tests go to one worker, so that
+  its module fixtures build once, except in a module that sets XDIST_SPREAD = True (one that
+  alone outweighs the rest of its pytest process): there a test goes wherever a worker is free,
+  together only with the tests it shares a module fixture (and its parameter) with, directly or
+  through another test."""
+  parent: dict[str, str] = {}  # union-find over tests and the module fixtures they use
+
+  def root(x):
+    while parent.setdefault(x, x) != x:
+      x = parent[x]
+    return x
+
+  for item in items:
+    if getattr(item.module, "XDIST_SPREAD", False):
+      defs = item._fixtureinfo.name2fixturedefs
+      params = getattr(item, "callspec", None)
+      for n in item.fixturenames:
+        if n in defs and defs[n][-1].scope == "module":
+          key = f"{n}={params.params[n]}" if params and n in params.params else n
+          parent[root(item.nodeid)] = root(f"{item.nodeid.split('::')[0]}:{key}")
+  for item in items:
+    spread = getattr(item.module, "XDIST_SPREAD", False)
+    item.add_marker(pytest.mark.xdist_group(root(item.nodeid) if spread else item.module.__name__))
+
+
 def pytest_unconfigure(config):
   if _OWN_RUN_FOLDER and not os.environ.get("PYTEST_XDIST_WORKER"):
     shutil.rmtree(RUN_FOLDER, ignore_errors=True)

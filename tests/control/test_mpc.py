@@ -49,6 +49,10 @@ from kpnerf_jax.train import vae as vae_lib
 
 from _helpers import vae_quick
 
+# Two thirds of its pytest process's time: its tests go to whichever xdist worker is free,
+# grouped only by the module fixtures they share (conftest.pytest_collection_modifyitems).
+XDIST_SPREAD = True
+
 TIMING = ("compile_s", "run_s", "s_per_control_step")
 
 

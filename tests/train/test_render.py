@@ -110,7 +110,8 @@ def test_two_and_four_devices_give_the_same_losses_as_one(tiny_dataset, tmp_path
   env = dict(os.environ)
   out = {}
   for n in (1, 2, 4):
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n}"
+    # The suite's XLA flags (conftest) and n host devices.
+    env["XLA_FLAGS"] = f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count={n}"
     res = subprocess.run(
       [sys.executable, "-c", SHARD_SCRIPT, str(path), str(tmp_path / f"d{n}"), json.dumps(over)],
       capture_output=True,
