@@ -27,9 +27,10 @@ WHEELHOUSE ?= wheelhouse
         figure4 train-vae eval-mpc figure7 reproduce wheelhouse clean help
 
 help:
-	@echo "make demo            every stage once at toy scale (CPU; 10 min from a fresh clone on 2 cores shared with the test suite)"
-	@echo "make test            the whole test suite (what CI runs)"
+	@echo "make demo            every stage once at toy scale (CPU; minutes from a fresh clone on 2 cores)"
+	@echo "make test            the whole test suite (what CI runs; TEST_WORKERS=auto xdist workers)"
 	@echo "make test-fast       the suite without the end-to-end tests marked slow"
+	@echo "make test-profile    the suite, then its 30 most expensive tests and fixtures (wall, XLA compiles)"
 	@echo "make format / lint   ruff's formatter (100 columns) / its checks"
 	@echo "make data ENV=block PRESET=tiny|paper VIEWS=multi|single [OVERWRITE=1]"
 	@echo "make train-render ENV=block MODEL=kpnerf|kpnerf_nolocal|nerf|nerf_lowdim PRESET=tiny|paper"

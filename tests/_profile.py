@@ -78,8 +78,12 @@ class Profile:
     return time.perf_counter()
 
   def end(self, name: str, start: float):
-    self.items[name]["wall_s"] += time.perf_counter() - start
+    """Closes `name`; its time is not also the time of the items open around it."""
+    elapsed = time.perf_counter() - start
+    self.items[name]["wall_s"] += elapsed
     self._open.remove(name)
+    for outer in self._open:
+      self.items[outer]["wall_s"] -= elapsed
 
 
 PROFILE = Profile()
@@ -93,14 +97,10 @@ def pytest_configure(config):
 def pytest_fixture_setup(fixturedef, request):
   name = f"fixture {fixturedef.argname} ({fixturedef.baseid or 'conftest'})"
   start = PROFILE.begin(name, "fixture")
-  outer = list(PROFILE._open[:-1])
   try:
     yield
   finally:
     PROFILE.end(name, start)
-    # A fixture's setup inside a test's setup phase is not also the test's time.
-    for n in outer:
-      PROFILE.items[n]["wall_s"] -= time.perf_counter() - start
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -149,39 +149,57 @@ def pytest_sessionfinish(session, exitstatus):
 # --------------------------------------------------------------------------- the summary
 
 
-def summarize(folder: pathlib.Path, top: int) -> str:
-  items: dict[str, dict] = {}
+def load(folder: pathlib.Path) -> tuple[dict[str, dict], list[dict]]:
+  """Every item of a profiled run, summed over its processes (a session fixture builds once per
+  process), and each process's record less its items."""
   files = sorted(folder.glob("profile-*.json"))
   if not files:
     raise SystemExit(
       f"no profile-*.json in {folder}: run the suite with KPNERF_TEST_PROFILE={folder}"
     )
-  maps = []
+  items: dict[str, dict] = {}
+  processes = []
   for f in files:
     record = json.loads(f.read_text())
-    maps.append(record.get("memory_mappings") or 0)
-    for name, row in record["items"].items():  # a session fixture builds once per process
+    processes.append({k: v for k, v in record.items() if k != "items"})
+    for name, row in record["items"].items():
       if name in items:
         items[name] = {k: (v + row[k] if k != "kind" else v) for k, v in items[name].items()}
       else:
-        items[name] = row
+        items[name] = dict(row)
+  return items, processes
+
+
+def summary(folder: pathlib.Path, top: int) -> dict:
+  items, processes = load(folder)
   rows = sorted(items.items(), key=lambda kv: -kv[1]["wall_s"])
-  tests = [r for _, r in rows if r["kind"] == "test"]
-  fixtures = [r for _, r in rows if r["kind"] == "fixture"]
+  return {
+    "tests": sum(r["kind"] == "test" for _, r in rows),
+    "fixture_setups": sum(r["kind"] == "fixture" for _, r in rows),
+    "processes": len(processes),
+    "wall_s": round(sum(r["wall_s"] for _, r in rows), 1),
+    "compiles": sum(r["compiles"] for _, r in rows),
+    "compile_s": round(sum(r["compile_s"] for _, r in rows), 1),
+    "cache_reads": sum(r["cache_hits"] for _, r in rows),
+    "most_memory_mappings": max(p.get("memory_mappings") or 0 for p in processes),
+    "top": [
+      {"item": n, **{k: round(v, 1) if isinstance(v, float) else v for k, v in r.items()}}
+      for n, r in rows[:top]
+    ],
+  }
+
+
+def render(s: dict) -> str:
   lines = [
-    f"{len(tests)} tests, {len(fixtures)} fixture setups in {len(files)} processes",
-    "wall {:.0f} s; {} XLA compiles, {:.0f} s compiling and lowering; {} cache reads".format(
-      sum(r["wall_s"] for _, r in rows),
-      sum(r["compiles"] for _, r in rows),
-      sum(r["compile_s"] for _, r in rows),
-      sum(r["cache_hits"] for _, r in rows),
-    ),
-    f"most memory mappings in one process: {max(maps)}",
+    f"{s['tests']} tests, {s['fixture_setups']} fixture setups in {s['processes']} processes",
+    f"wall {s['wall_s']:.0f} s (summed over processes); {s['compiles']} XLA compiles, "
+    f"{s['compile_s']:.0f} s compiling and lowering; {s['cache_reads']} cache reads",
+    f"most memory mappings in one process: {s['most_memory_mappings']}",
     "",
     f"{'wall s':>7} {'compiles':>8} {'compile s':>9}  item",
   ]
-  for name, r in rows[:top]:
-    lines.append(f"{r['wall_s']:7.1f} {r['compiles']:8d} {r['compile_s']:9.1f}  {name}")
+  for r in s["top"]:
+    lines.append(f"{r['wall_s']:7.1f} {r['compiles']:8d} {r['compile_s']:9.1f}  {r['item']}")
   return "\n".join(lines)
 
 
@@ -189,8 +207,12 @@ def main(argv=None):
   p = argparse.ArgumentParser(description="the most expensive tests and fixtures of a profiled run")
   p.add_argument("folder", type=pathlib.Path)
   p.add_argument("--top", type=int, default=30)
+  p.add_argument("--json", type=pathlib.Path, help="also write the summary here")
   a = p.parse_args(argv)
-  print(summarize(a.folder, a.top))
+  s = summary(a.folder, a.top)
+  print(render(s))
+  if a.json:
+    a.json.write_text(json.dumps(s, indent=1) + "\n")
 
 
 if __name__ == "__main__":
