@@ -87,16 +87,13 @@ demo: install
 	  --data runs/demo/block_single --protocol paper --trials 4 --steps 10 --out runs/demo/mpc_block_kpnerf.json
 	@echo "demo done: pictures and JSON under runs/demo"
 
-# The suite runs as a few pytest processes, not one: every compiled XLA:CPU executable keeps
-# memory mappings, and one process of the whole suite passes Linux's default vm.max_map_count
-# (65,530) about three quarters of the way through (it then dies in a compile or a cache write).
-# Each process spreads its tests over TEST_WORKERS xdist workers (auto: one per core), a module's
-# tests on one worker so that its module fixtures build once (conftest.py: the groups). The last group is every test the
-# named groups leave out. One folder for the whole run (KPNERF_TEST_RUN), made here and removed
-# after: the compilation cache its processes share, so that every run starts cold.
-TEST_SPLIT := tests/control tests/data tests/envs tests/eval tests/test_cli.py | \
-  tests/models tests/render tests/train tests/test_reproduce.py
-TEST_GROUPS := $(TEST_SPLIT) | tests $(addprefix --ignore=,$(filter-out |,$(TEST_SPLIT)))
+# The suite runs as one pytest process that spreads its tests over TEST_WORKERS xdist workers
+# (auto: one per core), a module's tests on one worker so that its module fixtures build once
+# (conftest.py: the groups). One folder for the run (KPNERF_TEST_RUN), made here and removed after:
+# the compilation cache its workers share, so that every run starts cold. Every compiled XLA:CPU
+# executable keeps memory mappings; the suite was once split over processes for Linux's default
+# vm.max_map_count (65,530), but with its compiles now fewer a worker ends under 25,000
+# (`make test-profile` prints the most).
 TEST_WORKERS ?= auto
 PYTEST = $(PYRUN) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 define in_a_run_folder
@@ -106,8 +103,7 @@ define in_a_run_folder
 endef
 
 test: install
-	$(call in_a_run_folder,echo '$(TEST_GROUPS)' | tr '|' '\n' | while read -r group; do \
-	  echo "pytest $$group"; $(PYTEST) $$group || exit 1; done)
+	$(call in_a_run_folder,$(PYTEST))
 
 test-fast: install
 	$(call in_a_run_folder,$(PYTEST) -m "not slow")
