@@ -87,6 +87,12 @@ def broken_run(src: pathlib.Path, dst: pathlib.Path, damage) -> pathlib.Path:
   return dst
 
 
+def take(tree, index):
+  """tree[index], leaf by leaf, under one jit: eagerly each leaf's slice is a compile of its own,
+  and an MJX state has a hundred leaves."""
+  return jax.jit(lambda t: jax.tree.map(lambda a: a[index], t))(tree)
+
+
 # --------------------------------------------------------------------------- comparing runs
 
 

@@ -9,7 +9,7 @@ import pytest
 from kpnerf_jax import KpnerfError, make_env
 from kpnerf_jax._mjx import mujoco
 
-from _helpers import BLOCK_PUSH, DOOR_PUSH
+from _helpers import BLOCK_PUSH, DOOR_PUSH, take
 
 TASKS = ("block", "door")
 
@@ -19,9 +19,7 @@ def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
   sim = sims[name]
   env = sim.env
   # One batch shape (64) for every batched reset in tests/envs: one compile per task.
-  states = jax.tree.map(
-    lambda a: a[:4], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64))
-  )
+  states = take(jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64)), slice(0, 4))
   assert states.data.qpos.shape == (4, env.mj_model.nq)
   starts = np.asarray(
     jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(5), 64)).truth["hand_pos"]
@@ -36,7 +34,7 @@ def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
     states = step(states, jnp.asarray(rng.uniform(-3, 3, (4, 3)), jnp.float32))
   for leaf in jax.tree.leaves(states):
     if jnp.issubdtype(leaf.dtype, jnp.floating):
-      assert jnp.all(jnp.isfinite(leaf))
+      assert np.isfinite(np.asarray(leaf)).all()
   lo, hi = np.asarray(env.cfg.hand_low), np.asarray(env.cfg.hand_high)
   assert np.all(np.asarray(states.setpoint) >= lo - 1e-6) and np.all(
     np.asarray(states.setpoint) <= hi + 1e-6
@@ -115,7 +113,7 @@ def test_push_end_goal_hands(sims):
   want = np.concatenate([g - 0.07 * d, np.full((64, 1), 0.02)], -1)
   want = np.clip(want, env.cfg.hand_low, env.cfg.hand_high)
   np.testing.assert_allclose(hands, want, atol=1e-5)
-  one, goal, hand = jax.tree.map(lambda a: a[0], (states, goals, jnp.asarray(hands)))
+  one, goal, hand = take((states, goals, jnp.asarray(hands)), 0)
   s = block.goal_state(one, goal, hand)
   np.testing.assert_allclose(np.asarray(s.truth["hand_pos"]), hands[0], atol=1e-5)
   assert bool(env.success(s, goal)["success_strict"])
@@ -124,9 +122,7 @@ def test_push_end_goal_hands(sims):
   env = door.env
   states = jax.vmap(door.reset)(jax.random.split(jax.random.PRNGKey(6), 64))
   goals = door.sample_goals(jax.random.split(jax.random.PRNGKey(7), 64), states)
-  one, goal, hand = jax.tree.map(
-    lambda a: a[0], (states, goals, door.push_end_hands(states, goals))
-  )
+  one, goal, hand = take((states, goals, door.push_end_hands(states, goals)), 0)
   hand = np.asarray(hand)
   s = door.goal_state(one, goal, jnp.asarray(hand))
   np.testing.assert_allclose(np.asarray(s.truth["hand_pos"]), hand, atol=1e-5)

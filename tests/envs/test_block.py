@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from _helpers import BLOCK_PUSH
+from _helpers import BLOCK_PUSH, take
 
 
 def test_scripted_push_moves_target_block(sims):
@@ -43,7 +43,7 @@ def test_block_goals_are_reachable_and_goal_state_succeeds(sims):
   assert np.all(dist <= env.cfg.goal_dist[1] + 1e-6) and np.median(dist) > env.cfg.goal_dist[0]
   other = np.linalg.norm(goals[:, :2] - np.asarray(states.truth["block_pos"][:, 1, :2]), axis=-1)
   assert np.mean(other >= env.cfg.block_gap) > 0.9
-  one = jax.tree.map(lambda a: a[0], states)
+  one = take(states, 0)
   g = sim.goal_state(one, jnp.asarray(goals[0]))
   np.testing.assert_allclose(np.asarray(g.truth["block_pos"][0]), goals[0], atol=1e-5)
   np.testing.assert_allclose(np.asarray(g.truth["hand_pos"]), env.cfg.home, atol=1e-5)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from _helpers import DOOR_PUSH
+from _helpers import DOOR_PUSH, take
 
 
 def test_scripted_push_closes_door(sims):
@@ -33,7 +33,7 @@ def test_door_goals_are_more_closed_and_goal_state_succeeds(sims):
   assert env.cfg.door_goal_min == 0.05 and goals.min() < 0.2  # goals reach down near the floor
   lo, hi = env.cfg.door_init
   assert np.all((angle >= lo) & (angle <= hi))
-  one = jax.tree.map(lambda a: a[0], states)
+  one = take(states, 0)
   g = sim.goal_state(one, jnp.asarray(goals[0]))
   assert float(g.truth["door_angle"]) == pytest.approx(goals[0], abs=1e-5)
   assert bool(env.success(g, jnp.asarray(goals[0]))["success"])

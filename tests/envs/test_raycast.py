@@ -11,6 +11,8 @@ from kpnerf_jax.config import CameraConfig
 from kpnerf_jax.data.rollout import fixed_camera
 from kpnerf_jax.envs import camera as cam_lib
 
+from _helpers import take
+
 SIZE = 48
 
 
@@ -170,8 +172,8 @@ def test_geometry_and_physics_are_traced_at_full_precision(sims):
 def test_render_vmaps_over_scenes_and_cameras(sims, renderers):
   sim = sims["block"]
   rc, _ = renderers["block"]
-  states = jax.tree.map(
-    lambda a: a[:3], jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64))
+  states = take(
+    jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64)), slice(0, 3)
   )  # the envs tests' shape
   cams = jax.vmap(lambda k: sample_moving_pose(k, CameraConfig()))(
     jax.random.split(jax.random.PRNGKey(1), 2)
@@ -180,7 +182,7 @@ def test_render_vmaps_over_scenes_and_cameras(sims, renderers):
   img = fn(GeomPoses.of(states.data), cams)
   assert img.rgb.shape == (3, 2, 16, 16, 3) and img.seg.shape == (3, 2, 16, 16)
   single = jax.jit(lambda p, c: rc.render(p, c, 16, 16))(
-    GeomPoses.of(jax.tree.map(lambda a: a[1], states.data)), jax.tree.map(lambda a: a[0], cams)
+    GeomPoses.of(take(states.data, 1)), take(cams, 0)
   )
   np.testing.assert_allclose(img.rgb[1, 0], single.rgb, atol=1e-5)
   np.testing.assert_array_equal(img.seg[1, 0], single.seg)
