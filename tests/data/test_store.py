@@ -36,7 +36,8 @@ def test_round_trip(tiny_dataset, tiny_data_cfg):
     ds.split("holdout")
 
 
-def test_crash_leaves_nothing(tmp_path, tiny_data_cfg, monkeypatch):
+def test_crash_leaves_nothing(tmp_path, tiny_data_cfg, tiny_dataset, monkeypatch):
+  # After tiny_dataset (same config): its programs come from the run's compilation cache.
   def boom(self, meta):
     raise RuntimeError("disk full")
 
