@@ -92,7 +92,7 @@ demo: install
 # (conftest.py: the groups). One folder for the run (KPNERF_TEST_RUN), made here and removed after:
 # the compilation cache its workers share, so that every run starts cold. Every compiled XLA:CPU
 # executable keeps memory mappings; the suite was once split over processes for Linux's default
-# vm.max_map_count (65,530), but with its compiles now fewer a worker ends under 25,000
+# vm.max_map_count (65,530), but with its compiles now fewer a worker ends near 10,000
 # (`make test-profile` prints the most).
 TEST_WORKERS ?= auto
 PYTEST = $(PYRUN) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
