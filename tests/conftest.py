@@ -2,11 +2,12 @@
 trained runs that test files of several modules use (the CLI's world of runs and broken copies,
 a train-render run, a kpnerf run with its train-dyn run, a train-vae run).
 
-One run of the suite (`make test`: several pytest processes, each with xdist workers) shares one
-folder, KPNERF_TEST_RUN, that the run makes and removes: JAX's persistent compilation cache in it
-(also for the CLI's subprocesses, through KPNERF_JAX_CACHE), so a program compiled by one process
-is read by the others, while every run starts cold, as a new user's does. A pytest started by hand
-makes its own folder. XLA compiles for speed of compiling (below; README has the measurements).
+One run of the suite (`make test`: one pytest process and its xdist workers) shares one folder,
+KPNERF_TEST_RUN, that the run makes and removes: JAX's persistent compilation cache in it (also
+for the CLI's subprocesses, through KPNERF_JAX_CACHE), so a program compiled by one worker is read
+by the others, while every run starts cold, as a new user's does; and the tiny datasets, generated
+once per run (`dataset_once`). A pytest started by hand makes its own folder. XLA compiles for
+speed of compiling (below; the REPORT's test-suite section has the measurements).
 """
 
 from __future__ import annotations
