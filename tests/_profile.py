@@ -19,6 +19,7 @@ prints the most expensive items over all of them, and their sums. Compiles insid
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
@@ -77,6 +78,14 @@ class Profile:
     self._open.append(name)
     return time.perf_counter()
 
+  @contextlib.contextmanager
+  def timed(self, name: str, kind: str):
+    start = self.begin(name, kind)
+    try:
+      yield
+    finally:
+      self.end(name, start)
+
   def end(self, name: str, start: float):
     """Closes `name`; its time is not also the time of the items open around it."""
     elapsed = time.perf_counter() - start
@@ -95,33 +104,29 @@ def pytest_configure(config):
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_fixture_setup(fixturedef, request):
-  name = f"fixture {fixturedef.argname} ({fixturedef.baseid or 'conftest'})"
-  start = PROFILE.begin(name, "fixture")
-  try:
+  with PROFILE.timed(
+    f"fixture {fixturedef.argname} ({fixturedef.baseid or 'conftest'})", "fixture"
+  ):
     yield
-  finally:
-    PROFILE.end(name, start)
 
 
+# A test's setup, call and teardown are all its time.
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_setup(item):
-  start = PROFILE.begin(item.nodeid, "test")
-  yield
-  PROFILE.end(item.nodeid, start)
+  with PROFILE.timed(item.nodeid, "test"):
+    yield
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_call(item):
-  start = PROFILE.begin(item.nodeid, "test")
-  yield
-  PROFILE.end(item.nodeid, start)
+  with PROFILE.timed(item.nodeid, "test"):
+    yield
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_teardown(item, nextitem):
-  start = PROFILE.begin(item.nodeid, "test")
-  yield
-  PROFILE.end(item.nodeid, start)
+  with PROFILE.timed(item.nodeid, "test"):
+    yield
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -139,7 +144,7 @@ def pytest_sessionfinish(session, exitstatus):
   record = {
     "args": sys.argv[1:],
     "worker": os.environ.get("PYTEST_XDIST_WORKER", ""),
-    "memory_mappings": maps,  # against vm.max_map_count (Makefile: why the suite is split)
+    "memory_mappings": maps,  # against vm.max_map_count (Makefile)
     "items": PROFILE.items,
   }
   tmp.write_text(json.dumps(record, indent=1))
