@@ -13,6 +13,7 @@ speed of compiling (below; the REPORT's test-suite section has the measurements)
 from __future__ import annotations
 
 import contextlib
+import functools
 import fcntl
 import json
 import os
@@ -104,14 +105,15 @@ def pytest_collection_modifyitems(config, items):
     item.add_marker(pytest.mark.xdist_group(groups[item.nodeid]))
   # xdist hands the groups out in collection order: a named group (several modules) first, so that
   # the largest unit of work is not left to run alone at the end; inside it the tests that need a
-  # tiny dataset last, so that its worker does not wait while the other one generates it.
+  # tiny dataset first, so that its worker generates the datasets (the other worker starts on tests
+  # that need none) and the tests that generate again find its programs compiled.
   named = {getattr(item.module, "XDIST_GROUP", None) for item in items} - {None}
   order = {item.nodeid: i for i, item in enumerate(items)}
   data = lambda item: bool({"tiny_dataset", "single_door_dataset"} & set(item.fixturenames))
   items.sort(
     key=lambda item: (
       groups[item.nodeid] not in named,
-      groups[item.nodeid] in named and data(item),
+      groups[item.nodeid] in named and not data(item),
       order[item.nodeid],
     )
   )
@@ -122,18 +124,31 @@ def pytest_unconfigure(config):
     shutil.rmtree(RUN_FOLDER, ignore_errors=True)
 
 
+# The batch sizes of the env tests' reset and step: one compiled program per task for each, driven
+# batched by the tests of batching and one state at a time (copied into the batch) by the others.
+RESET_BATCH, STEP_BATCH = 64, 4
+
+
 class Sim:
   """An env with its jitted reset, step, set_configuration and goal_state (eager MJX runs op by op:
-  a minute where a compile takes seconds)."""
+  a minute where a compile takes seconds). `reset_batch` (64 keys) and `step_batch` (4 states) are
+  the programs; `reset` and `step` run one state through them, so that a task compiles its reset
+  and step once, not once batched and once unbatched (5 s of compiling each on two cores)."""
 
   def __init__(self, name: str):
     self.env = make_env(name)
-    self.reset = jax.jit(self.env.reset)
-    self.step = jax.jit(self.env.step)
+    self.reset_batch = jax.jit(jax.vmap(self.env.reset))
+    self.step_batch = jax.jit(jax.vmap(self.env.step))
     self.set_configuration = jax.jit(self.env.set_configuration)
     self.goal_state = jax.jit(self.env.goal_state)
     self.sample_goals = jax.jit(jax.vmap(self.env.sample_goal))  # (keys, states) batched
     self.push_end_hands = jax.jit(jax.vmap(self.env.push_end_hand))
+
+  def reset(self, key):
+    return _first(self.reset_batch(np.broadcast_to(np.asarray(key), (RESET_BATCH, 2))))
+
+  def step(self, state, action):
+    return _first(self.step_batch(*_copies((state, jnp.asarray(action)), STEP_BATCH)))
 
   def configured(self, qpos_overrides, seed: int = 0):
     """A state with qpos entries set [(index or slice, value)] (the rest qpos0), at rest."""
@@ -154,6 +169,18 @@ class Sim:
         state = self.step(state, action)
         states.append(state)
     return states
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _copies(tree, n: int):
+  """`n` copies of every leaf, stacked (weak types kept, so a state whose leaves differ in them
+  still compiles the step again, as it would unbatched)."""
+  return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), tree)
+
+
+@jax.jit
+def _first(tree):
+  return jax.tree.map(lambda a: a[0], tree)
 
 
 @pytest.fixture(scope="session")

@@ -60,6 +60,7 @@ PROGRAM = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_concurrent_batched_cholesky_after_importing_kpnerf_jax_does_not_deadlock():
   try:
     out = subprocess.run(

@@ -22,16 +22,16 @@ def test_reset_and_step_batched_are_finite_and_bounded(sims, name):
   sim = sims[name]
   env = sim.env
   # One batch shape (64) for every batched reset in tests/envs: one compile per task.
-  states = take(jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64)), slice(0, 4))
+  states = take(sim.reset_batch(jax.random.split(jax.random.PRNGKey(0), 64)), slice(0, 4))
   assert states.data.qpos.shape == (4, env.mj_model.nq)
   starts = np.asarray(
-    jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(5), 64)).truth["hand_pos"]
+    sim.reset_batch(jax.random.split(jax.random.PRNGKey(5), 64)).truth["hand_pos"]
   )
   assert np.all(starts >= np.asarray(env.cfg.hand_low) - 1e-6) and np.all(
     starts <= np.asarray(env.cfg.hand_high) + 1e-6
   )
   assert states.truth["hand_pos"].shape == (4, 3)
-  step = jax.jit(jax.vmap(env.step))
+  step = sim.step_batch
   rng = np.random.default_rng(0)
   for _ in range(15):
     states = step(states, jnp.asarray(rng.uniform(-3, 3, (4, 3)), jnp.float32))
@@ -107,7 +107,7 @@ def test_push_end_goal_hands(sims):
   """goal_hand='push_end': behind the goal block on the line of the push (a numpy re-derivation),
   and in front of the goal-angle door panel at its reach point; the goal stays a success."""
   block = sims["block"]
-  states = jax.vmap(block.reset)(jax.random.split(jax.random.PRNGKey(4), 64))
+  states = block.reset_batch(jax.random.split(jax.random.PRNGKey(4), 64))
   env = block.env
   goals = block.sample_goals(jax.random.split(jax.random.PRNGKey(5), 64), states)
   hands = np.asarray(block.push_end_hands(states, goals))
@@ -123,7 +123,7 @@ def test_push_end_goal_hands(sims):
 
   door = sims["door"]
   env = door.env
-  states = jax.vmap(door.reset)(jax.random.split(jax.random.PRNGKey(6), 64))
+  states = door.reset_batch(jax.random.split(jax.random.PRNGKey(6), 64))
   goals = door.sample_goals(jax.random.split(jax.random.PRNGKey(7), 64), states)
   one, goal, hand = take((states, goals, door.push_end_hands(states, goals)), 0)
   hand = np.asarray(hand)
@@ -215,7 +215,7 @@ def test_step_compiles_once(sims):
   for i, state in enumerate(states):
     for j in range(3):
       state = sim.step(state, jnp.asarray(np.full(3, 0.1 * (i + j), np.float32)))
-  assert sim.step._cache_size() == 1
+  assert sim.step_batch._cache_size() == 1
 
 
 def test_make_env_rejects_unknown_task_and_preset():

@@ -38,7 +38,7 @@ def test_block_success_criteria(sims):
 def test_block_goals_are_reachable_and_goal_state_succeeds(sims):
   sim = sims["block"]
   env = sim.env
-  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
+  states = sim.reset_batch(jax.random.split(jax.random.PRNGKey(1), 64))
   goals = np.asarray(sim.sample_goals(jax.random.split(jax.random.PRNGKey(2), 64), states))
   assert np.all(np.abs(goals[:, :2]) <= env.cfg.goal_range + 1e-6)
   np.testing.assert_allclose(goals[:, 2], 0.025)
@@ -56,7 +56,7 @@ def test_block_goals_are_reachable_and_goal_state_succeeds(sims):
 
 def test_block_starts_are_apart(sims):
   sim = sims["block"]
-  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(3), 64))
+  states = sim.reset_batch(jax.random.split(jax.random.PRNGKey(3), 64))
   pos = np.asarray(states.truth["block_pos"])
   assert np.all(
     np.linalg.norm(pos[:, 0, :2] - pos[:, 1, :2], axis=-1) >= sim.env.cfg.block_gap - 1e-6

@@ -28,7 +28,7 @@ def test_door_success_criteria(sims):
 def test_door_goals_are_more_closed_and_goal_state_succeeds(sims):
   sim = sims["door"]
   env = sim.env
-  states = jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(1), 64))
+  states = sim.reset_batch(jax.random.split(jax.random.PRNGKey(1), 64))
   goals = np.asarray(sim.sample_goals(jax.random.split(jax.random.PRNGKey(2), 64), states))
   angle = np.asarray(states.truth["door_angle"])
   assert np.all(goals >= env.cfg.door_goal_min - 1e-6)

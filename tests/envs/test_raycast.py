@@ -176,7 +176,7 @@ def test_render_vmaps_over_scenes_and_cameras(sims, renderers):
   sim = sims["block"]
   rc, _ = renderers["block"]
   states = take(
-    jax.vmap(sim.reset)(jax.random.split(jax.random.PRNGKey(0), 64)), slice(0, 3)
+    sim.reset_batch(jax.random.split(jax.random.PRNGKey(0), 64)), slice(0, 3)
   )  # the envs tests' shape
   cams = jax.vmap(lambda k: sample_moving_pose(k, CameraConfig()))(
     jax.random.split(jax.random.PRNGKey(1), 2)
