@@ -5,14 +5,14 @@ Every variant trains on the same multi-view dataset of a task for the same steps
 is evaluated on the test split: PSNR, object-pixel PSNR, and, per moving body, the best learned
 keypoint's displacement correlation and a linear probe's R^2 from the learned keypoints to that
 body's position (`eval.render_eval.binding_scores`). A body counts as followed when its best
-correlation is >= 0.8 and its probe R^2 >= 0.9 (issue 30's bar). One JSON (every run, resumable:
+correlation is >= 0.8 and its probe R^2 >= 0.9 (the binding bar, REPORT.md). One JSON (every run, resumable:
 finished runs are kept and skipped; a finished run scored before the occlusion hold or the
 tracker existed is scored again from its run folder) and one markdown table beside it.
 
   kpnerf data --env block --preset tiny --episodes 24 --steps 20 --size 64 --out data/bind_block64
   kpnerf data --env door --preset tiny --episodes 24 --steps 20 --size 64 --out data/bind_door64
   python experiments/binding.py --data block=data/bind_block64 door=data/bind_door64 \\
-      --seeds 0 1 --steps 6000 --out experiments/results/levers/binding.json
+      --seeds 0 1 --steps 6000 --out runs/binding/binding.json
 
 `--variants` picks rows of VARIANTS (bound-block and bound-door: the recipes of kpnerf_jax.recipes);
 `--set NAME=MODEL:FIELD=VALUE,...` adds one for a trial.
@@ -64,7 +64,7 @@ def parse_overrides(text: str) -> dict[str, Any]:
   return over
 
 
-# The levers of the earlier CPU runs (REPORT.md, Table I with the levers).
+# The Table I training options (REPORT.md, Table I; NOTES.md, the CPU runs that found them).
 LEVERS = {"change_ray_fraction": 0.5, "change_reference": "dataset", "keypoint_concentration": 0.1}
 # Foreground coverage with the robot masked, and rest slowness over 4-frame windows.
 COVER = {"field_mask_robot": True, "foreground_coverage": 1.0, "keypoint_concentration": 0.1}

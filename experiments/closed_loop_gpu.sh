@@ -5,18 +5,25 @@
 # the first seed the keypoint dynamics on the tracked keypoints (train-dyn --track auto) and
 # eval-mpc under the best protocol (keypoints read with memory in the loop) and the paper's.
 #
-#   TASK=block bash experiments/closed_loop_gpu.sh   # RUNS: runs and results (runs/closed_loop)
+# Run from the repository root; the reported block rows (REPORT.md, "Control from a goal image"):
 #
-# Each stage is skipped where its output exists, so a second call continues the first (a GPU
-# call's time limit); STAGES ("data binding dyn mpc") picks stages; COPY=DIR copies the results
-# (and the first seed's run and dynamics, small) there at the end; RESTORE=FILE.tgz puts such a
-# copy of the runs back first (a fresh host: the data stage makes the same datasets again).
+#   TASK=block bash experiments/closed_loop_gpu.sh                  # data, binding of seeds 0-2
+#   for s in 0 1 2; do TASK=block SEEDS=$s STAGES="dyn mpc" MPC_PRESET=paper \
+#     DYN_ARGS="--steps 6000" bash experiments/closed_loop_gpu.sh; done
 #
-# Environment: TASK (block|door), SEEDS ("0 1 2"), STEPS (6000), EPISODES (96, the bound block's),
-# DYN_EPISODES (400), TRIALS (32), MPC_STEPS (40), MPC_PRESET (tiny: the CPU's CEM budget; paper:
-# 256 x 4), DYN_ARGS and MPC_ARGS (more train-dyn and eval-mpc options), LIMIT (seconds each
-# stage may take), WHEELS (a folder of wheels to install first, for a host whose jax stack lacks
-# mujoco: `make wheelhouse PY_WHEELS=3.12`).
+# Out: RUNS/results (binding_sSEED.json and .md, mpc_PROTOCOL_sSEED.json and .gif,
+# dyn_metrics_sSEED.jsonl, logs); the datasets in RUNS/data, the runs in RUNS/train and
+# RUNS/dyn_sSEED. Each stage is skipped where its output exists, so a second call continues the
+# first; the dyn and mpc stages act on the first seed of SEEDS. COPY=DIR copies the results (and
+# the first seed's run and dynamics, small) there at the end; RESTORE=FILE.tgz puts such a copy of
+# the runs back first (on a fresh host the data stage makes the same datasets again).
+#
+# Environment (default): TASK (block|door), SEEDS ("0 1 2"), STAGES ("data binding dyn mpc"),
+# STEPS (6000), EPISODES (96, the bound block's), DYN_EPISODES (400), TRIALS (32), MPC_STEPS (40),
+# MPC_PRESET (tiny: the CPU's CEM budget; paper: 256 x 4), DYN_ARGS and MPC_ARGS (more train-dyn
+# and eval-mpc options), LIMIT (seconds each stage may take; 0: no limit; 560), RUNS
+# (runs/closed_loop), PY (python3), WHEELS (a folder of wheels installed first into RUNS/site, for
+# a host whose jax stack lacks mujoco: `make wheelhouse PY_WHEELS=3.12`).
 set -u
 TASK=${TASK:-block}
 SEEDS=${SEEDS:-"0 1 2"}
@@ -32,8 +39,9 @@ OUT=$RUNS/results
 STAGES=${STAGES:-"data binding dyn mpc"}
 PY=${PY:-python3}
 if [ -n "${WHEELS:-}" ]; then
-  $PY -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "$WHEELS"/*.whl || exit 3
-  export PYTHONPATH=/tmp/site:$PWD/src:${PYTHONPATH:-}
+  mkdir -p "$RUNS/site" && site=$(cd "$RUNS/site" && pwd)
+  $PY -m pip install -q --no-index --no-deps --no-compile --target "$site" "$WHEELS"/*.whl || exit 3
+  export PYTHONPATH=$site:$PWD/src:${PYTHONPATH:-}
 fi
 export MUJOCO_GL=${MUJOCO_GL:-egl} XLA_PYTHON_CLIENT_PREALLOCATE=false
 K="$PY -m kpnerf_jax"
@@ -77,18 +85,19 @@ dyn=$RUNS/dyn_s$first
 if has dyn && [ ! -f "$dyn/metrics.jsonl" ]; then
   [ -f "$run/config.json" ] || { stamp "no run of seed $first"; exit 4; }
   timeout "$LIMIT" $K train-dyn --run "$run" --data "$D/dyn" --out "$dyn" --quiet ${DYN_ARGS:-} \
-    > "$OUT/log_dyn.txt" 2>&1
-  stamp "train-dyn ($(tail -1 "$OUT/log_dyn.txt"))"
-  cp "$dyn/metrics.jsonl" "$OUT/dyn_metrics.jsonl"
+    > "$OUT/log_dyn_s$first.txt" 2>&1
+  stamp "train-dyn ($(tail -1 "$OUT/log_dyn_s$first.txt"))"
+  cp "$dyn/metrics.jsonl" "$OUT/dyn_metrics_s$first.jsonl"
 fi
 if has mpc; then
   for protocol in best paper; do
-    [ -f "$OUT/mpc_$protocol.json" ] && continue
+    name=mpc_${protocol}_s$first
+    [ -f "$OUT/$name.json" ] && continue
     timeout "$LIMIT" $K eval-mpc --env "$TASK" --method kpnerf --run "$run" --dyn "$dyn" \
       --data "$D/dyn" --preset "$MPC_PRESET" --protocol "$protocol" --trials "$TRIALS" \
-      --steps "$MPC_STEPS" --seed 9001 --out "$OUT/mpc_$protocol.json" ${MPC_ARGS:-} \
-      > "$OUT/log_mpc_$protocol.txt" 2>&1
-    stamp "eval-mpc $protocol ($(tail -1 "$OUT/log_mpc_$protocol.txt"))"
+      --steps "$MPC_STEPS" --seed 9001 --out "$OUT/$name.json" ${MPC_ARGS:-} \
+      > "$OUT/log_$name.txt" 2>&1
+    stamp "eval-mpc $protocol ($(tail -1 "$OUT/log_$name.txt"))"
   done
 fi
 if [ -n "${COPY:-}" ]; then

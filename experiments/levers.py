@@ -3,10 +3,8 @@
 Trains `kpnerf` once per lever setting on one multi-view dataset (same seed, same steps, the
 other settings at the preset's values plus `--change-ray-fraction`), evaluates each on the test
 split and reports PSNR, object-pixel PSNR and the keypoint-binding measure (which body each
-keypoint follows, the best displacement correlation per body, the linear probe's R^2). Issue 3
-names the levers to test against that measure; the spatial-softmax temperature and a separate
-encoder learning rate are the ones the earlier CPU trials (`cpu_trial_block_tiny.json`,
-`cpu_levers_block_tiny.json`) left out.
+keypoint follows, the best displacement correlation per body, the linear probe's R^2). NOTES.md,
+"The paper's keypoints and the arm", has what each setting gave on the CPU.
 
   kpnerf data --env block --preset tiny --episodes 24 --steps 20 --out data/levers
   python experiments/levers.py --data data/levers \

@@ -7,8 +7,8 @@ correlation per body, linear-probe R^2). The models advance together, at most --
 time, so when --budget-s stops the script every model has reached the same evaluation point.
 The same command continues: run folders resume from their last checkpoint, evaluated points are
 kept, and a changed setting is refused; a rerun may add models and later evaluation points.
-Issue 6 asks whether KP-NeRF's deficit at 2,000 steps is the training length; this measures it
-at equal steps (and gives the training seconds for equal time).
+It asks whether KP-NeRF's deficit at 2,000 steps is the training length, at equal steps (and
+gives the training seconds for equal time).
 
   kpnerf data --env block --preset paper --out data/block_paper_multi      # or let the script
   python experiments/train_length.py --env block --preset paper --steps 16000 \\

@@ -6,7 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+_EXPERIMENTS = pathlib.Path(__file__).resolve().parents[1] / "experiments"
+sys.path[:0] = [str(_EXPERIMENTS), str(_EXPERIMENTS / "diagnostics")]
 import levers  # noqa: E402
 
 from kpnerf_jax import KpnerfError  # noqa: E402

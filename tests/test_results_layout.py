@@ -1,5 +1,7 @@
-"""experiments/results: every file the README and the report name exists, every file there is
-named by one of them, and no results JSON records an absolute path of the machine that made it."""
+"""experiments/results: every file the README, the report and its notes name exists, every file
+there is named by one of them, every anchor into the report or the notes names one of their
+headings, the report and the README keep to their sizes, and no results JSON records an absolute
+path of the machine that made it."""
 
 from __future__ import annotations
 
@@ -14,7 +16,12 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 REPORT = RESULTS / "REPORT.md"
+# The explorations behind the report; like the report's, its links are relative to RESULTS.
+NOTES = RESULTS / "NOTES.md"
 README = ROOT / "README.md"
+DOCUMENTS = (REPORT, NOTES)  # the naming documents inside experiments/results (not results files)
+REPORT_MAX_BYTES = 40_000
+README_MAX_BYTES = 12_000
 # What the project's hook greps for: a JSON string that starts with an absolute path.
 ABSOLUTE = re.compile(r'"/([A-Za-z0-9_.-]+/){2,}')
 LINK = re.compile(r"\]\(([^)\s]+)\)")
@@ -25,7 +32,7 @@ def results_files() -> set[pathlib.Path]:
   return {
     p
     for p in RESULTS.rglob("*")
-    if p.is_file() and p != REPORT and not any(part.startswith(".") for part in p.parts)
+    if p.is_file() and p not in DOCUMENTS and not any(part.startswith(".") for part in p.parts)
   }
 
 
@@ -45,7 +52,21 @@ def named(text: str, base: pathlib.Path) -> dict[pathlib.Path, str]:
 
 
 def documented() -> dict[pathlib.Path, str]:
-  return named(README.read_text(), ROOT) | named(REPORT.read_text(), RESULTS)
+  return (
+    named(README.read_text(), ROOT)
+    | named(REPORT.read_text(), RESULTS)
+    | named(NOTES.read_text(), RESULTS)
+  )
+
+
+def slug(heading: str) -> str:
+  """GitHub's anchor of a markdown heading: lower case, punctuation dropped, spaces to hyphens."""
+  text = re.sub(r"[`*]", "", heading.strip().lower())
+  return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def anchors(path: pathlib.Path) -> set[str]:
+  return {slug(m) for m in re.findall(r"^#+ (.+)$", path.read_text(), flags=re.M)}
 
 
 def test_every_file_the_readme_and_report_name_exists():
@@ -56,7 +77,29 @@ def test_every_file_the_readme_and_report_name_exists():
 def test_every_results_file_is_named_by_the_report_or_readme():
   names = set(documented())
   unnamed = sorted(str(p.relative_to(RESULTS)) for p in results_files() if p not in names)
-  assert not unnamed, "results files the report does not name: " + ", ".join(unnamed)
+  assert not unnamed, (
+    "results files the report, its notes and the README do not name: " + ", ".join(unnamed)
+  )
+
+
+def test_every_anchor_into_the_report_or_notes_names_a_heading():
+  targets = {path.resolve(): anchors(path) for path in DOCUMENTS}
+  broken = []
+  for doc, base in ((README, ROOT), (REPORT, RESULTS), (NOTES, RESULTS)):
+    for target in LINK.findall(doc.read_text()):
+      file, _, anchor = target.partition("#")
+      path = (base / file).resolve() if file else doc.resolve()
+      if anchor and path in targets and anchor not in targets[path]:
+        broken.append(f"{doc.name}: {target}")
+  assert not broken, "anchors that name no heading: " + ", ".join(broken)
+
+
+def test_the_report_and_the_readme_keep_to_their_sizes():
+  sizes = {REPORT: REPORT_MAX_BYTES, README: README_MAX_BYTES}
+  over = [
+    f"{p.name} {p.stat().st_size} > {n} bytes" for p, n in sizes.items() if p.stat().st_size > n
+  ]
+  assert not over, "condense: " + ", ".join(over)
 
 
 def test_results_sit_in_subfolders():
@@ -100,3 +143,6 @@ def test_the_checks_fail_on_a_broken_reference(tmp_path):
     named("experiments/results/table1/table1.{json,md}", RESULTS)
   assert ABSOLUTE.search(json.dumps({"run": "/work/main/runs/x"}))
   assert not ABSOLUTE.search(json.dumps({"run": "runs/x", "frac": "1/2"}))
+  assert slug("Control from a goal image (`--protocol best`), 2") == (
+    "control-from-a-goal-image---protocol-best-2"
+  )

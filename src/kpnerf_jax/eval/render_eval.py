@@ -41,7 +41,7 @@ from kpnerf_jax.train.render import load_plate, load_run, robot_pixels
 TRACK = (2, 0.1)
 # The sure gate (`metrics.unsure_where`, not in the paper): a keypoint whose heatmap spread exceeds
 # SURE times its median over the run's training frames is unsure in that frame and held. Declared
-# from `experiments/jumps.py` on three runs of issue 30 (every jump of a block's keypoint came with
+# from `experiments/diagnostics/jumps.py` on three KP-NeRF runs (every jump of a block's keypoint came with
 # its heatmap spread 5-6 fold), before any run it is scored on in `sure_binding` and
 # `sure_tracked_binding`.
 SURE = 3.0

@@ -11,10 +11,10 @@ own keypoints by the binding measure: the best displacement correlation per obje
 steps and while it moves, with the occlusion hold (`metrics.hold_covered`) and the change-gated
 tracker (`metrics.track_changed`). Beside them, the moving steps' correlation in the image plane
 and with each keypoint at the body's own depth (an oracle): how much of the gap is depth. A
-diagnostic of issue 30, not a trained variant: the field was conditioned on the run's own
-keypoints.
+diagnostic of keypoint binding (NOTES.md, "A depth camera"), not a trained variant: the field was
+conditioned on the run's own keypoints.
 
-  python experiments/depth_lift.py --run runs/bx6k/block/robot+chan+cover+rest@half+reach_seed0 \\
+  python experiments/diagnostics/depth_lift.py --run runs/bx6k/block/robot+chan+cover+rest@half+reach_seed0 \\
       --train-data data/bind_block64 --data data/bind_block64_s1 --out depth_lift.json
 """
 
@@ -135,7 +135,7 @@ def _main(argv=None) -> None:
   p.add_argument("--out", required=True, help="results JSON")
   args = p.parse_args(argv)
   res = lift(args.run, args.train_data, args.data)
-  res["command"] = command_line("experiments/depth_lift.py", list(argv or sys.argv[1:]))
+  res["command"] = command_line("experiments/diagnostics/depth_lift.py", list(argv or sys.argv[1:]))
   res["provenance"] = provenance()
   write_json(pathlib.Path(args.out), res)
   print("moving steps:", res["moving_steps"])

@@ -9,9 +9,10 @@ a delta, 0.408 uniform), whether the robot covers the keypoint's pixel, whether 
 within 3 pixels of it, and whether the tracker took it. Beside them, a post-hoc check: the
 tracker run on keypoints held wherever their heatmap's spread exceeds a factor times that
 keypoint's median spread over the frames (a keypoint unsure of where it is keeps its last sure
-position), scored by the binding measure. A diagnostic of issue 30, not a trained variant.
+position), scored by the binding measure. A diagnostic of keypoint binding (NOTES.md, "Where the
+other block is lost"), not a trained variant.
 
-  python experiments/jumps.py --run runs/pk0/block/robot+chan+cover+rest@half+reach+plane+k10_seed0 \\
+  python experiments/diagnostics/jumps.py --run runs/pk0/block/robot+chan+cover+rest@half+reach+plane+k10_seed0 \\
       --train-data data/bind_block64 --data data/bind_block64_s1 --out jumps.json
 """
 
@@ -131,7 +132,7 @@ def _main(argv=None) -> None:
   p.add_argument("--out", required=True, help="results JSON")
   args = p.parse_args(argv)
   res = jumps(args.run, args.train_data, args.data, args.jump)
-  res["command"] = command_line("experiments/jumps.py", list(argv or sys.argv[1:]))
+  res["command"] = command_line("experiments/diagnostics/jumps.py", list(argv or sys.argv[1:]))
   res["provenance"] = provenance()
   write_json(pathlib.Path(args.out), res)
   for name, o in res["objects"].items():

@@ -3,10 +3,10 @@
 Replays the exploration rollouts of a dataset config (states only, no images: the same
 `batched_rollout` and key that `kpnerf data` uses) and reports, per moving body, how far it
 travels within an episode, how often it moves, and how much its position varies over all
-frames. Issue 6 asks this of the data before blaming the model for keypoints that do not follow
-the blocks.
+frames: a check of the data before blaming the model for keypoints that do not follow the blocks
+(NOTES.md, "Does the data move the objects?"). A one-off diagnostic, run from the repository root:
 
-  python experiments/data_motion.py --preset paper --out experiments/results/data/data_motion.json
+  python experiments/diagnostics/data_motion.py --preset paper --out experiments/results/data/data_motion.json
 """
 
 from __future__ import annotations
