@@ -182,14 +182,14 @@ reproduce: install
 	$(KPNERF) reproduce --preset paper --out $(REPRO_OUT) $(REPRO_ARGS)
 
 # Wheels for an offline GPU host (Python $(PY_WHEELS), x86-64) beyond its preinstalled jax, flax,
-# optax, orbax and chex: install there with
+# optax, orbax and chex (tensorboardX needs only protobuf, which orbax brings): install there with
 #   pip install --no-index --no-deps --target /tmp/site wheelhouse/*.whl; export PYTHONPATH=/tmp/site:$$PWD/src
 wheelhouse:
 	rm -rf $(WHEELHOUSE) && mkdir -p $(WHEELHOUSE)
 	$(PY) -m pip download -q --no-deps --only-binary=:all: --python-version $(PY_WHEELS) --implementation cp \
 	  --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
 	  --platform manylinux2014_x86_64 -d $(WHEELHOUSE) \
-	  "mujoco>=4.0,<4.1" "mujoco-core>=4.0,<4.1" "mujoco-mjx>=3.17,<4.1" "trimesh>=4" "tqdm>=4.66" "imageio>=2.34" "dm-pix>=0.4"
+	  "mujoco>=4.0,<4.1" "mujoco-core>=4.0,<4.1" "mujoco-mjx>=3.17,<4.1" "trimesh>=4" "tqdm>=4.66" "imageio>=2.34" "dm-pix>=0.4" "tensorboardX>=2.6,<3"
 	@ls $(WHEELHOUSE)
 
 clean:

@@ -117,6 +117,49 @@ def assert_same_tree(a, b):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def events_of(run, folder: bool = False) -> dict[str, list[tuple[int, float]]]:
+  """The scalars TensorBoard shows of a run's events (RUN/tb/; with `folder`, of the event
+  folder `run` itself): {tag: [(step, value)]}, read by tensorboard's own reader, which applies a
+  resumed run's purge. Its note about a purge (a logging WARNING) is kept off stderr, which some
+  tests count the lines of."""
+  import logging
+
+  from tensorboard.backend.event_processing import event_accumulator as ea
+
+  log = logging.getLogger("tensorboard")
+  level = log.level
+  log.setLevel(logging.ERROR)
+  try:
+    path = pathlib.Path(run) if folder else pathlib.Path(run) / "tb"
+    acc = ea.EventAccumulator(str(path), size_guidance={ea.SCALARS: 0})
+    acc.Reload()
+  finally:
+    log.setLevel(level)
+  return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+
+
+def assert_events_match_metrics(run):
+  """A run's TensorBoard scalars are its metrics rows (the partial row of a stopped run left
+  out), tag for key, at float32 precision."""
+  events = {t: v for t, v in events_of(run).items() if t.split("/")[0] in ("train", "val", "perf")}
+  rows = [r for r in ckpt.read_metrics(run) if "partial" not in r]
+  keys = {k for r in rows for k in r if k != "step"}
+  assert set(events) == keys
+  for k in keys:
+    want = [(r["step"], r[k]) for r in rows if k in r]
+    assert [s for s, _ in events[k]] == [s for s, _ in want], k
+    np.testing.assert_allclose([v for _, v in events[k]], [v for _, v in want], rtol=1e-6)
+
+
+def assert_same_events(a, b, splits=("train", "val")):
+  """Two runs' TensorBoard scalars of `splits` (timings aside) are the same curves."""
+  ea_, eb = ({t: v for t, v in events_of(r).items() if t.split("/")[0] in splits} for r in (a, b))
+  assert sorted(ea_) == sorted(eb) and ea_
+  for t in ea_:
+    assert [s for s, _ in ea_[t]] == [s for s, _ in eb[t]], t
+    np.testing.assert_allclose([v for _, v in eb[t]], [v for _, v in ea_[t]], rtol=1e-6, err_msg=t)
+
+
 def files_of(folder):
   return {
     p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()

@@ -24,6 +24,9 @@ The public API a notebook uses:
     evaluate_video("runs/kp", "runs/kp_dyn", "data/block", horizon=8)
     evaluate_mpc("block", "kpnerf", mpc_config("tiny"), "data/block_single", run="runs/kp", dyn="runs/kp_dyn")
     plan = cem(cost_fn, key, jnp.zeros((H, 3)), CEMConfig())   # any cost of an (H, 3) action plan
+
+  Curves (every trainer's metrics rows are also TensorBoard events: tensorboard --logdir runs):
+    plot_run("runs/kp")                         # runs/kp/curves.png, one panel per quantity
 """
 
 from kpnerf_jax import _xla
@@ -64,6 +67,7 @@ from kpnerf_jax.envs import (
   sample_moving_pose,
 )
 from kpnerf_jax.errors import KpnerfError
+from kpnerf_jax.eval.curves import plot_run
 from kpnerf_jax.eval.render_eval import evaluate_render
 from kpnerf_jax.eval.video import evaluate_video
 from kpnerf_jax.train.dynamics import encode_dataset, load_dyn, train_dyn
@@ -105,6 +109,7 @@ __all__ = [
   "load_vae",
   "make_env",
   "mpc_config",
+  "plot_run",
   "raycaster",
   "render_config",
   "sample_moving_pose",

@@ -8,6 +8,8 @@ import pytest
 from kpnerf_jax import KpnerfError
 from kpnerf_jax.cli import main
 
+from _helpers import events_of
+
 
 @pytest.mark.slow
 def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_path, capsys):
@@ -54,6 +56,21 @@ def test_eval_render_reports_psnr_binding_and_a_grid(trained, tiny_dataset, tmp_
   assert len(spread["per_keypoint"]) == 6 and 0.0 < spread["mean"] < 0.41
   assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
   assert "PSNR" in capsys.readouterr().out
+  # The scores and the grid are TensorBoard events of the run, at the step evaluated.
+  events = events_of(trained)
+  assert events["eval_test/psnr"][-1] == (res["step"], pytest.approx(res["psnr"], rel=1e-6))
+  assert events["eval_test/binding/collapsed"][-1][1] == kb["collapsed"]
+  for body, corr in kb["best_corr_per_body"].items():
+    assert events[f"eval_test/binding/best_corr_per_body/{body}"][-1][1] == pytest.approx(corr)
+  assert "eval_test/step" not in events and not any("held_binding" in t for t in events)
+  from tensorboard.backend.event_processing import event_accumulator as ea
+
+  acc = ea.EventAccumulator(str(trained / "tb"), size_guidance={ea.IMAGES: 0})
+  acc.Reload()
+  grid = acc.Images("eval_test/grid")[-1]
+  assert (
+    grid.step == res["step"] and grid.encoded_image_string == out.with_suffix(".png").read_bytes()
+  )
 
 
 @pytest.mark.slow

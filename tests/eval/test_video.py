@@ -10,6 +10,8 @@ from kpnerf_jax.cli import main
 from kpnerf_jax.train import checkpoint as ckpt
 from kpnerf_jax.train import dynamics as dyn_lib
 
+from _helpers import events_of
+
 
 @pytest.mark.slow
 def test_encode_train_dyn_eval_video(render_run, dyn_run, tiny_dataset, tmp_path, capsys):
@@ -78,3 +80,15 @@ def test_encode_train_dyn_eval_video(render_run, dyn_run, tiny_dataset, tmp_path
   assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG" and res["strip"] == str(
     out.with_suffix(".png")
   )
+  # TensorBoard: the means at the dyn step evaluated, the curves over the prediction step.
+  events = events_of(dyn_run)
+  assert events["video_test/mean_pred_psnr"][-1] == (
+    res["dyn_step"],
+    pytest.approx(res["mean_pred_psnr"], rel=1e-6),
+  )
+  curves = events_of(dyn_run / "tb" / "video_test", folder=True)
+  assert [s for s, _ in curves["video_test/pred_psnr"]] == list(range(H + 1))
+  np.testing.assert_allclose(
+    [v for _, v in curves["video_test/pred_psnr"]], ps["pred_psnr"], rtol=1e-6
+  )
+  assert len(curves["video_test/keypoint_error_cm"]) == H + 1

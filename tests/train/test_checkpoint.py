@@ -14,7 +14,9 @@ from kpnerf_jax.train import dynamics as dyn_lib
 from _helpers import (
   DYN,
   ROOT,
+  assert_events_match_metrics,
   assert_same_curve,
+  assert_same_events,
   assert_same_tree,
   biggest_data_file,
   broken_run,
@@ -42,6 +44,10 @@ def test_resume_falls_back_to_the_newest_intact_step(world, tmp_path, capfd):
   assert files_of(run / ckpt.DAMAGED / "checkpoints-30") == kept
   assert ckpt.steps_of(run / "checkpoints") == [20, 30]
   assert_same_curve(world.dyn, run)
+  # The copied events still hold the lost step 30; the resumed run's file purges it: one curve.
+  assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 2
+  assert_same_events(world.dyn, run)
+  assert_events_match_metrics(run)
   a, b = dyn_lib.load_dyn(world.dyn), dyn_lib.load_dyn(run)
   assert a[4]["selected_step"] == b[4]["selected_step"]
   assert_same_tree(a[2], b[2])

@@ -16,7 +16,16 @@ from kpnerf_jax.train import dynamics as dyn_lib
 from kpnerf_jax.train import render as render_lib
 from kpnerf_jax.train import vae as vae_lib
 
-from _helpers import DYN, ROOT, VAE, assert_same_curve, assert_same_tree, render_cfg
+from _helpers import (
+  DYN,
+  ROOT,
+  VAE,
+  assert_events_match_metrics,
+  assert_same_curve,
+  assert_same_events,
+  assert_same_tree,
+  render_cfg,
+)
 
 # --------------------------------------------------------------------------- SIGTERM, SIGINT
 
@@ -117,6 +126,9 @@ def test_a_signal_stops_after_the_step_and_resume_equals_the_uninterrupted_run(
   assert not any("partial" in r for r in ckpt.read_metrics(out))
   assert_same_curve(straight, out)
   assert_same_tree(params(straight), params(out))
+  # TensorBoard shows the same curves (the stopped run's partial window is in no event).
+  assert_same_events(straight, out)
+  assert_events_match_metrics(out)
 
 
 @pytest.mark.slow

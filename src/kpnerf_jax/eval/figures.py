@@ -18,12 +18,13 @@ from kpnerf_jax._util import atomic_path  # noqa: E402
 from kpnerf_jax.errors import KpnerfError  # noqa: E402
 
 
-def save_figure(fig, out: str | os.PathLike) -> pathlib.Path:
-  """Saves `fig` as PNG through a temporary file, so a crash leaves no half-written picture."""
+def save_figure(fig, out: str | os.PathLike, tight: bool = True) -> pathlib.Path:
+  """Saves `fig` as PNG through a temporary file, so a crash leaves no half-written picture;
+  `tight` crops it to what is drawn (a second layout pass: slower for many tick labels)."""
   out = pathlib.Path(out)
   try:
     with atomic_path(out) as tmp:
-      fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+      fig.savefig(tmp, dpi=110, bbox_inches="tight" if tight else None, format="png")
   finally:
     plt.close(fig)
   return out

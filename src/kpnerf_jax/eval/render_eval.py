@@ -413,10 +413,12 @@ def evaluate_render(
   max_frames: int | None = None,
   grid: str | pathlib.Path | None = None,
   progress: bool = True,
+  events: bool = True,
 ) -> dict[str, Any]:
   """Novel-view synthesis of a train-render run on a split of a multi-view dataset: the image
   scores of `image_scores`, and for keypoint models `binding_scores`; `grid` draws six frames
-  (fixed input, truth, render, keypoints)."""
+  (fixed input, truth, render, keypoints). With `events`, the scores (`eval_<split>/psnr`, ...)
+  and the grid go to the run's TensorBoard events at its checkpoint step (`write_events`)."""
   ds = store.load(data_dir)
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; eval-render needs --views multi")
@@ -484,4 +486,29 @@ def evaluate_render(
       out=grid,
     )
     result["grid"] = str(grid)
+  if events:
+    write_events(run, result)
   return result
+
+
+# An eval-render result's bookkeeping, left out of its TensorBoard scalars.
+_NOT_SCORES = ("step", "frames", "image_size", "render_seconds", "rays_per_s")
+
+
+def write_events(run: str | pathlib.Path, result: dict[str, Any]) -> pathlib.Path | None:
+  """An `evaluate_render` result as TensorBoard events of the run (RUN/tb/), at the step it
+  evaluated: its image scores (`eval_<split>/psnr`, `/ssim`, `/object_psnr`, ...), for keypoint
+  models the figures of `binding_summary` (`eval_<split>/binding/collapsed`,
+  `/binding/best_corr_per_body/<body>`, `/binding/linear_probe_r2/<body>`, ...: the figures of
+  the results tables, not every count of the JSON), and its grid picture as the image
+  `eval_<split>/grid`. Returns the event file (None where events are off: `tb.open_events`)."""
+  from kpnerf_jax.train import tb
+
+  prefix = f"eval_{result['split']}/"
+  top = {k: v for k, v in result.items() if k not in _NOT_SCORES and not isinstance(v, dict)}
+  scalars = {
+    **tb.numbers_of(top, prefix),
+    **tb.numbers_of(binding_summary(result), prefix + "binding/"),
+  }
+  images = {f"{prefix}grid": result["grid"]} if result.get("grid") else {}
+  return tb.write_summary(run, int(result["step"]), scalars, images)

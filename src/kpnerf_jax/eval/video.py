@@ -125,10 +125,13 @@ def evaluate_video(
   max_episodes: int | None = None,
   strip: str | pathlib.Path | None = None,
   progress: bool = True,
+  events: bool = True,
 ) -> dict[str, Any]:
   """Video prediction of a train-render run and its train-dyn model from the first frame of
   each episode of `split`: per-step PSNR of the prediction and its references (`psnr_curves`),
-  the representation's error, and `strip`, a picture of the first episode."""
+  the representation's error, and `strip`, a picture of the first episode. With `events`, the
+  means, the strip and the per-step curves go to the train-dyn run's TensorBoard events
+  (`write_events`)."""
   ds = store.load(data_dir)
   if "moving_rgb" not in ds.arrays:
     raise KpnerfError(f"{ds.path} is a single-view dataset; eval-video needs --views multi")
@@ -196,4 +199,25 @@ def evaluate_video(
       out=strip,
     )
     result["strip"] = str(strip)
+  if events:
+    write_events(dyn, result)
   return result
+
+
+def write_events(dyn: str | pathlib.Path, result: dict[str, Any]) -> None:
+  """An `evaluate_video` result as TensorBoard events of the train-dyn run: its mean PSNRs
+  (`video_<split>/mean_pred_psnr`, ...) and strip (`video_<split>/strip`) in DYN/tb/ at the
+  dyn step it evaluated, and its curves over the prediction step (`per_step`, the
+  representation and keypoint errors) in DYN/tb/video_<split>/, a run whose x axis is the
+  prediction step. Nothing where events are off (`tb.open_events`)."""
+  from kpnerf_jax.train import tb
+
+  prefix = f"video_{result['split']}/"
+  means = {f"{prefix}{k}": v for k, v in result.items() if k.startswith("mean_")}
+  images = {f"{prefix}strip": result["strip"]} if result.get("strip") else {}
+  tb.write_summary(dyn, int(result["dyn_step"]), means, images)
+  curves = {f"{prefix}{k}": v for k, v in result["per_step"].items()}
+  for k in ("representation_error", "keypoint_error_cm"):
+    if k in result:
+      curves[f"{prefix}{k}"] = result[k]
+  tb.write_curves(pathlib.Path(dyn) / tb.TB / f"video_{result['split']}", curves)

@@ -5,7 +5,8 @@ The jitted step is the trainer's; this loop calls it, pulls its stats to the hos
 last good checkpoint intact, appends a metrics row with the step rate (and the rates derived
 from it), shows a progress bar, and saves an orbax checkpoint every `ckpt_every` steps and at
 the end. SIGTERM or SIGINT (`StopSignals`) stops it after the step under way: checkpoint, a
-metrics row, then `Interrupted`; `--resume` continues as if nothing had happened.
+metrics row, then `Interrupted`; `--resume` continues as if nothing had happened. Each metrics row
+also goes to the run's TensorBoard events in RUN/tb/ (`tb.TrainEvents`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from tqdm.auto import tqdm
 from kpnerf_jax.config import differences, fill_defaults
 from kpnerf_jax.errors import Interrupted, KpnerfError
 from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train import tb
 
 
 class StopSignals:
@@ -147,7 +149,8 @@ def run_steps(
   `per_step` {name: count}: logs `perf/<name>_per_s` = steps/s x count. `extra(state)` adds
   host values at logging steps (a validation loss, say); `on_log(step, state, row)` runs after
   each metrics row (keeping the best parameters, say); `postfix(row)` the bar's fields. Closes
-  `mgr` at the end.
+  `mgr` at the end. Every full metrics row is also a TensorBoard event in RUN/tb/, flushed with
+  it; the event file of a run resumed at `start` purges the earlier files' steps after `start`.
 
   SIGTERM or SIGINT stops the loop once the step under way is done: the steps since the last
   metrics row go into a row marked `partial` (their count; means of the step statistics only, no
@@ -168,6 +171,7 @@ def run_steps(
   t_last, s_last = time.perf_counter(), start
   n_prev, prev = _partial_window(out, start, log_every)
   writer = jax.process_index() == 0  # one writer when several hosts train together
+  events = tb.TrainEvents(out, start, enabled=writer)
   try:
     with StopSignals() as stop:
       while step < end:
@@ -210,6 +214,7 @@ def run_steps(
             if n_prev:  # the stopped run's partial row is in this one now
               ckpt.truncate_metrics(out, step - 1, partial=False)
             ckpt.append_metrics(out, row)
+            events.row(row)
           n_prev, prev = 0, {}
           if on_log is not None:
             on_log(step, state, row)
@@ -228,6 +233,7 @@ def run_steps(
           )
   finally:
     bar.close()
+    events.close()
     mgr.close()
   return row
 
