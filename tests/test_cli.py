@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from kpnerf_jax.cli import main
+from kpnerf_jax.cli import VERBS, main
 from kpnerf_jax.errors import Interrupted
 
 from _helpers import ROOT, _files
@@ -486,6 +486,15 @@ CASES = [
     "--columns must be positive",
   ),
   ("bench-steps", "number", lambda w: ["bench", "sim", "--steps", "0"], "--steps must be positive"),
+  # ---- plot: a folder that is no run, a run with nothing logged yet, a folder for the PNG
+  ("plot-not-a-run", "run", lambda w: ["plot", w.folder], "is not a run folder: no metrics.jsonl"),
+  ("plot-no-curves", "run", lambda w: ["plot", w.run_noconf], "holds no curves yet"),
+  (
+    "plot-out-folder",
+    "output",
+    lambda w: ["plot", w.render, "--out", w.folder],
+    "is a folder, not a file",
+  ),
   (
     "train-render-recipe",
     "flag",
@@ -633,9 +642,7 @@ def test_cli_error_has_no_traceback_in_a_real_process(tmp_path):
   assert "Traceback" not in res.stderr and res.stdout == ""
 
 
-@pytest.mark.parametrize(
-  "verb", [[], ["data"], ["show-data"], ["train-render"], ["eval-render"], ["bench"]]
-)
+@pytest.mark.parametrize("verb", [[]] + [[v] for v in VERBS])
 def test_every_subcommand_has_help(verb, capsys):
   with pytest.raises(SystemExit) as exc:
     main(verb + ["--help"])

@@ -110,3 +110,15 @@ def test_keypoint_plane_needs_a_keypoint_encoder_and_no_depth_head_option():
   assert not config.shared_render_config(
     "nerf", "tiny", {"field_keypoint_plane": True}
   ).field.keypoint_plane
+
+
+def test_data_config_reaches_its_nested_configs():
+  """camera_*, render_*, explore_* overrides reach DataConfig's nested configs (`--hide` sets
+  render_hidden); `hide` is the older name of render_hidden."""
+  hidden = config.data_config("block", "tiny", render_hidden=("arm", "hand"))
+  assert hidden.render.hidden == ("arm", "hand") and hidden.render.chunk == 16
+  assert config.data_config("block", "tiny", hide=["arm", "hand"]) == hidden
+  paper = config.data_config("door", "paper", explore_noise=0.5, camera_fovy_deg=40.0)
+  assert (paper.explore.noise, paper.camera.fovy_deg, paper.render.chunk) == (0.5, 40.0, 256)
+  with pytest.raises(KpnerfError, match="unknown RenderConfig field"):
+    config.data_config("block", "tiny", render_hiden=("arm",))

@@ -9,7 +9,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "src" / "kpnerf_jax"
 
 # From the bottom. A module may import modules of its own layer (no loops) and of lower ones.
 LAYERS = [
-  ("errors", "_util", "_xla", "_mjx"),
+  ("errors", "_util", "_xla", "_mjx", "_options"),
   ("config", "recipes"),
   ("render", "envs"),
   ("models",),

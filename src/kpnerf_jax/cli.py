@@ -9,27 +9,39 @@ abbreviated flags are off (`allow_abbrev=False`: `--ray` is refused, not read as
 config checks that name a config field (`--rays-per-frame`) are renamed to the verb's flag
 (`--rays`). A training run stopped by SIGTERM or SIGINT saves a checkpoint and ends in one line
 with exit status 143 or 130 (`train.loop.StopSignals`).
+
+The verbs are one table, `VERBS`: each verb's handler, help and options. An option that sets a
+config field is declared once, on that field in config.py (`_options.opt`: its flag, help and
+choices; the type from the annotation), and `Fields` lists which fields a verb exposes; its
+default None leaves the value to the preset (then the recipe or protocol on top), and `_typed`
+reads back the ones typed. Options that set no config field (paths, --resume, --quiet) are
+`Option`s in the verb's row.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import pathlib
 import re
 import sys
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from kpnerf_jax import recipes
 from kpnerf_jax.errors import Interrupted, KpnerfError, end_process, exit_status
 from kpnerf_jax._util import enable_compilation_cache, write_json
+from kpnerf_jax._options import Fields, Option, option
 from kpnerf_jax.config import (
-  CHANGE_REFERENCES,
   FIGURE7_METHODS,
-  ORACLE_BODIES,
   SAMPLERS,
+  DataConfig,
+  DynConfig,
+  MPCConfig,
+  RenderTrainConfig,
+  VAEConfig,
 )
 
 
@@ -160,223 +172,78 @@ def _split(ds, split: str) -> None:
     raise KpnerfError(f"unknown --split {split!r}; the dataset has {', '.join(ds.meta['splits'])}")
 
 
+# The train-render options that train-render shares with the multi-model drivers (`reproduce`,
+# experiments/table1.py and experiments/train_length.py, which apply them to every field alike),
+# in --help order; their flags are declared on the fields (config.RenderTrainConfig, FieldConfig).
+RENDER_OPTIONS = Fields(
+  RenderTrainConfig,
+  "warmup",
+  "change_ray_fraction",
+  "change_reference",
+  "change_exclude_robot",
+  "keypoint_concentration",
+  "field.num_keypoints",
+  "field.locality_radius",
+  "field.depth_coords",
+  "field.keypoint_plane",
+  "field.plane_height",
+  "field.mask_robot",
+  "field.mask_channel",
+  "temporal_separation",
+  "temporal_sigma",
+  "temporal_slowness",
+  "window",
+  "multiview_consistency",
+  "foreground_coverage",
+  "foreground_presence",
+  "foreground_threshold",
+  "rest_slowness",
+  "rest_radius",
+  "rest_reach",
+  "keypoint_surface",
+  "rest_start",
+  "field.sampler",
+  "field.n_fine",
+  "field.bf16",
+)
+RENDER_SEED = Fields(RenderTrainConfig, "seed")  # train-render and the experiments; not reproduce
+
+
 def add_render_options(p: argparse.ArgumentParser, prefix: str = "", seed: bool = True) -> None:
-  """The train-render options shared by `train-render` and the multi-model drivers (`reproduce`,
-  experiments/table1.py and experiments/train_length.py, which apply them to every field alike);
-  `render_overrides` reads them back."""
-  p.add_argument(
-    "--warmup", type=int, help=f"{prefix}learning-rate warm-up steps (default: the preset's)"
-  )
-  p.add_argument(
-    "--change-ray-fraction",
-    type=float,
-    help=f"{prefix}share of fixed-camera rays drawn where the frame changes (default: the preset's)",
-  )
-  p.add_argument(
-    "--change-reference",
-    choices=list(CHANGE_REFERENCES),
-    help=f"{prefix}the median image that change rays are drawn against (default episode)",
-  )
-  p.add_argument(
-    "--change-exclude-robot",
-    action="store_true",
-    help=f"{prefix}change rays skip the robot's own pixels (its geoms in the fixed view)",
-  )
-  p.add_argument(
-    "--keypoint-concentration",
-    type=float,
-    help=f"{prefix}weight of the squared-heatmap-spread loss, keypoint models only (default 0: off)",
-  )
-  p.add_argument(
-    "--num-keypoints",
-    type=int,
-    help=f"{prefix}keypoints k of the keypoint models (the paper's: 6); nerf_lowdim gets a 3k-d embedding",
-  )
-  p.add_argument(
-    "--locality-radius",
-    type=float,
-    help=f"{prefix}metres: each keypoint speaks for points within about this radius "
-    "(kpnerf, kpnerf_robot; default 0: off, the paper's)",
-  )
-  p.add_argument(
-    "--depth-coords",
-    action="store_true",
-    default=None,
-    help=f"{prefix}the keypoint depth head also sees each pixel's image coordinates (CoordConv; "
-    "keypoint models; not in the paper)",
-  )
-  p.add_argument(
-    "--keypoint-plane",
-    action="store_true",
-    default=None,
-    help=f"{prefix}no depth head: each keypoint lies where its pixel's ray meets a horizontal "
-    "plane at a learned height (objects that slide or turn on the table; keypoint models; not in "
-    "the paper)",
-  )
-  p.add_argument(
-    "--plane-height",
-    type=float,
-    help=f"{prefix}metres above the table of --keypoint-plane's planes before their learned "
-    "offsets (default 0)",
-  )
-  p.add_argument(
-    "--mask-robot",
-    action="store_true",
-    default=None,
-    help=f"{prefix}the keypoint encoder sees the fixed image with the robot's pixels taken from "
-    "the scene without it (keypoint models; default: off, the paper's)",
-  )
-  p.add_argument(
-    "--mask-channel",
-    action="store_true",
-    default=None,
-    help=f"{prefix}with --mask-robot, the encoder also sees the robot mask as a fourth channel",
-  )
-  p.add_argument(
-    "--temporal-separation",
-    type=float,
-    help=f"{prefix}weight of the temporal separation loss on keypoint trajectories (Minderer et "
-    "al. 2019), needs --window >= 2 (default 0: off)",
-  )
-  p.add_argument(
-    "--temporal-sigma", type=float, help=f"{prefix}its length scale in metres (default 0.02)"
-  )
-  p.add_argument(
-    "--temporal-slowness",
-    type=float,
-    help=f"{prefix}weight of the keypoints' mean squared step between consecutive frames "
-    "(metres^2), needs --window >= 2 (default 0: off)",
-  )
-  p.add_argument(
-    "--window",
-    type=int,
-    help=f"{prefix}frames of one episode drawn together, consecutive (keypoint models; default 1)",
-  )
-  p.add_argument(
-    "--multiview-consistency",
-    type=float,
-    help=f"{prefix}weight of the loss pulling the moving camera's keypoints onto the fixed "
-    "camera's (Chen et al. 2021; default 0: off)",
-  )
-  p.add_argument(
-    "--foreground-coverage",
-    type=float,
-    help=f"{prefix}weight of the loss pulling the nearest keypoint onto each foreground pixel (off "
-    "the robot-free plate), needs --mask-robot (default 0: off)",
-  )
-  p.add_argument(
-    "--foreground-presence",
-    type=float,
-    help=f"{prefix}weight of the loss pulling each keypoint onto its nearest foreground pixel, "
-    "needs --mask-robot (default 0: off)",
-  )
-  p.add_argument(
-    "--foreground-threshold",
-    type=float,
-    help=f"{prefix}a pixel is foreground where a channel is off the plate by more than this "
-    "(default 0.15)",
-  )
-  p.add_argument(
-    "--rest-slowness",
-    type=float,
-    help=f"{prefix}weight of the keypoints' mean squared step (metres^2) where the image near them "
-    "does not change, needs --mask-robot and --window >= 2 (default 0: off)",
-  )
-  p.add_argument(
-    "--rest-radius",
-    type=float,
-    help=f"{prefix}how near (image widths) a change must be to count as the keypoint's (default "
-    "0.15)",
-  )
-  p.add_argument(
-    "--rest-reach",
-    type=int,
-    help=f"{prefix}pixels this near the robot's do not count as changed for rest slowness "
-    "(default 0)",
-  )
-  p.add_argument(
-    "--keypoint-surface",
-    type=float,
-    help=f"{prefix}weight pulling each keypoint's depth onto the field's rendered surface at its "
-    "pixel (default 0)",
-  )
-  p.add_argument(
-    "--rest-start",
-    type=float,
-    help=f"{prefix}share of the steps before rest slowness acts (default 0: from the start)",
-  )
-  p.add_argument(
-    "--sampler",
-    choices=list(SAMPLERS),
-    help=f"{prefix}hierarchical (the paper's, default) or proposal (mip-NeRF 360's proposal MLP; "
-    "the field then evaluates only the --n-fine resampled points)",
-  )
-  p.add_argument("--n-fine", type=int, help=f"{prefix}resampled points per ray (default: preset's)")
-  p.add_argument(
-    "--bf16",
-    action="store_true",
-    help=f"{prefix}bfloat16 matmuls in the fields and convolutions in the encoder",
-  )
+  """RENDER_OPTIONS (and --seed) on `p`, each help after `prefix`; `render_overrides` reads them
+  back."""
+  RENDER_OPTIONS.with_prefix(prefix).add_to(p)
   if seed:
-    p.add_argument(
-      "--seed", type=int, help=f"{prefix}training seed of every model (default: the preset's)"
-    )
+    RENDER_SEED.with_prefix(prefix).add_to(p)
 
 
 def render_overrides(args: argparse.Namespace, steps: int | None) -> dict:
-  """`RenderTrainConfig` overrides from the options of `add_render_options` (the ones given) and `steps`."""
-  over = dict(
-    steps=steps,
-    warmup=args.warmup,
-    change_ray_fraction=args.change_ray_fraction,
-    change_reference=args.change_reference,
-    keypoint_concentration=args.keypoint_concentration,
-    field_num_keypoints=args.num_keypoints,
-    field_locality_radius=args.locality_radius,
-    field_mask_robot=args.mask_robot,
-    field_depth_coords=args.depth_coords,
-    field_keypoint_plane=args.keypoint_plane,
-    field_plane_height=args.plane_height,
-    field_mask_channel=args.mask_channel,
-    temporal_separation=args.temporal_separation,
-    temporal_sigma=args.temporal_sigma,
-    temporal_slowness=args.temporal_slowness,
-    window=args.window,
-    multiview_consistency=args.multiview_consistency,
-    foreground_coverage=args.foreground_coverage,
-    foreground_presence=args.foreground_presence,
-    foreground_threshold=args.foreground_threshold,
-    rest_slowness=args.rest_slowness,
-    rest_radius=args.rest_radius,
-    rest_reach=args.rest_reach,
-    rest_start=args.rest_start,
-    keypoint_surface=args.keypoint_surface,
-    field_sampler=args.sampler,
-    field_n_fine=args.n_fine,
-    seed=getattr(args, "seed", None),
+  """`RenderTrainConfig` overrides from the options of `add_render_options` (the ones given) and
+  `steps`."""
+  over = RENDER_OPTIONS.overrides(args) | RENDER_SEED.overrides(args)
+  return over if steps is None else over | {"steps": steps}
+
+
+def _typed(args: argparse.Namespace) -> dict[str, Any]:
+  """The config overrides typed for verb `args.verb`: its config options (VERBS) that were given,
+  named as the config builders take them (field_num_keypoints, cem_population)."""
+  return {k: v for f in VERBS[args.verb].fields for k, v in f.overrides(args).items()}
+
+
+def _named_as_typed(args: argparse.Namespace, **flags: str) -> contextlib.AbstractContextManager:
+  """`_as_typed` for the verb's config options whose flag is not the field's name (`--rays` for
+  rays_per_frame), and for `flags`."""
+  return _as_typed(
+    **{k: v for f in VERBS[args.verb].fields for k, v in f.renamed().items()}, **flags
   )
-  over = {k: v for k, v in over.items() if v is not None}
-  if args.bf16:
-    over["field_bf16"] = over["field_encoder_bf16"] = True
-  if args.change_exclude_robot:
-    over["change_exclude_robot"] = True
-  return over
 
 
 def cmd_data(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.data.generate import generate
 
-  cfg = config.data_config(
-    args.env,
-    args.preset,
-    args.views,
-    episodes=args.episodes,
-    steps=args.steps,
-    size=args.size,
-    seed=args.seed,
-    hide=args.hide,
-  )
+  with _named_as_typed(args):
+    cfg = config.data_config(preset=args.preset, **_typed(args))  # env and views among them
   out = _output_folder(
     args.out or f"data/{cfg.env}_{args.preset}_{cfg.views}", "--out", dataset=True
   )
@@ -500,18 +367,13 @@ def train_render_config(args) -> Any:
   then the flags typed."""
   from kpnerf_jax import config
 
-  over = render_overrides(args, args.steps) | dict(
-    frames_per_step=args.frames,
-    rays_per_frame=args.rays,
-    fixed_ray_fraction=args.fixed_ray_fraction,
-    keypoint_separation=args.keypoint_separation,
-  )
-  over = {k: v for k, v in over.items() if v is not None}
-  with _as_typed(frames_per_step="--frames", rays_per_frame="--rays"):
-    if args.recipe:  # preset -> recipe -> the flags typed
-      cfg = recipes.render_config_of(args.recipe, args.preset, model=args.model, **over)
+  over = _typed(args)
+  model, recipe = over.pop("field_model", None), over.pop("recipe", None)
+  with _named_as_typed(args):
+    if recipe:  # preset -> recipe -> the flags typed
+      cfg = recipes.render_config_of(recipe, args.preset, model=model, **over)
     else:
-      cfg = config.render_config(args.model or "kpnerf", args.preset, **over)
+      cfg = config.render_config(model or "kpnerf", args.preset, **over)
   return cfg
 
 
@@ -669,17 +531,8 @@ def cmd_train_dyn(args) -> int:
 
   if args.lr is not None and not args.lr > 0:
     raise KpnerfError(f"--lr must be positive, got {args.lr}")
-  cfg = config.dyn_config(
-    args.preset,
-    steps=args.steps,
-    horizon=args.horizon,
-    batch=args.batch,
-    width=args.width,
-    depth=args.depth,
-    lr=args.lr,
-    seed=args.seed,
-    select=args.select,
-  )
+  with _named_as_typed(args):
+    cfg = config.dyn_config(args.preset, **_typed(args))
   out = _output_folder(args.out, "--out")
   if args.encoding is not None:
     from kpnerf_jax.train.dynamics import load_encoding
@@ -749,14 +602,8 @@ def cmd_train_vae(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.train.vae import best_step, train_vae
 
-  cfg = config.vae_config(
-    args.preset,
-    steps=args.steps,
-    latent=args.latent,
-    batch=args.batch,
-    seed=args.seed,
-    select=args.select,
-  )
+  with _named_as_typed(args):
+    cfg = config.vae_config(args.preset, **_typed(args))
   _dataset(args.data, "--data")
   _output_folder(args.out, "--out")
   row = train_vae(cfg, args.data, args.out, resume=args.resume, progress=not args.quiet)
@@ -775,34 +622,14 @@ def cmd_eval_mpc(args) -> int:
   from kpnerf_jax import config
   from kpnerf_jax.control.mpc import ORACLES, evaluate_mpc
 
-  oracle = args.method in ORACLES  # the oracles have their own (smaller) sample budget
-  typed = dict(oracle_population="--population", oracle_iterations="--iterations")
-  with _as_typed(**(typed if oracle else {})):
-    cfg = config.mpc_config(
-      args.preset,
-      protocol=args.protocol,
-      trials=args.trials,
-      steps=args.steps,
-      seed=args.seed,
-      planner=args.planner,
-      cem_population=None if oracle else args.population,
-      cem_iterations=None if oracle else args.iterations,
-      oracle_population=args.population if oracle else None,
-      oracle_iterations=args.iterations if oracle else None,
-      cem_horizon=args.horizon,
-      cem_cost=args.cost,
-      cem_noise_beta=args.beta,
-      cem_keep_elites=args.keep_elites,
-      cem_population_decay=args.population_decay,
-      goal_image=args.goal_image,
-      keypoints=args.cost_keypoints,
-      reach_weight=args.reach_weight,
-      reach_to=args.reach_to,
-      robot_r2=args.robot_r2,
-      oracle_bodies=args.oracle_bodies,
-      track=args.track,
-      oracle_reach=args.oracle_reach,
-    )
+  over, typed = _typed(args), {}
+  if args.method in ORACLES:  # the oracles have their own (smaller) sample budget
+    for name in ("population", "iterations"):  # --population, --iterations set it
+      if f"cem_{name}" in over:
+        over[f"oracle_{name}"] = over.pop(f"cem_{name}")
+      typed[f"oracle_{name}"] = f"--{name}"
+  with _named_as_typed(args, **typed):
+    cfg = config.mpc_config(args.preset, protocol=args.protocol, **over)
   _dataset(args.data, "--data")  # inputs and outputs before the trials (minutes)
   if args.run:
     _run(args.run, "--run", "train-render", "train-vae")
@@ -906,455 +733,459 @@ def cmd_reproduce(args) -> int:
   return 0
 
 
+def cmd_plot(args) -> int:
+  """`kpnerf plot RUN`: a PNG of a run's curves (its metrics.jsonl), without TensorBoard."""
+  from kpnerf_jax.train.checkpoint import CONFIG, METRICS
+
+  run = pathlib.Path(args.run)
+  if not run.is_dir():
+    raise KpnerfError(f"{run} is not a folder")
+  if not (run / METRICS).is_file():
+    if (run / CONFIG).is_file():
+      raise KpnerfError(f"{run} holds no curves yet: no {METRICS}")
+    raise KpnerfError(f"{run} is not a run folder: no {METRICS}")
+  if args.out is not None:
+    _output_file(args.out, "--out")
+  elif not os.access(run, os.W_OK | os.X_OK):  # the PNG goes in RUN
+    raise KpnerfError(f"{run} is not writable; pass --out")
+  from kpnerf_jax.eval.curves import plot_run
+
+  print(f"wrote {plot_run(args.run, args.out)}")
+  return 0
+
+
+# --------------------------------------------------------------------------- the verbs
+
+
+@dataclasses.dataclass(frozen=True)
+class Verb:
+  """A subcommand: its handler, its help and description, and its options in --help order:
+  `Fields` (config fields, whose flags are declared on the fields) and `Option`s (the rest)."""
+
+  name: str
+  fn: Callable[[argparse.Namespace], int]
+  help: str
+  description: str
+  options: tuple[Fields | Option, ...]
+
+  @property
+  def fields(self) -> tuple[Fields, ...]:
+    return tuple(o for o in self.options if isinstance(o, Fields))
+
+
+def _preset(help: str, default: str = "tiny") -> Option:
+  return option("--preset", default=default, help=help)
+
+
+QUIET = option("--quiet", action="store_true", help="no progress bar")
+RESUME = option(
+  "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
+)
+SPLIT = option("--split", default="test", help="train | val | test (default test)")
+RENDER_RUN = option("--run", required=True, help="train-render run folder")
+MULTI_DATA = option("--data", required=True, help="multi-view dataset folder")
+
+VERBS: dict[str, Verb] = {
+  v.name: v
+  for v in (
+    Verb(
+      "data",
+      cmd_data,
+      "generate a dataset of exploration rollouts",
+      "Batched MJX rollouts of the exploration policy, rendered from the fixed camera (and a "
+      "moving camera for --views multi), written atomically.",
+      (
+        Fields(DataConfig, "env"),
+        _preset("tiny (CPU, seconds) or paper (200x50, 128px)"),
+        Fields(DataConfig, "views", "episodes", "steps", "size", "seed", "render.hidden"),
+        option("--out", help="output folder (default data/<env>_<preset>_<views>)"),
+        option("--overwrite", action="store_true", help="replace an existing dataset folder"),
+        QUIET,
+      ),
+    ),
+    Verb(
+      "show-data",
+      cmd_show_data,
+      "write a PNG contact sheet of a dataset",
+      "Fixed and moving views across episodes of a dataset, as a PNG.",
+      (
+        option("dir", help="dataset folder"),
+        option("--out", help="PNG path (default DIR/contact_sheet.png)"),
+        option("--episodes", type=int, default=2, help="episodes to show (default 2)"),
+        option("--columns", type=int, default=8, help="frames per episode (default 8)"),
+        option("--no-verify", action="store_true", help="skip the sha256 checks"),
+      ),
+    ),
+    Verb(
+      "train-render",
+      cmd_train_render,
+      "train KP-NeRF or a baseline on a multi-view dataset",
+      "Fit a scene model (encoder + conditioned radiance field) with the L2 loss of eq. (5); "
+      "orbax checkpoints, metrics.jsonl and config.json in --out.",
+      (
+        option(
+          "--data", required=True, help="multi-view dataset folder (kpnerf data --views multi)"
+        ),
+        option("--env", help="task the dataset must hold (block or door; checked)"),
+        Fields(RenderTrainConfig, "field.model"),
+        _preset("tiny (CPU) or paper (100,000 steps, 8x256 trunk)"),
+        Fields(
+          RenderTrainConfig,
+          "recipe",
+          "steps",
+          "frames_per_step",
+          "rays_per_frame",
+          "fixed_ray_fraction",
+          "keypoint_separation",
+        ),
+        RENDER_OPTIONS,
+        RENDER_SEED,
+        option("--out", help="run folder (default runs/<env>_<model>_<preset>)"),
+        RESUME,
+        option(
+          "--distributed",
+          action="store_true",
+          help="multi-host: call jax.distributed.initialize() first (every host runs the same "
+          "command on the same dataset; the batch is sharded over all hosts' devices)",
+        ),
+        QUIET,
+      ),
+    ),
+    Verb(
+      "recipes",
+      cmd_recipes,
+      "list the named train-render configurations (train-render --recipe)",
+      "Each recipe with its one-line description, where it was measured, and the settings it "
+      "changes from the preset (preset -> recipe -> the flags typed).",
+      (_preset("the preset to compare with (tiny or paper)"),),
+    ),
+    Verb(
+      "eval-render",
+      cmd_eval_render,
+      "novel-view PSNR/MSE/SSIM and keypoint binding of a run",
+      "Render the moving-camera views of held-out episodes; write JSON and a Figure-3-style PNG "
+      "grid beside it.",
+      (
+        RENDER_RUN,
+        MULTI_DATA,
+        SPLIT,
+        option("--max-frames", type=int, help="evaluate at most this many frames (evenly spaced)"),
+        option("--out", help="JSON path (default RUN/eval_<split>.json); the grid goes beside it"),
+        QUIET,
+      ),
+    ),
+    Verb(
+      "encode",
+      cmd_encode,
+      "the representation of every fixed-camera frame of a dataset",
+      "Run a train-render run's encoder over every fixed-camera frame of a dataset (single- or "
+      "multi-view): keypoints for kpnerf/kpnerf_nolocal, the embedding for nerf/nerf_lowdim. "
+      "Writes an .npz with z, actions, episodes and the ground truth.",
+      (
+        RENDER_RUN,
+        option("--data", required=True, help="dataset folder (kpnerf data --views single, say)"),
+        option("--out", required=True, help="output .npz path"),
+        option("--batch", type=int, default=256, help="frames per jitted call (default 256)"),
+        option("--overwrite", action="store_true", help="replace an existing --out"),
+        option(
+          "--track",
+          nargs="?",
+          const="change",
+          choices=("change", "sure"),
+          help="keypoint models: each learned keypoint takes its frame's position only where "
+          "the image changed near it, off the robot's pixels, and keeps its last one elsewhere "
+          "(the change-gated tracker of eval-render's tracked_binding; not in the paper); "
+          "--track sure also holds it where its heatmap's spread exceeds 3x its median over the "
+          "train frames (sure_tracked_binding)",
+        ),
+        QUIET,
+      ),
+    ),
+    Verb(
+      "train-dyn",
+      cmd_train_dyn,
+      "train the keypoint (or embedding) dynamics model F_dyn",
+      "Encode DATA with RUN's encoder (kept in OUT/encoded.npz), then fit F_dyn(z_t, a_t) -> "
+      "z_{t+1} with the H-step loss of eq. (8). Checkpoints, metrics.jsonl and config.json in "
+      "OUT; --resume continues exactly.",
+      (
+        option("--run", help="train-render or train-vae run folder (its encoder defines z)"),
+        option("--data", help="dataset to learn from (the single-view one, paper Sec. III-B)"),
+        _preset("tiny (CPU) or paper (4x512 MLP, H=10, 20,000 steps)"),
+        option("--out", required=True, help="run folder"),
+        option("--encoding", help="use this kpnerf encode .npz instead of encoding DATA with RUN"),
+        option(
+          "--track",
+          default="auto",
+          help="the learned keypoints as `kpnerf encode --track` reads them: none (each frame's "
+          "own), change, sure; auto (default): sure for a robot-aware run (kpnerf_robot), as "
+          "eval-mpc --protocol best reads them, none for the others",
+        ),
+        Fields(DynConfig, "steps", "horizon", "batch", "width", "depth", "lr", "seed", "select"),
+        RESUME,
+        QUIET,
+      ),
+    ),
+    Verb(
+      "eval-video",
+      cmd_eval_video,
+      "action-conditioned video prediction PSNR per step (Fig. 4)",
+      "From the first frame of each held-out episode, roll the dynamics with the recorded "
+      "actions, render every predicted step from the fixed and that step's moving camera, and "
+      "report PSNR per step against the true frames (with the encoded-truth ceiling and the "
+      "no-motion floor). A Figure-5 strip goes beside.",
+      (
+        RENDER_RUN,
+        option("--dyn", required=True, help="train-dyn run folder"),
+        MULTI_DATA,
+        option("--horizon", type=int, default=20, help="prediction steps (default 20)"),
+        SPLIT,
+        option("--max-episodes", type=int, help="evaluate at most this many episodes"),
+        option(
+          "--out", help="JSON path (default DYN/video_<split>.json); the strip goes beside it"
+        ),
+        QUIET,
+      ),
+    ),
+    Verb(
+      "train-vae",
+      cmd_train_vae,
+      "train the 2-D VAE baseline on fixed-camera frames",
+      "A variational autoencoder of a dataset's fixed-camera images (the paper's 2-D "
+      "baseline); its mean latent is the representation for train-dyn and eval-mpc --method "
+      "vae.",
+      (
+        option("--data", required=True, help="dataset folder (the single-view one, say)"),
+        option("--out", required=True, help="run folder"),
+        _preset("tiny (CPU) or paper"),
+        Fields(VAEConfig, "steps", "latent", "batch", "seed", "select"),
+        RESUME,
+        QUIET,
+      ),
+    ),
+    Verb(
+      "eval-mpc",
+      cmd_eval_mpc,
+      "image-goal MPC with CEM: success rates over batched trials (Fig. 7)",
+      "Closed-loop trials, all under one vmap: a random start and goal, the goal image's "
+      "representation as target, each step render -> encode -> CEM on the learned dynamics "
+      "with the cost of eq. (9) -> the first action in MJX. Writes JSON and a Figure-6 "
+      "rollout GIF beside it.",
+      (
+        option("--env", default="block", help="task: block or door"),
+        option(
+          "--method",
+          default="kpnerf",
+          help="kpnerf | nerf | vae | oracle | oracle_keypoints (CEM on MJX with eq. (9) on the "
+          "true positions of the hand and objects: perfect keypoints under the image-goal "
+          "protocol) | expert (the scripted push, run to the goal) | random",
+        ),
+        option("--run", help="train-render run (kpnerf, nerf) or train-vae run (vae)"),
+        option("--dyn", help="train-dyn run on that run's representation"),
+        option(
+          "--data",
+          required=True,
+          help="a dataset of the task (sets image size and renderer; its training frames feed "
+          "the robot probe of --cost-keypoints objects)",
+        ),
+        _preset("tiny (4 trials x 10 steps) or paper (100 x 40)"),
+        option(
+          "--protocol",
+          help="a named protocol: paper (CEM, goal image with the hand at home, eq. (9) on every "
+          "keypoint summed over the horizon, each frame's own keypoints) or best (iCEM, the "
+          "scripted push's last frame as goal image, eq. (9) on the object keypoints + reach "
+          "behind the object, keypoints read with --track sure); the options below override it",
+        ),
+        Fields(
+          MPCConfig,
+          "trials",
+          "steps",
+          "seed",
+          "planner",
+          "cem.population",
+          "cem.iterations",
+          "cem.horizon",
+          "cem.cost",
+          "keypoints",
+          "robot_r2",
+          "reach_weight",
+          "reach_to",
+          "cem.noise_beta",
+          "cem.keep_elites",
+          "cem.population_decay",
+          "goal_image",
+          "track",
+          "oracle_bodies",
+          "oracle_reach",
+        ),
+        option("--out", required=True, help="JSON path; the GIF goes beside it"),
+        option("--no-gif", action="store_true", help="skip the rollout GIF"),
+        option(
+          "--gif-trial",
+          default="0",
+          help="the trial the GIF shows: its index (default 0), or success (the first that "
+          "succeeded; trial 0 where none did); the JSON records which",
+        ),
+        option(
+          "--chunk", type=int, help="trials per jitted call (default: all); one compile serves all"
+        ),
+        option(
+          "--resume",
+          action="store_true",
+          help="continue the interrupted run whose partial results are in --out",
+        ),
+      ),
+    ),
+    Verb(
+      "reproduce",
+      cmd_reproduce,
+      "the paper's experiments in resumable stages (Table I, Figs. 4 and 7)",
+      "Stages data, table1, figure4, figure7 into OUT (data/, runs/, results/). Finished pieces "
+      "are skipped and half-trained runs resume, so the same command continues an interrupted "
+      "reproduction; --budget-s stops before new work.",
+      (
+        _preset("paper (GPU) or tiny (CPU, minutes)", default="paper"),
+        option("--out", default="runs/reproduce", help="output folder (default runs/reproduce)"),
+        option(
+          "--stages",
+          nargs="+",
+          default=["data", "table1", "figure4", "figure7"],
+          help="stages to run",
+        ),
+        option("--tasks", nargs="+", default=["block", "door"], help="tasks"),
+        option(
+          "--models",
+          nargs="+",
+          default=["nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf"],
+          help="table1: the fields to train and evaluate",
+        ),
+        option(
+          "--methods",
+          nargs="+",
+          default=list(FIGURE7_METHODS),
+          help="figure7: the MPC methods, in this order (oracle_keypoints too, if named)",
+        ),
+        option("--budget-s", type=float, help="start no new piece of work after this many seconds"),
+        option("--episodes", type=int, help="multi-view episodes per task (default: the preset's)"),
+        option(
+          "--single-episodes",
+          type=int,
+          help="single-view episodes per task (default: the preset's)",
+        ),
+        option(
+          "--render-steps", type=int, help="train-render steps per field (default: the preset's)"
+        ),
+        RENDER_OPTIONS.with_prefix("train-render: "),
+        option(
+          "--max-eval-frames",
+          type=int,
+          default=200,
+          help="test frames per eval-render (default 200)",
+        ),
+        option("--dyn-steps", type=int, help="train-dyn steps"),
+        option(
+          "--horizon", type=int, help="eval-video horizon (default 20, or what the episodes hold)"
+        ),
+        option("--video-episodes", type=int, help="eval-video test episodes (default all)"),
+        option("--vae-steps", type=int, help="train-vae steps"),
+        option("--trials", type=int, help="MPC trials per method and task"),
+        option("--mpc-steps", type=int, help="MPC control steps per trial"),
+        option("--population", type=int, help="CEM population of the learned methods"),
+        option(
+          "--goal-image",
+          "--goal-hand",
+          dest="goal_image",
+          help="figure7: the goal images, home (default: the paper's protocol), scripted or "
+          "push_end",
+        ),
+        option("--quiet", action="store_true", help="no progress bars"),
+      ),
+    ),
+    Verb(
+      "bench",
+      cmd_bench,
+      "benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
+      "sim: batched env-steps/s and rendered frames/s; render: train-render rays/s, field "
+      "evaluations/s and the fraction of the measured matmul rate (float32 and bfloat16), on "
+      "the default JAX device; scaling: data-parallel train-render rays/s on the first n local "
+      "devices, weak and strong scaling; precision: whether frames and physics change with the "
+      "default matmul precision (TensorFloat32 on recent NVIDIA GPUs), with and without the "
+      "geometry guard.",
+      (
+        option(
+          "what",
+          choices=["sim", "render", "scaling", "precision", "profile"],
+          help="what to measure (scaling: train-render rays/s on 1, 2, 4, 8 local devices; "
+          "precision: frames at default against highest matmul precision, at the first --sizes; "
+          "profile: one train-render step's device time by kind of work, from a jax.profiler "
+          "trace)",
+        ),
+        option("--trace-dir", help="profile: keep the raw trace and the optimised HLO here"),
+        option(
+          "--against",
+          metavar="DIR",
+          help="render: also time the code in DIR/src (git archive <commit> src | tar -x -C "
+          "DIR), both in subprocesses, alternating, and print old and new rays/s with their "
+          "ratio",
+        ),
+        option("--rounds", type=int, default=2, help="render --against: rounds of each code"),
+        option(
+          "--samplers",
+          nargs="+",
+          choices=list(SAMPLERS),
+          default=["hierarchical"],
+          help="render, profile: the samplers to time (proposal: mip-NeRF 360's proposal MLP)",
+        ),
+        option("--n-fine", type=int, help="render, profile: resampled points (default: preset's)"),
+        option(
+          "--dtypes",
+          nargs="+",
+          choices=["float32", "bfloat16"],
+          default=["float32", "bfloat16"],
+          help="render: matmul dtypes to time",
+        ),
+        option(
+          "--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts"
+        ),
+        option(
+          "--bf16", action="store_true", help="scaling, profile: bfloat16 matmuls in the field"
+        ),
+        _preset("render: the train-render preset to time"),
+        option("--models", nargs="+", default=["kpnerf", "nerf"], help="render: fields to time"),
+        option("--batch", type=int, nargs="+", default=[1, 16, 64], help="scenes stepped at once"),
+        option(
+          "--render-batch", type=int, nargs="+", default=[1, 16], help="frames rendered at once"
+        ),
+        option("--sizes", type=int, nargs="+", default=[64, 128], help="image sizes"),
+        option("--steps", type=int, default=20, help="control steps per timed call"),
+        option("--repeats", type=int, default=3, help="timed calls (best is kept)"),
+        option("--out", help="write the results as JSON here"),
+      ),
+    ),
+    Verb(
+      "plot",
+      cmd_plot,
+      "a PNG of a run's curves without TensorBoard",
+      "The curves of a train-render, train-dyn or train-vae run, drawn from its metrics.jsonl "
+      "into one PNG: a panel per quantity, its train and validation values together.",
+      (
+        option("run", metavar="RUN", help="run folder (train-render, train-dyn or train-vae)"),
+        option("--out", metavar="PNG", help="PNG path (default RUN/curves.png)"),
+      ),
+    ),
+  )
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
+  """`kpnerf`'s parser: a subcommand per row of VERBS, its options in their order."""
   p = _Parser(prog="kpnerf", description="Keypoint-conditioned NeRF, dynamics and MPC in JAX.")
   sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
-
-  d = sub.add_parser(
-    "data",
-    help="generate a dataset of exploration rollouts",
-    description="Batched MJX rollouts of the exploration policy, rendered from the "
-    "fixed camera (and a moving camera for --views multi), written atomically.",
-  )
-  d.add_argument("--env", default="block", help="task: block or door (default block)")
-  d.add_argument("--preset", default="tiny", help="tiny (CPU, seconds) or paper (200x50, 128px)")
-  d.add_argument("--views", default="multi", help="multi (fixed + moving camera) or single")
-  d.add_argument("--episodes", type=int, help="number of episodes (default: the preset's)")
-  d.add_argument("--steps", type=int, help="control steps per episode (default: the preset's)")
-  d.add_argument("--size", type=int, help="image side in pixels, a multiple of 8 in [16, 512]")
-  d.add_argument(
-    "--seed",
-    type=int,
-    help="random seed (default 0 multi-view, 1 single-view); same seed, same bytes",
-  )
-  d.add_argument(
-    "--hide",
-    nargs="+",
-    metavar="GEOM",
-    help="geoms drawn as absent while their bodies still act (an ablation; e.g. arm hand finger)",
-  )
-  d.add_argument("--out", help="output folder (default data/<env>_<preset>_<views>)")
-  d.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
-  d.add_argument("--quiet", action="store_true", help="no progress bar")
-  d.set_defaults(fn=cmd_data)
-
-  s = sub.add_parser(
-    "show-data",
-    help="write a PNG contact sheet of a dataset",
-    description="Fixed and moving views across episodes of a dataset, as a PNG.",
-  )
-  s.add_argument("dir", help="dataset folder")
-  s.add_argument("--out", help="PNG path (default DIR/contact_sheet.png)")
-  s.add_argument("--episodes", type=int, default=2, help="episodes to show (default 2)")
-  s.add_argument("--columns", type=int, default=8, help="frames per episode (default 8)")
-  s.add_argument("--no-verify", action="store_true", help="skip the sha256 checks")
-  s.set_defaults(fn=cmd_show_data)
-
-  t = sub.add_parser(
-    "train-render",
-    help="train KP-NeRF or a baseline on a multi-view dataset",
-    description="Fit a scene model (encoder + conditioned radiance field) with the "
-    "L2 loss of eq. (5); orbax checkpoints, metrics.jsonl and config.json in --out.",
-  )
-  t.add_argument(
-    "--data", required=True, help="multi-view dataset folder (kpnerf data --views multi)"
-  )
-  t.add_argument("--env", help="task the dataset must hold (block or door; checked)")
-  t.add_argument(
-    "--model",
-    help="kpnerf | kpnerf_nolocal | nerf | nerf_lowdim (the paper's) | kpnerf_robot (KP-NeRF with "
-    "the robot's known points in its local encoding); default kpnerf, or the recipe's",
-  )
-  t.add_argument(
-    "--preset", default="tiny", help="tiny (CPU) or paper (100,000 steps, 8x256 trunk)"
-  )
-  t.add_argument(
-    "--recipe",
-    help="a named configuration on top of the preset, below the flags typed here (`kpnerf "
-    "recipes` lists them): paper, bound-block, bound-door",
-  )
-  t.add_argument("--steps", type=int, help="training steps (default: the preset's)")
-  t.add_argument("--frames", type=int, help="frames per step")
-  t.add_argument("--rays", type=int, help="rays per frame")
-  t.add_argument("--fixed-ray-fraction", type=float, help="share of rays from the fixed camera")
-  t.add_argument("--keypoint-separation", type=float, help="weight of the keypoint-separation loss")
-  add_render_options(t)
-  t.add_argument("--out", help="run folder (default runs/<env>_<model>_<preset>)")
-  t.add_argument(
-    "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
-  )
-  t.add_argument(
-    "--distributed",
-    action="store_true",
-    help="multi-host: call jax.distributed.initialize() first (every host runs the same "
-    "command on the same dataset; the batch is sharded over all hosts' devices)",
-  )
-  t.add_argument("--quiet", action="store_true", help="no progress bar")
-  t.set_defaults(fn=cmd_train_render)
-
-  rc = sub.add_parser(
-    "recipes",
-    help="list the named train-render configurations (train-render --recipe)",
-    description="Each recipe with its one-line description, where it was measured, and the "
-    "settings it changes from the preset (preset -> recipe -> the flags typed).",
-  )
-  rc.add_argument("--preset", default="tiny", help="the preset to compare with (tiny or paper)")
-  rc.set_defaults(fn=cmd_recipes)
-
-  e = sub.add_parser(
-    "eval-render",
-    help="novel-view PSNR/MSE/SSIM and keypoint binding of a run",
-    description="Render the moving-camera views of held-out episodes; write JSON and a "
-    "Figure-3-style PNG grid beside it.",
-  )
-  e.add_argument("--run", required=True, help="train-render run folder")
-  e.add_argument("--data", required=True, help="multi-view dataset folder")
-  e.add_argument("--split", default="test", help="train | val | test (default test)")
-  e.add_argument("--max-frames", type=int, help="evaluate at most this many frames (evenly spaced)")
-  e.add_argument("--out", help="JSON path (default RUN/eval_<split>.json); the grid goes beside it")
-  e.add_argument("--quiet", action="store_true", help="no progress bar")
-  e.set_defaults(fn=cmd_eval_render)
-
-  c = sub.add_parser(
-    "encode",
-    help="the representation of every fixed-camera frame of a dataset",
-    description="Run a train-render run's encoder over every fixed-camera frame of a "
-    "dataset (single- or multi-view): keypoints for kpnerf/kpnerf_nolocal, the "
-    "embedding for nerf/nerf_lowdim. Writes an .npz with z, actions, episodes and the "
-    "ground truth.",
-  )
-  c.add_argument("--run", required=True, help="train-render run folder")
-  c.add_argument("--data", required=True, help="dataset folder (kpnerf data --views single, say)")
-  c.add_argument("--out", required=True, help="output .npz path")
-  c.add_argument("--batch", type=int, default=256, help="frames per jitted call (default 256)")
-  c.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-  c.add_argument(
-    "--track",
-    nargs="?",
-    const="change",
-    choices=("change", "sure"),
-    help="keypoint models: each learned keypoint takes its frame's position only where the image "
-    "changed near it, off the robot's pixels, and keeps its last one elsewhere (the change-gated "
-    "tracker of eval-render's tracked_binding; not in the paper); --track sure also holds it "
-    "where its heatmap's spread exceeds 3x its median over the train frames (sure_tracked_binding)",
-  )
-  c.add_argument("--quiet", action="store_true", help="no progress bar")
-  c.set_defaults(fn=cmd_encode)
-
-  y = sub.add_parser(
-    "train-dyn",
-    help="train the keypoint (or embedding) dynamics model F_dyn",
-    description="Encode DATA with RUN's encoder (kept in OUT/encoded.npz), then fit "
-    "F_dyn(z_t, a_t) -> z_{t+1} with the H-step loss of eq. (8). Checkpoints, "
-    "metrics.jsonl and config.json in OUT; --resume continues exactly.",
-  )
-  y.add_argument("--run", help="train-render or train-vae run folder (its encoder defines z)")
-  y.add_argument("--data", help="dataset to learn from (the single-view one, paper Sec. III-B)")
-  y.add_argument(
-    "--preset", default="tiny", help="tiny (CPU) or paper (4x512 MLP, H=10, 20,000 steps)"
-  )
-  y.add_argument("--out", required=True, help="run folder")
-  y.add_argument("--encoding", help="use this kpnerf encode .npz instead of encoding DATA with RUN")
-  y.add_argument(
-    "--track",
-    default="auto",
-    help="the learned keypoints as `kpnerf encode --track` reads them: none (each frame's own), "
-    "change, sure; auto (default): sure for a robot-aware run (kpnerf_robot), as eval-mpc "
-    "--protocol best reads them, none for the others",
-  )
-  y.add_argument("--steps", type=int, help="training steps (default: the preset's)")
-  y.add_argument("--horizon", type=int, help="H of eq. (8) (default: the preset's)")
-  y.add_argument("--batch", type=int, help="windows per step")
-  y.add_argument("--width", type=int, help="hidden width")
-  y.add_argument("--depth", type=int, help="hidden layers")
-  y.add_argument("--lr", type=float, help="peak learning rate")
-  y.add_argument("--seed", type=int, help="random seed")
-  y.add_argument(
-    "--select",
-    choices=["best_val", "last"],
-    help="parameters that eval-video and eval-mpc use: lowest validation loss (default) or last",
-  )
-  y.add_argument(
-    "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
-  )
-  y.add_argument("--quiet", action="store_true", help="no progress bar")
-  y.set_defaults(fn=cmd_train_dyn)
-
-  v = sub.add_parser(
-    "eval-video",
-    help="action-conditioned video prediction PSNR per step (Fig. 4)",
-    description="From the first frame of each held-out episode, roll the dynamics with "
-    "the recorded actions, render every predicted step from the fixed and that "
-    "step's moving camera, and report PSNR per step against the true frames (with "
-    "the encoded-truth ceiling and the no-motion floor). A Figure-5 strip goes beside.",
-  )
-  v.add_argument("--run", required=True, help="train-render run folder")
-  v.add_argument("--dyn", required=True, help="train-dyn run folder")
-  v.add_argument("--data", required=True, help="multi-view dataset folder")
-  v.add_argument("--horizon", type=int, default=20, help="prediction steps (default 20)")
-  v.add_argument("--split", default="test", help="train | val | test (default test)")
-  v.add_argument("--max-episodes", type=int, help="evaluate at most this many episodes")
-  v.add_argument(
-    "--out", help="JSON path (default DYN/video_<split>.json); the strip goes beside it"
-  )
-  v.add_argument("--quiet", action="store_true", help="no progress bar")
-  v.set_defaults(fn=cmd_eval_video)
-
-  a = sub.add_parser(
-    "train-vae",
-    help="train the 2-D VAE baseline on fixed-camera frames",
-    description="A variational autoencoder of a dataset's fixed-camera images (the "
-    "paper's 2-D baseline); its mean latent is the representation for train-dyn and "
-    "eval-mpc --method vae.",
-  )
-  a.add_argument("--data", required=True, help="dataset folder (the single-view one, say)")
-  a.add_argument("--out", required=True, help="run folder")
-  a.add_argument("--preset", default="tiny", help="tiny (CPU) or paper")
-  a.add_argument("--steps", type=int, help="training steps (default: the preset's)")
-  a.add_argument(
-    "--latent", type=int, help="latent size (default 18, as many numbers as 6 keypoints)"
-  )
-  a.add_argument("--batch", type=int, help="images per step")
-  a.add_argument("--seed", type=int, help="random seed")
-  a.add_argument(
-    "--select",
-    choices=["best_val", "last"],
-    help="parameters used from here on: the lowest validation loss (default) or the last step",
-  )
-  a.add_argument(
-    "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
-  )
-  a.add_argument("--quiet", action="store_true", help="no progress bar")
-  a.set_defaults(fn=cmd_train_vae)
-
-  m = sub.add_parser(
-    "eval-mpc",
-    help="image-goal MPC with CEM: success rates over batched trials (Fig. 7)",
-    description="Closed-loop trials, all under one vmap: a random start and goal, the goal "
-    "image's representation as target, each step render -> encode -> CEM on the learned "
-    "dynamics with the cost of eq. (9) -> the first action in MJX. Writes JSON and a "
-    "Figure-6 rollout GIF beside it.",
-  )
-  m.add_argument("--env", default="block", help="task: block or door")
-  m.add_argument(
-    "--method",
-    default="kpnerf",
-    help="kpnerf | nerf | vae | oracle | oracle_keypoints (CEM on MJX with eq. (9) on the true "
-    "positions of the hand and objects: perfect keypoints under the image-goal protocol) | "
-    "expert (the scripted push, run to the goal) | random",
-  )
-  m.add_argument("--run", help="train-render run (kpnerf, nerf) or train-vae run (vae)")
-  m.add_argument("--dyn", help="train-dyn run on that run's representation")
-  m.add_argument(
-    "--data",
-    required=True,
-    help="a dataset of the task (sets image size and renderer; its training frames feed the "
-    "robot probe of --cost-keypoints objects)",
-  )
-  m.add_argument("--preset", default="tiny", help="tiny (4 trials x 10 steps) or paper (100 x 40)")
-  m.add_argument(
-    "--protocol",
-    help="a named protocol: paper (CEM, goal image with the hand at home, eq. (9) on every "
-    "keypoint summed over the horizon, each frame's own keypoints) or best (iCEM, the scripted "
-    "push's last frame as goal image, eq. (9) on the object keypoints + reach behind the object, "
-    "keypoints read with --track sure); the options below override it",
-  )
-  m.add_argument("--trials", type=int, help="trials (default: the preset's)")
-  m.add_argument("--steps", type=int, help="control steps per trial")
-  m.add_argument("--seed", type=int, help="random seed; same seed, same result")
-  m.add_argument("--planner", help="cem (the paper's, default) or icem")
-  m.add_argument(
-    "--population", type=int, help="CEM population (for the oracles: their own, default 16/64)"
-  )
-  m.add_argument("--iterations", type=int, help="CEM iterations (for the oracles: their own)")
-  m.add_argument("--horizon", type=int, help="CEM planning horizon")
-  m.add_argument("--cost", help="eq. (9) summed over the horizon (sum) or at its end (final)")
-  m.add_argument(
-    "--cost-keypoints",
-    help="eq. (9) on all keypoints (the paper's, default) or on the objects' alone (keypoints "
-    "whose linear probe to the fingertip reaches R^2 > --robot-r2 on the data's training frames "
-    "are dropped)",
-  )
-  m.add_argument(
-    "--robot-r2", type=float, help="the probe R^2 above which a keypoint follows the robot (0.9)"
-  )
-  m.add_argument(
-    "--reach-weight",
-    type=float,
-    help="adds this x (the robot's fingertip to the nearest object keypoint)^2 to each step of "
-    "eq. (9) (default 0: off)",
-  )
-  m.add_argument(
-    "--reach-to",
-    help="the reach term's point: the nearest object keypoint (default) or behind the object "
-    "keypoint furthest from its goal (where a push towards it starts)",
-  )
-  m.add_argument("--beta", type=float, help="icem: exponent of the coloured noise (default 2)")
-  m.add_argument(
-    "--keep-elites", type=float, help="icem: fraction of elites carried over (default 0.3)"
-  )
-  m.add_argument(
-    "--population-decay", type=float, help="icem: population shrink factor per iteration (1.25)"
-  )
-  m.add_argument(
-    "--goal-image",
-    "--goal-hand",
-    dest="goal_image",
-    help="the goal image: scripted (default: the last frame of the scripted push to the goal), "
-    "home (the goal configuration, hand out of the way: the paper protocol's) or push_end (the "
-    "goal configuration, the hand where a push ends)",
-  )
-  m.add_argument(
-    "--track",
-    help="a keypoint model's keypoints in the loop: each frame's own (none, the paper's), through "
-    "the change-gated tracker of `encode --track` (change), or with its sure gate too (sure: what "
-    "the dynamics of `encode --track sure` saw); the goal image read after the first frame",
-  )
-  m.add_argument(
-    "--oracle-bodies",
-    choices=list(ORACLE_BODIES),
-    help="oracle_keypoints: its perfect keypoints on all tracked bodies (default: the hand and "
-    "every object) or on the objects alone (keypoints that lost the hand)",
-  )
-  m.add_argument(
-    "--oracle-reach",
-    help="oracle: its shaping term draws the hand along the scripted approach (default) or "
-    "straight to the object",
-  )
-  m.add_argument("--out", required=True, help="JSON path; the GIF goes beside it")
-  m.add_argument("--no-gif", action="store_true", help="skip the rollout GIF")
-  m.add_argument(
-    "--gif-trial",
-    default="0",
-    help="the trial the GIF shows: its index (default 0), or success (the first that succeeded; "
-    "trial 0 where none did); the JSON records which",
-  )
-  m.add_argument(
-    "--chunk", type=int, help="trials per jitted call (default: all); one compile serves all"
-  )
-  m.add_argument(
-    "--resume",
-    action="store_true",
-    help="continue the interrupted run whose partial results are in --out",
-  )
-  m.set_defaults(fn=cmd_eval_mpc)
-
-  r = sub.add_parser(
-    "reproduce",
-    help="the paper's experiments in resumable stages (Table I, Figs. 4 and 7)",
-    description="Stages data, table1, figure4, figure7 into OUT (data/, runs/, results/). "
-    "Finished pieces are skipped and half-trained runs resume, so the same command "
-    "continues an interrupted reproduction; --budget-s stops before new work.",
-  )
-  r.add_argument("--preset", default="paper", help="paper (GPU) or tiny (CPU, minutes)")
-  r.add_argument("--out", default="runs/reproduce", help="output folder (default runs/reproduce)")
-  r.add_argument(
-    "--stages", nargs="+", default=["data", "table1", "figure4", "figure7"], help="stages to run"
-  )
-  r.add_argument("--tasks", nargs="+", default=["block", "door"], help="tasks")
-  r.add_argument(
-    "--models",
-    nargs="+",
-    default=["nerf_lowdim", "nerf", "kpnerf_nolocal", "kpnerf"],
-    help="table1: the fields to train and evaluate",
-  )
-  r.add_argument(
-    "--methods",
-    nargs="+",
-    default=list(FIGURE7_METHODS),
-    help="figure7: the MPC methods, in this order (oracle_keypoints too, if named)",
-  )
-  r.add_argument(
-    "--budget-s", type=float, help="start no new piece of work after this many seconds"
-  )
-  r.add_argument(
-    "--episodes", type=int, help="multi-view episodes per task (default: the preset's)"
-  )
-  r.add_argument(
-    "--single-episodes", type=int, help="single-view episodes per task (default: the preset's)"
-  )
-  r.add_argument(
-    "--render-steps", type=int, help="train-render steps per field (default: the preset's)"
-  )
-  add_render_options(r, prefix="train-render: ", seed=False)
-  r.add_argument(
-    "--max-eval-frames", type=int, default=200, help="test frames per eval-render (default 200)"
-  )
-  r.add_argument("--dyn-steps", type=int, help="train-dyn steps")
-  r.add_argument(
-    "--horizon", type=int, help="eval-video horizon (default 20, or what the episodes hold)"
-  )
-  r.add_argument("--video-episodes", type=int, help="eval-video test episodes (default all)")
-  r.add_argument("--vae-steps", type=int, help="train-vae steps")
-  r.add_argument("--trials", type=int, help="MPC trials per method and task")
-  r.add_argument("--mpc-steps", type=int, help="MPC control steps per trial")
-  r.add_argument("--population", type=int, help="CEM population of the learned methods")
-  r.add_argument(
-    "--goal-image",
-    "--goal-hand",
-    dest="goal_image",
-    help="figure7: the goal images, home (default: the paper's protocol), scripted or push_end",
-  )
-  r.add_argument("--quiet", action="store_true", help="no progress bars")
-  r.set_defaults(fn=cmd_reproduce)
-
-  b = sub.add_parser(
-    "bench",
-    help="benchmarks (sim: env-steps/s, frames/s; render: training rays/s)",
-    description="sim: batched env-steps/s and rendered frames/s; render: train-render "
-    "rays/s, field evaluations/s and the fraction of the measured matmul rate "
-    "(float32 and bfloat16), on the default JAX device; scaling: data-parallel "
-    "train-render rays/s on the first n local devices, weak and strong scaling; "
-    "precision: whether frames and physics change with the default matmul precision "
-    "(TensorFloat32 on recent NVIDIA GPUs), with and without the geometry guard.",
-  )
-  b.add_argument(
-    "what",
-    choices=["sim", "render", "scaling", "precision", "profile"],
-    help="what to measure (scaling: train-render rays/s on 1, 2, 4, 8 local devices; "
-    "precision: frames at default against highest matmul precision, at the first --sizes; "
-    "profile: one train-render step's device time by kind of work, from a jax.profiler trace)",
-  )
-  b.add_argument("--trace-dir", help="profile: keep the raw trace and the optimised HLO here")
-  b.add_argument(
-    "--against",
-    metavar="DIR",
-    help="render: also time the code in DIR/src (git archive <commit> src | tar -x -C DIR), "
-    "both in subprocesses, alternating, and print old and new rays/s with their ratio",
-  )
-  b.add_argument("--rounds", type=int, default=2, help="render --against: rounds of each code")
-  b.add_argument(
-    "--samplers",
-    nargs="+",
-    choices=list(SAMPLERS),
-    default=["hierarchical"],
-    help="render, profile: the samplers to time (proposal: mip-NeRF 360's proposal MLP)",
-  )
-  b.add_argument("--n-fine", type=int, help="render, profile: resampled points (default: preset's)")
-  b.add_argument(
-    "--dtypes",
-    nargs="+",
-    choices=["float32", "bfloat16"],
-    default=["float32", "bfloat16"],
-    help="render: matmul dtypes to time",
-  )
-  b.add_argument(
-    "--devices", type=int, nargs="+", default=[1, 2, 4, 8], help="scaling: device counts"
-  )
-  b.add_argument(
-    "--bf16", action="store_true", help="scaling, profile: bfloat16 matmuls in the field"
-  )
-  b.add_argument("--preset", default="tiny", help="render: the train-render preset to time")
-  b.add_argument("--models", nargs="+", default=["kpnerf", "nerf"], help="render: fields to time")
-  b.add_argument("--batch", type=int, nargs="+", default=[1, 16, 64], help="scenes stepped at once")
-  b.add_argument(
-    "--render-batch", type=int, nargs="+", default=[1, 16], help="frames rendered at once"
-  )
-  b.add_argument("--sizes", type=int, nargs="+", default=[64, 128], help="image sizes")
-  b.add_argument("--steps", type=int, default=20, help="control steps per timed call")
-  b.add_argument("--repeats", type=int, default=3, help="timed calls (best is kept)")
-  b.add_argument("--out", help="write the results as JSON here")
-  b.set_defaults(fn=cmd_bench)
+  for verb in VERBS.values():
+    s = sub.add_parser(verb.name, help=verb.help, description=verb.description)
+    for o in verb.options:
+      o.add_to(s)
+    s.set_defaults(fn=verb.fn)
   return p
 
 

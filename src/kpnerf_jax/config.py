@@ -4,6 +4,9 @@
 scale (Section III-A: 200 episodes x 50 steps = 10,000 multi-view pairs; Section III-B: 50,000
 single-view frames), meant for a GPU. `resolve(cls, preset, **overrides)` builds one, refusing
 unknown presets and fields with a one-line `KpnerfError`.
+
+A field that the command line sets declares its flag here, once (`opt(default, help, ...)`, see
+_options.py): `kpnerf`'s verbs derive their options from these fields.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import dataclasses
 import json
 from typing import Any, TypeVar
 
+from kpnerf_jax._options import opt
 from kpnerf_jax.errors import KpnerfError
 
 PRESETS = ("tiny", "paper")
@@ -81,7 +85,13 @@ class RenderConfig:
   chunk: int = 16  # frames rendered per jitted call when writing datasets
   # Geoms drawn as absent (no pixels, no shadows) while their bodies still act: an ablation of
   # what the cameras see, e.g. ("arm", "hand", "finger") for blocks that seem to move by themselves.
-  hidden: tuple[str, ...] = ()
+  hidden: tuple[str, ...] = opt(
+    (),
+    "geoms drawn as absent while their bodies still act (an ablation; e.g. arm hand finger)",
+    name="--hide",
+    nargs="+",
+    metavar="GEOM",
+  )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,12 +108,13 @@ class ExploreConfig:
 class DataConfig:
   """`kpnerf data`: batched MJX rollouts rendered to a dataset on disk."""
 
-  env: str = "block"
-  views: str = "multi"  # multi: fixed + moving camera per frame; single: fixed only
-  episodes: int = 6
-  steps: int = 12
-  size: int = 32
-  seed: int = 0
+  env: str = opt("block", "task: block or door (default block)", keep_default=True)
+  # multi: fixed + moving camera per frame; single: fixed only
+  views: str = opt("multi", "multi (fixed + moving camera) or single", keep_default=True)
+  episodes: int = opt(6, "number of episodes (default: the preset's)")
+  steps: int = opt(12, "control steps per episode (default: the preset's)")
+  size: int = opt(32, "image side in pixels, a multiple of 8 in [16, 512]")
+  seed: int = opt(0, "random seed (default 0 multi-view, 1 single-view); same seed, same bytes")
   val_fraction: float = 0.1
   test_fraction: float = 0.1
   camera: CameraConfig = CameraConfig()
@@ -201,10 +212,19 @@ def data_config(
     base["episodes"] = PAPER_SINGLE_VIEW_EPISODES
   if views == "single":
     base["seed"] = 1  # other episodes than the multi-view set's (whose test split eval-video uses)
-  hide = overrides.pop("hide", None)
-  cfg = replace(DataConfig(env=env, views=views, **base), **overrides)
+  hide = overrides.pop("hide", None)  # the older name of render_hidden
   if hide is not None:
-    cfg = dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, hidden=tuple(hide)))
+    overrides["render_hidden"] = tuple(hide)
+  nested = {  # camera_*, render_*, explore_* reach the nested configs (render_hidden: --hide)
+    name: {
+      k[len(name) + 1 :]: overrides.pop(k) for k in list(overrides) if k.startswith(name + "_")
+    }
+    for name in ("camera", "render", "explore")
+  }
+  cfg = replace(DataConfig(env=env, views=views, **base), **overrides)
+  cfg = dataclasses.replace(
+    cfg, **{name: replace(getattr(cfg, name), **over) for name, over in nested.items()}
+  )
   for name in ("episodes", "steps"):
     if getattr(cfg, name) <= 0:
       raise KpnerfError(f"--{name} must be positive, got {getattr(cfg, name)}")
@@ -249,8 +269,15 @@ def fill_defaults(cls: type, saved: dict[str, Any]) -> dict[str, Any]:
 class FieldConfig:
   """A scene model: an encoder of the fixed image and a conditioned radiance field."""
 
-  model: str = "kpnerf"  # kpnerf | kpnerf_nolocal | nerf | nerf_lowdim | kpnerf_robot
-  num_keypoints: int = 6
+  model: str = opt(  # MODELS
+    "kpnerf",
+    "kpnerf | kpnerf_nolocal | nerf | nerf_lowdim (the paper's) | kpnerf_robot (KP-NeRF with the "
+    "robot's known points in its local encoding); default kpnerf, or the recipe's",
+  )
+  num_keypoints: int = opt(
+    6,
+    "keypoints k of the keypoint models (the paper's: 6); nerf_lowdim gets a 3k-d embedding",
+  )
   embed_dim: int = 128  # nerf; nerf_lowdim uses lowdim_embed
   lowdim_embed: int = 18
   width: int = 128
@@ -267,15 +294,26 @@ class FieldConfig:
   # pixel's normalised image coordinates (CoordConv, Liu et al. 2018) through a hidden 1x1 layer
   # of 32. Without them the head is translation-equivariant, so a block has one depth wherever it
   # stands on the table and the keypoints' motion along the view axis is lost.
-  depth_coords: bool = False
+  depth_coords: bool = opt(
+    False,
+    "the keypoint depth head also sees each pixel's image coordinates (CoordConv; keypoint "
+    "models; not in the paper)",
+  )
   # Planar keypoints (keypoint models; not in the paper): no depth head; each learned keypoint
   # lies where its pixel's ray meets a horizontal plane, z = plane_height (world metres, the
   # table's top at 0) plus a learned offset of its own, the same in every frame. A scene prior for
   # objects that slide or turn on the table (pushed blocks, a door on a vertical hinge): a point
   # of such an object keeps its height, so its image position alone gives its 3-D motion, and a
   # heatmap's shift over a block's top and sides no longer becomes centimetres of depth.
-  keypoint_plane: bool = False
-  plane_height: float = 0.0
+  keypoint_plane: bool = opt(
+    False,
+    "no depth head: each keypoint lies where its pixel's ray meets a horizontal plane at a "
+    "learned height (objects that slide or turn on the table; keypoint models; not in the paper)",
+  )
+  plane_height: float = opt(
+    0.0,
+    "metres above the table of --keypoint-plane's planes before their learned offsets (default 0)",
+  )
   # How the points along a ray are chosen (SAMPLERS). "hierarchical" (the paper's, NeRF's): the
   # field at n_samples stratified points (the coarse pass), then at those and n_fine more drawn
   # from the coarse weights (the fine pass; n_fine 0: the coarse pass alone). "proposal"
@@ -283,12 +321,21 @@ class FieldConfig:
   # proposal_width x proposal_depth, gives densities at the n_samples stratified points, and the
   # field is evaluated at the n_fine points drawn from the proposal's weights alone; the proposal
   # is trained only by the interlevel loss, to bound the field's weights.
-  sampler: str = "hierarchical"
+  sampler: str = opt(
+    "hierarchical",
+    "hierarchical (the paper's, default) or proposal (mip-NeRF 360's proposal MLP; the field then "
+    "evaluates only the --n-fine resampled points)",
+    choices=SAMPLERS,
+  )
   n_samples: int = 32
-  n_fine: int = 0  # resampled points (0: none; the proposal sampler needs some)
+  # Resampled points (0: none; the proposal sampler needs some).
+  n_fine: int = opt(0, "resampled points per ray (default: preset's)")
   proposal_width: int = 64
   proposal_depth: int = 2
-  bf16: bool = False  # bfloat16 matmuls in the field (and the proposal MLP)
+  # bfloat16 matmuls in the field (and the proposal MLP); --bf16 sets encoder_bf16 too.
+  bf16: bool = opt(
+    False, "bfloat16 matmuls in the fields and convolutions in the encoder", also=("encoder_bf16",)
+  )
   encoder_bf16: bool = False  # bfloat16 convolutions in the encoder (`--bf16` sets both)
   # Scene box (world metres) that bounds the rays and maps to [-1, 1]^3.
   box_lo: tuple[float, float, float] = (-0.5, -0.5, -0.02)
@@ -303,17 +350,27 @@ class FieldConfig:
   )
   # Locality (kpnerf, kpnerf_robot; not in the paper): each keypoint's part of the local encoding
   # is scaled by a Gaussian of its distance to the point, of this radius in metres (0: off).
-  locality_radius: float = 0.0
+  locality_radius: float = opt(
+    0.0,
+    "metres: each keypoint speaks for points within about this radius (kpnerf, kpnerf_robot; "
+    "default 0: off, the paper's)",
+  )
   # Robot masking (keypoint models; not in the paper; "robot-aware" inputs as in Hu et al. 2022,
   # "Know Thyself"): the encoder sees the fixed image with the robot's pixels (its geoms,
   # ROBOT_GEOMS, from the frame's segmentation) and its shadow taken from a robot-free plate of
   # the training frames (`train.render.robot_plate`), so its keypoints can only come from what the
   # robot is not; the field still renders the whole frame.
-  mask_robot: bool = False
+  mask_robot: bool = opt(
+    False,
+    "the keypoint encoder sees the fixed image with the robot's pixels taken from the scene "
+    "without it (keypoint models; default: off, the paper's)",
+  )
   # With mask_robot, the encoder also sees the robot mask as a fourth input channel: where the
   # robot hides something, not only the plate painted there (a block under the hand is then a
   # block somewhere under the hand's outline, not a stretch of table). Not in the paper.
-  mask_channel: bool = False
+  mask_channel: bool = opt(
+    False, "with --mask-robot, the encoder also sees the robot mask as a fourth channel"
+  )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -323,57 +380,97 @@ class RenderTrainConfig:
   field: FieldConfig = FieldConfig()
   # The named recipe (kpnerf_jax.recipes) the config was built from, recorded in the run folder;
   # None: the preset and flags alone.
-  recipe: str | None = None
-  steps: int = 1500
-  frames_per_step: int = 8
-  rays_per_frame: int = 64
-  fixed_ray_fraction: float = 0.5  # rays drawn from the fixed camera too (every model alike)
+  recipe: str | None = opt(
+    None,
+    "a named configuration on top of the preset, below the flags typed here (`kpnerf recipes` "
+    "lists them): paper, bound-block, bound-door",
+  )
+  steps: int = opt(1500, "training steps (default: the preset's)")
+  frames_per_step: int = opt(8, "frames per step", name="--frames")
+  rays_per_frame: int = opt(64, "rays per frame", name="--rays")
+  # Rays drawn from the fixed camera too (every model alike).
+  fixed_ray_fraction: float = opt(0.5, "share of rays from the fixed camera")
   # Of the fixed-camera rays, this share is drawn from pixels that differ from a median image
   # (where things move), the rest uniformly. The median is the frame's episode's ("episode") or
   # the whole training split's ("dataset", which also marks blocks away from their usual place).
-  change_ray_fraction: float = 0.0
+  change_ray_fraction: float = opt(
+    0.0, "share of fixed-camera rays drawn where the frame changes (default: the preset's)"
+  )
   change_threshold: float = 0.05
-  change_reference: str = "episode"
+  change_reference: str = opt(
+    "episode",
+    "the median image that change rays are drawn against (default episode)",
+    choices=CHANGE_REFERENCES,
+  )
   # Change rays skip the robot's own pixels (its geoms, ROBOT_GEOMS, in the fixed view): the robot
   # knows where it is, so what is left to chase is what it moved (not in the paper).
-  change_exclude_robot: bool = False
+  change_exclude_robot: bool = opt(
+    False, "change rays skip the robot's own pixels (its geoms in the fixed view)"
+  )
   lr: float = 1e-3
   encoder_lr: float = 1e-3
-  warmup: int = 100
+  warmup: int = opt(100, "learning-rate warm-up steps (default: the preset's)")
   final_lr_fraction: float = 0.1
   grad_clip: float = 1.0
-  keypoint_separation: float = 0.0  # weight of an auxiliary loss keeping keypoints apart
+  # Weight of an auxiliary loss keeping keypoints apart.
+  keypoint_separation: float = opt(0.0, "weight of the keypoint-separation loss")
   # Weight of an auxiliary loss on the squared heatmap spread (encoder.heatmap_spread): it pulls
   # each heatmap's mass to one place, so a keypoint cannot sit between two objects it splits over.
-  keypoint_concentration: float = 0.0
+  keypoint_concentration: float = opt(
+    0.0, "weight of the squared-heatmap-spread loss, keypoint models only (default 0: off)"
+  )
   # Temporal separation (Minderer et al. 2019; not in the paper): weight of a loss on pairs of
   # learned keypoints whose mean-centred trajectories over a window of `window` consecutive
   # frames of one episode coincide, exp(-d^2 / (2 temporal_sigma^2)) with d in metres. Batches
   # then hold frames_per_step / window such windows.
-  temporal_separation: float = 0.0
-  temporal_sigma: float = 0.02
+  temporal_separation: float = opt(
+    0.0,
+    "weight of the temporal separation loss on keypoint trajectories (Minderer et al. 2019), "
+    "needs --window >= 2 (default 0: off)",
+  )
+  temporal_sigma: float = opt(0.02, "its length scale in metres (default 0.02)")
   # Slowness (not in the paper): weight of the mean squared step (metres^2) of each learned
   # keypoint between consecutive frames of a window; it takes away the separation loss's cheap
   # way out (keypoints that jitter move unlike any other) and suits objects that mostly rest.
-  temporal_slowness: float = 0.0
-  window: int = 1
+  temporal_slowness: float = opt(
+    0.0,
+    "weight of the keypoints' mean squared step between consecutive frames (metres^2), needs "
+    "--window >= 2 (default 0: off)",
+  )
+  window: int = opt(
+    1, "frames of one episode drawn together, consecutive (keypoint models; default 1)"
+  )
   # Multi-view consistency (Chen, Abbeel, Pathak 2021; not in the paper): weight of the squared
   # distance (scene units) between the keypoints encoded from the moving camera's image and those
   # from the fixed camera's.
-  multiview_consistency: float = 0.0
+  multiview_consistency: float = opt(
+    0.0,
+    "weight of the loss pulling the moving camera's keypoints onto the fixed camera's (Chen et "
+    "al. 2021; default 0: off)",
+  )
   # Foreground coverage (not in the paper; needs field.mask_robot, whose plate it uses): weight of
   # the mean, over the fixed image's foreground pixels (some channel off the robot-free plate by
   # more than foreground_threshold, the robot's pixels and shadow left out), of the squared image
   # distance (in image widths) from the pixel to the nearest learned keypoint: whatever the robot
   # moved carries a keypoint in every frame, so the keypoint moves with it.
-  foreground_coverage: float = 0.0
+  foreground_coverage: float = opt(
+    0.0,
+    "weight of the loss pulling the nearest keypoint onto each foreground pixel (off the "
+    "robot-free plate), needs --mask-robot (default 0: off)",
+  )
   # Foreground presence (not in the paper; needs field.mask_robot): weight of the mean, over the
   # learned keypoints of the frames with foreground, of the squared image distance (in image
   # widths) from the keypoint to the nearest foreground pixel: coverage's other direction. It
   # pulls every keypoint onto what moved, so none parks off the table where nothing ever moves
   # (coverage alone moves only the keypoint nearest each pixel).
-  foreground_presence: float = 0.0
-  foreground_threshold: float = 0.15
+  foreground_presence: float = opt(
+    0.0,
+    "weight of the loss pulling each keypoint onto its nearest foreground pixel, needs "
+    "--mask-robot (default 0: off)",
+  )
+  foreground_threshold: float = opt(
+    0.15, "a pixel is foreground where a channel is off the plate by more than this (default 0.15)"
+  )
   # Rest slowness (not in the paper; needs field.mask_robot and window >= 2): weight of the mean
   # squared step (metres^2) of the learned keypoints between consecutive frames of a window, over
   # only the (keypoint, step) pairs where the keypoint rests: no pixel within rest_radius (image
@@ -381,23 +478,37 @@ class RenderTrainConfig:
   # robot's pixels and shadow left out. The step is measured at a fixed depth scale, so moving a
   # keypoint towards the camera earns nothing. Against jitter while the object rests, where plain
   # slowness also holds keypoints back while it moves.
-  rest_slowness: float = 0.0
-  rest_radius: float = 0.15
+  rest_slowness: float = opt(
+    0.0,
+    "weight of the keypoints' mean squared step (metres^2) where the image near them does not "
+    "change, needs --mask-robot and --window >= 2 (default 0: off)",
+  )
+  rest_radius: float = opt(
+    0.15, "how near (image widths) a change must be to count as the keypoint's (default 0.15)"
+  )
   # Pixels within rest_reach pixels of the robot's (either frame) do not count as changed either:
   # the rim of a hand that covers a block (anti-aliased edges, the block's last visible pixels)
   # otherwise makes every occluding step a moving one, and the keypoint free to jump there.
-  rest_reach: int = 0
+  rest_reach: int = opt(
+    0, "pixels this near the robot's do not count as changed for rest slowness (default 0)"
+  )
   # The share of the steps before rest slowness acts: the keypoints first find what moves (a
   # keypoint held still from the start stays where it began).
-  rest_start: float = 0.0
+  rest_start: float = opt(
+    0.0, "share of the steps before rest slowness acts (default 0: from the start)"
+  )
   # Keypoint surface (not in the paper): weight of the mean squared gap (metres^2) between each
   # learned keypoint's depth and the depth of the field's own surface on the fixed camera's ray
   # through the keypoint's pixel (rendered with the field and its condition held fixed, weighted
   # by the ray's opacity; keypoints on robot pixels left out where the robot mask is known). The
   # depth head is otherwise set only through the field's conditioning, and a keypoint whose depth
   # stays put while its object moves towards the camera loses that part of the motion.
-  keypoint_surface: float = 0.0
-  seed: int = 0
+  keypoint_surface: float = opt(
+    0.0,
+    "weight pulling each keypoint's depth onto the field's rendered surface at its pixel "
+    "(default 0)",
+  )
+  seed: int = opt(0, "training seed of every model (default: the preset's)")
   log_every: int = 50
   ckpt_every: int = 500
   eval_chunk: int = 4096  # rays per jitted call when rendering full images
@@ -639,23 +750,29 @@ class DynConfig:
   eq. (8): rolled `horizon` steps from each start with the recorded actions.
   """
 
-  width: int = 128
-  depth: int = 2  # hidden layers
-  horizon: int = 5  # H of eq. (8); fits the tiny episodes (12 frames)
-  batch: int = 64  # windows (start, H actions, H targets) per step
-  steps: int = 1500
-  lr: float = 1e-3
+  width: int = opt(128, "hidden width")
+  depth: int = opt(2, "hidden layers")
+  # H of eq. (8); fits the tiny episodes (12 frames).
+  horizon: int = opt(5, "H of eq. (8) (default: the preset's)")
+  # Windows (start, H actions, H targets) per step.
+  batch: int = opt(64, "windows per step")
+  steps: int = opt(1500, "training steps (default: the preset's)")
+  lr: float = opt(1e-3, "peak learning rate")
   warmup: int = 50
   final_lr_fraction: float = 0.05
   grad_clip: float = 1.0
-  seed: int = 0
+  seed: int = opt(0, "random seed")
   log_every: int = 50
   ckpt_every: int = 500
   encode_batch: int = 64  # frames per jitted encoder call
   # Which parameters a trained model is used with: "best_val", those of the lowest validation
   # loss (kept in DYN/best; early stopping: the 4x512 MLP overfits its windows within a few
   # thousand steps), or "last", the final step.
-  select: str = "best_val"
+  select: str = opt(
+    "best_val",
+    "parameters that eval-video and eval-mpc use: lowest validation loss (default) or last",
+    choices=SELECTS,
+  )
 
 
 DYN_PRESETS: dict[str, dict[str, Any]] = {
@@ -690,19 +807,24 @@ def dyn_config(preset: str = "tiny", **overrides: Any) -> DynConfig:
 class VAEConfig:
   """`kpnerf train-vae`: the 2-D VAE baseline on fixed-camera images (Section III-C)."""
 
-  latent: int = 18  # as many numbers as 6 keypoints
+  latent: int = opt(18, "latent size (default 18, as many numbers as 6 keypoints)")
   beta: float = 1.0
   sigma: float = 0.1  # the decoder's pixel noise: weight 1 / (2 sigma^2) on the squared error
-  batch: int = 16
-  steps: int = 600
+  batch: int = opt(16, "images per step")
+  steps: int = opt(600, "training steps (default: the preset's)")
   lr: float = 1e-3
   warmup: int = 50
   final_lr_fraction: float = 0.1
   grad_clip: float = 1.0
-  seed: int = 0
+  seed: int = opt(0, "random seed")
   log_every: int = 50
   ckpt_every: int = 300
-  select: str = "best_val"  # which parameters load_vae gives: lowest validation loss, or "last"
+  # Which parameters load_vae gives: lowest validation loss, or "last".
+  select: str = opt(
+    "best_val",
+    "parameters used from here on: the lowest validation loss (default) or the last step",
+    choices=SELECTS,
+  )
 
 
 VAE_PRESETS: dict[str, dict[str, Any]] = {
@@ -719,27 +841,30 @@ def vae_config(preset: str = "tiny", **overrides: Any) -> VAEConfig:
   return cfg
 
 
+ORACLE_BODIES = ("all", "objects")  # MPCConfig.oracle_bodies
+
+
 @dataclasses.dataclass(frozen=True)
 class CEMConfig:
   """The cross-entropy method over action sequences (horizon, 3) in [low, high]."""
 
-  population: int = 32
+  population: int = opt(32, "CEM population (for the oracles: their own, default 16/64)")
   elites: int = 4
-  iterations: int = 2
-  horizon: int = 4
+  iterations: int = opt(2, "CEM iterations (for the oracles: their own)")
+  horizon: int = opt(4, "CEM planning horizon")
   init_std: float = 0.7
   min_std: float = 0.05
   smoothing: float = 0.1  # mean/std <- smoothing * old + (1 - smoothing) * elites'
-  cost: str = "sum"  # eq. (9) summed over the horizon ("sum") or at its end ("final")
+  cost: str = opt("sum", "eq. (9) summed over the horizon (sum) or at its end (final)")
   low: float = -1.0
   high: float = 1.0
   # iCEM only (MPCConfig.planner = "icem"; Pinneri et al. 2020's defaults): the exponent of the
   # coloured noise along the horizon (0 white, 2 red), the fraction of elites kept into the next
   # iteration and (shifted) the next control step, the factor the population shrinks by per
   # iteration.
-  noise_beta: float = 2.0
-  keep_elites: float = 0.3
-  population_decay: float = 1.25
+  noise_beta: float = opt(2.0, "icem: exponent of the coloured noise (default 2)", name="--beta")
+  keep_elites: float = opt(0.3, "icem: fraction of elites carried over (default 0.3)")
+  population_decay: float = opt(1.25, "icem: population shrink factor per iteration (1.25)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -751,30 +876,51 @@ class MPCConfig:
   on every keypoint, summed over the horizon; no reach term)."""
 
   cem: CEMConfig = CEMConfig()
-  trials: int = 4
-  steps: int = 10  # control steps per trial
-  seed: int = 0
-  planner: str = "cem"  # cem (the paper's) or icem (control.cem.PLANNERS)
+  trials: int = opt(4, "trials (default: the preset's)")
+  steps: int = opt(10, "control steps per trial")
+  seed: int = opt(0, "random seed; same seed, same result")
+  # cem (the paper's) or icem (control.cem.PLANNERS, PLANNER_NAMES; checked by mpc_config).
+  planner: str = opt("cem", "cem (the paper's, default) or icem")
   # The goal image: "scripted", the last frame of the scripted expert's push from the trial's
   # start to its goal (hand, objects and all: where the push leaves them); "home", the goal
   # configuration with the hand at EnvConfig.home (out of the way); "push_end", the goal
   # configuration with the hand where a push would end (behind the goal block; in front of the
   # panel at the goal angle), everything else as sampled.
-  goal_image: str = "scripted"
+  goal_image: str = opt(
+    "scripted",
+    "the goal image: scripted (default: the last frame of the scripted push to the goal), home "
+    "(the goal configuration, hand out of the way: the paper protocol's) or push_end (the goal "
+    "configuration, the hand where a push ends)",
+    aliases=("--goal-hand",),
+  )
   goal_push_steps: int = 40  # the scripted push's control steps (goal_image="scripted")
   # The representation cost of eq. (9) on "all" keypoints (the paper's), or on the "objects"
   # alone: keypoints whose linear probe to the fingertip position reaches R^2 > robot_r2 on the
   # dataset's training frames follow the robot and are dropped (keypoint methods only).
-  keypoints: str = "all"
-  robot_r2: float = 0.9
+  keypoints: str = opt(
+    "all",
+    "eq. (9) on all keypoints (the paper's, default) or on the objects' alone (keypoints whose "
+    "linear probe to the fingertip reaches R^2 > --robot-r2 on the data's training frames are "
+    "dropped)",
+    name="--cost-keypoints",
+  )
+  robot_r2: float = opt(0.9, "the probe R^2 above which a keypoint follows the robot (0.9)")
   # Adds reach_weight x (fingertip to the nearest object keypoint)^2 at each predicted step; the
   # fingertip is the robot's known one (its commanded position along the plan, or the model's
   # robot dimensions where the representation has them). 0: off (the paper's).
-  reach_weight: float = 0.0
+  reach_weight: float = opt(
+    0.0,
+    "adds this x (the robot's fingertip to the nearest object keypoint)^2 to each step of eq. (9) "
+    "(default 0: off)",
+  )
   # ...the reach term's point: the "nearest" object keypoint, or a point "behind" the object
   # keypoint furthest from its goal, on the far side from that goal (where a push towards it
   # starts).
-  reach_to: str = "nearest"
+  reach_to: str = opt(
+    "nearest",
+    "the reach term's point: the nearest object keypoint (default) or behind the object keypoint "
+    "furthest from its goal (where a push towards it starts)",
+  )
   # The oracles (oracle, oracle_keypoints) plan with the MJX simulator itself: fewer samples keep
   # them affordable.
   oracle_population: int = 16
@@ -783,18 +929,32 @@ class MPCConfig:
   # the "approach": the scripted push's next point while the hand is not in position to push
   # (round the panel, over and behind the block: Env.push_plan; 0 once in position), or the
   # "object" itself (Env.reach_point; the first Figure 7's).
-  oracle_reach: str = "approach"
+  oracle_reach: str = opt(
+    "approach",
+    "oracle: its shaping term draws the hand along the scripted approach (default) or straight to "
+    "the object",
+  )
   oracle_reach_weight: float = 1.0
   # oracle_keypoints only: the bodies its perfect keypoints sit on, "all" of the task's tracked
   # geoms (the hand and every object) or the "objects" alone (keypoints that lost the hand).
-  oracle_bodies: str = "all"
+  oracle_bodies: str = opt(
+    "all",
+    "oracle_keypoints: its perfect keypoints on all tracked bodies (default: the hand and every "
+    "object) or on the objects alone (keypoints that lost the hand)",
+    choices=ORACLE_BODIES,
+  )
   # The read-out of a keypoint model's learned keypoints in the loop (not in the paper): "none",
   # each frame's own (the paper's); "change", the change-gated tracker of `kpnerf encode --track`
   # (a keypoint moves only where the image changed near it); "sure", that tracker with its sure
   # gate (`encode --track sure`: also held where its heatmap spreads), which is what a robot-aware
   # model's dynamics are trained on. The goal image is read after the trial's first frame, the
   # same way. Methods without learned keypoints have nothing to hold and ignore it.
-  track: str = "none"
+  track: str = opt(
+    "none",
+    "a keypoint model's keypoints in the loop: each frame's own (none, the paper's), through the "
+    "change-gated tracker of `encode --track` (change), or with its sure gate too (sure: what the "
+    "dynamics of `encode --track sure` saw); the goal image read after the first frame",
+  )
 
 
 MPC_PRESETS: dict[str, dict[str, Any]] = {
@@ -839,7 +999,6 @@ PLANNER_NAMES = ("cem", "icem")  # control.cem.PLANNERS
 GOAL_IMAGES = ("scripted", "home", "push_end")
 COST_KEYPOINTS = ("all", "objects")  # MPCConfig.keypoints
 REACH_TO = ("nearest", "behind")  # MPCConfig.reach_to
-ORACLE_BODIES = ("all", "objects")  # MPCConfig.oracle_bodies
 ORACLE_REACHES = ("approach", "object")  # MPCConfig.oracle_reach
 
 
