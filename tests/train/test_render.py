@@ -14,6 +14,7 @@ import pytest
 from kpnerf_jax import KpnerfError
 from kpnerf_jax.cli import main
 from kpnerf_jax.train import checkpoint as ckpt
+from kpnerf_jax.train import losses
 from kpnerf_jax.train import render as train_lib
 
 from _helpers import PROPOSAL, SMALL, small
@@ -66,7 +67,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(
   cfg = small(steps=40)
   run = tmp_path / "nan"
   train_lib.train_render(cfg, path, run, progress=False, stop_after=10)
-  monkeypatch.setattr(train_lib, "photometric_loss", lambda pred, target: np.nan * pred.sum())
+  monkeypatch.setattr(losses, "photometric_loss", lambda pred, target: np.nan * pred.sum())
   with pytest.raises(
     KpnerfError, match=r"non-finite loss or gradient at step 11.*last good checkpoint \(step 10\)"
   ):
@@ -170,11 +171,16 @@ def _one_batch(ds, cfg, data):
   return model, (state.params, batch, jax.random.PRNGKey(1), data)
 
 
-def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_dataset):
-  """loss(w) = loss(0) + w * mean(spread^2) on one batch, with the spread of the encoder's heatmaps."""
-  import jax
-  import jax.numpy as jnp
+def _losses(model, cfgs):
+  """f(args, step) -> [(loss, stats) of each config in `cfgs`] on the same loss arguments: under
+  one jit, one compile for them all (op by op, a loss is some hundred small compiles)."""
+  fns = [train_lib.make_loss(model, cfg) for cfg in cfgs]
+  return jax.jit(lambda args, step: [fn(*args, step) for fn in fns])
 
+
+def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_dataset):
+  """loss(w) = loss(0) + w * mean(spread^2) on one batch, with the spread of the encoder's heatmaps,
+  logged as train/keypoint_concentration."""
   from kpnerf_jax.data import store
   from kpnerf_jax.models.scene import SceneModel
 
@@ -183,17 +189,22 @@ def test_keypoint_concentration_adds_its_weight_times_the_squared_spread(tiny_da
   cfg = small()
   data = train_lib.render_data(ds, "train")
   model, args = _one_batch(ds, cfg, data)
-  params, images = args[0], args[1].images
-  base, stats = jax.jit(train_lib.make_loss(model, cfg))(*args)  # one compile, not ~100 eager ones
   w = 0.5
-  with_term, _ = jax.jit(train_lib.make_loss(model, small(keypoint_concentration=w)))(*args)
-  spread = jax.vmap(
+  base_fn, term_fn = (train_lib.make_loss(model, c) for c in (cfg, small(keypoint_concentration=w)))
+  spread_of = lambda params, images: jax.vmap(
     lambda im: model.apply(params, im, data.K_fixed, data.c2w_fixed, method=SceneModel.encode)[
       "spread"
     ]
   )(images)
+  # One compile for the three, not ~100 eager ones.
+  (base, stats), (with_term, term_stats), spread = jax.jit(
+    lambda *a: (base_fn(*a), term_fn(*a), spread_of(a[0], a[1].images))
+  )(*args)
   assert 0.0 < float(stats["train/heat_spread"]) < 0.41
-  np.testing.assert_allclose(float(with_term - base), w * float(jnp.mean(spread**2)), rtol=1e-5)
+  assert "train/keypoint_concentration" not in stats
+  want = float(jnp.mean(spread**2))
+  np.testing.assert_allclose(float(term_stats["train/keypoint_concentration"]), want, rtol=1e-5)
+  np.testing.assert_allclose(float(with_term - base), w * want, rtol=1e-5)
 
 
 def test_single_view_data_is_refused(single_door_dataset, tmp_path, capsys):
@@ -276,15 +287,15 @@ def _temporal_separation_numpy(kp, window, sigma):
 def test_temporal_separation_matches_numpy_and_ignores_where_keypoints_sit():
   rng = np.random.default_rng(0)
   kp = rng.normal(scale=0.03, size=(8, 5, 3)).astype(np.float32)
-  got = float(train_lib.temporal_separation(jnp.asarray(kp), 4, 0.02))
+  got = float(losses.temporal_separation(jnp.asarray(kp), 4, 0.02))
   np.testing.assert_allclose(got, _temporal_separation_numpy(kp, 4, 0.02), rtol=1e-5)
   # Keypoints that move together (one trajectory, different fixed offsets) score 1, whatever
   # their distance; motions far apart score about 0.
   path = rng.normal(scale=0.05, size=(4, 1, 3))
   together = path + rng.uniform(-0.3, 0.3, size=(1, 3, 3))
-  assert float(train_lib.temporal_separation(jnp.asarray(together), 4, 0.02)) == pytest.approx(1.0)
+  assert float(losses.temporal_separation(jnp.asarray(together), 4, 0.02)) == pytest.approx(1.0)
   apart = rng.normal(scale=0.5, size=(4, 3, 3))
-  assert float(train_lib.temporal_separation(jnp.asarray(apart), 4, 0.02)) < 1e-3
+  assert float(losses.temporal_separation(jnp.asarray(apart), 4, 0.02)) < 1e-3
 
 
 def test_windows_draw_consecutive_frames_of_one_episode(tiny_dataset):
@@ -323,13 +334,13 @@ def test_temporal_and_multiview_losses_add_their_weight_times_their_value(tiny_d
   base_cfg = small("kpnerf_robot", window=2, multiview_consistency=1e-9)
   data = train_lib.render_data(ds, "train", window=2)
   model, args = _one_batch(ds, base_cfg, data)
-  base, _ = train_lib.make_loss(model, base_cfg)(*args)
-  for field, stat in (
-    ("temporal_separation", "train/temporal_separation"),
-    ("multiview_consistency", "train/multiview_gap"),
-  ):
-    cfg = small("kpnerf_robot", **{"window": 2, "multiview_consistency": 1e-9, field: 0.5})
-    loss, stats = train_lib.make_loss(model, cfg)(*args)
+  names = ("temporal_separation", "multiview_consistency")
+  cfgs = [
+    small("kpnerf_robot", **{"window": 2, "multiview_consistency": 1e-9, n: 0.5}) for n in names
+  ]
+  (base, _), *terms = _losses(model, [base_cfg, *cfgs])(args, 0)
+  for name, (loss, stats) in zip(names, terms):
+    stat = f"train/{name}"
     assert float(stats[stat]) > 0
     np.testing.assert_allclose(float(loss - base), 0.5 * float(stats[stat]), rtol=1e-4, atol=1e-7)
 
@@ -342,9 +353,9 @@ def test_temporal_separation_counts_pairs_with_the_robots_points_not_among_them(
   hand = rng.normal(scale=0.05, size=(4, 1, 3))
   known = hand + np.array([[[0, 0, 0], [0, 0, 0.09], [0, 0, 0.35]]])  # (4, 3, 3)
   free = rng.normal(scale=0.5, size=(4, 2, 3))  # learned keypoints moving on their own
-  assert float(train_lib.temporal_separation(jnp.asarray(free), 4, 0.02, jnp.asarray(known))) < 1e-3
+  assert float(losses.temporal_separation(jnp.asarray(free), 4, 0.02, jnp.asarray(known))) < 1e-3
   on_hand = np.concatenate([free[:, :1], hand + 0.1], axis=1)  # the second learned one follows it
-  got = float(train_lib.temporal_separation(jnp.asarray(on_hand), 4, 0.02, jnp.asarray(known)))
+  got = float(losses.temporal_separation(jnp.asarray(on_hand), 4, 0.02, jnp.asarray(known)))
   # pairs with a learned keypoint: 2 learned x (1 other learned + 3 known) x 2 orders = 14; the one
   # on the hand matches the 3 known points both ways: 6 of 14
   assert got == pytest.approx(6 / 14, abs=1e-3)
@@ -373,11 +384,9 @@ def test_temporal_slowness_is_the_mean_squared_step_within_windows():
   kp = rng.normal(scale=0.02, size=(8, 3, 3)).astype(np.float32)
   runs = kp.reshape(2, 4, 3, 3)
   want = np.mean(np.sum((runs[:, 1:] - runs[:, :-1]) ** 2, -1))  # steps across runs do not count
-  np.testing.assert_allclose(
-    float(train_lib.temporal_slowness(jnp.asarray(kp), 4)), want, rtol=1e-5
-  )
+  np.testing.assert_allclose(float(losses.temporal_slowness(jnp.asarray(kp), 4)), want, rtol=1e-5)
   still = np.broadcast_to(kp[:1], kp.shape)
-  assert float(train_lib.temporal_slowness(jnp.asarray(still), 4)) == 0.0
+  assert float(losses.temporal_slowness(jnp.asarray(still), 4)) == 0.0
 
 
 @pytest.mark.slow
@@ -496,24 +505,22 @@ def test_foreground_coverage_matches_numpy_and_is_zero_on_covered_blobs():
   robot[2, :, :] = True  # a frame that is all robot: no foreground
   uv = rng.uniform(0, 12, size=(F, k, 2))
   args = [jnp.asarray(a, jnp.float32) for a in (uv, images)] + [jnp.asarray(robot)]
-  got = float(train_lib.foreground_coverage(*args, jnp.asarray(plate, jnp.float32), 0.15))
+  got = float(losses.foreground_coverage(*args, jnp.asarray(plate, jnp.float32), 0.15))
   want = _foreground_coverage_numpy(uv, images, robot, plate, 0.15)
   assert want > 0
   np.testing.assert_allclose(got, want, rtol=1e-5)
   # Without foreground the loss is 0, not a division by zero; gradients are finite.
   allrobot = jnp.ones((F, H, W), bool)
   plate_j = jnp.asarray(plate, jnp.float32)
-  assert float(train_lib.foreground_coverage(*args[:2], allrobot, plate_j, 0.15)) == 0.0
-  grad = jax.grad(lambda u: train_lib.foreground_coverage(u, args[1], args[2], plate_j, 0.15))(
-    args[0]
-  )
+  assert float(losses.foreground_coverage(*args[:2], allrobot, plate_j, 0.15)) == 0.0
+  grad = jax.grad(lambda u: losses.foreground_coverage(u, args[1], args[2], plate_j, 0.15))(args[0])
   assert np.isfinite(np.asarray(grad)).all() and np.abs(np.asarray(grad)).sum() > 0
   # One pixel-sized foreground blob per keypoint, each keypoint on its blob's centre: 0.
   one = np.repeat(plate[None], 1, axis=0)
   one[0, 6, 9] += 0.4
   one[0, 1, 2] += 0.4
   on = np.array([[[9.5, 6.5], [2.5, 1.5], [0.0, 0.0]]])
-  cover = train_lib.foreground_coverage(
+  cover = losses.foreground_coverage(
     jnp.asarray(on, jnp.float32),
     jnp.asarray(one, jnp.float32),
     jnp.zeros((1, H, W), bool),
@@ -554,40 +561,41 @@ def test_foreground_presence_matches_numpy_and_is_zero_with_every_keypoint_on_fo
   uv = rng.uniform(0, 12, size=(F, k, 2))  # frame 2 holds no foreground: left out
   plate_j = jnp.asarray(plate, jnp.float32)
   args = [jnp.asarray(a, jnp.float32) for a in (uv, images)] + [jnp.asarray(robot), plate_j]
-  got = float(train_lib.foreground_presence(*args, 0.15))
+  got = float(losses.foreground_presence(*args, 0.15))
   want = _foreground_presence_numpy(uv, images, robot, plate, 0.15)
   assert want > 0
   np.testing.assert_allclose(got, want, rtol=1e-5)
-  grad = jax.grad(lambda u: train_lib.foreground_presence(u, *args[1:], 0.15))(args[0])
+  grad = jax.grad(lambda u: losses.foreground_presence(u, *args[1:], 0.15))(args[0])
   assert np.isfinite(np.asarray(grad)).all() and np.abs(np.asarray(grad[:2])).sum() > 0
   assert float(np.abs(np.asarray(grad[2])).sum()) == 0.0  # no foreground, no pull
   # Without foreground in any frame the loss is 0; every keypoint on a foreground pixel: 0.
   allrobot = jnp.ones((F, H, W), bool)
-  assert float(train_lib.foreground_presence(*args[:2], allrobot, plate_j, 0.15)) == 0.0
+  assert float(losses.foreground_presence(*args[:2], allrobot, plate_j, 0.15)) == 0.0
   on = np.repeat(np.array([[[5.5, 3.5], [6.5, 4.5], [4.5, 4.5], [3.5, 4.5]]]), F, axis=0)
   on[1, 3] = [11.5, 8.5]  # on the second block
-  present = train_lib.foreground_presence(jnp.asarray(on, jnp.float32), *args[1:], 0.15)
+  present = losses.foreground_presence(jnp.asarray(on, jnp.float32), *args[1:], 0.15)
   assert float(present) == 0.0
 
 
-def _mask_robot_losses(path):
-  """(model, loss arguments, base loss): one batch of a --mask-robot kpnerf_robot model and its
-  loss with no extra term, for the tests that a term adds its weight times its value."""
+def _mask_robot_losses(path, **term):
+  """(model, loss arguments, base loss, (loss, stats) with `term`): one batch of a --mask-robot
+  kpnerf_robot model and its losses without and with the term's weight, for the tests that a
+  term adds its weight times its value."""
   from kpnerf_jax.data import store
 
   ds = store.load(path)
   base_cfg = small("kpnerf_robot", field_mask_robot=True)
   data = train_lib.render_data(ds, "train", mask_robot=True)
   model, args = _one_batch(ds, base_cfg, data)
-  return model, args, train_lib.make_loss(model, base_cfg)(*args)[0]
+  cfg = small("kpnerf_robot", field_mask_robot=True, **term)
+  (base, _), with_term = _losses(model, [base_cfg, cfg])(args, 0)
+  return model, args, base, with_term
 
 
 @pytest.mark.parametrize("term", ["foreground_coverage", "foreground_presence"])
 def test_foreground_term_adds_its_weight_times_its_value(tiny_dataset, term):
   """loss(w) = loss(0) + w * term on one batch of a --mask-robot model; refused without it."""
-  model, args, base = _mask_robot_losses(tiny_dataset[0])
-  cfg = small("kpnerf_robot", field_mask_robot=True, **{term: 0.5})
-  loss, stats = train_lib.make_loss(model, cfg)(*args)
+  _, _, base, (loss, stats) = _mask_robot_losses(tiny_dataset[0], **{term: 0.5})
   assert float(stats[f"train/{term}"]) > 0
   np.testing.assert_allclose(
     float(loss - base), 0.5 * float(stats[f"train/{term}"]), rtol=1e-4, atol=1e-7
@@ -642,13 +650,13 @@ def test_rest_slowness_matches_numpy_and_counts_only_resting_keypoints():
   K = np.array([[20.0, 0, 8], [0, 22.0, 6], [0, 0, 1]])
   args = [jnp.asarray(a, jnp.float32) for a in (uv, depth, images)]
   args += [jnp.asarray(robot), jnp.asarray(K, jnp.float32)]
-  got, share = train_lib.rest_slowness(*args, window, 0.15, 0.15)
+  got, share = losses.rest_slowness(*args, window, 0.15, 0.15)
   want, want_share = _rest_slowness_numpy(uv, depth, images, robot, K, window, 0.15, 0.15)
   assert 0 < want_share < 1  # keypoint 0 moves beside the blob on frames 0-3: not resting there
   np.testing.assert_allclose(float(got), want, rtol=1e-5)
   np.testing.assert_allclose(float(share), want_share, rtol=1e-6)
   # Grown by one pixel, the robot's mask covers its rim: keypoint 1 rests on frames 4-5 as well.
-  got1, share1 = train_lib.rest_slowness(*args, window, 0.15, 0.15, reach=1)
+  got1, share1 = losses.rest_slowness(*args, window, 0.15, 0.15, reach=1)
   want1, want_share1 = _rest_slowness_numpy(uv, depth, images, robot, K, window, 0.15, 0.15, 1)
   assert want_share1 > want_share
   np.testing.assert_allclose(float(got1), want1, rtol=1e-5)
@@ -657,17 +665,15 @@ def test_rest_slowness_matches_numpy_and_counts_only_resting_keypoints():
   # keypoint gains nothing by coming nearer the camera); the image positions get one.
   flat = jnp.full((F, k), 0.7)
   g_uv, g_z = jax.grad(
-    lambda u, z: train_lib.rest_slowness(u, z, *args[2:], window, 0.15, 0.15)[0], (0, 1)
+    lambda u, z: losses.rest_slowness(u, z, *args[2:], window, 0.15, 0.15)[0], (0, 1)
   )(args[0], flat)
   assert np.abs(np.asarray(g_z)).max() == 0.0
   assert np.isfinite(np.asarray(g_uv)).all() and np.abs(np.asarray(g_uv)).sum() > 0
   # Keypoints that do not move: 0; everything changing everywhere: no pair rests, 0 as well.
   still = jnp.broadcast_to(args[0][:1], args[0].shape)
-  assert float(train_lib.rest_slowness(still, flat, *args[2:], window, 0.15, 0.15)[0]) == 0.0
+  assert float(losses.rest_slowness(still, flat, *args[2:], window, 0.15, 0.15)[0]) == 0.0
   noisy = jnp.asarray(rng.uniform(0, 1, size=images.shape), jnp.float32)
-  loss, share = train_lib.rest_slowness(
-    args[0], args[1], noisy, args[3], args[4], window, 1.0, 0.01
-  )
+  loss, share = losses.rest_slowness(args[0], args[1], noisy, args[3], args[4], window, 1.0, 0.01)
   assert float(loss) == 0.0 and float(share) == 0.0
 
 
@@ -680,17 +686,15 @@ def test_rest_slowness_adds_its_weight_times_its_value(tiny_dataset):
   base_cfg = small("kpnerf_robot", field_mask_robot=True, window=2)
   data = train_lib.render_data(ds, "train", window=2, mask_robot=True)
   model, args = _one_batch(ds, base_cfg, data)
-  base, _ = train_lib.make_loss(model, base_cfg)(*args)
   cfg = small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1e3)
-  loss, stats = train_lib.make_loss(model, cfg)(*args)
+  late = small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1e3, rest_start=0.5)
+  losses_at = _losses(model, [base_cfg, cfg, late])
+  (base, _), (loss, stats), (before, _) = losses_at(args, late.steps // 2 - 1)
+  after, _ = losses_at(args, late.steps // 2)[2]
   assert 0 < float(stats["train/rest_share"]) <= 1
   np.testing.assert_allclose(
     float(loss - base), 1e3 * float(stats["train/rest_slowness"]), rtol=1e-4, atol=1e-7
   )
-  late = small("kpnerf_robot", field_mask_robot=True, window=2, rest_slowness=1e3, rest_start=0.5)
-  loss_fn = train_lib.make_loss(model, late)
-  before, _ = loss_fn(*args, late.steps // 2 - 1)
-  after, _ = loss_fn(*args, late.steps // 2)
   np.testing.assert_allclose(float(before), float(base), rtol=1e-6)
   np.testing.assert_allclose(float(after), float(loss), rtol=1e-6)
   with pytest.raises(KpnerfError, match="pass --mask-robot too"):
@@ -731,33 +735,43 @@ def test_keypoint_surface_gap_matches_numpy_and_moves_only_the_depth():
   depth = rng.uniform(0.5, 0.9, (F, k))
   on_robot = rng.uniform(size=(F, k)) < 0.3
   args = [jnp.asarray(a, jnp.float32) for a in (depth, distance, opacity, d, c2w)]
-  got = train_lib.keypoint_surface_gap(*args, jnp.asarray(on_robot))
+  got = losses.keypoint_surface_gap(*args, jnp.asarray(on_robot))
   np.testing.assert_allclose(
     float(got), _surface_gap_numpy(depth, distance, opacity, d, c2w, on_robot), rtol=1e-5
   )
   surface = distance / opacity * np.einsum("fkc,c->fk", d, -c2w[:3, 2])
-  at = train_lib.keypoint_surface_gap(jnp.asarray(surface, jnp.float32), *args[1:])
+  at = losses.keypoint_surface_gap(jnp.asarray(surface, jnp.float32), *args[1:])
   assert float(at) < 1e-10
-  g_depth, g_dist = jax.grad(train_lib.keypoint_surface_gap, (0, 1))(*args)
+  g_depth, g_dist = jax.grad(losses.keypoint_surface_gap, (0, 1))(*args)
   assert np.abs(np.asarray(g_depth)).sum() > 0 and np.abs(np.asarray(g_dist)).max() == 0.0
 
 
 def test_keypoint_surface_adds_its_weight_times_its_value_and_trains_only_the_encoder(tiny_dataset):
   """loss(w) = loss(0) + w * gap on one batch of a --mask-robot model, with the field's own depth
   on the keypoints' rays; the term's gradient reaches the encoder, never the field."""
-  model, args, base = _mask_robot_losses(tiny_dataset[0])
-  base_cfg = small("kpnerf_robot", field_mask_robot=True)
+  model, args, base, (loss, stats) = _mask_robot_losses(tiny_dataset[0], keypoint_surface=10.0)
   cfg = small("kpnerf_robot", field_mask_robot=True, keypoint_surface=10.0)
-  # Under one jit each (op by op, the field's depth and its gradient are ~450 small compiles).
-  loss, stats = jax.jit(train_lib.make_loss(model, cfg))(*args)
-  gap = (float(stats["train/surface_gap_cm"]) / 100.0) ** 2
+  gap = float(stats["train/keypoint_surface"])
   assert gap > 0
+  np.testing.assert_allclose(float(stats["train/surface_gap_cm"]), 100.0 * gap**0.5, rtol=1e-5)
   np.testing.assert_allclose(float(loss - base), 10.0 * gap, rtol=1e-4, atol=1e-8)
-  term = lambda p: (
-    train_lib.make_loss(model, cfg)(p, *args[1:])[0]
-    - train_lib.make_loss(model, base_cfg)(p, *args[1:])[0]
-  )
-  grads = jax.jit(jax.grad(term))(args[0])["params"]
+  params, batch, _, data = args
+
+  def term(p):  # the term's own function, on the encoding of the batch with parameters p
+    enc = losses.encode_frames(
+      model,
+      p,
+      batch.images,
+      batch.robot,
+      data.K_fixed,
+      data.c2w_fixed,
+      batch.robot_mask,
+      data.plate,
+    )
+    ctx = losses.LossContext(cfg, model, p, enc, batch, data, 0)
+    return losses.TERMS["keypoint_surface"].fn(ctx)[0]
+
+  grads = jax.jit(jax.grad(term))(params)["params"]  # one compile, not ~450 eager ones
   norms = {name: float(sum(jnp.sum(x**2) for x in jax.tree.leaves(g))) for name, g in grads.items()}
   encoder = [n for n in norms if "encoder" in n.lower()]
   assert encoder and sum(norms[n] for n in encoder) > 0, norms
