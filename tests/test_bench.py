@@ -79,3 +79,357 @@ def test_bench_render_against_a_copy_of_this_code(tmp_path, capsys):
   assert 0.5 < cmp["ratio"] < 2.0, cmp
   assert main(["bench", "render", "--against", str(tmp_path / "nothing")]) == 2
   assert "no src/kpnerf_jax there" in capsys.readouterr().err
+
+
+# `bench profile`: the kernels booked by part of the model, bytes and FLOPs from the HLO.
+
+_FWD = "jit(step)/jvp(vmap(SceneModel.render))/SceneModel._field/field"
+_BWD = "jit(step)/transpose(jvp(vmap(SceneModel.render)))/SceneModel._field/field"
+_ENC = "vmap(SceneModel.encode))/encoder/Backbone_0/Conv_1/conv_general_dilated"
+
+
+@pytest.mark.parametrize(
+  "op_name, part",
+  [
+    (f"jit(step)/jvp({_ENC}", "encoder forward"),
+    (f"jit(step)/transpose(jvp({_ENC})", "encoder backward"),
+    ("jit(step)/jvp(vmap(SceneModel.encode))/SceneModel.normalise/sub", "encoder forward"),
+    (f"{_FWD}/trunk/trunk_1/dot_general", "trunk forward"),
+    (f"{_FWD}/trunk/jit(relu)/max", "trunk forward"),
+    (f"{_BWD}/trunk/trunk_2/dot_general", "trunk backward"),
+    (f"{_FWD}/trunk_1/dot_general", "trunk forward"),  # before the trunk scope
+    (f"{_FWD}/heads/rgb/dot_general", "heads"),
+    (f"{_BWD}/heads/jit(softplus)/mul", "heads"),
+    (f"{_BWD}/sigma/dot_general", "heads"),  # before the heads scope
+    ("jit(step)/jvp(vmap(SceneModel.render))/SceneModel._field/jit(_where)/select_n", "heads"),
+    (f"{_FWD}/field_inputs/positional_encoding/sin", "positional encoding"),
+    (f"{_BWD}/field_inputs/sub", "positional encoding"),
+    (f"{_FWD}/heads/positional_encoding/cos", "positional encoding"),
+    ("jit(step)/jvp(vmap(SceneModel.render))/stratified_samples/jit(_uniform)/mul", "ray sampling"),
+    ("jit(step)/jvp(vmap(SceneModel.render))/sample_pdf/reduce_sum", "ray sampling"),
+    ("jit(step)/jvp(vmap(SceneModel.render))/sort_samples/sort", "ray sampling"),
+    (
+      "jit(step)/jvp(vmap(SceneModel.render))/SceneModel._field/SceneModel._points/mul",
+      "ray sampling",
+    ),
+    ("jit(step)/jvp(vmap(SceneModel.render))/concatenate", "ray sampling"),
+    (
+      "jit(step)/jvp(vmap(SceneModel.render))/proposal/proposal/layer_0/dot_general",
+      "proposal MLP",
+    ),
+    ("jit(step)/jvp(vmap(SceneModel.render))/proposal/sample_pdf/gather", "ray sampling"),
+    ("jit(step)/jvp(vmap(SceneModel.render))/proposal/field_inputs/sin", "positional encoding"),
+    ("jit(step)/transpose(jvp(vmap(SceneModel.render)))/interlevel_loss/mul", "loss"),
+    ("jit(step)/jvp(vmap(SceneModel.render))/SceneModel._composite/composite/expm1", "compositing"),
+    ("jit(step)/jvp()/sub", "loss"),
+    ("jit(step)/transpose(jvp())/mul;jit(step)/transpose(jvp())/broadcast_in_dim", "loss"),
+    ("jit(step)/jvp(jit(_std))/jit(_var)/reduce_sum", "loss"),
+    ("jit(step)/sample_batch/vmap()/gather", "batch sampling"),
+    ("jit(step)/jit(_threefry_fold_in)/_Conv.__call__/while", "random keys"),
+    ("jit(step)/jit(_threefry_split)/while/body/closed_call/add", "random keys"),
+    ("jit(step)/optimizer/jit(clip)/min", "optimiser"),
+    ("reduce_sum;jit(step)/optimizer/add", "optimiser"),
+    ("jit(step)/add", "unnamed"),
+    ("reduce_sum", "unnamed"),
+    ("", "unnamed"),
+  ],
+)
+def test_op_part_names_the_part_of_an_op_name(op_name, part):
+  """`op_part` from the op_names JAX writes into the step's HLO (the forward pass under jvp(),
+  the backward under transpose(jvp()); flax's module and method names; the package's named
+  scopes): each part of PROFILE_PARTS."""
+  from kpnerf_jax.bench import PROFILE_PARTS, op_part
+
+  assert op_part(op_name) == part and part in {p for p, _ in PROFILE_PARTS}
+
+
+def test_hlo_costs_count_a_matmul_and_a_convolution_by_hand():
+  """`hlo_costs` of small compiled programs: a (64, 48) x (48, 32) float32 matmul is 2 M N K
+  FLOPs and reads and writes 4 (MK + KN + MN) bytes; a batched one 2 B M N K; a 3 x 3 VALID
+  convolution of 2 16 x 16 x 4 images into 8 channels 2 x (its output's elements) x 3 x 3 x 4.
+  XLA's own cost analysis agrees. bf16 is 2 bytes a number, pred 1, a tuple its arrays' sum."""
+  import jax
+  import jax.numpy as jnp
+
+  from kpnerf_jax.bench import hlo_costs, shape_bytes
+
+  def costs(fn, *args):
+    compiled = jax.jit(fn).lower(*args).compile()
+    _, table = hlo_costs(compiled.as_text())
+    xla = compiled.cost_analysis()
+    xla = xla[0] if isinstance(xla, (list, tuple)) else xla
+    flops = sum(r["flops"] for r in table.values())
+    other = sum(r["other_flops"] for r in table.values())
+    return flops, sum(r["bytes"] for r in table.values()), xla, other
+
+  M, K, N = 64, 48, 32
+  a, b = jnp.ones((M, K)), jnp.ones((K, N))
+  flops, nbytes, xla, _ = costs(lambda x, y: x @ y, a, b)
+  assert flops == 2 * M * N * K == xla["flops"]
+  assert nbytes == 4 * (M * K + K * N + M * N) == xla["bytes accessed"]
+
+  # A CPU multiplies bfloat16 in float32: the converts' bytes and FLOPs count too, as XLA's do.
+  B = 3
+  a16, b16 = jnp.ones((B, M, K), jnp.bfloat16), jnp.ones((B, K, N), jnp.bfloat16)
+  flops, nbytes, xla, other = costs(lambda x, y: jnp.einsum("bmk,bkn->bmn", x, y), a16, b16)
+  assert flops == 2 * B * M * N * K and flops + other == xla["flops"]
+  assert nbytes == xla["bytes accessed"]
+
+  img, ker = jnp.ones((2, 16, 16, 4)), jnp.ones((3, 3, 4, 8))
+  conv = lambda x, w: jax.lax.conv_general_dilated(  # noqa: E731
+    x, w, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+  )
+  flops, _, xla, _ = costs(conv, img, ker)
+  assert flops == 2 * (2 * 14 * 14 * 8) * (3 * 3 * 4) == xla["flops"]
+  assert shape_bytes("(f32[8,2]{1,0}, bf16[3]{0}, pred[5], s32[])") == 64 + 6 + 5 + 4
+
+
+# A GPU step's optimised HLO, in brief: a Triton GEMM fusion (the trunk's forward matmul), a
+# cuBLAS call with its s8 workspace (its backward), an elementwise fusion of the heads, a copy,
+# and a while loop of 4 trips whose body holds the optimiser's update.
+_GPU_HLO = (
+  """HloModule jit_step, is_scheduled=true
+
+%fused_dot (param_0: bf16[256,64], param_1: f32[64,32]) -> bf16[256,32] {
+  %param_0 = bf16[256,64]{1,0} parameter(0)
+  %param_1 = f32[64,32]{1,0} parameter(1)
+  %convert.1 = bf16[64,32]{1,0} convert(%param_1), metadata={op_name="FWD/trunk/convert"}
+  ROOT %dot.1 = bf16[256,32]{1,0} dot(%param_0, %convert.1), lhs_contracting_dims={1}, \
+rhs_contracting_dims={0}, metadata={op_name="FWD/trunk/trunk_0/dot_general"}
+}
+
+%fused_relu (param_0.1: bf16[256,32]) -> bf16[256,32] {
+  %param_0.1 = bf16[256,32]{1,0} parameter(0)
+  %constant.1 = bf16[] constant(0)
+  %broadcast.1 = bf16[256,32]{1,0} broadcast(%constant.1), dimensions={}
+  ROOT %maximum.1 = bf16[256,32]{1,0} maximum(%param_0.1, %broadcast.1), \
+metadata={op_name="FWD/heads/jit(relu)/max"}
+}
+
+%body (p: (s32[], f32[64,32])) -> (s32[], f32[64,32]) {
+  %p = (s32[], f32[64,32]{1,0}) parameter(0)
+  %i = s32[] get-tuple-element(%p), index=0
+  %v = f32[64,32]{1,0} get-tuple-element(%p), index=1
+  %add.2 = f32[64,32]{1,0} add(%v, %v), metadata={op_name="jit(step)/optimizer/add"}
+  ROOT %t = (s32[], f32[64,32]{1,0}) tuple(%i, %add.2)
+}
+
+%cond (q: (s32[], f32[64,32])) -> pred[] {
+  %q = (s32[], f32[64,32]{1,0}) parameter(0)
+  ROOT %lt = pred[] constant(true)
+}
+
+ENTRY %main (w: f32[64,32], x: bf16[256,64]) -> f32[64,32] {
+  %w = f32[64,32]{1,0} parameter(0), metadata={op_name="w"}
+  %x = bf16[256,64]{1,0} parameter(1), metadata={op_name="x"}
+  %gemm_fusion = bf16[256,32]{1,0} fusion(%x, %w), kind=kCustom, calls=%fused_dot, \
+metadata={op_name="FWD/trunk/trunk_0/dot_general"}
+  %loop_fusion = bf16[256,32]{1,0} fusion(%gemm_fusion), kind=kLoop, calls=%fused_relu
+  %custom-call.1 = (f32[64,32]{1,0}, s8[4194304]{0}) custom-call(%x, %loop_fusion), \
+custom_call_target="__cublas$gemm", metadata={op_name="BWD/trunk/trunk_0/dot_general"}, \
+backend_config={"gemm_backend_config":{"dot_dimension_numbers":{"lhs_contracting_dimensions":\
+["0"],"rhs_contracting_dimensions":["0"],"lhs_batch_dimensions":[],"rhs_batch_dimensions":[]}}}
+  %g = f32[64,32]{1,0} get-tuple-element(%custom-call.1), index=0
+  %copy.1 = f32[64,32]{0,1} copy(%g)
+  %zero = s32[] constant(0)
+  %init = (s32[], f32[64,32]{1,0}) tuple(%zero, %copy.1)
+  %while.1 = (s32[], f32[64,32]{1,0}) while(%init), condition=%cond, body=%body, \
+backend_config={"known_trip_count":{"n":"4"}}
+  ROOT %out = f32[64,32]{1,0} get-tuple-element(%while.1), index=1
+}
+""".replace("FWD", _FWD)
+  .replace("BWD", _BWD)
+  .replace("\\\n", "")
+)
+
+
+def _gpu_trace(events):
+  """A Chrome trace of a GPU: its stream line, a line derived from it (XLA Ops: repeats the
+  stream's time, never booked) and the host's python line, with `events` (name, hlo_op, ts, dur)
+  on the stream and each again on the derived line."""
+  meta = [
+    {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0 NVIDIA H100"}},
+    {"ph": "M", "pid": 1, "tid": 7, "name": "thread_name", "args": {"name": "Stream #7(Compute)"}},
+    {"ph": "M", "pid": 1, "tid": 9, "name": "thread_name", "args": {"name": "XLA Ops"}},
+    {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/host:CPU"}},
+    {"ph": "M", "pid": 2, "tid": 1, "name": "thread_name", "args": {"name": "python"}},
+  ]
+  spans = []
+  for name, op, ts, dur in events:
+    args = {"hlo_module": "jit_step", "hlo_op": op} if op else {}
+    spans.append({"ph": "X", "pid": 1, "tid": 7, "ts": ts, "dur": dur, "name": name, "args": args})
+    spans.append({"ph": "X", "pid": 1, "tid": 9, "ts": ts, "dur": dur, "name": op, "args": args})
+  spans.append({"ph": "X", "pid": 2, "tid": 1, "ts": 0, "dur": 999, "name": "PjitFunction(step)"})
+  return {"traceEvents": meta + spans}
+
+
+def test_summarise_trace_books_a_gpu_trace_by_part():
+  """The GPU's kernels booked to their instructions' parts, per step: the GEMM fusion and the
+  cuBLAS call by their matmuls' op_names, with 2 M N K FLOPs each (the cuBLAS call's from its
+  backend config) and bytes from the shapes (its workspace not counted); an unnamed fusion by
+  the instruction it feeds from (its kernel found by name: no hlo_op); the copy by its opcode, a memcpy by its name; the loop body's
+  add 4 times; a command buffer (no instruction of the HLO) unnamed; the derived line and the
+  host not at all. GB/s and TFLOP/s from the parts' bytes and FLOPs over their time."""
+  from kpnerf_jax.bench import hlo_costs, summarise_trace
+
+  module, costs = hlo_costs(_GPU_HLO)
+  assert module == "jit_step" and set(costs) >= {"gemm_fusion", "custom-call.1", "add.2"}
+  assert costs["gemm_fusion"]["flops"] == 2 * 256 * 32 * 64 == costs["custom-call.1"]["flops"]
+  assert costs["gemm_fusion"]["bytes"] == 2 * 256 * 64 + 4 * 64 * 32 + 2 * 256 * 32
+  assert costs["custom-call.1"]["bytes"] == 2 * 256 * 64 + 2 * 256 * 32 + 4 * 64 * 32
+  assert costs["add.2"]["bytes"] == 4 * 3 * 64 * 32 * 4 and costs["add.2"]["runs"] == 4
+  assert costs["loop_fusion"]["part"] == "heads" and costs["copy.1"]["part"] == "copies/transposes"
+  steps = 2
+  events = []
+  for s in range(steps):
+    t = 1000.0 * s
+    events += [
+      ("sm90_gemm_fusion", "gemm_fusion", t, 40.0),
+      ("loop_fusion", "", t + 50, 10.0),  # no hlo_op: named after its instruction
+      ("sm90_xmma_gemm_bf16", "custom-call.1", t + 60, 30.0),
+      ("splitKreduce", "custom-call.1", t + 90, 5.0),
+      ("copy_kernel", "copy.1", t + 100, 3.0),
+      ("Memcpy DtoD", "", t + 110, 2.0),
+      ("add_kernel", "add.2", t + 120, 1.0),
+      ("command_buffer_kernel", "command_buffer_3", t + 130, 9.0),
+    ]
+  res = summarise_trace(_gpu_trace(events), _GPU_HLO, steps)
+  parts = {p["part"]: p for p in res["parts"]}
+  assert res["device_us_per_step"] == pytest.approx(100.0)
+  assert {k: parts[k]["us_per_step"] for k in parts} == pytest.approx(
+    {
+      "trunk forward": 40.0,
+      "trunk backward": 35.0,
+      "heads": 10.0,
+      "copies/transposes": 5.0,
+      "optimiser": 1.0,
+      "unnamed": 9.0,
+    }
+  )
+  assert res["unnamed_fraction"] == pytest.approx(0.09)
+  fwd = parts["trunk forward"]
+  assert fwd["flops"] == 2 * 256 * 32 * 64 and fwd["fraction"] == pytest.approx(0.4)
+  assert fwd["tflops"] == pytest.approx(fwd["flops"] / 40e-6 / 1e12)
+  assert fwd["gbps"] == pytest.approx(fwd["bytes"] / 40e-6 / 1e9)
+  assert res["by_kind_us_per_step"]["trunk forward"] == pytest.approx(40.0)  # the old keys
+  assert res["top_ops"][0]["op"] == "gemm_fusion" and res["top_ops"][0]["kind"] == "trunk forward"
+
+
+def test_trace_kernels_takes_self_time_of_nested_cpu_thunks():
+  """On a CPU the thunks of a loop and of a call hold their bodies' events on the same line:
+  each event is booked its own time less its children's (no double counting); events of
+  another module and host events without an instruction are left out."""
+  from kpnerf_jax.bench import trace_kernels
+
+  def ev(op, ts, dur, tid=1, module="jit_step"):
+    args = {"hlo_op": op, "hlo_module": module} if op else {}
+    return {"ph": "X", "pid": 5, "tid": tid, "ts": ts, "dur": dur, "name": op or "py", "args": args}
+
+  trace = {
+    "traceEvents": [
+      {"ph": "M", "pid": 5, "name": "process_name", "args": {"name": "/host:CPU"}},
+      ev("while.1", 0, 100),
+      ev("body_fusion", 10, 30),
+      ev("call.1", 50, 40),
+      ev("inner", 55, 20),
+      ev("after", 100, 5),
+      ev("other_module_op", 0, 50, tid=2, module="jit_init"),
+      ev("", 0, 500, tid=3),
+    ]
+  }
+  got = {op: us for op, _, us in trace_kernels(trace, "jit_step")}
+  assert got == {"while.1": 30, "body_fusion": 30, "call.1": 20, "inner": 20, "after": 5}
+
+
+def test_a_cpu_profile_of_a_small_step_names_its_kernels(tmp_path):
+  """A real jax.profiler trace on this CPU of a small step shaped like train-render's (a field's
+  trunk, its gradient, the optimiser's update), summarised with the step's optimised HLO: the
+  parts of its kernels, next to nothing unnamed, the matmuls' FLOPs (forward and the weight's
+  gradient: 2 x 2 M N K) and the bytes near XLA's own count."""
+  import gzip
+
+  import jax
+  import jax.numpy as jnp
+
+  from kpnerf_jax.bench import summarise_trace
+
+  def loss(w, x):
+    with jax.named_scope("field"), jax.named_scope("trunk"):
+      h = jnp.tanh(x @ w)
+    return jnp.mean(h**2)
+
+  @jax.jit
+  def step(w, x):
+    g = jax.grad(loss)(w, x)
+    with jax.named_scope("optimizer"):
+      return w - 0.1 * g
+
+  M, K, N = 512, 64, 128
+  w, x = jnp.ones((K, N)) / K, jnp.ones((M, K))
+  compiled = step.lower(w, x).compile()
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  w = step(w, x).block_until_ready()
+  steps = 3
+  with jax.profiler.trace(str(tmp_path)):
+    for _ in range(steps):
+      w = step(w, x)
+    w.block_until_ready()
+  (trace_file,) = tmp_path.rglob("*.trace.json.gz")
+  with gzip.open(trace_file) as f:
+    res = summarise_trace(json.load(f), compiled.as_text(), steps)
+  parts = {p["part"]: p for p in res["parts"]}
+  assert {"trunk forward", "trunk backward", "optimiser"} <= set(parts), parts
+  assert res["device_us_per_step"] > 0 and res["unnamed_fraction"] < 0.1, res["parts"]
+  assert res["hlo_flops_per_step"] == 2 * (2 * M * N * K)
+  assert 0.8 < res["hlo_bytes_per_step"] / cost["bytes accessed"] < 1.25
+  assert sum(p["fraction"] for p in res["parts"]) == pytest.approx(1.0)
+
+
+def test_command_buffers_off_reads_the_last_flag():
+  """XLA takes a flag's last value: command buffers are off where it is empty (a quoted '' is
+  not empty: two characters that name no command)."""
+  from kpnerf_jax.bench import NO_COMMAND_BUFFERS, command_buffers_off
+
+  assert command_buffers_off(NO_COMMAND_BUFFERS)
+  assert command_buffers_off(f"--xla_gpu_enable_command_buffer=FUSION {NO_COMMAND_BUFFERS}")
+  assert not command_buffers_off(f"{NO_COMMAND_BUFFERS} --xla_gpu_enable_command_buffer=FUSION")
+  assert not command_buffers_off("--xla_gpu_enable_command_buffer=''")
+  assert not command_buffers_off("")
+
+
+@pytest.mark.slow  # the tiny step compiled in a subprocess, 4 steps run (30-90 s on 2 cores)
+def test_bench_profile_books_the_tiny_step_by_part(tmp_path):
+  """`bench profile` of the tiny kpnerf step on this CPU, in its subprocess with command buffers
+  off (the flag harmless here): the flags recorded, the parts of the model each with device
+  time, under 10% of it unnamed, the parts' bytes and FLOPs within a few percent of XLA's cost
+  analysis, the old keys still there, the trace and the HLO kept in out_dir."""
+  from kpnerf_jax.bench import NO_COMMAND_BUFFERS, bench_profile
+
+  lines = []
+  res = bench_profile(
+    "tiny",
+    "kpnerf",
+    bf16=False,
+    steps=1,
+    out_dir=str(tmp_path / "p"),
+    timing_steps=1,
+    timing_repeats=1,
+    log=lines.append,
+  )
+  assert NO_COMMAND_BUFFERS in res["xla_flags"] and res["command_buffers"] is False
+  parts = {p["part"]: p for p in res["parts"]}
+  for name in ("encoder forward", "encoder backward", "positional encoding", "trunk forward"):
+    assert parts[name]["us_per_step"] > 0, parts
+  for name in ("trunk backward", "heads", "compositing", "optimiser", "batch sampling"):
+    assert parts[name]["us_per_step"] > 0, parts
+  assert res["unnamed_fraction"] < 0.1
+  assert 0.9 < res["hlo_bytes_ratio_to_xla"] < 1.1 and 0.9 < res["hlo_flops_ratio_to_xla"] < 1.1
+  # the backward pass: the weights' gradients and the inputs' (but the points', which need none)
+  fwd, bwd = parts["trunk forward"]["flops"], parts["trunk backward"]["flops"]
+  assert 1.9 * fwd < bwd <= 2 * fwd
+  for key in ("step_seconds", "xla_flops_per_step", "xla_bytes_accessed_per_step", "trace"):
+    assert key in res
+  assert set(res["trace"]["by_kind_fraction"]) == set(parts)
+  assert any(line.lstrip().startswith("trunk forward") for line in lines), lines
+  assert (tmp_path / "p" / "hlo.txt.gz").exists() and res["trace_file"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pathlib
 import platform
+import re
 import sys
 import time
 from typing import Any, Callable
@@ -426,8 +427,18 @@ def _child_script() -> str:
   return f"{head}\n{body}\n\nsys.exit(_child_main(sys.argv))\n"
 
 
-def _run_child(src: pathlib.Path, spec: dict[str, Any], log: Callable[[str], None]) -> dict:
-  """The harness over the package in `src` (a folder holding kpnerf_jax/), in a subprocess."""
+def _run_child(
+  src: pathlib.Path,
+  spec: dict[str, Any],
+  log: Callable[[str], None],
+  script: str | None = None,
+  env: dict[str, str] | None = None,
+  forward: tuple[str, ...] | None = ("matmul", "train"),
+) -> dict:
+  """The harness over the package in `src` (a folder holding kpnerf_jax/), in a subprocess:
+  `script` (default `_child_script()`) run with the JSON of `spec` as its argument, `env` over
+  this process's environment; the child's log lines that start with `forward` are logged here
+  (None: every line, as it is)."""
   import json
   import os
   import subprocess
@@ -436,12 +447,12 @@ def _run_child(src: pathlib.Path, spec: dict[str, Any], log: Callable[[str], Non
   from kpnerf_jax.errors import KpnerfError
 
   src = src.resolve()
-  env = dict(os.environ)
+  env = {**os.environ, **(env or {})}
   env["PYTHONPATH"] = os.pathsep.join([str(src)] + [p for p in [env.get("PYTHONPATH")] if p])
   spec = {**spec, "src": str(src)}
   with tempfile.TemporaryDirectory(prefix="kpnerf_bench_") as cwd:  # nothing to import from cwd
     proc = subprocess.Popen(
-      [sys.executable, "-c", _child_script(), json.dumps(spec)],
+      [sys.executable, "-c", script or _child_script(), json.dumps(spec)],
       cwd=cwd,
       env=env,
       stdout=subprocess.PIPE,
@@ -451,7 +462,9 @@ def _run_child(src: pathlib.Path, spec: dict[str, Any], log: Callable[[str], Non
     lines = []
     for line in proc.stderr:  # the child's log as it comes
       lines.append(line.rstrip())
-      if line.startswith(("matmul", "train")):
+      if forward is None:
+        log(line.rstrip())
+      elif line.startswith(forward):
         log(f"  [{src.parent.name or src}] {line.rstrip()}")
     stdout = proc.stdout.read()
     proc.wait()
@@ -658,112 +671,725 @@ def bench_render(
   return results
 
 
-# Kinds of work in a train-render step, from the name scopes of an HLO op (its metadata op_name):
-# the first pattern that matches names the kind.
-PROFILE_KINDS = (
-  ("optimiser", ("optimizer",)),
-  ("ray and pixel sampling", ("sample_batch",)),
-  ("encoder", ("/encoder/",)),
-  ("positional encoding", ("positional_encoding",)),
-  ("samples and sorting", ("sample_pdf", "stratified_samples", "sort_samples")),
-  ("proposal MLP", ("/proposal/",)),
-  ("compositing", ("composite",)),
-  ("field matmuls", ("/field/|dot_general",)),
-  ("field elementwise", ("/field/",)),
+# `bench profile`: a train-render step's device time booked by part of the model, with each
+# part's bytes and FLOPs from the optimised HLO.
+
+# The parts, in the order the table lists them, with how each is recognised from an HLO
+# instruction's metadata op_name: the name stack JAX records, e.g.
+# `jit(step)/transpose(jvp(vmap(SceneModel.render)))/SceneModel._field/field/trunk/trunk_1/
+# dot_general`, its scopes being the names between '/', '(' and ')' (flax adds each module's
+# name and each SceneModel method's; `jax.named_scope` the rest). `op_part` applies the rules.
+PROFILE_PARTS = (
+  ("encoder forward", "scope encoder or SceneModel.encode, not under transpose(...)"),
+  ("encoder backward", "the same under transpose(...): the gradient"),
+  (
+    "positional encoding",
+    "positional_encoding, field_inputs (the fields' encoded inputs), both ways",
+  ),
+  ("trunk forward", "field, not heads: the trunk's layers and ReLUs, not under transpose(...)"),
+  ("trunk backward", "the same under transpose(...)"),
+  (
+    "heads",
+    "field/heads (density, feature, view and colour layers) and SceneModel._field, both ways",
+  ),
+  ("proposal MLP", "proposal (its layers and weights; its samples are ray sampling)"),
+  (
+    "ray sampling",
+    "stratified_samples, sample_pdf, sort_samples, SceneModel._points, SceneModel.render",
+  ),
+  ("compositing", "composite, SceneModel._composite"),
+  ("loss", "interlevel_loss, and the differentiated (jvp) work outside the model"),
+  ("batch sampling", "sample_batch: the step's frames, pixels and rays"),
+  ("random keys", "threefry and jax.random outside the parts above (the step's keys)"),
+  ("optimiser", "optimizer"),
+  ("copies/transposes", "copy and transpose instructions, fusions of only those, memcpy kernels"),
+  ("unnamed", "the rest: no part's scope in the op_name, or a kernel of no instruction"),
+)
+UNNAMED = "unnamed"
+COPIES = "copies/transposes"
+# XLA's GPU flag that lists the commands put into CUDA graphs; empty turns command buffers off,
+# so every kernel is launched (and traced) under its own instruction's name.
+NO_COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer="
+
+
+def op_part(op_name: str) -> str:
+  """The part (PROFILE_PARTS) of an HLO instruction from its metadata op_name. XLA joins the
+  op_names of merged instructions with ';': the first one that names a part wins."""
+  for name in op_name.split(";"):
+    scopes = set(re.split(r"[/()]+", name)) - {""}
+    has = lambda *names: not scopes.isdisjoint(names)  # noqa: E731
+    back = "transpose(" in name  # JAX's name for the backward pass of what follows
+    if has("optimizer"):
+      return "optimiser"
+    if has("sample_batch"):
+      return "batch sampling"
+    if has("encoder", "SceneModel.encode"):
+      return "encoder backward" if back else "encoder forward"
+    if has("positional_encoding", "field_inputs"):
+      return "positional encoding"
+    if has("stratified_samples", "sample_pdf", "sort_samples", "SceneModel._points"):
+      return "ray sampling"
+    if has("interlevel_loss"):
+      return "loss"
+    if has("proposal"):
+      return "proposal MLP"
+    if has("composite", "SceneModel._composite"):
+      return "compositing"
+    if has("field"):
+      if has("heads", "sigma", "feature", "view", "rgb"):  # the layers' names before `heads`
+        return "heads"
+      return "trunk backward" if back else "trunk forward"
+    if has("SceneModel._field"):  # the density's mask on rays that miss the box
+      return "heads"
+    if any(s.startswith("SceneModel.") for s in scopes):  # render's keys, bins, concatenations
+      return "ray sampling"
+    if any("threefry" in s or s.startswith(("random_", "_uniform", "_randint")) for s in scopes):
+      return "random keys"
+    if has("jvp"):  # differentiated, outside the model: the loss's terms
+      return "loss"
+  return UNNAMED
+
+
+# Bytes per element of HLO's element types (f8 and f4 kinds by prefix, in `_element_bytes`).
+_ELEMENT_BYTES = {
+  "pred": 1,
+  "s8": 1,
+  "u8": 1,
+  "s16": 2,
+  "u16": 2,
+  "f16": 2,
+  "bf16": 2,
+  "s32": 4,
+  "u32": 4,
+  "f32": 4,
+  "s64": 8,
+  "u64": 8,
+  "f64": 8,
+  "c64": 8,
+  "c128": 16,
+  "token": 0,
+}
+# Opcodes by what `_HloCosts` makes of them. Free: move no data themselves (views, bookkeeping,
+# control flow: the loops' and calls' bodies are counted instruction by instruction).
+_FREE_OPS = frozenset(
+  "parameter constant get-tuple-element tuple bitcast while call conditional after-all "
+  "opt-barrier add-dependency domain partition-id replica-id async-start async-update "
+  "async-done copy-done".split()
+)
+# Move: copies and transposes (with views, a fusion of only those is one).
+_MOVE_OPS = frozenset("copy transpose copy-start".split())
+_VIEW_OPS = frozenset("parameter bitcast reshape tuple get-tuple-element copy transpose".split())
+_SLICE_OPS = frozenset(("slice", "dynamic-slice", "gather"))
+# Elementwise: one FLOP an element in XLA's count (its transcendentals are counted apart).
+_ELEMENTWISE = frozenset(
+  "add subtract multiply divide maximum minimum compare select clamp negate abs sign and or "
+  "xor not remainder floor ceil round-nearest-afz round-nearest-even convert shift-left "
+  "shift-right-logical shift-right-arithmetic is-finite popcnt".split()
 )
 
 
-def op_kind(op_name: str, kernel: str = "") -> str:
-  """The kind of work (PROFILE_KINDS) of an HLO op from its op_name; copies and transposes by the
-  kernel's name; 'other' for the rest (loss, reductions, the step's bookkeeping)."""
-  for kind, patterns in PROFILE_KINDS:
-    for pat in patterns:
-      if all(part in op_name for part in pat.split("|")):
-        return kind
-  low = kernel.lower()
-  if low.startswith(("copy", "transpose")) or "memcpy" in low or "memset" in low:
-    return "copies"
-  return "other"
+def _element_bytes(dtype: str) -> float:
+  if dtype in _ELEMENT_BYTES:
+    return _ELEMENT_BYTES[dtype]
+  if dtype.startswith(("f8", "s8", "u8")):
+    return 1
+  if dtype.startswith(("f4", "s4", "u4", "s2", "u2")):
+    return 0.5
+  return 4
+
+
+def shape_arrays(shape: str) -> list[tuple[str, list[int]]]:
+  """(element type, dims) of each array of an HLO shape: `f32[16384,128]{1,0}` gives one, a
+  tuple `(f32[8]{0}, u8[1024]{0})` one per element, in order (bounded dims `<=n` as n)."""
+  out = []
+  for dtype, dims in re.findall(r"\b([a-z][a-z0-9]*)\[([^\]]*)\]", shape):
+    out.append((dtype, [int(d.strip().lstrip("<=")) for d in dims.split(",") if d.strip()]))
+  return out
+
+
+def _elements(dims: list[int]) -> int:
+  n = 1
+  for d in dims:
+    n *= d
+  return n
+
+
+def shape_bytes(shape: str) -> int:
+  """Bytes of an HLO shape (a tuple's arrays summed): bf16 2 a number, f32 and s32 4, pred 1."""
+  return int(sum(_element_bytes(t) * _elements(d) for t, d in shape_arrays(shape)))
+
+
+class HloInstruction:
+  """One instruction of an HLO module's text: its name, shape, opcode, operand names, the text
+  of its attributes and its metadata op_name."""
+
+  __slots__ = ("name", "shape", "opcode", "operands", "attrs", "op_name", "computation", "is_root")
+
+  def __init__(self, name, shape, opcode, operands, attrs, op_name, computation, is_root=False):
+    self.name, self.shape, self.opcode, self.operands = name, shape, opcode, operands
+    self.attrs, self.op_name, self.computation = attrs, op_name, computation
+    self.is_root = is_root
+
+  def attr(self, key: str) -> str | None:
+    """An attribute's value (`calls=%f` gives 'f', `lhs_contracting_dims={1}` '1'), or None."""
+    m = re.search(rf"(?:^|[\s,]){re.escape(key)}=(\{{[^}}]*\}}|\"[^\"]*\"|[^\s,]+)", self.attrs)
+    return None if m is None else m.group(1).strip('{}"').replace("%", "")
+
+  def __repr__(self) -> str:
+    return f"HloInstruction({self.name} = {self.shape} {self.opcode}({', '.join(self.operands)}))"
+
+
+def _closing(text: str, start: int) -> int:
+  """The index of the bracket that closes the one at text[start] (any of (, {, [)."""
+  depth = 0
+  for i in range(start, len(text)):
+    c = text[i]
+    if c in "({[":
+      depth += 1
+    elif c in ")}]":
+      depth -= 1
+      if depth == 0:
+        return i
+  return len(text) - 1
+
+
+def _split_top(text: str) -> list[str]:
+  """`text` split at the commas outside brackets."""
+  parts, depth, last = [], 0, 0
+  for i, c in enumerate(text):
+    if c in "({[":
+      depth += 1
+    elif c in ")}]":
+      depth -= 1
+    elif c == "," and depth == 0:
+      parts.append(text[last:i])
+      last = i + 1
+  parts.append(text[last:])
+  return [p.strip() for p in parts if p.strip()]
+
+
+def parse_hlo(hlo_text: str) -> tuple[str, str, dict[str, list[HloInstruction]]]:
+  """(module name, entry computation, {computation: its instructions}) of an HLO module's text
+  (`compiled.as_text()`)."""
+  module, entry, comps, current = "", "", {}, None
+  head = re.compile(r"^(ENTRY\s+)?%?([\w.\-]+)\s*\(.*\{\s*$")
+  inst = re.compile(r"^\s+(ROOT\s+)?%?([\w.\-]+)\s*=\s*")
+  op_name = re.compile(r"metadata=\{[^}]*?op_name=\"((?:[^\"\\]|\\.)*)\"")
+  for line in hlo_text.splitlines():
+    if line.startswith("HloModule"):
+      module = line.split()[1].rstrip(",")
+      continue
+    if current is None:
+      m = head.match(line)
+      if m:
+        current = m.group(2)
+        comps[current] = []
+        entry = current if m.group(1) else entry
+      continue
+    if line.startswith("}"):
+      current = None
+      continue
+    m = inst.match(line)
+    if not m:
+      continue
+    rest = line[m.end() :]
+    if rest.startswith("("):
+      end = _closing(rest, 0)
+      shape, rest = rest[: end + 1], rest[end + 1 :].lstrip()
+    else:
+      shape, _, rest = rest.partition(" ")
+    m2 = re.match(r"([\w\-]+)\(", rest)
+    if not m2:
+      continue
+    end = _closing(rest, m2.end() - 1)
+    operands = [t.split()[-1].lstrip("%") for t in _split_top(rest[m2.end() : end])]
+    attrs = rest[end + 1 :]
+    mo = op_name.search(attrs)
+    name, opcode, op = m.group(2), m2.group(1), mo.group(1) if mo else ""
+    comps[current].append(
+      HloInstruction(name, shape, opcode, operands, attrs, op, current, bool(m.group(1)))
+    )
+  return module, entry, comps
 
 
 def hlo_op_names(hlo_text: str) -> dict[str, str]:
-  """{instruction name: metadata op_name} of every instruction of an optimised HLO module."""
-  import re
+  """{instruction name: metadata op_name} of every instruction of an HLO module that has one."""
+  _, _, comps = parse_hlo(hlo_text)
+  return {i.name: i.op_name for c in comps.values() for i in c if i.op_name}
 
-  out = {}
-  for m in re.finditer(
-    r"^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?metadata=\{[^}]*?op_name=\"([^\"]*)\"",
-    hlo_text,
-    re.MULTILINE,
-  ):
-    out.setdefault(m.group(1), m.group(2))
+
+class _HloCosts:
+  """Bytes, FLOPs and parts of the instructions of a parsed HLO module that run as kernels."""
+
+  def __init__(self, hlo_text: str):
+    self.module, self.entry, self.comps = parse_hlo(hlo_text)
+    self.by_name = {i.name: i for c in self.comps.values() for i in c}
+    self.users: dict[str, list[str]] = {}
+    for c in self.comps.values():
+      for i in c:
+        for o in i.operands:
+          self.users.setdefault(o, []).append(i.name)
+    self._named: dict[str, tuple[str, str]] = {}
+
+  def shape(self, name: str) -> str:
+    ins = self.by_name.get(name)
+    return ins.shape if ins is not None else ""
+
+  def called(self, ins: HloInstruction) -> list[str]:
+    """The computations a fusion (or nested call) runs as part of itself."""
+    c = ins.attr("calls")
+    return [n.strip() for n in c.split(",")] if c else []
+
+  def kernels(self) -> dict[str, float]:
+    """{computation: times it runs per execution} of the entry and of the computations control
+    flow runs from it (loop bodies by their known trip count, else once; calls; branches):
+    their instructions are the kernels. Fused and reducer computations are not among them."""
+    runs = {self.entry: 1.0}
+    todo = [self.entry]
+    while todo:
+      comp = todo.pop()
+      for ins in self.comps.get(comp, []):
+        callees: list[tuple[str | None, float]] = []
+        if ins.opcode == "while":
+          m = re.search(r"\"known_trip_count\":\{\"n\":\"(\d+)\"", ins.attrs)
+          trips = float(m.group(1)) if m else 1.0
+          callees = [(ins.attr("body"), trips), (ins.attr("condition"), trips)]
+        elif ins.opcode == "call":
+          callees = [(ins.attr("to_apply"), 1.0)]
+        elif ins.opcode == "conditional":
+          names = ins.attr("branch_computations")
+          names = names.split(",") if names else []
+          names += [ins.attr("true_computation") or "", ins.attr("false_computation") or ""]
+          branches = [n.strip() for n in names if n and n.strip()]
+          callees = [(b, 1.0 / max(len(branches), 1)) for b in branches]
+        elif ins.opcode == "async-start":
+          callees = [(n, 1.0) for n in self.called(ins)]
+        for callee, times in callees:
+          if callee and callee in self.comps and callee not in runs:
+            runs[callee] = runs[comp] * times
+            todo.append(callee)
+    return runs
+
+  def inner(self, ins: HloInstruction) -> list[HloInstruction]:
+    """The instructions of a fusion's computations, nested fusions' included."""
+    out = []
+    for comp in self.called(ins):
+      for sub in self.comps.get(comp, []):
+        out.append(sub)
+        if sub.opcode == "fusion":
+          out.extend(self.inner(sub))
+    return out
+
+  def matmul_flops(self, ins: HloInstruction) -> float:
+    """2 x multiply-adds of a dot (2 M N K, batch dims in M N), a convolution (2 x output elements x
+    the kernel's window x its input features), a cuBLAS or cuDNN custom call; 0 otherwise."""
+    arrays = shape_arrays(ins.shape)
+    if not arrays or len(ins.operands) < 2:
+      return 0.0
+    out = _elements(arrays[0][1])
+    target = ins.attr("custom_call_target") or ""
+    gemm = ins.opcode == "custom-call" and ("$gemm" in target or "$matmul" in target)
+    if ins.opcode == "dot" or gemm:
+      lhs = shape_arrays(self.shape(ins.operands[0]))
+      if not lhs:
+        return 0.0
+      if ins.opcode == "dot":
+        dims = ins.attr("lhs_contracting_dims") or ""
+        contracting = [int(d) for d in dims.split(",") if d.strip()]
+      else:
+        m = re.search(r"\"lhs_contracting_dimensions\":\[([^\]]*)\]", ins.attrs)
+        contracting = [int(d) for d in re.findall(r"\d+", m.group(1))] if m else []
+      k = _elements([lhs[0][1][d] for d in contracting if d < len(lhs[0][1])])
+      return 2.0 * out * k
+    if ins.opcode == "convolution" or (ins.opcode == "custom-call" and "$conv" in target):
+      kernel = shape_arrays(self.shape(ins.operands[1]))
+      labels = ins.attr("dim_labels") or ""
+      m = re.match(r"[^_]*_([^-]*)->", labels)
+      if not kernel or not m or "o" not in m.group(1):
+        return 0.0
+      dims = kernel[0][1]
+      o = m.group(1).index("o")
+      return 2.0 * out * _elements(dims) / max(dims[o] if o < len(dims) else 1, 1)
+    return 0.0
+
+  def elementwise_flops(self, ins: HloInstruction) -> float:
+    """What XLA's cost analysis counts besides matmuls: one FLOP per output element of an
+    arithmetic elementwise op, one per input element of a reduction (transcendentals apart)."""
+    if ins.opcode in _ELEMENTWISE:
+      arrays = shape_arrays(ins.shape)
+      return float(_elements(arrays[0][1])) if arrays else 0.0
+    if ins.opcode in ("reduce", "reduce-window"):
+      arrays = shape_arrays(self.shape(ins.operands[0])) if ins.operands else []
+      return float(_elements(arrays[0][1])) if arrays else 0.0
+    return 0.0
+
+  def flops(self, ins: HloInstruction) -> tuple[float, float]:
+    """(matmul FLOPs, other FLOPs) of a kernel instruction, a fusion's from its insides."""
+    inside = self.inner(ins) if ins.opcode == "fusion" else [ins]
+    return (
+      sum(self.matmul_flops(i) for i in inside),
+      sum(self.elementwise_flops(i) for i in inside),
+    )
+
+  def bytes(self, ins: HloInstruction) -> float:
+    """Bytes a kernel instruction reads and writes, from the shapes: its operands and its
+    output, as XLA's cost analysis counts them in the main. An operand that a fusion only slices
+    (slice, dynamic-slice, gather) counts the slices; a buffer updated in place (a
+    dynamic-update-slice, a fusion's root or a kernel of its own) counts the update, not the
+    whole buffer; the workspace of a cuBLAS or cuDNN call (a custom call's trailing s8 or u8
+    array) is not counted. XLA's analysis refines more (what a fusion reads of a broadcast
+    operand, an operand it reads twice), hence the ratio `bench profile` reports."""
+    if ins.opcode in _FREE_OPS:
+      return 0.0
+    out = shape_arrays(ins.shape)
+    if ins.opcode == "custom-call" and len(out) > 1 and out[-1][0] in ("s8", "u8"):
+      out = out[:-1]
+    written = float(sum(_element_bytes(t) * _elements(d) for t, d in out))
+    operands = [float(shape_bytes(self.shape(o))) for o in ins.operands]
+    if ins.opcode in _SLICE_OPS:
+      return 2.0 * written + sum(operands[1:])
+    if ins.opcode == "dynamic-update-slice" and len(operands) > 1:
+      return 2.0 * operands[1] + sum(operands[2:])
+    if ins.opcode != "fusion":
+      return written + sum(operands)
+    comps = self.called(ins)
+    fused = self.comps.get(comps[0], []) if comps else []
+    users: dict[str, list[HloInstruction]] = {}
+    for sub in fused:
+      for o in sub.operands:
+        users.setdefault(o, []).append(sub)
+    root = next((sub for sub in fused if sub.is_root), fused[-1] if fused else None)
+    roots = (
+      [root]
+      if root is None or root.opcode != "tuple"
+      else [self.by_name.get(o) for o in root.operands]
+    )
+    read = 0.0
+    for sub in fused:
+      if sub.opcode != "parameter" or not sub.operands or int(sub.operands[0]) >= len(operands):
+        continue
+      size, use = operands[int(sub.operands[0])], users.get(sub.name, [])
+      in_place = [
+        u
+        for u in use
+        if u.opcode == "dynamic-update-slice" and u in roots and u.operands[0] == sub.name
+      ]
+      if in_place:  # the output is this buffer: only the update is written
+        written += sum(shape_bytes(self.shape(u.operands[1])) for u in in_place) - size
+      elif use and all(u.opcode in _SLICE_OPS and u.operands[0] == sub.name for u in use):
+        read += min(size, sum(float(shape_bytes(u.shape)) for u in use))
+      else:
+        read += size
+    return max(read + written, 0.0)
+
+  def named(self, ins: HloInstruction) -> tuple[str, str]:
+    """(part, the op_name that names it) of an instruction from its own metadata: copies and
+    transposes (and fusions of only those) by their opcode; a fusion or instruction with
+    matmuls by its largest matmul's op_name; else its own op_name; else the op_names inside it,
+    weighted by their output elements. ('unnamed', '') where none names a part."""
+    if ins.name in self._named:
+      return self._named[ins.name]
+    inside = self.inner(ins) if ins.opcode == "fusion" else []
+    out = (UNNAMED, "")
+    if ins.opcode in _MOVE_OPS or (
+      inside
+      and all(i.opcode in _VIEW_OPS for i in inside)
+      and any(i.opcode in _MOVE_OPS for i in inside)
+    ):
+      out = (COPIES, ins.op_name)
+    else:
+      mm = sorted(
+        ((self.matmul_flops(i), i.op_name) for i in inside + [ins] if self.matmul_flops(i) > 0),
+        reverse=True,
+      )
+      votes: dict[tuple[str, str], float] = {}
+      for i in inside:
+        q = op_part(i.op_name)
+        if q != UNNAMED:
+          arrays = shape_arrays(i.shape)
+          votes[q, i.op_name] = votes.get((q, i.op_name), 0.0) + (
+            _elements(arrays[0][1]) if arrays else 1
+          )
+      for name in [m[1] for m in mm[:1]] + [ins.op_name]:
+        if op_part(name) != UNNAMED:
+          out = (op_part(name), name)
+          break
+      else:
+        if votes:
+          out = max(votes, key=votes.get)
+    self._named[ins.name] = out
+    return out
+
+  def part(self, ins: HloInstruction) -> str:
+    """The part a kernel instruction's time and costs go to: `named`'s; for an instruction
+    that XLA made without metadata (a weight gradient's dot or convolution, a broadcast of a
+    constant), the part of the instructions that feed it (through unnamed ones, copies and
+    transposes, a few steps back), a backward one first (a weight gradient takes its output's
+    gradient and its input's activation: the gradient's part is its part), else the most
+    common; failing those, of the instructions that use it."""
+    part, _ = self.named(ins)
+    if part != UNNAMED:
+      return part
+    for edges in (lambda i: i.operands, lambda i: self.users.get(i.name, [])):
+      found: dict[tuple[str, bool], int] = {}
+      for start in edges(ins):
+        named = self._first_named(start, edges)
+        if named is not None:
+          found[named] = found.get(named, 0) + 1
+      back = {k: n for k, n in found.items() if k[1]}
+      if back or found:
+        return max(back or found, key=(back or found).get)[0]
+    return UNNAMED
+
+  def _first_named(self, start: str, edges, steps: int = 4) -> tuple[str, bool] | None:
+    """(part, backward?) of the nearest instruction that names a part, from `start` along
+    `edges` through unnamed ones and copies, at most `steps` away; None if none is."""
+    seen, frontier = {start}, [start]
+    for _ in range(steps):
+      nxt = []
+      for name in frontier:
+        ins = self.by_name.get(name)
+        if ins is None:
+          continue
+        q, op_name = self.named(ins)
+        if q not in (UNNAMED, COPIES):
+          return q, "transpose(" in op_name
+        nxt += [o for o in edges(ins) if o not in seen]
+        seen.update(nxt)
+      frontier = nxt
+    return None
+
+  def table(self) -> dict[str, dict[str, Any]]:
+    """{kernel instruction: its part, opcode, op_name, bytes, matmul and other FLOPs per
+    execution of the module (a loop body's times its trip count)}."""
+    out = {}
+    for comp, times in self.kernels().items():
+      for ins in self.comps.get(comp, []):
+        mm, ew = self.flops(ins)
+        out[ins.name] = {
+          "part": self.part(ins),
+          "opcode": ins.opcode,
+          "op_name": ins.op_name,
+          "bytes": times * self.bytes(ins),
+          "flops": times * mm,
+          "other_flops": times * ew,
+          "runs": times,
+        }
+    return out
+
+
+def hlo_costs(hlo_text: str) -> tuple[str, dict[str, dict[str, Any]]]:
+  """(module name, {kernel instruction: part, opcode, op_name, bytes, flops (matmuls and
+  convolutions), other_flops (elementwise and reductions), runs}) of an optimised HLO module's
+  text, per execution of the module. Bytes are operands read plus output written, from the
+  shapes; see `_HloCosts.bytes` for how they differ from XLA's `cost_analysis()`."""
+  costs = _HloCosts(hlo_text)
+  return costs.module, costs.table()
+
+
+# Lines that trace viewers derive from the kernels (they repeat the kernels' time): never booked.
+_DERIVED_LINES = (
+  "XLA Modules",
+  "XLA Ops",
+  "XLA TraceMe",
+  "Steps",
+  "Framework Ops",
+  "Framework Name Scope",
+  "TensorFlow Ops",
+  "TensorFlow Name Scope",
+  "Source code",
+  "Launch Stats",
+)
+
+
+def trace_kernels(trace: dict, module: str = "") -> list[tuple[str, str, float]]:
+  """(HLO instruction, kernel name, self time in us) of each kernel of a profiler trace (Chrome
+  trace JSON, `*.trace.json.gz`): on a GPU every event of its streams (not of the lines derived
+  from them), on a CPU the host events of the thunks that name an instruction of `module` (XLA's
+  module name, '' for any). Self time: an event's duration less its children's on its line (a
+  CPU's loop and call thunks hold their bodies' events)."""
+  events = trace.get("traceEvents", [])
+  meta = [e for e in events if e.get("ph") == "M"]
+  procs = {e["pid"]: e.get("args", {}).get("name", "") for e in meta if e["name"] == "process_name"}
+  lines = {
+    (e["pid"], e.get("tid")): e.get("args", {}).get("name", "")
+    for e in meta
+    if e["name"] == "thread_name"
+  }
+  gpus = {pid for pid, n in procs.items() if "/device:GPU" in n}
+  first = {pid for pid in gpus if re.search(r"/device:GPU:0(?!\d)", procs[pid])}
+  gpus = first or gpus  # a step sharded over several GPUs: the first one's kernels
+  spans = [e for e in events if e.get("ph") == "X" and "dur" in e]
+  if gpus:
+    keep = {k for k, n in lines.items() if k[0] in gpus and not n.startswith(_DERIVED_LINES)}
+    streams = {k for k in keep if "stream" in lines[k].lower()}
+    keep = streams or keep
+    spans = [
+      e for e in spans if (e["pid"], e.get("tid")) in keep or (not keep and e["pid"] in gpus)
+    ]
+  else:
+    spans = [e for e in spans if "hlo_op" in e.get("args", {})]
+  if module:
+    mine = [e for e in spans if e.get("args", {}).get("hlo_module", module) == module]
+    spans = mine or spans  # a module named otherwise in the trace: keep them all
+  out = []
+  by_line: dict[tuple, list] = {}
+  for e in spans:
+    by_line.setdefault((e["pid"], e.get("tid")), []).append(e)
+  for line in by_line.values():
+    line.sort(key=lambda e: (e["ts"], -e["dur"]))
+    stack: list[list] = []  # [end, self time, op, name]
+    for e in line:
+      while stack and e["ts"] >= stack[-1][0] - 1e-3:
+        _, self_us, op, name = stack.pop()
+        out.append((op, name, max(self_us, 0.0)))
+      if stack:
+        stack[-1][1] -= e["dur"]
+      args = e.get("args", {})
+      stack.append([e["ts"] + e["dur"], float(e["dur"]), args.get("hlo_op", ""), e.get("name", "")])
+    out.extend((op, name, max(self_us, 0.0)) for _, self_us, op, name in stack)
   return out
 
 
 def summarise_trace(trace: dict, hlo_text: str, steps: int) -> dict[str, Any]:
-  """Device time per step by kind (op_kind) and the top kernels, from a profiler trace
-  (Chrome trace JSON: `*.trace.json.gz`) of `steps` train steps and the step's optimised HLO."""
-  names = hlo_op_names(hlo_text)
-  procs = {
-    e["pid"]: e["args"]["name"]
-    for e in trace["traceEvents"]
-    if e.get("ph") == "M" and e.get("name") == "process_name"
-  }
-  gpu = {pid for pid, n in procs.items() if "/device:GPU" in n}
-  by_kind: dict[str, float] = {}
+  """Device time per step by part of the model (`PROFILE_PARTS`), each part's bytes and FLOPs
+  per step from the optimised HLO (`hlo_costs`) and the GB/s and TFLOP/s they come to, and the
+  top kernels, from a profiler trace of `steps` train steps and the step's optimised HLO.
+
+  A kernel is booked to the part of the HLO instruction it runs (its `hlo_op`, else the
+  instruction its name names); a kernel of no instruction of the module (a command buffer:
+  XLA's GPU flag turns them off) to 'unnamed', a memcpy or memset to copies. 'by_kind_*' are
+  the old keys: the same times by part, largest first."""
+  module, costs = hlo_costs(hlo_text)
+  kernel_names = {re.sub(r"[.\-]", "_", k): k for k in costs}  # XLA:GPU's kernel names
+  time: dict[str, float] = {}
   by_op: dict[str, list] = {}
-  for e in trace["traceEvents"]:
-    args = e.get("args", {})
-    op = args.get("hlo_op", e.get("name", ""))
-    # A GPU's kernels; on a CPU, the host events named after the step's HLO instructions.
-    if e.get("ph") != "X" or (e.get("pid") not in gpu if gpu else op not in names):
+  for op, name, us in trace_kernels(trace, module):
+    if op not in costs:  # no hlo_op: a kernel named after its instruction
+      op = name if name in costs else kernel_names.get(name, op)
+    rec = costs.get(op)
+    if rec is not None:
+      part = rec["part"]
+    elif any(w in name.lower() for w in ("memcpy", "memset")):
+      part = COPIES
+    else:
+      part = UNNAMED
+    time[part] = time.get(part, 0.0) + us
+    r = by_op.setdefault(op or name, [0.0, 0, part])
+    r[0] += us
+    r[1] += 1
+  total = sum(time.values())
+  order = [p for p, _ in PROFILE_PARTS]
+  sums: dict[str, dict[str, float]] = {}
+  for rec in costs.values():
+    s = sums.setdefault(rec["part"], {"bytes": 0.0, "flops": 0.0, "other_flops": 0.0})
+    for k in s:
+      s[k] += rec[k]
+  parts = []
+  for part in order + sorted((set(time) | set(sums)) - set(order)):
+    us = time.get(part, 0.0) / steps
+    s = sums.get(part, {"bytes": 0.0, "flops": 0.0, "other_flops": 0.0})
+    if not us and not s["bytes"] and not s["flops"]:
       continue
-    kind = op_kind(names.get(op, ""), e.get("name", ""))
-    by_kind[kind] = by_kind.get(kind, 0.0) + e["dur"]
-    rec = by_op.setdefault(op, [0.0, 0, kind, names.get(op, "")[:160]])
-    rec[0] += e["dur"]
-    rec[1] += 1
-  total = sum(by_kind.values())
+    parts.append(
+      {
+        "part": part,
+        "us_per_step": us,
+        "fraction": time.get(part, 0.0) / total if total else 0.0,
+        "bytes": s["bytes"],
+        "flops": s["flops"],
+        "other_flops": s["other_flops"],
+        "gbps": s["bytes"] / us / 1e3 if us else None,
+        "tflops": s["flops"] / us / 1e6 if us else None,
+      }
+    )
+  ranked = sorted(parts, key=lambda p: -p["us_per_step"])
   top = sorted(by_op.items(), key=lambda kv: -kv[1][0])[:40]
   return {
     "device_us_per_step": total / steps,
-    "by_kind_us_per_step": {
-      k: v / steps for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])
-    },
-    "by_kind_fraction": {
-      k: v / max(total, 1e-9) for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1])
-    },
+    "parts": parts,
+    "unnamed_fraction": time.get(UNNAMED, 0.0) / total if total else 0.0,
+    "hlo_bytes_per_step": sum(r["bytes"] for r in costs.values()),
+    "hlo_flops_per_step": sum(r["flops"] for r in costs.values()),
+    "hlo_other_flops_per_step": sum(r["other_flops"] for r in costs.values()),
+    "by_kind_us_per_step": {p["part"]: p["us_per_step"] for p in ranked},
+    "by_kind_fraction": {p["part"]: p["fraction"] for p in ranked},
     "top_ops": [
       {
         "op": op,
         "us_per_step": r[0] / steps,
         "calls_per_step": r[1] / steps,
         "kind": r[2],
-        "op_name": r[3],
+        "bytes": costs.get(op, {}).get("bytes", 0.0),
+        "flops": costs.get(op, {}).get("flops", 0.0),
+        "op_name": costs.get(op, {}).get("op_name", "")[:160],
       }
       for op, r in top
     ],
   }
 
 
-def bench_profile(
-  preset: str = "paper",
-  model: str = "kpnerf",
-  bf16: bool = True,
-  steps: int = 5,
-  out_dir: str | None = None,
-  sampler: str = "hierarchical",
-  overrides: dict[str, Any] | None = None,
+def parts_table(parts: list[dict[str, Any]]) -> list[str]:
+  """The lines of the parts table `bench profile` logs."""
+  heads = ("ms/step", "share", "MB", "GFLOP", "GB/s", "TFLOP/s")
+  rows = [f"  {'part':20s} " + " ".join(f"{h:>{w}s}" for h, w in zip(heads, (8, 6, 9, 8, 7, 7)))]
+  for p in parts:
+    gbps = "" if p["gbps"] is None else f"{p['gbps']:7.1f}"
+    tflops = "" if p["tflops"] is None else f"{p['tflops']:7.2f}"
+    rows.append(
+      f"  {p['part']:20s} {p['us_per_step'] / 1e3:8.3f} {100 * p['fraction']:5.1f}% "
+      f"{p['bytes'] / 1e6:9.1f} {p['flops'] / 1e9:8.2f} {gbps:>7s} {tflops:>7s}"
+    )
+  return rows
+
+
+def command_buffers_off(flags: str) -> bool:
+  """Whether XLA_FLAGS `flags` turn XLA's GPU command buffers off (the flag's last value empty)."""
+  values = re.findall(r"--xla_gpu_enable_command_buffer=(\S*)", flags)
+  return bool(values) and values[-1] == ""
+
+
+def _profile_child_main(argv: list[str]) -> int:
+  """`_profile_here` of the JSON spec argv[1], in a subprocess started with XLA_FLAGS of its own:
+  the result on one line of stdout after RESULT_MARK, the log on stderr."""
+  import json
+
+  spec = json.loads(argv[1])
+  cache = spec.pop("cache_dir", None)
+  if cache:
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  import kpnerf_jax
+
+  src = spec.pop("src")
+  if not str(pathlib.Path(kpnerf_jax.__file__).resolve()).startswith(src):
+    print(f"kpnerf_jax came from {kpnerf_jax.__file__}, not from {src}", file=sys.stderr)
+    return 3
+  res = _profile_here(**spec, log=lambda s: print(s, file=sys.stderr, flush=True))
+  print(f"{RESULT_MARK} {json.dumps(res)}", flush=True)
+  return 0
+
+
+def _ratio(a: float, b: float) -> float:
+  return a / b if b else float("nan")
+
+
+def _profile_here(
+  preset: str,
+  model: str,
+  bf16: bool,
+  steps: int,
+  out_dir: str | None,
+  sampler: str,
+  overrides: dict[str, Any],
+  timing_steps: int,
+  timing_repeats: int,
   log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-  """One train-render step of `model` at `preset` profiled: wall time per step, XLA's cost analysis
-  (FLOPs, bytes) beside `Field.trunk_flops`, and, from a `jax.profiler` trace of `steps` steps,
-  device time by kind of work (`summarise_trace`). `out_dir` keeps the raw trace and the
-  optimised HLO for a closer look. `bf16` is `--bf16`: bfloat16 in the field and the encoder's
-  convolutions; `overrides` are further `render_config` overrides."""
+  """`bench_profile` in this process, under whatever XLA_FLAGS it started with."""
   import gzip
   import json
-  import pathlib
+  import os
   import tempfile
 
   from jax.sharding import Mesh
@@ -787,51 +1413,130 @@ def bench_profile(
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   hlo = compiled.as_text()
-  sec = _seconds_per_step(step_fn, state, data, 10, 3)
+  sec = _seconds_per_step(step_fn, state, data, timing_steps, timing_repeats)
   held = [tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed)]
   for _ in range(3):
     held[0], stats = step_fn(held[0], data)
   jax.block_until_ready(stats)
-  tmp = pathlib.Path(out_dir or tempfile.mkdtemp(prefix="kpnerf_profile_"))
-  tmp.mkdir(parents=True, exist_ok=True)
-  with jax.profiler.trace(str(tmp / "trace")):
-    for _ in range(steps):
-      held[0], stats = step_fn(held[0], data)
-    jax.block_until_ready(stats)
-  trace_file = max((tmp / "trace").rglob("*.trace.json.gz"), key=lambda p: p.stat().st_mtime)
-  with gzip.open(trace_file) as f:
-    summary = summarise_trace(json.load(f), hlo, steps)
+  with tempfile.TemporaryDirectory(prefix="kpnerf_profile_") as scratch:
+    tmp = pathlib.Path(out_dir or scratch)
+    tmp.mkdir(parents=True, exist_ok=True)
+    with jax.profiler.trace(str(tmp / "trace")):
+      for _ in range(steps):
+        held[0], stats = step_fn(held[0], data)
+      jax.block_until_ready(stats)
+    trace_file = max((tmp / "trace").rglob("*.trace.json.gz"), key=lambda p: p.stat().st_mtime)
+    with gzip.open(trace_file) as f:
+      summary = summarise_trace(json.load(f), hlo, steps)
   if out_dir:
     with gzip.open(tmp / "hlo.txt.gz", "wt") as f:
       f.write(hlo)
   points, flops = render_points(cfg), render_flops(cfg)
   rate = matmul_rate("bfloat16" if bf16 else "float32")  # 8192^3 on a GPU
+  xla_flops = float(cost.get("flops", float("nan")))
+  xla_bytes = float(cost.get("bytes accessed", float("nan")))
+  flags = os.environ.get("XLA_FLAGS", "")
   res = {
     "device": device_info(),
     "preset": preset,
     "model": model,
     "bf16": bf16,
+    "sampler": sampler,
+    "xla_flags": flags,
+    "command_buffers": not command_buffers_off(flags),
+    # wall time with command buffers as `xla_flags` have them (off: every kernel launched
+    # apart, so slower than `bench render`'s step); the parts' times are device time
     "step_seconds": sec,
     "rays_per_s": cfg.frames_per_step * cfg.rays_per_frame / sec,
-    "xla_flops_per_step": float(cost.get("flops", float("nan"))),
-    "xla_bytes_accessed_per_step": float(cost.get("bytes accessed", float("nan"))),
-    "sampler": sampler,
+    "xla_flops_per_step": xla_flops,
+    "xla_bytes_accessed_per_step": xla_bytes,
     "analytic_field_flops_per_step": flops["field"],
     "analytic_proposal_flops_per_step": flops["proposal"],
     "points_per_step": points["field"],
     "proposal_points_per_step": points["proposal"],
     "matmul_flops_per_s": rate,
     "field_fraction_of_matmul_rate": flops["field"] / sec / rate,
+    "parts": summary["parts"],
+    "unnamed_fraction": summary["unnamed_fraction"],
+    "device_us_per_step": summary["device_us_per_step"],
+    "hlo_bytes_per_step": summary["hlo_bytes_per_step"],
+    "hlo_flops_per_step": summary["hlo_flops_per_step"],
+    "hlo_other_flops_per_step": summary["hlo_other_flops_per_step"],
+    # The parts' sums against XLA's own count. Bytes: operands read and outputs written of each
+    # kernel from the shapes (`_HloCosts.bytes`), loop bodies times their trip count; XLA's
+    # analysis counts what a fusion reads of a broadcast or reused operand more finely, and a
+    # loop's body once. FLOPs: matmuls and convolutions from their dimensions plus one per
+    # element of elementwise ops and reductions, as XLA counts them (up to its per-op details).
+    "hlo_bytes_ratio_to_xla": _ratio(summary["hlo_bytes_per_step"], xla_bytes),
+    "hlo_flops_ratio_to_xla": _ratio(
+      summary["hlo_flops_per_step"] + summary["hlo_other_flops_per_step"], xla_flops
+    ),
     "trace": summary,
     "trace_file": str(trace_file) if out_dir else None,
   }
+  buffers = "on" if res["command_buffers"] else "off"
   log(
-    f"profile {model} {preset} {sampler} bf16={bf16}: {1e3 * sec:.2f} ms/step wall, "
-    f"{summary['device_us_per_step'] / 1e3:.2f} ms/step on the device; XLA {res['xla_flops_per_step'] / 1e9:.1f} "
-    f"GFLOP, {res['xla_bytes_accessed_per_step'] / 1e9:.2f} GB; analytic field {res['analytic_field_flops_per_step'] / 1e9:.1f} GFLOP"
-    f" (+ proposal {flops['proposal'] / 1e9:.1f}) = {100 * res['field_fraction_of_matmul_rate']:.1f}% "
-    f"of the measured matmul rate ({rate / 1e12:.1f} TFLOP/s)"
+    f"profile {model} {preset} {sampler} bf16={bf16}: {1e3 * sec:.2f} ms/step wall (command "
+    f"buffers {buffers}), {summary['device_us_per_step'] / 1e3:.2f} ms/step on the device; XLA "
+    f"{xla_flops / 1e9:.1f} GFLOP, {xla_bytes / 1e9:.2f} GB (the parts' sums: "
+    f"{res['hlo_flops_ratio_to_xla']:.2f}x, {res['hlo_bytes_ratio_to_xla']:.2f}x); analytic "
+    f"field {flops['field'] / 1e9:.1f} GFLOP (+ proposal {flops['proposal'] / 1e9:.1f}) = "
+    f"{100 * res['field_fraction_of_matmul_rate']:.1f}% of the measured matmul rate "
+    f"({rate / 1e12:.1f} TFLOP/s)"
   )
-  for k, v in summary["by_kind_us_per_step"].items():
-    log(f"  {k:24s} {v / 1e3:8.3f} ms  {100 * summary['by_kind_fraction'][k]:5.1f}%")
+  for line in parts_table(summary["parts"]):
+    log(line)
+  log(f"  unnamed: {100 * summary['unnamed_fraction']:.1f}% of the device time")
   return res
+
+
+def bench_profile(
+  preset: str = "paper",
+  model: str = "kpnerf",
+  bf16: bool = True,
+  steps: int = 5,
+  out_dir: str | None = None,
+  sampler: str = "hierarchical",
+  overrides: dict[str, Any] | None = None,
+  log: Callable[[str], None] = print,
+  command_buffers: bool = False,
+  timing_steps: int = 10,
+  timing_repeats: int = 3,
+) -> dict[str, Any]:
+  """One train-render step of `model` at `preset` profiled: wall time per step, XLA's cost
+  analysis (FLOPs, bytes) beside `Field.trunk_flops`, and, from a `jax.profiler` trace of
+  `steps` steps, the device time by part of the model (`PROFILE_PARTS`, `summarise_trace`) with
+  each part's bytes and FLOPs from the optimised HLO and the GB/s and TFLOP/s they come to.
+
+  With command buffers on, XLA runs the whole step as one CUDA graph, and the trace shows one
+  kernel of no instruction: so by default the profile runs in a subprocess whose XLA_FLAGS add
+  NO_COMMAND_BUFFERS (they must be set before the backend starts; a CPU ignores them), and the
+  result records the flags. `command_buffers=True` profiles here, under this process's flags.
+  `out_dir` keeps the raw trace and the optimised HLO for a closer look. `bf16` is `--bf16`:
+  bfloat16 in the field and the encoder's convolutions; `overrides` are further `render_config`
+  overrides; `timing_steps` x `timing_repeats` steps time the wall clock."""
+  import os
+
+  spec = dict(
+    preset=preset,
+    model=model,
+    bf16=bf16,
+    steps=steps,
+    out_dir=None if out_dir is None else str(pathlib.Path(out_dir).resolve()),
+    sampler=sampler,
+    overrides=dict(overrides or {}),
+    timing_steps=timing_steps,
+    timing_repeats=timing_repeats,
+  )
+  if command_buffers:
+    return _profile_here(**spec, log=log)
+  from jax._src import xla_bridge
+
+  env = {"XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {NO_COMMAND_BUFFERS}".strip()}
+  if xla_bridge.backends_are_initialized():  # this process may hold most of the GPU's memory
+    env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+  script = "import sys\nfrom kpnerf_jax.bench import _profile_child_main\n"
+  script += "sys.exit(_profile_child_main(sys.argv))\n"
+  here = pathlib.Path(__file__).resolve().parents[1]
+  spec["cache_dir"] = jax.config.jax_compilation_cache_dir
+  return _run_child(here, spec, log, script=script, env=env, forward=None)

@@ -140,27 +140,31 @@ class Field(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, d: jax.Array, cond: jax.Array) -> tuple[jax.Array, jax.Array]:
-    points, scene = field_input_parts(
-      self.kind, x, cond, self.pos_freqs, self.kp_freqs, self.use_position, self.locality
-    )
-    # One cast of the input to the matmul dtype, shared by the first layer and the skip.
-    points = [p.astype(self.dtype) for p in points]
+    # The name scopes (field_inputs, trunk, heads) only name the work for `bench profile`.
+    with jax.named_scope("field_inputs"):
+      points, scene = field_input_parts(
+        self.kind, x, cond, self.pos_freqs, self.kp_freqs, self.use_position, self.locality
+      )
+      # One cast of the input to the matmul dtype, shared by the first layer and the skip.
+      points = [p.astype(self.dtype) for p in points]
     dense = lambda n, name: nn.Dense(n, dtype=self.dtype, param_dtype=jnp.float32, name=name)
     layer = lambda n, name: PartsDense(n, dtype=self.dtype, name=name)
     h = None
-    for i in range(self.depth):
-      if i == 0:
-        h = layer(self.width, "trunk_0")(*points, *scene)
-      elif i == self.depth // 2:  # the skip: the input again beside h
-        h = layer(self.width, f"trunk_{i}")(h, *points, *scene)
-      else:
-        h = dense(self.width, f"trunk_{i}")(h)
-      h = nn.relu(h)
-    sigma = jax.nn.softplus(dense(1, "sigma")(h)[..., 0].astype(jnp.float32) - 1.0)
-    feat = dense(self.width, "feature")(h)
-    view = positional_encoding(d, self.view_freqs).astype(feat.dtype)
-    c = nn.relu(layer(self.width // 2, "view")(feat, view))
-    rgb = jax.nn.sigmoid(dense(3, "rgb")(c).astype(jnp.float32))
+    with jax.named_scope("trunk"):
+      for i in range(self.depth):
+        if i == 0:
+          h = layer(self.width, "trunk_0")(*points, *scene)
+        elif i == self.depth // 2:  # the skip: the input again beside h
+          h = layer(self.width, f"trunk_{i}")(h, *points, *scene)
+        else:
+          h = dense(self.width, f"trunk_{i}")(h)
+        h = nn.relu(h)
+    with jax.named_scope("heads"):
+      sigma = jax.nn.softplus(dense(1, "sigma")(h)[..., 0].astype(jnp.float32) - 1.0)
+      feat = dense(self.width, "feature")(h)
+      view = positional_encoding(d, self.view_freqs).astype(feat.dtype)
+      c = nn.relu(layer(self.width // 2, "view")(feat, view))
+      rgb = jax.nn.sigmoid(dense(3, "rgb")(c).astype(jnp.float32))
     return sigma, rgb
 
   def trunk_flops(self, num_keypoints: int, embed_dim: int = 0) -> int:
@@ -210,10 +214,11 @@ class ProposalField(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
-    points, scene = field_input_parts(
-      self.kind, x, cond, self.pos_freqs, self.kp_freqs, self.use_position, self.locality
-    )
-    points = [p.astype(self.dtype) for p in points]
+    with jax.named_scope("field_inputs"):  # names the work for `bench profile`
+      points, scene = field_input_parts(
+        self.kind, x, cond, self.pos_freqs, self.kp_freqs, self.use_position, self.locality
+      )
+      points = [p.astype(self.dtype) for p in points]
     h = nn.relu(PartsDense(self.width, dtype=self.dtype, name="layer_0")(*points, *scene))
     for i in range(1, self.depth):
       h = nn.relu(nn.Dense(self.width, dtype=self.dtype, name=f"layer_{i}")(h))

@@ -66,6 +66,7 @@ def interval_bound(t: jax.Array, t_hat: jax.Array, w_hat: jax.Array) -> jax.Arra
   return jnp.maximum(bound, 0.0)
 
 
+@jax.named_scope("interlevel_loss")
 def interlevel_loss(
   t: jax.Array, w: jax.Array, t_hat: jax.Array, w_hat: jax.Array, eps: float = 1.2e-7
 ) -> jax.Array:
