@@ -105,15 +105,19 @@ def pytest_collection_modifyitems(config, items):
     item.add_marker(pytest.mark.xdist_group(groups[item.nodeid]))
   # xdist hands the groups out in collection order: a named group (several modules) first, so that
   # the largest unit of work is not left to run alone at the end; inside it the tests that need a
-  # tiny dataset first, so that its worker generates the datasets (the other worker starts on tests
-  # that need none) and the tests that generate again find its programs compiled.
+  # tiny dataset first, so that its worker generates the datasets and the tests that generate again
+  # find its programs compiled.
+  # After it, the groups that need no dataset, so that the other worker has work of its own while
+  # the named group's worker generates the datasets.
   named = {getattr(item.module, "XDIST_GROUP", None) for item in items} - {None}
   order = {item.nodeid: i for i, item in enumerate(items)}
   data = lambda item: bool({"tiny_dataset", "single_door_dataset"} & set(item.fixturenames))
+  needs_data = {groups[item.nodeid] for item in items if data(item)}
   items.sort(
     key=lambda item: (
       groups[item.nodeid] not in named,
       groups[item.nodeid] in named and not data(item),
+      groups[item.nodeid] in needs_data,
       order[item.nodeid],
     )
   )
