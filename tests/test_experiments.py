@@ -373,3 +373,91 @@ def test_binding_score_reads_each_read_out_against_the_bar():
   line = binding.markdown({"door/paper/seed0": row}, binding.VARIANTS).splitlines()[-1]
   assert line.endswith("| no | no | yes | no |") and "0.80/0.95 sure;" in line
   assert binding.score({**res, "sure_binding": None}, "door")["objects_sure"] is False
+
+
+def test_table1_long_deadline_stops_a_trainer_loop_and_only_notes_a_signal_outside_it():
+  """The deadline's SIGTERM reaches a trainer's stop handler inside its loop; one that lands
+  outside any trainer is noted, and the process lives on."""
+  import threading
+  import time
+
+  import table1_long  # noqa: E402
+
+  from kpnerf_jax.train.loop import StopSignals
+
+  if threading.current_thread() is not threading.main_thread():
+    pytest.skip("signal handlers need the main thread")
+  with table1_long.Deadline(time.time() + 0.2) as d, StopSignals() as stop:
+    t0 = time.time()
+    while not stop.requested and time.time() - t0 < 5:
+      time.sleep(0.01)
+  assert stop.requested and stop.name == "SIGTERM" and not d.hit
+  with table1_long.Deadline(time.time()) as d:
+    time.sleep(1.2)
+  assert d.hit
+  assert table1_long.Deadline(None).left() == float("inf")
+
+
+@pytest.mark.slow
+def test_table1_long_in_calls_packed_and_unpacked_equals_one_call(
+  tiny_dataset, tmp_path, monkeypatch
+):
+  """A field trained over two calls (a step cap per call), its folder packed, wiped and unpacked
+  between them as on a fresh host, has the metrics and evaluations of one uninterrupted call;
+  the milestones' tables and curves are written, the status says where it stands, and a dataset
+  that differs from the recorded one is refused."""
+  import json
+  import shutil
+
+  import table1_long  # noqa: E402
+  from _helpers import SMALL
+
+  from kpnerf_jax import config
+  from kpnerf_jax.train import checkpoint as ckpt
+
+  path, meta = tiny_dataset
+  real = config.render_config
+  monkeypatch.setattr(config, "render_config", lambda m, p, **o: real(m, p, **{**SMALL, **o}))
+  monkeypatch.setattr(
+    config, "data_config", lambda task, preset: config.from_dict(config.DataConfig, meta["config"])
+  )
+
+  def call(root, *extra):
+    if not (root / "data" / "block").exists():  # a fresh host makes its data (here: a copy)
+      shutil.copytree(path, root / "data" / "block")
+    argv = ["--root", str(root), "--preset", "tiny", "--tasks", "block", "--models", "kpnerf"]
+    return table1_long.main(argv + ["--target", "30", "--evals", "10", "--max-frames", "2", *extra])
+
+  one, two = tmp_path / "one", tmp_path / "two"
+  assert call(one) == 0
+  assert call(two, "--steps-per-call", "15") == 0
+  assert ckpt.latest_step(two / "runs" / "block_kpnerf_hierarchical") == 15
+  assert (two / "results" / "block_kpnerf_hierarchical_10.json").exists()
+  assert not (two / "results" / "block_kpnerf_hierarchical_30.json").exists()
+  assert call(two, "--status", "--pack", str(tmp_path / "carry" / "t1")) == 0  # trains nothing
+  shutil.rmtree(two)
+  assert call(two, "--unpack", str(tmp_path / "carry" / "t1")) == 0
+  run_a, run_b = (r / "runs" / "block_kpnerf_hierarchical" for r in (one, two))
+  rows_a, rows_b = ckpt.read_metrics(run_a), ckpt.read_metrics(run_b)
+  # The two-call run logs a row where its first call stopped (15); the rows whose windows are the
+  # same in both (10, 30) agree.
+  assert [r["step"] for r in rows_a] == [10, 20, 30]
+  assert [r["step"] for r in rows_b] == [10, 15, 20, 30]
+  for a, b in ((rows_a[0], rows_b[0]), (rows_a[-1], rows_b[-1])):
+    for k in (k for k in a if k.startswith(("train/", "val/"))):
+      np.testing.assert_allclose(b[k], a[k], rtol=1e-5, err_msg=k)
+  for m in (10, 30):
+    ea, eb = (
+      json.loads((r / "results" / f"block_kpnerf_hierarchical_{m}.json").read_text())
+      for r in (one, two)
+    )
+    assert ea["step"] == eb["step"] == m
+    np.testing.assert_allclose(eb["psnr"], ea["psnr"], rtol=1e-5)
+    assert (two / "results" / f"table_{m}_hierarchical.md").exists()
+  assert (two / "results" / "curves_block_hierarchical.png").exists()
+  status = json.loads((two / "status.json").read_text())
+  assert len(status["calls"]) == 2 and status["data_sha"]["block"]
+  # Another dataset under the same root is refused in one line.
+  status["data_sha"]["block"] = {**status["data_sha"]["block"], "qpos": "0" * 64}
+  (two / "status.json").write_text(json.dumps(status))
+  assert call(two) == 2
