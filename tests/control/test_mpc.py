@@ -107,6 +107,7 @@ def test_trial_keys_fold_in_the_trial_index():
 # --------------------------------------------------------------------------- observations
 
 
+@pytest.mark.slow
 def test_observation_is_the_datasets_fixed_image(tiny_dataset):
   """The MPC's rendered observation of a recorded configuration is the dataset's fixed-camera
   frame: the encoder sees in closed loop what it was trained on. Exactly at episode starts (both

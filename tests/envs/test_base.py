@@ -103,6 +103,7 @@ def test_mjx_matches_mujoco_c_free_motion(sims):
   assert np.abs(mjx_q - c).max() < 1e-4
 
 
+@pytest.mark.slow
 def test_push_end_goal_hands(sims):
   """goal_hand='push_end': behind the goal block on the line of the push (a numpy re-derivation),
   and in front of the goal-angle door panel at its reach point; the goal stays a success."""
