@@ -11,15 +11,20 @@ OVERWRITE ?=
 export MUJOCO_GL ?= egl
 
 MODEL ?= kpnerf
-RUN ?= runs/$(ENV)_$(MODEL)_$(PRESET)
+# A named configuration (kpnerf recipes) instead of MODEL: its run folder takes its name.
+RECIPE ?=
+RUN ?= runs/$(ENV)_$(or $(RECIPE),$(MODEL))_$(PRESET)
 
 REP ?= kpnerf
 METHOD ?= kpnerf
 DATA_SINGLE := data/$(ENV)_$(PRESET)_single
 DYN ?= runs/$(ENV)_$(REP)_$(PRESET)_dyn
 RENDER_RUN = $(if $(filter vae,$(1)),runs/$(ENV)_vae_$(PRESET),runs/$(ENV)_$(1)_$(PRESET))
-MPC_OUT ?= runs/mpc_$(ENV)_$(METHOD)_$(PRESET).json
-MPC_DYN ?= runs/$(ENV)_$(METHOD)_$(PRESET)_dyn
+# eval-mpc: the run (a MODEL or RECIPE name, as REP) whose keypoints and dynamics METHOD plans on.
+MPC_REP ?= $(METHOD)
+PROTOCOL ?= paper
+MPC_OUT ?= runs/mpc_$(ENV)_$(MPC_REP)_$(PROTOCOL)_$(PRESET).json
+MPC_DYN ?= runs/$(ENV)_$(MPC_REP)_$(PRESET)_dyn
 PY_WHEELS ?= 3.12
 WHEELHOUSE ?= wheelhouse
 
@@ -34,12 +39,14 @@ help:
 	@echo "make format / lint   ruff's formatter (100 columns) / its checks"
 	@echo "make data ENV=block PRESET=tiny|paper VIEWS=multi|single [OVERWRITE=1]"
 	@echo "make train-render ENV=block MODEL=kpnerf|kpnerf_nolocal|nerf|nerf_lowdim PRESET=tiny|paper"
+	@echo "make train-render ENV=block RECIPE=bound-block   a named configuration (kpnerf recipes)"
 	@echo "make eval-render ENV=block MODEL=kpnerf PRESET=tiny"
 	@echo "make table1 PRESET=tiny|paper [TABLE1_ARGS=...]   all four fields on both tasks -> experiments/results/table1/"
 	@echo "make train-dyn ENV=block REP=kpnerf|nerf|vae PRESET=tiny|paper   F_dyn on the single-view data"
 	@echo "make eval-video ENV=block REP=kpnerf PRESET=tiny   video-prediction PSNR per step (Fig. 4-5)"
 	@echo "make train-vae ENV=block PRESET=tiny   the 2-D VAE baseline"
 	@echo "make eval-mpc ENV=block METHOD=kpnerf|nerf|vae|oracle|random|oracle_keypoints PRESET=tiny   image-goal MPC (Fig. 7)"
+	@echo "make eval-mpc MPC_REP=bound-block PROTOCOL=paper|best   plan on a recipe's run under a protocol"
 	@echo "make figure4 / make figure7 PRESET=tiny|paper   -> experiments/results/figure4/, figure7/"
 	@echo "make reproduce       every stage of the paper on one GPU (resumable) -> runs/reproduce"
 	@echo "make wheelhouse PY_WHEELS=3.12   wheels an offline GPU host needs beyond its jax stack"
@@ -138,7 +145,7 @@ $(DATA_MULTI)/meta.json:
 	$(MAKE) data ENV=$(ENV) PRESET=$(PRESET) VIEWS=multi
 
 train-render: install $(DATA_MULTI)/meta.json
-	$(KPNERF) train-render --env $(ENV) --data $(DATA_MULTI) --model $(MODEL) --preset $(PRESET) --out $(RUN) $(if $(wildcard $(RUN)/config.json),--resume)
+	$(KPNERF) train-render --env $(ENV) --data $(DATA_MULTI) $(if $(RECIPE),--recipe $(RECIPE),--model $(MODEL)) --preset $(PRESET) --out $(RUN) $(if $(wildcard $(RUN)/config.json),--resume)
 
 eval-render: install
 	$(KPNERF) eval-render --run $(RUN) --data $(DATA_MULTI)
@@ -163,7 +170,8 @@ train-vae: install $(DATA_SINGLE)/meta.json
 
 eval-mpc: install $(DATA_SINGLE)/meta.json
 	$(KPNERF) eval-mpc --env $(ENV) --method $(METHOD) --preset $(PRESET) --data $(DATA_SINGLE) \
-	  $(if $(filter kpnerf nerf vae,$(METHOD)),--run $(call RENDER_RUN,$(METHOD)) --dyn $(MPC_DYN)) \
+	  $(if $(filter kpnerf nerf vae,$(METHOD)),--run $(call RENDER_RUN,$(MPC_REP)) --dyn $(MPC_DYN)) \
+	  --protocol $(PROTOCOL) \
 	  --out $(MPC_OUT)
 
 # The paper's experiments through `kpnerf reproduce` (each stage resumes what the last left).
