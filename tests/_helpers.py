@@ -4,6 +4,7 @@ tests' broken-run makers and run comparisons. Imported as `from _helpers import 
 
 from __future__ import annotations
 
+import functools
 import json
 import pathlib
 import shutil
@@ -87,10 +88,20 @@ def broken_run(src: pathlib.Path, dst: pathlib.Path, damage) -> pathlib.Path:
   return dst
 
 
+@functools.lru_cache(maxsize=None)
+def _taker(index):
+  """The jitted tree[index] of an index (an int or a (start, stop, step) slice triple): built
+  once per index, so that a test taking the same slice of many states compiles it once."""
+  index = slice(*index) if isinstance(index, tuple) else index
+  return jax.jit(lambda t: jax.tree.map(lambda a: a[index], t))
+
+
 def take(tree, index):
   """tree[index], leaf by leaf, under one jit: eagerly each leaf's slice is a compile of its own,
   and an MJX state has a hundred leaves."""
-  return jax.jit(lambda t: jax.tree.map(lambda a: a[index], t))(tree)
+  if isinstance(index, slice):
+    index = (index.start, index.stop, index.step)
+  return _taker(index)(tree)
 
 
 # --------------------------------------------------------------------------- comparing runs

@@ -54,6 +54,7 @@ from _helpers import (  # noqa: E402
   flip_a_byte,
   render_cfg,
   small,
+  take,
   truncate,
 )
 from kpnerf_jax import data_config, generate, make_env  # noqa: E402
@@ -149,10 +150,10 @@ class Sim:
     self.push_end_hands = jax.jit(jax.vmap(self.env.push_end_hand))
 
   def reset(self, key):
-    return _first(self.reset_batch(np.broadcast_to(np.asarray(key), (RESET_BATCH, 2))))
+    return take(self.reset_batch(np.broadcast_to(np.asarray(key), (RESET_BATCH, 2))), 0)
 
   def step(self, state, action):
-    return _first(self.step_batch(*_copies((state, jnp.asarray(action)), STEP_BATCH)))
+    return take(self.step_batch(*_copies((state, jnp.asarray(action)), STEP_BATCH)), 0)
 
   def configured(self, qpos_overrides, seed: int = 0):
     """A state with qpos entries set [(index or slice, value)] (the rest qpos0), at rest."""
@@ -180,11 +181,6 @@ def _copies(tree, n: int):
   """`n` copies of every leaf, stacked (weak types kept, so a state whose leaves differ in them
   still compiles the step again, as it would unbatched)."""
   return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), tree)
-
-
-@jax.jit
-def _first(tree):
-  return jax.tree.map(lambda a: a[0], tree)
 
 
 @pytest.fixture(scope="session")
