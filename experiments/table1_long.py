@@ -71,6 +71,11 @@ def field_configs(args) -> dict[str, tuple[str, config.RenderTrainConfig]]:
   }
 
 
+def result_path(root: pathlib.Path, name: str, m: int) -> pathlib.Path:
+  """The evaluation of field `name` at milestone `m`; its existence marks the milestone done."""
+  return root / "results" / f"{name}_{m}.json"
+
+
 def run_step(run: pathlib.Path) -> int:
   """The newest checkpointed step of a run folder (0 if none)."""
   return ckpt.latest_step(run) or 0
@@ -133,13 +138,13 @@ class Deadline:
 def evaluate(root: pathlib.Path, name: str, run: pathlib.Path, data: pathlib.Path, m: int, args):
   from kpnerf_jax.eval.render_eval import evaluate_render
 
-  res_dir = root / "results"
+  path = result_path(root, name, m)
   t0 = time.time()
   res = evaluate_render(
-    run, data, "test", max_frames=args.max_frames, grid=res_dir / f"{name}_{m}.png", progress=False
+    run, data, "test", max_frames=args.max_frames, grid=path.with_suffix(".png"), progress=False
   )
   res = dict(res, step=m, eval_s=round(time.time() - t0, 1), provenance=provenance())
-  write_json(res_dir / f"{name}_{m}.json", res)
+  write_json(path, res)
   return res
 
 
@@ -153,7 +158,7 @@ def tables(root: pathlib.Path, fields: dict, milestones: list[int], preset: str,
   for m in milestones:
     by_sampler: dict = {}
     for name, (task, cfg) in fields.items():
-      f = root / "results" / f"{name}_{m}.json"
+      f = result_path(root, name, m)
       if f.exists():
         res = json.loads(f.read_text())
         s, model = cfg.field.sampler, cfg.field.model
@@ -173,7 +178,7 @@ def status_lines(root: pathlib.Path, fields: dict, milestones: list[int]) -> lis
   lines = []
   for name in fields:
     run = root / "runs" / name
-    done = [m for m in milestones if (root / "results" / f"{name}_{m}.json").exists()]
+    done = [m for m in milestones if result_path(root, name, m).exists()]
     nxt = next((m for m in milestones if m not in done), None)
     lines.append(
       f"{name:36s} step {run_step(run):>7,d}  evaluated at {done or '-'}  next: {nxt or 'done'}"
@@ -195,7 +200,6 @@ def train(root: pathlib.Path, fields: dict, milestones: list[int], args) -> str:
       f"use --root {status['root']} (unpack there)"
     )
   status.update(preset=args.preset, target=args.target, milestones=milestones)
-  trained = {}  # steps trained in this call, per field
   status.setdefault("calls", []).append({"provenance": provenance(), "trained": {}})
   call = status["calls"][-1]
   datasets = {}
@@ -209,15 +213,16 @@ def train(root: pathlib.Path, fields: dict, milestones: list[int], args) -> str:
     for m in milestones:
       for name, (task, cfg) in fields.items():
         run = root / "runs" / name
-        if (root / "results" / f"{name}_{m}.json").exists():
+        if result_path(root, name, m).exists():
           continue
         step = run_step(run)
         if step < m:
           if deadline.left() < args.eval_s:
             return f"budget spent before training {name} towards {m}"
           room = m - step
-          if args.steps_per_call is not None:
-            room = min(room, args.steps_per_call - trained.get(name, 0))
+          if args.steps_per_call is not None:  # less what this call trained the field already
+            spans = call["trained"].get(name, [])
+            room = min(room, args.steps_per_call - sum(b - a for a, b, _ in spans))
             if room <= 0:
               continue
           t0 = time.time()
@@ -233,13 +238,11 @@ def train(root: pathlib.Path, fields: dict, milestones: list[int], args) -> str:
               )
           except Interrupted:
             deadline.hit = True
-          call["trained"].setdefault(name, []).append(
-            [step, run_step(run), round(time.time() - t0, 1)]
-          )
-          trained[name] = trained.get(name, 0) + run_step(run) - step
+          now = run_step(run)
+          call["trained"].setdefault(name, []).append([step, now, round(time.time() - t0, 1)])
           if deadline.hit:
-            return f"budget spent while training {name} (now at step {run_step(run)})"
-          if run_step(run) < m:
+            return f"budget spent while training {name} (now at step {now})"
+          if now < m:
             continue  # this call's steps for the field are spent
         if deadline.left() < args.eval_s:
           return f"budget spent before evaluating {name} at {m}"
@@ -250,7 +253,7 @@ def train(root: pathlib.Path, fields: dict, milestones: list[int], args) -> str:
         )
         tables(root, fields, milestones, args.preset, args.target)
     last = milestones[-1]
-    finished = all((root / "results" / f"{n}_{last}.json").exists() for n in fields)
+    finished = all(result_path(root, n, last).exists() for n in fields)
     return "done" if finished else "steps per call spent"
   finally:
     call["seconds"] = round(time.time() - t_start, 1)
