@@ -433,3 +433,269 @@ def test_bench_profile_books_the_tiny_step_by_part(tmp_path):
   assert set(res["trace"]["by_kind_fraction"]) == set(parts)
   assert any(line.lstrip().startswith("trunk forward") for line in lines), lines
   assert (tmp_path / "p" / "hlo.txt.gz").exists() and res["trace_file"]
+
+
+# Issue 49: where the device idles, the step's control flow, variants and steps per call.
+
+
+def _timeline_events(steps: int, extra_in_last: bool = False):
+  """The kernels of `test_summarise_trace_books_a_gpu_trace_by_part`, `steps` steps 1000 us
+  apart; with `extra_in_last` the last step launches one more kernel."""
+  events = []
+  for s in range(steps):
+    t = 1000.0 * s
+    events += [
+      ("sm90_gemm_fusion", "gemm_fusion", t, 40.0),
+      ("loop_fusion", "", t + 50, 10.0),  # 10 us after the GEMM
+      ("sm90_xmma_gemm_bf16", "custom-call.1", t + 60, 30.0),
+      ("splitKreduce", "custom-call.1", t + 90, 5.0),  # 5 us: not short
+      ("copy_kernel", "copy.1", t + 100, 3.0),  # short, 5 us after the last
+      ("Memcpy DtoD", "", t + 110, 2.0),  # short, 7 us after
+      ("add_kernel", "add.2", t + 120, 1.0),  # short, 8 us after
+      ("command_buffer_kernel", "command_buffer_3", t + 130, 9.0),  # 9 us after
+    ]
+  if extra_in_last:
+    events.append(("add_kernel", "add.2", 1000.0 * (steps - 1) + 145, 1.0))
+  return events
+
+
+def test_the_trace_timeline_splits_idle_time_within_and_between_steps():
+  """`trace_timeline` (in summarise_trace's 'timeline'): per step 8 kernels, 3 under 5 us; busy
+  100 us (the kernels' union) of a 139 us span, so 39 us idle within the step, the largest gap
+  (10 us) after the GEMM; between steps, from the last kernel's end (139) to the next step's
+  first (1000): 861 us. Steps of the same kernels split in equal chunks; a step that launches
+  more splits at the largest gaps instead, with the same idle between steps."""
+  from kpnerf_jax.bench import summarise_trace, trace_timeline
+
+  res = summarise_trace(_gpu_trace(_timeline_events(3)), _GPU_HLO, 3)
+  tl = res["timeline"]
+  assert tl["split"] == "equal_chunks" and tl["steps_found"] == 3
+  assert tl["kernels_per_step"] == 8 and tl["short_kernels_per_step"] == 3
+  assert tl["short_kernels_us_per_step"] == pytest.approx(6.0)
+  assert tl["busy_us_per_step"] == pytest.approx(100.0)
+  assert tl["busy_us_per_step"] == pytest.approx(res["device_us_per_step"])  # no overlap here
+  assert tl["step_span_us"] == pytest.approx(139.0)
+  assert tl["idle_within_steps_us_per_step"] == pytest.approx(39.0)
+  assert tl["idle_within_fraction"] == pytest.approx(39.0 / 139.0)
+  assert tl["idle_between_steps_us"] == pytest.approx(861.0)
+  top = tl["top_gaps_within_steps"][0]
+  assert (top["after"], top["before"], top["us_per_step"]) == ("gemm_fusion", "loop_fusion", 10.0)
+  assert top["count_per_step"] == 1
+  uneven = trace_timeline(_gpu_trace(_timeline_events(3, extra_in_last=True)), "jit_step", 3)
+  assert uneven["split"] == "largest_gaps" and uneven["steps_found"] == 3
+  assert uneven["kernels_per_step"] == pytest.approx(25 / 3)
+  assert uneven["idle_between_steps_us"] == pytest.approx(861.0)
+  # overlapping kernels (two streams): the union is busy, no gap between them
+  two = trace_timeline(_gpu_trace([("a", "a", 0, 10.0), ("b", "b", 5, 10.0)]), "jit_step", 1)
+  assert two["busy_us_per_step"] == 15 and two["idle_within_steps_us_per_step"] == 0
+  assert two["idle_between_steps_us"] is None
+  assert trace_timeline({"traceEvents": []}, "jit_step", 2)["kernels_per_step"] == 0
+
+
+def test_steps_per_call_books_the_trace_and_the_hlo_per_train_step():
+  """summarise_trace(..., steps_per_call=2): a trace of 3 executions of a module that runs 2
+  train steps each: the device time, bytes and FLOPs per train step are half those per
+  execution; the timeline stays per execution."""
+  from kpnerf_jax.bench import summarise_trace
+
+  per_exec = summarise_trace(_gpu_trace(_timeline_events(3)), _GPU_HLO, 3)
+  per_step = summarise_trace(_gpu_trace(_timeline_events(3)), _GPU_HLO, 3, steps_per_call=2)
+  assert per_step["device_us_per_step"] == pytest.approx(per_exec["device_us_per_step"] / 2)
+  assert per_step["hlo_bytes_per_step"] == pytest.approx(per_exec["hlo_bytes_per_step"] / 2)
+  assert per_step["hlo_flops_per_step"] == pytest.approx(per_exec["hlo_flops_per_step"] / 2)
+  assert per_step["timeline"] == per_exec["timeline"] and per_step["steps_per_call"] == 2
+
+
+def test_hlo_control_flow_counts_loops_trips_and_conditionals():
+  """`hlo_control_flow`: the brief GPU HLO's one loop of 4 known trips; and a compiled program
+  with a fori_loop of 5 trips (known), a data-dependent while loop (unknown trip count: on a GPU
+  a device-to-host copy an iteration) inside a lax.cond's branch, and the cond itself."""
+  import jax
+  import jax.numpy as jnp
+
+  from kpnerf_jax.bench import hlo_control_flow
+
+  flow = hlo_control_flow(_GPU_HLO)
+  assert (flow["while_loops"], flow["while_loops_unknown_trip_count"]) == (1, 0)
+  assert flow["while_iterations"] == 4 and flow["conditionals"] == 0
+  assert flow["loops"][0]["trip_count"] == 4 and flow["loops"][0]["runs"] == 1
+
+  def fn(x):
+    x = jax.lax.fori_loop(0, 5, lambda i, v: jnp.sin(v) + i, x)
+    halve = lambda v: jax.lax.while_loop(lambda u: u.sum() > 1.0, lambda u: u / 2, v)  # noqa: E731
+    return jax.lax.cond(x.sum() > 0, halve, lambda v: v - 1.0, x)
+
+  text = jax.jit(fn).lower(jnp.ones(8)).compile().as_text()
+  flow = hlo_control_flow(text)
+  trips = sorted((r["trip_count"] is None, r["trip_count"]) for r in flow["loops"])
+  assert flow["while_loops"] == 2 and trips == [(False, 5), (True, None)], flow["loops"]
+  assert flow["while_loops_unknown_trip_count"] == 1 and flow["while_iterations"] == 5
+  assert flow["conditionals"] == 1 and flow["conditional_runs"] == 1
+  assert flow["unknown_trip_count_runs"] == pytest.approx(0.5)  # in one of the cond's 2 branches
+
+
+def test_parse_variants_reads_name_key_value_lists():
+  from kpnerf_jax import KpnerfError
+  from kpnerf_jax.bench import parse_variants
+
+  got = parse_variants(
+    ["base", "spc8=steps_per_call:8", "both=steps_per_call:8, field_remat:trunk_dots", "x="]
+  )
+  assert got == {
+    "base": {},
+    "spc8": {"steps_per_call": 8},
+    "both": {"steps_per_call": 8, "field_remat": "trunk_dots"},
+    "x": {},
+  }
+  assert parse_variants(["f=field_bf16:true,lr:0.5"]) == {"f": {"field_bf16": True, "lr": 0.5}}
+  for bad, what in [
+    (["a", "a=steps_per_call:2"], "given twice"),
+    (["=steps_per_call:2"], "give it a name"),
+    (["a=steps_per_call"], "is not key:value"),
+    (["a=:3"], "is not key:value"),
+  ]:
+    with pytest.raises(KpnerfError, match=what):
+      parse_variants(bad)
+
+
+def test_seconds_per_step_divides_by_the_steps_run():
+  """`_seconds_per_step` of a function of 4 steps a call (10 ms a call): ceil(10 / 4) = 3 calls a
+  batch, about 2.5 ms per step; one step a call: 10 calls a batch."""
+  import time
+
+  import jax.numpy as jnp
+
+  from kpnerf_jax.bench import _seconds_per_step
+
+  calls = []
+
+  def step_fn(state, data):
+    calls.append(1)
+    time.sleep(0.01)
+    return state, {"train/loss": jnp.zeros(())}
+
+  sec = _seconds_per_step(step_fn, 0, None, steps=10, repeats=2, per_call=4)
+  assert len(calls) == 3 * (1 + 1 + 2)  # warm-up batch, _time's warm-up, 2 repeats
+  assert 0.0025 <= sec < 0.0025 * 2.5, sec
+  calls.clear()
+  sec = _seconds_per_step(step_fn, 0, None, steps=10, repeats=1)
+  assert len(calls) == 10 * 3 and 0.01 <= sec < 0.025
+
+
+_VARIANT_SMALL = dict(
+  frames_per_step=2,
+  rays_per_frame=16,
+  field_width=16,
+  field_depth=2,
+  field_pos_freqs=2,
+  field_kp_freqs=1,
+  field_view_freqs=1,
+  field_n_samples=6,
+  field_encoder_features=(4,),
+  field_encoder_strides=(2,),
+)
+
+
+@pytest.mark.slow  # compiles train steps of its own (10-20 s on 2 cores)
+def test_bench_render_times_variants_in_one_process():
+  """`bench_render(variants=...)` at a shrunken tiny preset: one row per variant (named), in
+  order, each timed with its own overrides: steps_per_call 2 runs 2 steps a call and reports
+  seconds per step; a remat variant is the same FLOPs; a variant this code cannot build is an
+  error row, not a failure; the JSON records the variants."""
+  from kpnerf_jax.bench import bench_render, parse_variants
+
+  variants = parse_variants(
+    ["base", "spc2=steps_per_call:2", "remat=field_remat:trunk", "bad=no_such_setting:1"]
+  )
+  lines = []
+  res = bench_render(
+    "tiny",
+    models=("kpnerf",),
+    steps=2,
+    repeats=1,
+    dtypes=("float32",),
+    size=16,
+    overrides=_VARIANT_SMALL,
+    variants=variants,
+    log=lines.append,
+  )
+  rows = res["rows"]
+  assert [r["variant"] for r in rows] == ["base", "spc2", "remat", "bad"]
+  base, spc2, remat, bad = rows
+  assert "no_such_setting" in bad["error"] and "rays_per_s" not in bad
+  assert (base["steps_per_call"], spc2["steps_per_call"], remat["steps_per_call"]) == (1, 2, 1)
+  for r in (base, spc2, remat):
+    assert r["rays_per_s"] > 0 and r["rays_per_step"] == 2 * 16
+  assert remat["field_flops_per_step"] == base["field_flops_per_step"]
+  assert res["variants"] == variants
+  assert any("spc2" in line and "rays/s" in line for line in lines), lines
+
+
+@pytest.mark.slow  # three small steps compiled in two subprocesses (about 30 s on 2 cores)
+def test_bench_render_against_times_the_baselines_default_beside_each_variant(tmp_path):
+  """`bench_render(against=DIR, variants=...)`: the baseline (here a copy of this code) times
+  its default alone, without the variants (it may lack their settings); each variant of this
+  code is compared with that row."""
+  import pathlib
+  import shutil
+
+  from kpnerf_jax.bench import bench_render, parse_variants
+
+  src = pathlib.Path(train_lib.__file__).resolve().parents[2]
+  shutil.copytree(src, tmp_path / "base" / "src", ignore=shutil.ignore_patterns("__pycache__"))
+  res = bench_render(
+    "tiny",
+    models=("kpnerf",),
+    steps=2,
+    repeats=1,
+    dtypes=("float32",),
+    size=16,
+    overrides=_VARIANT_SMALL,
+    variants=parse_variants(["base", "spc2=steps_per_call:2"]),
+    against=str(tmp_path / "base"),
+    rounds=1,
+    log=lambda _: None,
+  )
+  (old,) = res["baseline_rows"]
+  assert "variant" not in old and old["steps_per_call"] == 1
+  assert [(c["variant"], c["old_rays_per_s"]) for c in res["comparison"]] == [
+    ("base", old["rays_per_s"]),
+    ("spc2", old["rays_per_s"]),
+  ]
+  assert [r["steps_per_call"] for r in res["rows"]] == [1, 2]
+
+
+@pytest.mark.slow  # compiles train steps of its own (10-20 s on 2 cores)
+def test_bench_variants_writes_each_row_as_it_comes(tmp_path):
+  """`bench_variants`: each variant over each sampler in turn, the JSON rewritten after every row
+  (a run cut short keeps what it finished), each row with its seconds."""
+  from kpnerf_jax.bench import bench_variants
+
+  out, seen = tmp_path / "v.json", []
+
+  def log(line):  # the rows in the file as each variant x sampler is done
+    if line.startswith("variant "):
+      seen.append(len(json.loads(out.read_text())["rows"]))
+
+  res = bench_variants(
+    {"base": {}, "spc2": {"steps_per_call": 2}},
+    out,
+    preset="tiny",
+    dtypes=("float32",),
+    samplers=("hierarchical", "proposal"),
+    steps=2,
+    repeats=1,
+    size=16,
+    overrides={**_VARIANT_SMALL, "field_n_fine": 4},
+    log=log,
+  )
+  got = [(r["variant"], r["sampler"]) for r in res["rows"]]
+  assert got == [
+    ("base", "hierarchical"),
+    ("base", "proposal"),
+    ("spc2", "hierarchical"),
+    ("spc2", "proposal"),
+  ]
+  assert json.loads(out.read_text()) == json.loads(json.dumps(res))
+  assert all(r["wall_s"] > 0 and r["rays_per_s"] > 0 for r in res["rows"])
+  assert seen == [1, 2, 3, 4]

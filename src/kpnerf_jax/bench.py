@@ -220,18 +220,22 @@ def _synthetic_render_data(size: int, n: int = 64):
   )
 
 
-def _seconds_per_step(step_fn: Callable, state: Any, data: Any, steps: int, repeats: int) -> float:
-  """Best-of-`repeats` seconds per call of a train step that donates its state (carried from
-  call to call), after one warm-up batch of `steps` calls."""
+def _seconds_per_step(
+  step_fn: Callable, state: Any, data: Any, steps: int, repeats: int, per_call: int = 1
+) -> float:
+  """Best-of-`repeats` seconds per train step of a step function that donates its state (carried
+  from call to call) and runs `per_call` steps a call (`steps_per_call`), timed over
+  ceil(steps / per_call) calls after one warm-up batch of them."""
   held = [state]
+  calls = max(1, -(-steps // per_call))
 
   def run():
-    for _ in range(steps):
+    for _ in range(calls):
       held[0], stats = step_fn(held[0], data)
     return stats["train/loss"]
 
   jax.block_until_ready(run())
-  return _time(run, repeats) / steps
+  return _time(run, repeats) / (calls * per_call)
 
 
 def bench_scaling(
@@ -312,8 +316,11 @@ def bench_scaling(
 
 def time_train_steps(spec: dict[str, Any], log: Callable[[str], None] = print) -> dict[str, Any]:
   """The timing harness of `bench render`: seconds per train-render step on synthetic frames
-  for each dtype x model x sampler of `spec` (keys preset, models, dtypes, samplers, overrides,
-  steps, repeats, size), and each dtype's measured matmul rate.
+  for each dtype x model x sampler x variant of `spec` (keys preset, models, dtypes, samplers,
+  overrides, variants, steps, repeats, size), and each dtype's measured matmul rate. `variants`
+  {name: overrides} (optional): one row each, with these `render_config` overrides on top of
+  `overrides`, named in the row's 'variant'; none: one row, without the key. A config of
+  `steps_per_call` N times N steps a call and reports seconds per step.
 
   Self-contained (imports inside; `_time`, `matmul_rate`, `_seconds_per_step` beside it) and
   calling only what every commit since the benchmark began has (`render_config`, `SceneModel`,
@@ -360,29 +367,36 @@ def time_train_steps(spec: dict[str, Any], log: Callable[[str], None] = print) -
     out["matmul_flops_per_s"][dtype] = rate
     log(f"matmul {dtype}: {rate / 1e12:.2f} TFLOP/s measured")
     bf16 = {f"field_{n}": True for n in ("bf16", "encoder_bf16") if n in have}
+    variants = spec.get("variants") or {None: {}}
     for name in spec["models"]:
       for sampler in spec["samplers"]:
-        row: dict[str, Any] = {"model": name, "dtype": dtype, "sampler": sampler}
-        over = dict(spec.get("overrides") or {})
-        if sampler != "hierarchical":
-          over["field_sampler"] = sampler
-        if dtype == "bfloat16":
-          over.update(bf16)
-        try:
-          cfg = render_config(name, spec["preset"], steps=10**6, **over)
-        except KpnerfError as e:
-          out["rows"].append({**row, "error": str(e)})
-          log(f"train  {name:14s} {dtype:8s} {sampler:12s}: not built by this code ({e})")
-          continue
-        model = SceneModel(cfg.field)
-        tx = tr.make_optimizer(cfg)
-        state = tr.initial_state(model, cfg, tx, size, data.K_fixed, data.c2w_fixed)
-        step_fn = tr.make_train_step(model, cfg, tx, mesh)
-        sec = _seconds_per_step(step_fn, state, data, spec["steps"], spec["repeats"])
-        rays = cfg.frames_per_step * cfg.rays_per_frame
-        row.update(step_seconds=sec, rays_per_step=rays, rays_per_s=rays / sec)
-        out["rows"].append(row)
-        log(f"train  {name:14s} {dtype:8s} {sampler:12s}: {rays / sec:12,.0f} rays/s")
+        for variant, extra in variants.items():
+          row: dict[str, Any] = {"model": name, "dtype": dtype, "sampler": sampler}
+          if variant is not None:
+            row["variant"] = variant
+          label = f"{name:14s} {dtype:8s} {sampler:12s}" + (f" {variant}" if variant else "")
+          over = {**(spec.get("overrides") or {}), **extra}
+          if sampler != "hierarchical":
+            over["field_sampler"] = sampler
+          if dtype == "bfloat16":
+            over.update(bf16)
+          try:
+            cfg = render_config(name, spec["preset"], steps=10**6, **over)
+          except KpnerfError as e:
+            out["rows"].append({**row, "error": str(e)})
+            log(f"train  {label}: not built by this code ({e})")
+            continue
+          per_call = getattr(cfg, "steps_per_call", 1)
+          model = SceneModel(cfg.field)
+          tx = tr.make_optimizer(cfg)
+          state = tr.initial_state(model, cfg, tx, size, data.K_fixed, data.c2w_fixed)
+          step_fn = tr.make_train_step(model, cfg, tx, mesh)
+          sec = _seconds_per_step(step_fn, state, data, spec["steps"], spec["repeats"], per_call)
+          rays = cfg.frames_per_step * cfg.rays_per_frame
+          row.update(step_seconds=sec, rays_per_step=rays, rays_per_s=rays / sec)
+          row["steps_per_call"] = per_call
+          out["rows"].append(row)
+          log(f"train  {label}: {rays / sec:12,.0f} rays/s")
   return out
 
 
@@ -540,22 +554,27 @@ def bench_render(
   against: str | None = None,
   rounds: int = 2,
   log: Callable[[str], None] = print,
+  variants: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
   """Training rays/s and field evaluations/s of train-render's jitted step on synthetic frames,
   with the field's FLOPs per step, the fraction of the measured matmul rate they reach and the
-  estimated minutes per 100,000 steps, for each dtype x model x sampler; `overrides` are
-  `render_config` overrides for every row.
+  estimated minutes per 100,000 steps, for each dtype x model x sampler (x variant); `overrides`
+  are `render_config` overrides for every row. `variants` {name: overrides} (`parse_variants`
+  reads them from `name=key:value,...` strings): a row each, its overrides on top of
+  `overrides`, in one process, named in the row's 'variant' (an empty dict: the code's default);
+  with `against`, the baseline times its default alone, and every variant is compared with it.
 
   `against`: a folder holding another commit's `src/` (`git archive <commit> src | tar -x -C
   DIR`). Both codes are then timed by this harness in subprocesses (the parent never touches the
   device), `rounds` times in alternating order (old, new, new, old, ...), best time kept per
   row; the baseline's rows carry its own rays/s, and 'comparison' pairs each row of this code
-  with the baseline's row of its model and dtype (the baseline samples hierarchically: it may
-  have no other sampler) and their ratio.
+  with the baseline's row of its model, dtype and sampler (its hierarchical row where the
+  baseline has no such sampler: 'baseline_sampler' says which) and their ratio.
   """
   import pathlib
 
   overrides = dict(overrides or {})
+  variants = {k: dict(v) for k, v in (variants or {}).items()}
   spec = dict(
     preset=preset,
     models=list(models),
@@ -566,6 +585,8 @@ def bench_render(
     repeats=repeats,
     size=size,
   )
+  if variants:
+    spec["variants"] = variants
   if against is None:
     new = time_train_steps(spec, log=lambda s: None)
     runs = {"new": [new]}
@@ -582,7 +603,11 @@ def bench_render(
       raise KpnerfError(f"--rounds must be positive, got {rounds}")
     here = pathlib.Path(__file__).resolve().parents[1]
     cache = jax.config.jax_compilation_cache_dir
-    base_spec = {**spec, "samplers": ["hierarchical"], "cache_dir": cache}
+    base_spec = {
+      **spec,
+      "cache_dir": cache,
+    }  # each sampler against its own (an error row if absent)
+    base_spec.pop("variants", None)  # the baseline: its own default
     runs = {"old": [], "new": []}
     for r in range(rounds):
       order = ("old", "new") if r % 2 == 0 else ("new", "old")
@@ -618,15 +643,22 @@ def bench_render(
     "matmul_flops_per_s": rates,
     "rows": [],
   }
+  if variants:
+    results["variants"] = variants
+  label = lambda r: (  # noqa: E731
+    f"{r['model']:14s} {r['dtype']:8s} {r['sampler']:12s}"
+    + (f" {r['variant']:12s}" if "variant" in r else "")
+  )
   for row in new_rows:
     if "error" in row:
       results["rows"].append(row)
-      log(f"train  {row['model']:14s} {row['dtype']:8s} {row['sampler']}: {row['error']}")
+      log(f"train  {label(row)}: {row['error']}")
       continue
-    row = _render_row(row, preset, overrides, rates[row["dtype"]])
+    over = {**overrides, **variants.get(row.get("variant"), {})}
+    row = _render_row(row, preset, over, rates[row["dtype"]])
     results["rows"].append(row)
     log(
-      f"train  {row['model']:14s} {row['dtype']:8s} {row['sampler']:12s}: "
+      f"train  {label(row)}: "
       f"{row['rays_per_s']:12,.0f} rays/s, {row['field_evals_per_s']:14,.0f} field evals/s, "
       f"{row['field_flops_per_step'] / 1e9:8.2f} GFLOP/step = "
       f"{100 * row['fraction_of_matmul_rate']:5.1f}% of the {row['dtype']} matmul rate "
@@ -647,16 +679,21 @@ def bench_render(
       baseline_rows=old_rows,
       comparison=[],
     )
-    base = {(r["model"], r["dtype"]): r for r in old_rows if "rays_per_s" in r}
-    log(f"{'model':14s} {'dtype':8s} {'sampler':12s} {'old rays/s':>12s} {'new rays/s':>12s} ratio")
+    base = {(r["model"], r["dtype"], r["sampler"]): r for r in old_rows if "rays_per_s" in r}
+    head = f"{'model':14s} {'dtype':8s} {'sampler':12s}" + (f" {'variant':12s}" if variants else "")
+    log(f"{head} {'old rays/s':>12s} {'new rays/s':>12s} ratio")
     for row in results["rows"]:
-      old = base.get((row["model"], row["dtype"]))
+      # the baseline's row of the same sampler; its hierarchical one where it has no other
+      old = base.get((row["model"], row["dtype"], row["sampler"]))
+      old = old or base.get((row["model"], row["dtype"], "hierarchical"))
       if old is None or "rays_per_s" not in row:
         continue
       cmp = {
         "model": row["model"],
         "dtype": row["dtype"],
         "sampler": row["sampler"],
+        "baseline_sampler": old["sampler"],
+        **({"variant": row["variant"]} if "variant" in row else {}),
         "old_rays_per_s": old["rays_per_s"],
         "new_rays_per_s": row["rays_per_s"],
         "ratio": row["rays_per_s"] / old["rays_per_s"],
@@ -665,10 +702,91 @@ def bench_render(
       }
       results["comparison"].append(cmp)
       log(
-        f"{row['model']:14s} {row['dtype']:8s} {row['sampler']:12s} "
+        f"{label(row)} "
         f"{cmp['old_rays_per_s']:12,.0f} {cmp['new_rays_per_s']:12,.0f} {cmp['ratio']:5.2f}x"
       )
   return results
+
+
+def bench_variants(
+  variants: dict[str, dict[str, Any]],
+  out: str | pathlib.Path | None = None,
+  preset: str = "paper",
+  models=("kpnerf",),
+  dtypes=("bfloat16",),
+  samplers=("hierarchical", "proposal"),
+  log: Callable[[str], None] = print,
+  **kw: Any,
+) -> dict[str, Any]:
+  """`bench_render` of each variant x sampler in turn, in this process, in that order (the
+  first variant first, each over every sampler), the rows gathered into one result with the
+  seconds each took to build, compile and time ('wall_s'), written to `out` (JSON) after every
+  row: a run cut short keeps the rows it finished. `kw`: bench_render's other arguments (steps,
+  repeats, size, overrides; not `against`)."""
+  import json
+
+  from kpnerf_jax.errors import KpnerfError
+
+  if "against" in kw or "variants" in kw:
+    raise KpnerfError("bench_variants times this code's variants: no against, no variants=")
+  res: dict[str, Any] = {"variants": variants, "rows": []}
+  for name, over in variants.items():
+    for sampler in samplers:
+      t0 = time.perf_counter()
+      got = bench_render(
+        preset,
+        models=models,
+        dtypes=dtypes,
+        samplers=(sampler,),
+        variants={name: over},
+        log=log,
+        **kw,
+      )
+      wall = time.perf_counter() - t0
+      for row in got["rows"]:
+        row["wall_s"] = wall / len(got["rows"])
+      res.update({k: v for k, v in got.items() if k not in ("rows", "variants")})
+      res["rows"] += got["rows"]
+      if out is not None:
+        pathlib.Path(out).write_text(json.dumps(res, indent=1))
+      log(f"variant {name} {sampler}: {wall:.0f} s with its compile")
+  return res
+
+
+def parse_variants(items: list[str] | tuple[str, ...]) -> dict[str, dict[str, Any]]:
+  """`bench_render`'s variants from strings `name=key:value,key:value` (`name=` or a bare
+  `name`: no overrides, the code's default): keys as `render_config` takes them (steps_per_call,
+  field_remat, field_n_fine, ...), values read as JSON where they parse (8, 0.5, true), else as
+  strings (trunk_dots). Names must be unique; a malformed item is a one-line KpnerfError.
+
+      parse_variants(["base", "spc8=steps_per_call:8", "remat=field_remat:trunk"])
+      == {"base": {}, "spc8": {"steps_per_call": 8}, "remat": {"field_remat": "trunk"}}"""
+  import json
+
+  from kpnerf_jax.errors import KpnerfError
+
+  out: dict[str, dict[str, Any]] = {}
+  for item in items:
+    name, _, rest = item.partition("=")
+    name = name.strip()
+    if not re.fullmatch(r"[\w.\-]+", name):
+      raise KpnerfError(
+        f"variant {item!r}: give it a name of letters, digits, _ . - (name=key:value,...)"
+      )
+    if name in out:
+      raise KpnerfError(f"variant {name!r} is given twice")
+    over: dict[str, Any] = {}
+    for pair in filter(None, (p.strip() for p in rest.split(","))):
+      key, sep, text = pair.partition(":")
+      if not sep or not key.strip() or not text.strip():
+        raise KpnerfError(f"variant {item!r}: {pair!r} is not key:value")
+      try:
+        value = json.loads(text.strip())
+      except ValueError:
+        value = text.strip()
+      over[key.strip()] = value
+    out[name] = over
+  return out
 
 
 # `bench profile`: a train-render step's device time booked by part of the model, with each
@@ -1208,6 +1326,28 @@ def trace_kernels(trace: dict, module: str = "") -> list[tuple[str, str, float]]
   from them), on a CPU the host events of the thunks that name an instruction of `module` (XLA's
   module name, '' for any). Self time: an event's duration less its children's on its line (a
   CPU's loop and call thunks hold their bodies' events)."""
+  out = []
+  by_line: dict[tuple, list] = {}
+  for e in kernel_events(trace, module):
+    by_line.setdefault((e["pid"], e.get("tid")), []).append(e)
+  for line in by_line.values():
+    line.sort(key=lambda e: (e["ts"], -e["dur"]))
+    stack: list[list] = []  # [end, self time, op, name]
+    for e in line:
+      while stack and e["ts"] >= stack[-1][0] - 1e-3:
+        _, self_us, op, name = stack.pop()
+        out.append((op, name, max(self_us, 0.0)))
+      if stack:
+        stack[-1][1] -= e["dur"]
+      args = e.get("args", {})
+      stack.append([e["ts"] + e["dur"], float(e["dur"]), args.get("hlo_op", ""), e.get("name", "")])
+    out.extend((op, name, max(self_us, 0.0)) for _, self_us, op, name in stack)
+  return out
+
+
+def kernel_events(trace: dict, module: str = "") -> list[dict]:
+  """The trace events (Chrome trace 'X' events: ts, dur in us, name, args) of the kernels that
+  `trace_kernels` books: a GPU's stream events (the first GPU's), a CPU's thunks of `module`."""
   events = trace.get("traceEvents", [])
   meta = [e for e in events if e.get("ph") == "M"]
   procs = {e["pid"]: e.get("args", {}).get("name", "") for e in meta if e["name"] == "process_name"}
@@ -1232,35 +1372,164 @@ def trace_kernels(trace: dict, module: str = "") -> list[tuple[str, str, float]]
   if module:
     mine = [e for e in spans if e.get("args", {}).get("hlo_module", module) == module]
     spans = mine or spans  # a module named otherwise in the trace: keep them all
-  out = []
-  by_line: dict[tuple, list] = {}
-  for e in spans:
-    by_line.setdefault((e["pid"], e.get("tid")), []).append(e)
-  for line in by_line.values():
-    line.sort(key=lambda e: (e["ts"], -e["dur"]))
-    stack: list[list] = []  # [end, self time, op, name]
-    for e in line:
-      while stack and e["ts"] >= stack[-1][0] - 1e-3:
-        _, self_us, op, name = stack.pop()
-        out.append((op, name, max(self_us, 0.0)))
-      if stack:
-        stack[-1][1] -= e["dur"]
-      args = e.get("args", {})
-      stack.append([e["ts"] + e["dur"], float(e["dur"]), args.get("hlo_op", ""), e.get("name", "")])
-    out.extend((op, name, max(self_us, 0.0)) for _, self_us, op, name in stack)
-  return out
+  return spans
 
 
-def summarise_trace(trace: dict, hlo_text: str, steps: int) -> dict[str, Any]:
+SHORT_KERNEL_US = 5.0  # `trace_timeline`: a kernel shorter than this is mostly its launch
+
+
+def _kernel_label(e: dict) -> str:
+  return e.get("args", {}).get("hlo_op") or e.get("name", "")
+
+
+def _step_chunks(spans: list[dict], steps: int) -> tuple[list[list[dict]], str]:
+  """The kernels (sorted by start) split into `steps` steps, and how: 'equal_chunks' where
+  every step ran the same kernels (the count divides evenly and each chunk holds the same
+  instructions as the first), else 'largest_gaps': cut at the steps - 1 longest idle gaps."""
+  n = len(spans)
+  if steps <= 1 or n < steps:
+    return [spans], "one_step" if steps <= 1 else "too_few_kernels"
+  if n % steps == 0:
+    k = n // steps
+    chunks = [spans[i * k : (i + 1) * k] for i in range(steps)]
+    first = sorted(_kernel_label(e) for e in chunks[0])
+    if all(sorted(_kernel_label(e) for e in c) == first for c in chunks[1:]):
+      return chunks, "equal_chunks"
+  end, gaps = spans[0]["ts"] + spans[0]["dur"], []
+  for i in range(1, n):
+    gaps.append((spans[i]["ts"] - end, i))
+    end = max(end, spans[i]["ts"] + spans[i]["dur"])
+  cuts = sorted(i for _, i in sorted(gaps, reverse=True)[: steps - 1])
+  bounds = [0] + cuts + [n]
+  return [spans[a:b] for a, b in zip(bounds[:-1], bounds[1:])], "largest_gaps"
+
+
+def trace_timeline(trace: dict, module: str, steps: int, top: int = 10) -> dict[str, Any]:
+  """Where the device sits idle in a trace of `steps` consecutive executions of `module` (its
+  kernels as `kernel_events` picks them, split into steps by `_step_chunks`): kernels per step,
+  those shorter than SHORT_KERNEL_US, the kernels' busy time (the union of their intervals), the
+  idle time within a step (its first kernel's start to its last kernel's end, less the busy
+  time) and between steps (the end of step i's last kernel to the start of step i+1's first),
+  and the `top` within-step gaps summed per step by the kernels either side of them. On a CPU the
+  'kernels' are XLA's thunks (a loop's holds its body's), run on the host's threads."""
+  spans = sorted(kernel_events(trace, module), key=lambda e: (e["ts"], -e["dur"]))
+  if not spans:
+    return {"kernels_per_step": 0.0, "split": "no_kernels"}
+  chunks, split = _step_chunks(spans, steps)
+  per = max(len(chunks), 1)
+  within, busy, span_us = 0.0, 0.0, 0.0
+  by_pair: dict[tuple[str, str], list[float]] = {}
+  lasts, firsts = [], []
+  for chunk in chunks:
+    start, end, prev = chunk[0]["ts"], chunk[0]["ts"] + chunk[0]["dur"], chunk[0]
+    union = chunk[0]["dur"]
+    for e in chunk[1:]:
+      e_end = e["ts"] + e["dur"]
+      gap = e["ts"] - end
+      if gap > 0:
+        within += gap
+        r = by_pair.setdefault((_kernel_label(prev), _kernel_label(e)), [0.0, 0])
+        r[0] += gap
+        r[1] += 1
+        union += e["dur"]
+      elif e_end > end:
+        union += e_end - end
+      if e_end > end:
+        end, prev = e_end, e
+    busy += union
+    span_us += end - start
+    firsts.append(start)
+    lasts.append(end)
+  between = [max(0.0, f - last) for last, f in zip(lasts[:-1], firsts[1:])]
+  short = sum(1 for e in spans if e["dur"] < SHORT_KERNEL_US)
+  gaps = sorted(by_pair.items(), key=lambda kv: -kv[1][0])[:top]
+  return {
+    "split": split,
+    "steps_found": len(chunks),
+    "kernels_per_step": len(spans) / per,
+    "short_kernels_per_step": short / per,
+    "short_kernel_us": SHORT_KERNEL_US,
+    "short_kernels_us_per_step": sum(e["dur"] for e in spans if e["dur"] < SHORT_KERNEL_US) / per,
+    "busy_us_per_step": busy / per,
+    "step_span_us": span_us / per,
+    "idle_within_steps_us_per_step": within / per,
+    "idle_between_steps_us": sum(between) / len(between) if between else None,
+    "idle_within_fraction": within / span_us if span_us else 0.0,
+    "top_gaps_within_steps": [
+      {"after": a, "before": b, "us_per_step": r[0] / per, "count_per_step": r[1] / per}
+      for (a, b), r in gaps
+    ],
+  }
+
+
+def hlo_control_flow(hlo_text: str) -> dict[str, Any]:
+  """The while loops and conditionals of an optimised HLO module that its execution reaches
+  (the entry and the computations its loops, calls and branches run): how many there are, each
+  loop's trip count (XLA's known_trip_count, None where unknown), how often it runs per execution
+  and its iterations (runs x trips), and the part of the model it belongs to (`op_part`). On a
+  GPU a loop whose trip count is unknown copies its condition to the host on every iteration
+  (a device-to-host sync); a conditional copies its predicate once a run."""
+  costs = _HloCosts(hlo_text)
+  runs = costs.kernels()
+  loops, conds = [], []
+  for comp, times in runs.items():
+    for ins in costs.comps.get(comp, []):
+      if ins.opcode == "while":
+        m = re.search(r"\"known_trip_count\":\{\"n\":\"(\d+)\"", ins.attrs)
+        trips = int(m.group(1)) if m else None
+        loops.append(
+          {
+            "name": ins.name,
+            "trip_count": trips,
+            "runs": times,
+            "iterations": None if trips is None else times * trips,
+            "part": op_part(ins.op_name),
+            "op_name": ins.op_name[:160],
+          }
+        )
+      elif ins.opcode == "conditional":
+        conds.append(
+          {
+            "name": ins.name,
+            "runs": times,
+            "part": op_part(ins.op_name),
+            "op_name": ins.op_name[:160],
+          }
+        )
+  return {
+    "while_loops": len(loops),
+    "while_loops_unknown_trip_count": sum(1 for r in loops if r["trip_count"] is None),
+    "while_iterations": sum(r["iterations"] for r in loops if r["iterations"] is not None),
+    "unknown_trip_count_runs": sum(r["runs"] for r in loops if r["trip_count"] is None),
+    "conditionals": len(conds),
+    "conditional_runs": sum(r["runs"] for r in conds),
+    "loops": loops,
+    "conditional_list": conds,
+  }
+
+
+def summarise_trace(
+  trace: dict, hlo_text: str, steps: int, steps_per_call: int = 1
+) -> dict[str, Any]:
   """Device time per step by part of the model (`PROFILE_PARTS`), each part's bytes and FLOPs
   per step from the optimised HLO (`hlo_costs`) and the GB/s and TFLOP/s they come to, and the
-  top kernels, from a profiler trace of `steps` train steps and the step's optimised HLO.
+  top kernels, from a profiler trace of `steps` executions of the step's optimised HLO; with
+  `steps_per_call` N, each execution is N train steps (`make_train_step` under `lax.scan`) and
+  the times, bytes and FLOPs are per train step. 'timeline' (`trace_timeline`) is where the
+  device idles, per execution (N steps), and 'control_flow' (`hlo_control_flow`) the module's
+  loops and conditionals, per execution.
 
   A kernel is booked to the part of the HLO instruction it runs (its `hlo_op`, else the
   instruction its name names); a kernel of no instruction of the module (a command buffer:
   XLA's GPU flag turns them off) to 'unnamed', a memcpy or memset to copies. 'by_kind_*' are
   the old keys: the same times by part, largest first."""
   module, costs = hlo_costs(hlo_text)
+  timeline = trace_timeline(trace, module, steps)
+  control_flow = hlo_control_flow(hlo_text)
+  if steps_per_call > 1:  # per train step: an execution of the module runs N of them
+    scale = ("bytes", "flops", "other_flops", "runs")
+    costs = {k: {**r, **{q: r[q] / steps_per_call for q in scale}} for k, r in costs.items()}
+    steps = steps * steps_per_call
   kernel_names = {re.sub(r"[.\-]", "_", k): k for k in costs}  # XLA:GPU's kernel names
   time: dict[str, float] = {}
   by_op: dict[str, list] = {}
@@ -1326,6 +1595,9 @@ def summarise_trace(trace: dict, hlo_text: str, steps: int) -> dict[str, Any]:
       }
       for op, r in top
     ],
+    "steps_per_call": steps_per_call,
+    "timeline": timeline,
+    "control_flow": control_flow,
   }
 
 
@@ -1413,7 +1685,8 @@ def _profile_here(
   cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   hlo = compiled.as_text()
-  sec = _seconds_per_step(step_fn, state, data, timing_steps, timing_repeats)
+  per_call = getattr(cfg, "steps_per_call", 1)
+  sec = _seconds_per_step(step_fn, state, data, timing_steps, timing_repeats, per_call)
   held = [tr.initial_state(sm, cfg, tx, size, data.K_fixed, data.c2w_fixed)]
   for _ in range(3):
     held[0], stats = step_fn(held[0], data)
@@ -1427,14 +1700,14 @@ def _profile_here(
       jax.block_until_ready(stats)
     trace_file = max((tmp / "trace").rglob("*.trace.json.gz"), key=lambda p: p.stat().st_mtime)
     with gzip.open(trace_file) as f:
-      summary = summarise_trace(json.load(f), hlo, steps)
+      summary = summarise_trace(json.load(f), hlo, steps, per_call)
   if out_dir:
     with gzip.open(tmp / "hlo.txt.gz", "wt") as f:
       f.write(hlo)
   points, flops = render_points(cfg), render_flops(cfg)
   rate = matmul_rate("bfloat16" if bf16 else "float32")  # 8192^3 on a GPU
-  xla_flops = float(cost.get("flops", float("nan")))
-  xla_bytes = float(cost.get("bytes accessed", float("nan")))
+  xla_flops = float(cost.get("flops", float("nan"))) / per_call  # per train step
+  xla_bytes = float(cost.get("bytes accessed", float("nan"))) / per_call
   flags = os.environ.get("XLA_FLAGS", "")
   res = {
     "device": device_info(),
@@ -1442,6 +1715,7 @@ def _profile_here(
     "model": model,
     "bf16": bf16,
     "sampler": sampler,
+    "steps_per_call": per_call,
     "xla_flags": flags,
     "command_buffers": not command_buffers_off(flags),
     # wall time with command buffers as `xla_flags` have them (off: every kernel launched
@@ -1472,6 +1746,8 @@ def _profile_here(
       summary["hlo_flops_per_step"] + summary["hlo_other_flops_per_step"], xla_flops
     ),
     "trace": summary,
+    "timeline": summary["timeline"],
+    "control_flow": {k: v for k, v in summary["control_flow"].items() if k != "loops"},
     "trace_file": str(trace_file) if out_dir else None,
   }
   buffers = "on" if res["command_buffers"] else "off"
@@ -1487,7 +1763,37 @@ def _profile_here(
   for line in parts_table(summary["parts"]):
     log(line)
   log(f"  unnamed: {100 * summary['unnamed_fraction']:.1f}% of the device time")
+  for line in timeline_lines(summary["timeline"], summary["control_flow"], per_call):
+    log(line)
   return res
+
+
+def timeline_lines(timeline: dict[str, Any], flow: dict[str, Any], per_call: int = 1) -> list[str]:
+  """The lines `bench profile` logs of `trace_timeline` and `hlo_control_flow`."""
+  unit = "step" if per_call == 1 else f"call of {per_call} steps"
+  if not timeline.get("kernels_per_step"):
+    return [f"  timeline: no kernels found ({timeline.get('split')})"]
+  between = timeline["idle_between_steps_us"]
+  lines = [
+    f"  timeline per {unit} ({timeline['split']}, {timeline['steps_found']} found): "
+    f"{timeline['kernels_per_step']:.0f} kernels, {timeline['short_kernels_per_step']:.0f} "
+    f"under {timeline['short_kernel_us']:g} us ({timeline['short_kernels_us_per_step'] / 1e3:.2f} "
+    f"ms); first to last kernel {timeline['step_span_us'] / 1e3:.2f} ms, busy "
+    f"{timeline['busy_us_per_step'] / 1e3:.2f} ms, idle within "
+    f"{timeline['idle_within_steps_us_per_step'] / 1e3:.2f} ms "
+    f"({100 * timeline['idle_within_fraction']:.1f}%), idle between "
+    + ("-" if between is None else f"{between / 1e3:.2f} ms"),
+    f"  control flow per execution: {flow['while_loops']} while loops "
+    f"({flow['while_loops_unknown_trip_count']} of unknown trip count), "
+    f"{flow['while_iterations']:.0f} iterations of known ones, {flow['conditionals']} "
+    f"conditionals ({flow['conditional_runs']:.0f} runs)",
+  ]
+  for g in timeline["top_gaps_within_steps"][:5]:
+    lines.append(
+      f"    gap {g['us_per_step']:8.1f} us/{unit.split()[0]} ({g['count_per_step']:.1f}x) after "
+      f"{g['after'][:50]} before {g['before'][:50]}"
+    )
+  return lines
 
 
 def bench_profile(

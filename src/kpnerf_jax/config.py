@@ -371,6 +371,17 @@ class FieldConfig:
   mask_channel: bool = opt(
     False, "with --mask-robot, the encoder also sees the robot mask as a fourth channel"
   )
+  # Rematerialisation of the field's trunk (a speed setting; not in the paper): what the backward
+  # pass keeps of the trunk's forward pass, the rest computed again (`jax.checkpoint`; policies in
+  # models.fields.REMAT_POLICIES). "none" (default): no checkpoint; "trunk": only the trunk's
+  # inputs; "trunk_dots": those and its matmuls' outputs. The same values, gradients and
+  # parameters (checkpoints load either way); only the memory traffic and the work differ.
+  remat: str = "none"
+  REMATS = ("none", "trunk", "trunk_dots")  # the choices (a class constant, not a field)
+
+  def __post_init__(self):
+    if self.remat not in self.REMATS:
+      raise KpnerfError(f"unknown remat {self.remat!r}; choose one of {', '.join(self.REMATS)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -512,6 +523,20 @@ class RenderTrainConfig:
   log_every: int = 50
   ckpt_every: int = 500
   eval_chunk: int = 4096  # rays per jitted call when rendering full images
+  # Train steps per jitted call (a speed setting; not in the paper): the call runs them under
+  # `lax.scan`, so the host dispatches once per steps_per_call steps; the steps, their random keys
+  # and their statistics are the same as one a call. Training needs steps, log_every and
+  # ckpt_every to be multiples of it (`train.render.check_steps_per_call`). steps_unroll: the
+  # scan unrolled, the steps inlined one after another in one program instead of a while loop's
+  # body (XLA:CPU runs the encoder's convolution gradients in a loop body far slower); its
+  # compile grows about steps_per_call times.
+  steps_per_call: int = 1
+  steps_unroll: bool = False
+
+  def __post_init__(self):
+    n = self.steps_per_call
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+      raise KpnerfError(f"steps_per_call must be a positive integer, got {n!r}")
 
 
 RENDER_PRESETS: dict[str, dict[str, Any]] = {

@@ -137,3 +137,43 @@ def test_field_takes_one_direction_per_ray(kind, cond_dim):
   )
   np.testing.assert_allclose(np.asarray(sigma).ravel(), np.asarray(flat_s), rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(np.asarray(rgb).reshape(-1, 3), np.asarray(flat_c), atol=1e-6)
+
+
+@pytest.mark.slow  # compiles train steps of its own (10-20 s on 2 cores)
+@pytest.mark.parametrize("remat", ["trunk", "trunk_dots"])
+def test_remat_of_the_trunk_changes_neither_values_gradients_nor_parameters(remat):
+  """`FieldConfig.remat` (Field.remat): the trunk under jax.checkpoint has the same parameter tree
+  (names, shapes, initial values: a checkpoint of either loads in the other), the same outputs
+  and the same gradients (to float rounding) as without, in float32 and bfloat16; the jaxpr of
+  its gradient holds the checkpoint, so the option does act."""
+  from kpnerf_jax.config import FieldConfig
+  from kpnerf_jax.models.fields import REMAT_POLICIES
+
+  assert tuple(REMAT_POLICIES) == FieldConfig.REMATS and remat in REMAT_POLICIES
+  x = jax.random.uniform(jax.random.PRNGKey(0), (6, 5, 3), minval=-1, maxval=1)
+  d = jax.random.normal(jax.random.PRNGKey(1), (6, 1, 3))
+  d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+  kp = jax.random.uniform(jax.random.PRNGKey(2), (6, 3), minval=-1, maxval=1)
+  for dtype in (jnp.float32, jnp.bfloat16):
+    kw = dict(kind="kpnerf", width=32, depth=4, pos_freqs=3, kp_freqs=2, view_freqs=1, dtype=dtype)
+    plain, rematted = Field(**kw), Field(**kw, remat=remat)
+    p0 = plain.init(jax.random.PRNGKey(3), x, d, kp)
+    p1 = rematted.init(jax.random.PRNGKey(3), x, d, kp)
+    assert jax.tree_util.tree_structure(p0) == jax.tree_util.tree_structure(p1)
+    jax.tree.map(np.testing.assert_array_equal, p0, p1)
+
+    def loss(field, params, kp):
+      sigma, rgb = field.apply(params, x, d, kp)
+      return jnp.mean(sigma**2) + jnp.mean((rgb - 0.3) ** 2)
+
+    l0, g0 = jax.value_and_grad(lambda p, k: loss(plain, p, k), argnums=(0, 1))(p0, kp)
+    l1, g1 = jax.value_and_grad(lambda p, k: loss(rematted, p, k), argnums=(0, 1))(p0, kp)
+    np.testing.assert_allclose(float(l1), float(l0), rtol=1e-6)
+    tol = 1e-5 if dtype == jnp.float32 else 1e-2
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+      np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=tol, atol=tol * 1e-2)
+    jaxpr = str(jax.make_jaxpr(jax.grad(lambda p: loss(rematted, p, kp)))(p0))
+    assert "checkpoint" in jaxpr or "remat" in jaxpr
+    assert "checkpoint" not in str(jax.make_jaxpr(jax.grad(lambda p: loss(plain, p, kp)))(p0))
+  with pytest.raises(ValueError, match="unknown remat 'all'"):
+    Field(width=8, depth=2, remat="all").init(jax.random.PRNGKey(0), x, d, kp)

@@ -2,6 +2,7 @@
 checkpoint and the resumed run equals the uninterrupted one, also in a real process."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -195,3 +196,86 @@ def test_a_second_sigint_interrupts_at_once_and_ignored_signals_stay_ignored():
       assert not stop.requested
   finally:
     signal.signal(signal.SIGTERM, old)
+
+
+# --------------------------------------------------------------------------- steps per call
+
+
+class _FakeManager:
+  """What run_steps asks of an orbax CheckpointManager, recording the steps saved."""
+
+  def __init__(self, folder):
+    self.directory, self.saved, self.closed = folder, [], False
+
+  def save(self, step, args):
+    self.saved.append(step)
+
+  def wait_until_finished(self):
+    pass
+
+  def all_steps(self):
+    return list(self.saved)
+
+  def close(self):
+    self.closed = True
+
+
+def _fake_step(n: int, stop_at_call: int | None = None):
+  """A host-side step function of n steps a call: state is the step count; stats of step s
+  (1-based) loss s / 10 and grad_norm 1, stacked (n,) when n > 1. SIGTERM during call
+  `stop_at_call`."""
+  import numpy as np
+
+  calls = [0]
+
+  def step_fn(state, data):
+    calls[0] += 1
+    if calls[0] == stop_at_call:
+      os.kill(os.getpid(), signal.SIGTERM)
+    s = np.arange(state + 1, state + n + 1, dtype=np.float32)
+    stats = {"train/loss": s / 10, "train/grad_norm": np.ones_like(s)}
+    return state + n, stats if n > 1 else {k: v[0] for k, v in stats.items()}
+
+  return step_fn
+
+
+def test_run_steps_in_calls_of_several_steps_logs_and_stops_as_one_a_call(tmp_path):
+  """run_steps(steps_per_call=4) of a step function that returns each step's statistics stacked:
+  the same metrics rows (means over each logging window), checkpoints and returned row as one
+  step a call; a SIGTERM stops at the end of the call under way with the partial row of its
+  steps, as one a call stopped at the same step; log_every, ckpt_every, start or end that are not
+  multiples of it are refused in one line (and the manager closed)."""
+  from kpnerf_jax.errors import KpnerfError
+  from kpnerf_jax.train.loop import run_steps
+
+  def run(n, out, stop_at_call=None, **kw):
+    out.mkdir(exist_ok=True)
+    mgr = _FakeManager(out / "checkpoints")
+    args = dict(start=0, end=12, total=12, log_every=4, ckpt_every=8, desc="t", progress=False)
+    row = run_steps(
+      _fake_step(n, stop_at_call), 0, None, out=out, mgr=mgr, steps_per_call=n, **{**args, **kw}
+    )
+    return row, mgr
+
+  strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]  # noqa: E731
+  row1, mgr1 = run(1, tmp_path / "one")
+  row4, mgr4 = run(4, tmp_path / "four")
+  rows1, rows4 = ckpt.read_metrics(tmp_path / "one"), ckpt.read_metrics(tmp_path / "four")
+  assert [r["step"] for r in rows4] == [4, 8, 12] and strip(rows4) == strip(rows1)
+  assert rows4[0]["train/loss"] == pytest.approx(0.25)  # steps 1-4: 0.1 ... 0.4
+  assert mgr4.saved == mgr1.saved == [8, 12] and mgr4.closed
+  assert strip([row4]) == strip([row1])
+  with pytest.raises(Interrupted, match="after step 4 of 12"):
+    run(4, tmp_path / "stop4", stop_at_call=1, log_every=8)
+  with pytest.raises(Interrupted, match="after step 4 of 12"):
+    run(1, tmp_path / "stop1", stop_at_call=4, log_every=8)
+  assert ckpt.read_metrics(tmp_path / "stop4") == ckpt.read_metrics(tmp_path / "stop1")
+  assert ckpt.read_metrics(tmp_path / "stop4")[-1]["partial"] == 4
+  for kw, what in [
+    (dict(log_every=6, ckpt_every=12), "log_every (6)"),
+    (dict(ckpt_every=6), "ckpt_every (6)"),
+    (dict(start=2), "start (2)"),
+    (dict(end=10), "end (10)"),
+  ]:
+    with pytest.raises(KpnerfError, match=rf"^steps_per_call 4 must divide {re.escape(what)}$"):
+      run(4, tmp_path / "bad", **kw)

@@ -778,3 +778,123 @@ def test_keypoint_surface_adds_its_weight_times_its_value_and_trains_only_the_en
   assert all(norms[n] < 1e-12 for n in norms if n not in encoder), norms
   with pytest.raises(KpnerfError, match="--keypoint-surface must be non-negative"):
     small("kpnerf_robot", keypoint_surface=-1.0)
+
+
+# --------------------------------------------------------------------------- issue 49: speed settings
+
+
+def _step_setup(cfg):
+  """A model, optimiser, synthetic frames of side 16 and the step-0 state for `cfg` (one device)."""
+  from jax.sharding import Mesh
+
+  from kpnerf_jax.bench import _synthetic_render_data
+  from kpnerf_jax.models.scene import SceneModel
+
+  data = _synthetic_render_data(16, n=8)
+  model, tx = SceneModel(cfg.field), train_lib.make_optimizer(cfg)
+  mesh = Mesh(np.array(jax.devices()[:1]), ("data",))
+  init = lambda: train_lib.initial_state(model, cfg, tx, 16, data.K_fixed, data.c2w_fixed)  # noqa: E731
+  return model, tx, mesh, data, init
+
+
+def assert_same_params(got, want, lr: float = 1e-3):
+  """Parameters equal to float reordering: to 1e-5, except the encoder's heatmap bias, which
+  the spatial softmax ignores (a constant per map), so that its gradient is rounding noise that
+  Adam scales to steps of about the learning rate: within a step of the peak rate."""
+  flat = jax.tree_util.tree_flatten_with_path(got)[0]
+  for (path, a), b in zip(flat, jax.tree.leaves(want)):
+    name = jax.tree_util.keystr(path)
+    atol = lr if "['heat']['bias']" in name else 1e-7
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), 1e-5, atol, err_msg=name)
+
+
+@pytest.mark.slow  # compiles train steps of its own (10-20 s on 2 cores)
+@pytest.mark.parametrize("unroll", [False, True])
+def test_steps_per_call_runs_the_same_steps_under_one_call(unroll):
+  """`steps_per_call` N (make_train_step under lax.scan, rolled or unrolled): one call of N = 4
+  steps gives the parameters, optimiser state and step count of 4 calls of one step (to float
+  reordering), and each statistic of every step, stacked (4,) in step order."""
+  cfg1 = small(steps=8)
+  cfg4 = small(steps=8, steps_per_call=4, steps_unroll=unroll)
+  model, tx, mesh, data, init = _step_setup(cfg1)
+  one = train_lib.make_train_step(model, cfg1, tx, mesh)
+  four = train_lib.make_train_step(model, cfg4, tx, mesh)
+  state, losses_1 = init(), []
+  for _ in range(4):
+    state, stats = one(state, data)
+    losses_1.append({k: float(v) for k, v in stats.items()})
+  state4, stats4 = four(init(), data)
+  assert int(state4.step) == int(state.step) == 4
+  assert set(stats4) == set(losses_1[0]) and all(v.shape == (4,) for v in stats4.values())
+  for k in stats4:  # (kp_spread_cm, a spread of near-equal keypoints, is all rounding by step 4)
+    np.testing.assert_allclose(np.asarray(stats4[k]), [s[k] for s in losses_1], 1e-4, 1e-6, k)
+  assert_same_params(state4.params, state.params)
+  assert jax.tree.structure(state4.opt_state) == jax.tree.structure(state.opt_state)
+
+
+@pytest.mark.slow  # compiles train steps of its own (10-20 s on 2 cores)
+def test_remat_gives_the_same_train_step_and_parameter_tree():
+  """`field_remat` trunk / trunk_dots: the scene model's parameter tree (names, shapes, initial
+  values) of the default, so checkpoints load either way, and one train step's loss, statistics
+  and updated parameters equal the default's to float rounding; an unknown name is refused."""
+  base = small(steps=8)
+  model, tx, mesh, data, init = _step_setup(base)
+  ref_state, ref_stats = train_lib.make_train_step(model, base, tx, mesh)(init(), data)
+  for remat in ("trunk", "trunk_dots"):
+    cfg = small(steps=8, field_remat=remat)
+    model_r, tx_r, _, _, init_r = _step_setup(cfg)
+    s0, r0 = init(), init_r()
+    assert jax.tree.structure(s0.params) == jax.tree.structure(r0.params)
+    jax.tree.map(np.testing.assert_array_equal, s0.params, r0.params)
+    state, stats = train_lib.make_train_step(model_r, cfg, tx_r, mesh)(r0, data)
+    for k in ref_stats:
+      np.testing.assert_allclose(float(stats[k]), float(ref_stats[k]), 1e-5, 1e-6, err_msg=k)
+    assert_same_params(state.params, ref_state.params)
+  with pytest.raises(KpnerfError, match="unknown remat 'everything'; choose one of none, trunk"):
+    small(field_remat="everything")
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, True])
+def test_steps_per_call_must_be_a_positive_integer(bad):
+  with pytest.raises(KpnerfError, match="steps_per_call must be a positive integer"):
+    small(steps_per_call=bad)
+
+
+@pytest.mark.slow  # compiles train steps of its own (10-20 s on 2 cores)
+def test_steps_per_call_trains_logs_checkpoints_and_resumes_as_one_a_call(tiny_dataset, tmp_path):
+  """train-render with steps_per_call 4: the metrics rows (steps, losses, the other statistics),
+  checkpoints and final parameters of the run in calls of one step (to float reordering); a run
+  stopped after 4 steps and resumed repeats it; settings whose rows or checkpoints would fall
+  inside a call are refused in one line before anything runs (ckpt_every, a multiple of
+  log_every, is then one of steps_per_call too)."""
+  path, _ = tiny_dataset
+  kw = dict(steps=8, log_every=4, ckpt_every=4)
+  train_lib.train_render(small(**kw), path, tmp_path / "one", progress=False)
+  cfg = small(**kw, steps_per_call=4)
+  train_lib.train_render(cfg, path, tmp_path / "four", progress=False)
+  train_lib.train_render(cfg, path, tmp_path / "resumed", progress=False, stop_after=4)
+  train_lib.train_render(cfg, path, tmp_path / "resumed", resume=True, progress=False)
+  a = ckpt.read_metrics(tmp_path / "one")
+  for run in ("four", "resumed"):
+    b = ckpt.read_metrics(tmp_path / run)
+    assert [r["step"] for r in b] == [r["step"] for r in a] == [4, 8]
+    for k in a[0]:
+      if not k.startswith("perf/"):
+        np.testing.assert_allclose([r[k] for r in b], [r[k] for r in a], 1e-4, 1e-6, err_msg=k)
+    mgr = ckpt.manager(tmp_path / run)
+    assert mgr.all_steps() == [4, 8]
+    mgr.close()
+    assert_same_params(
+      train_lib.load_run(tmp_path / run)[2], train_lib.load_run(tmp_path / "one")[2]
+    )
+  for over, what in [
+    (dict(log_every=2, ckpt_every=4), r"divide log_every \(2\)"),
+    (dict(log_every=4, ckpt_every=4, steps=10), r"divide steps \(10\)"),
+  ]:
+    with pytest.raises(KpnerfError, match=rf"^steps_per_call 4 must {what}$"):
+      train_lib.train_render(
+        small(**{**kw, **over}, steps_per_call=4), path, tmp_path / "no", progress=False
+      )
+  with pytest.raises(KpnerfError, match=r"^steps_per_call 4 must divide stop_after \(2\)$"):
+    train_lib.train_render(cfg, path, tmp_path / "no", progress=False, stop_after=2)
+  assert not (tmp_path / "no").exists()

@@ -19,12 +19,24 @@ import jax
 import jax.numpy as jnp
 
 from kpnerf_jax.config import MODELS  # noqa: F401  (the names this module builds inputs for)
+from kpnerf_jax.config import FieldConfig
 from kpnerf_jax.render.rays import positional_encoding
 
 
 # The fields whose input holds the local encoding {x - kp_i} of eq. (6): KP-NeRF, and KP-NeRF
 # whose points are the learned keypoints and the robot's known points.
 LOCAL_MODELS = ("kpnerf", "kpnerf_robot")
+
+# Rematerialisation of the trunk (`FieldConfig.remat`): what the backward pass keeps of the
+# trunk's forward pass, as `jax.checkpoint` policies; the rest it computes again from the trunk's
+# inputs. None: no checkpoint, XLA keeps what it likes (the default). The values, the gradients
+# and the parameter tree are the same under each.
+REMAT_POLICIES = {
+  "none": None,
+  "trunk": jax.checkpoint_policies.nothing_saveable,  # only the trunk's inputs
+  "trunk_dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,  # and its matmuls' outputs
+}
+assert tuple(REMAT_POLICIES) == FieldConfig.REMATS
 
 
 def field_input_parts(
@@ -137,6 +149,7 @@ class Field(nn.Module):
   use_position: bool = True
   locality: float = 0.0  # scene units; see field_inputs
   dtype: Any = jnp.float32  # matmul dtype; bfloat16 halves the trunk's cost on a GPU
+  remat: str = "none"  # REMAT_POLICIES: what the backward pass keeps of the trunk
 
   @nn.compact
   def __call__(self, x: jax.Array, d: jax.Array, cond: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -149,8 +162,10 @@ class Field(nn.Module):
       points = [p.astype(self.dtype) for p in points]
     dense = lambda n, name: nn.Dense(n, dtype=self.dtype, param_dtype=jnp.float32, name=name)
     layer = lambda n, name: PartsDense(n, dtype=self.dtype, name=name)
-    h = None
-    with jax.named_scope("trunk"):
+
+    def trunk(mdl: nn.Module, points: list, scene: list) -> jax.Array:
+      # `mdl` is this module (flax's lifted remat passes it): the layers keep their names here.
+      h = None
       for i in range(self.depth):
         if i == 0:
           h = layer(self.width, "trunk_0")(*points, *scene)
@@ -159,6 +174,14 @@ class Field(nn.Module):
         else:
           h = dense(self.width, f"trunk_{i}")(h)
         h = nn.relu(h)
+      return h
+
+    if self.remat not in REMAT_POLICIES:
+      raise ValueError(f"unknown remat {self.remat!r}; choose one of {', '.join(REMAT_POLICIES)}")
+    if self.remat != "none":  # the same layers and parameters, under jax.checkpoint
+      trunk = nn.remat(trunk, policy=REMAT_POLICIES[self.remat])
+    with jax.named_scope("trunk"):
+      h = trunk(self, points, scene)
     with jax.named_scope("heads"):
       sigma = jax.nn.softplus(dense(1, "sigma")(h)[..., 0].astype(jnp.float32) - 1.0)
       feat = dense(self.width, "feature")(h)

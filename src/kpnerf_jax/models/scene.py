@@ -92,7 +92,9 @@ class SceneModel(nn.Module):
       / float(np.mean((np.asarray(c.box_hi) - np.asarray(c.box_lo)) / 2)),
       dtype=jnp.bfloat16 if c.bf16 else jnp.float32,
     )
-    self.field = Field(width=c.width, depth=c.depth, view_freqs=c.view_freqs, **inputs)
+    self.field = Field(
+      width=c.width, depth=c.depth, view_freqs=c.view_freqs, remat=c.remat, **inputs
+    )
     if c.sampler == "proposal":
       self.proposal = ProposalField(width=c.proposal_width, depth=c.proposal_depth, **inputs)
 

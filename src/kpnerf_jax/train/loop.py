@@ -143,8 +143,14 @@ def run_steps(
   postfix: Callable[[dict], dict] | None = None,
   extra: Callable[[Any], dict] | None = None,
   on_log: Callable[[int, Any, dict], None] | None = None,
+  steps_per_call: int = 1,
 ) -> dict[str, Any]:
   """Runs steps start+1..end of `state, stats = step_fn(state, data)`; returns the last row.
+
+  `steps_per_call` N > 1: each call runs N steps and returns each statistic of every one of
+  them stacked, (N,) in step order (`train.render.make_train_step`); the rows, the NaN guard,
+  the checkpoints and a stop by signal are then those of N calls of one step, at the end of a
+  call. start, end, log_every and ckpt_every must be multiples of N (a KpnerfError otherwise).
 
   `per_step` {name: count}: logs `perf/<name>_per_s` = steps/s x count. `extra(state)` adds
   host values at logging steps (a validation loss, say); `on_log(step, state, row)` runs after
@@ -158,6 +164,12 @@ def run_steps(
   `Interrupted` is raised. A run resumed from that checkpoint folds the partial row into its
   next row and drops it, so its metrics and parameters equal the uninterrupted run's.
   """
+  n = steps_per_call
+  named = {"start": start, "end": end, "log_every": log_every, "ckpt_every": ckpt_every}
+  for name, v in named.items():
+    if v % n:
+      mgr.close()  # as at the end of the loop: the caller handed it over
+      raise KpnerfError(f"steps_per_call {n} must divide {name} ({v})")
   bar = tqdm(
     total=total,
     initial=start,
@@ -176,7 +188,7 @@ def run_steps(
     with StopSignals() as stop:
       while step < end:
         state, stats = step_fn(state, data)
-        step += 1
+        step += n
         pending.append(stats)
         stopping = stop.requested
         log_now = step % log_every == 0 or step == end
@@ -184,6 +196,8 @@ def run_steps(
           continue
         host = jax.device_get(pending)
         pending = []
+        if n > 1:  # each call's stacked statistics, one dict a step
+          host = [{k: v[i] for k, v in s.items()} for s in host for i in range(n)]
         # The loss is computed before each update, the gradient norm from the same step: both
         # finite means the update that followed was finite too.
         finite = np.array(

@@ -392,6 +392,11 @@ def make_loss(model: SceneModel, cfg: RenderTrainConfig) -> Callable:
 def make_train_step(
   model: SceneModel, cfg: RenderTrainConfig, tx: optax.GradientTransformation, mesh: Mesh
 ) -> Callable[[TrainState, RenderData], tuple[TrainState, dict]]:
+  """The jitted train step `(state, data) -> (state, stats)`, donating its state. With
+  `cfg.steps_per_call` N > 1 one call runs N steps under `lax.scan` (the same step, keys from each
+  step's own count; unrolled with `cfg.steps_unroll`): the state after N steps, and each
+  statistic of every step stacked, (N,) per key in step order, for `run_steps(...,
+  steps_per_call=N)` to log as it would N calls."""
   loss_fn = make_loss(model, cfg)
   batch_sharding = NamedSharding(mesh, P("data"))
   base_key = jax.random.PRNGKey(cfg.seed + 1)
@@ -411,7 +416,26 @@ def make_train_step(
       stats["train/grad_norm"] = _tree_norm(grads)
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), stats
 
-  return jax.jit(step, donate_argnums=0)
+  n = cfg.steps_per_call
+  if n == 1:
+    return jax.jit(step, donate_argnums=0)
+
+  def steps(state: TrainState, data: RenderData):
+    body = lambda s, _: step(s, data)  # noqa: E731
+    return jax.lax.scan(body, state, None, length=n, unroll=bool(cfg.steps_unroll))
+
+  return jax.jit(steps, donate_argnums=0)
+
+
+def check_steps_per_call(cfg: RenderTrainConfig, stop_after: int | None = None) -> None:
+  """A training run of `cfg` in calls of `cfg.steps_per_call` steps: the steps, log_every,
+  ckpt_every (and `stop_after`) multiples of it, so that every metrics row and checkpoint falls
+  on the end of a call; a one-line KpnerfError otherwise."""
+  n = cfg.steps_per_call
+  named = [("steps", cfg.steps), ("log_every", cfg.log_every), ("ckpt_every", cfg.ckpt_every)]
+  for name, v in named + ([("stop_after", stop_after)] if stop_after is not None else []):
+    if v % n:
+      raise KpnerfError(f"steps_per_call {n} must divide {name} ({v})")
 
 
 _tree_norm = tree_norm
@@ -429,6 +453,7 @@ def train_render(
 
   `stop_after` ends the loop early after that many steps in this call (used to test resume).
   """
+  check_steps_per_call(cfg, stop_after)
   out = pathlib.Path(out)
   ds = store.load(data_dir)
   resolved = json.loads(
@@ -484,6 +509,7 @@ def train_render(
     desc=f"train {cfg.field.model}",
     progress=progress,
     per_step={"rays": rays_per_step},
+    steps_per_call=cfg.steps_per_call,
     postfix=lambda r: dict(
       loss=f"{r['train/loss']:.4f}",
       psnr=f"{r['train/psnr']:.1f}",
