@@ -510,8 +510,8 @@ def _tracked_encoding(args, saved: dict | None, cfg: Any, out: pathlib.Path) -> 
   from kpnerf_jax.train.dynamics import ENCODING, encode_dataset
   from kpnerf_jax.train.loop import check_run_folder
 
-  if args.track not in ("auto", "none", "change", "sure"):
-    raise KpnerfError(f"--track is one of auto, none, change, sure; got {args.track!r}")
+  if args.track not in ("auto", "none", "change", "sure", "cover"):
+    raise KpnerfError(f"--track is one of auto, none, change, sure, cover; got {args.track!r}")
   if args.encoding is not None or saved is None or (args.resume and (out / ENCODING).exists()):
     return None
   model = _run_model(saved)
@@ -534,7 +534,20 @@ def cmd_train_dyn(args) -> int:
   with _named_as_typed(args):
     cfg = config.dyn_config(args.preset, **_typed(args))
   out = _output_folder(args.out, "--out")
-  if args.encoding is not None:
+  encoded = None
+  if args.truth:
+    if args.run is not None or args.encoding is not None:
+      raise KpnerfError("--truth learns on DATA's true positions; it takes no --run or --encoding")
+    if args.data is None:
+      raise KpnerfError("--truth needs --data")
+    _dataset(args.data, "--data")
+    from kpnerf_jax.train.dynamics import ENCODING, truth_encoding
+    from kpnerf_jax.train.loop import check_run_folder
+
+    if not (args.resume and (out / ENCODING).exists()):
+      check_run_folder(out, args.resume)
+      encoded = truth_encoding(args.data)
+  elif args.encoding is not None:
     from kpnerf_jax.train.dynamics import load_encoding
 
     load_encoding(args.encoding)
@@ -544,7 +557,8 @@ def cmd_train_dyn(args) -> int:
   saved = _run(args.run, "--run", "train-render", "train-vae") if args.run is not None else None
   if args.data is not None:
     _dataset(args.data, "--data")
-  encoded = _tracked_encoding(args, saved, cfg, out)
+  if not args.truth:
+    encoded = _tracked_encoding(args, saved, cfg, out)
   row = train_dyn(
     cfg,
     args.run,
@@ -891,12 +905,13 @@ VERBS: dict[str, Verb] = {
           "--track",
           nargs="?",
           const="change",
-          choices=("change", "sure"),
+          choices=("change", "sure", "cover"),
           help="keypoint models: each learned keypoint takes its frame's position only where "
           "the image changed near it, off the robot's pixels, and keeps its last one elsewhere "
           "(the change-gated tracker of eval-render's tracked_binding; not in the paper); "
           "--track sure also holds it where its heatmap's spread exceeds 3x its median over the "
-          "train frames (sure_tracked_binding)",
+          "train frames (sure_tracked_binding); --track cover also where the robot covers the "
+          "pixel its frame puts it at (cover_tracked_binding)",
         ),
         QUIET,
       ),
@@ -918,10 +933,30 @@ VERBS: dict[str, Verb] = {
           "--track",
           default="auto",
           help="the learned keypoints as `kpnerf encode --track` reads them: none (each frame's "
-          "own), change, sure; auto (default): sure for a robot-aware run (kpnerf_robot), as "
-          "eval-mpc --protocol best reads them, none for the others",
+          "own), change, sure, cover; auto (default): sure for a robot-aware run (kpnerf_robot), "
+          "as eval-mpc --protocol best reads them, none for the others",
         ),
-        Fields(DynConfig, "steps", "horizon", "batch", "width", "depth", "lr", "seed", "select"),
+        option(
+          "--truth",
+          action="store_true",
+          help="learn on the true object positions and the fingertip of DATA's frames instead of "
+          "a run's encoding (not in the paper; eval-mpc --method oracle_keypoints_dyn plans on it)",
+        ),
+        Fields(
+          DynConfig,
+          "steps",
+          "horizon",
+          "batch",
+          "width",
+          "depth",
+          "lr",
+          "seed",
+          "select",
+          "episodes",
+          "start_noise",
+          "shift",
+          "relative",
+        ),
         RESUME,
         QUIET,
       ),
@@ -978,7 +1013,10 @@ VERBS: dict[str, Verb] = {
           default="kpnerf",
           help="kpnerf | nerf | vae | oracle | oracle_keypoints (CEM on MJX with eq. (9) on the "
           "true positions of the hand and objects: perfect keypoints under the image-goal "
-          "protocol) | expert (the scripted push, run to the goal) | random",
+          "protocol) | oracle_keypoints_dyn (perfect keypoints, dynamics of train-dyn --truth "
+          "as --dyn) | kpnerf_sim (a KP-NeRF --run's keypoints read from frames the simulator "
+          "renders along each plan: MJX as the model) | expert (the scripted push, run to the "
+          "goal) | random",
         ),
         option("--run", help="train-render run (kpnerf, nerf) or train-vae run (vae)"),
         option("--dyn", help="train-dyn run on that run's representation"),

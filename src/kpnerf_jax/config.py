@@ -765,6 +765,9 @@ def from_dict(cls: type[T], d: dict[str, Any]) -> T:
   return cls(**kwargs)
 
 
+DYN_EPISODES = ("all", "moved")  # DynConfig.episodes
+
+
 @dataclasses.dataclass(frozen=True)
 class DynConfig:
   """`kpnerf train-dyn`: the forward model F_dyn(z_t, a_t) -> z_{t+1} of Section II-C.
@@ -790,6 +793,31 @@ class DynConfig:
   log_every: int = 50
   ckpt_every: int = 500
   encode_batch: int = 64  # frames per jitted encoder call
+  # Not in the paper (key_dynam's, Manuelli et al. 2020): train on the windows of the episodes in
+  # which an object moved ("moved"; the validation windows stay those of every episode), and
+  # Gaussian noise of this std (z's units: metres for keypoints) on each window's start.
+  episodes: str = opt(
+    "all",
+    "train on windows of every episode (default, the paper's) or only of the episodes in which "
+    "an object moved (moved)",
+    choices=DYN_EPISODES,
+  )
+  start_noise: float = opt(
+    0.0, "std of Gaussian noise on each training window's start z (default 0: none)"
+  )
+  # Not in the paper (key_dynam's SE(2) augmentation, its translation part): each training window
+  # shifted across the table by (dx, dy) uniform in [-shift, shift] metres, every keypoint and the
+  # fingertip alike (pushing does not depend on where on the table it happens). Keypoint z only.
+  relative: bool = opt(
+    False,
+    "the MLP also sees each keypoint less the fingertip (keypoints with the robot's known state: "
+    "kpnerf_robot runs, --truth; not in the paper)",
+  )
+  shift: float = opt(
+    0.0,
+    "shift each training window's keypoints and fingertip across the table by up to this many "
+    "metres in x and y (keypoint representations; default 0: none)",
+  )
   # Which parameters a trained model is used with: "best_val", those of the lowest validation
   # loss (kept in DYN/best; early stopping: the 4x512 MLP overfits its windows within a few
   # thousand steps), or "last", the final step.
@@ -825,6 +853,12 @@ def dyn_config(preset: str = "tiny", **overrides: Any) -> DynConfig:
   cfg = replace(DynConfig(**DYN_PRESETS[preset]), **overrides)
   _check_training(cfg, ("width", "depth", "horizon", "batch", "steps", "encode_batch"))
   _check_select(cfg.select)
+  if cfg.episodes not in DYN_EPISODES:
+    raise KpnerfError(f"episodes is one of {', '.join(DYN_EPISODES)}, got {cfg.episodes!r}")
+  if not cfg.start_noise >= 0:
+    raise KpnerfError(f"start_noise must be >= 0, got {cfg.start_noise}")
+  if not cfg.shift >= 0:
+    raise KpnerfError(f"shift must be >= 0, got {cfg.shift}")
   return cfg
 
 
@@ -978,7 +1012,8 @@ class MPCConfig:
     "none",
     "a keypoint model's keypoints in the loop: each frame's own (none, the paper's), through the "
     "change-gated tracker of `encode --track` (change), or with its sure gate too (sure: what the "
-    "dynamics of `encode --track sure` saw); the goal image read after the first frame",
+    "dynamics of `encode --track sure` saw), or also held where the robot covers its pixel "
+    "(cover); the goal image read after the first frame",
   )
 
 
@@ -1016,8 +1051,18 @@ MPC_PROTOCOLS: dict[str, dict[str, Any]] = {
     track="sure",
   ),
 }
-MPC_TRACKS = ("none", "change", "sure")  # MPCConfig.track
-MPC_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random", "oracle_keypoints", "expert")
+MPC_TRACKS = ("none", "change", "sure", "cover")  # MPCConfig.track
+MPC_METHODS = (
+  "kpnerf",
+  "nerf",
+  "vae",
+  "oracle",
+  "random",
+  "oracle_keypoints",
+  "expert",
+  "oracle_keypoints_dyn",  # perfect keypoints, learned dynamics (a diagnostic)
+  "kpnerf_sim",  # learned keypoints, MJX as the model (a diagnostic)
+)
 # Figure 7: the paper's methods and our two bounds (not the oracle_keypoints diagnostic).
 FIGURE7_METHODS = ("kpnerf", "nerf", "vae", "oracle", "random")
 PLANNER_NAMES = ("cem", "icem")  # control.cem.PLANNERS

@@ -35,6 +35,17 @@ def test_near_change_is_dilate_then_pixel_of():
     np.testing.assert_array_equal(got, want)
 
 
+def test_covered_is_metrics_covered_where():
+  rng = np.random.default_rng(1)
+  robot = rng.random((9, 11)) > 0.7
+  uv = rng.uniform(-1.0, 12.0, (40, 2))
+  want = metrics.covered_where(uv[None], robot[None])[0]
+  np.testing.assert_array_equal(
+    np.asarray(readout.covered(jnp.asarray(robot), jnp.asarray(uv))), want
+  )
+  assert want.any() and not want.all()
+
+
 @pytest.fixture(scope="module")
 def loop(trained, tiny_dataset, tmp_path_factory):
   """A tiny kpnerf run and its train-dyn run through eval-mpc's loader, with a sure-gate reference
@@ -57,6 +68,9 @@ def loop(trained, tiny_dataset, tmp_path_factory):
   size = int(ds.meta["image_size"])
   observe = mpc_lib.make_observe(env, size, from_dict(RenderConfig, ds.meta["config"]["render"]))
   ctl = mpc_lib.METHODS["kpnerf"].controller(env, method, cfg, observe)
+  cover = mpc_lib.METHODS["kpnerf"].controller(
+    env, method, mpc_config("tiny", track="cover"), observe
+  )
   k = (method.dim - method.robot_dims) // 3
 
   @jax.jit
@@ -67,28 +81,31 @@ def loop(trained, tiny_dataset, tmp_path_factory):
     other = env.reset(jax.random.fold_in(key, 2))  # half way, the scene jumps to another start
 
     def body(carry, t):
-      state, memory = carry
+      state, memory, memory_c = carry
       z, memory, took, z_frame = ctl.track(params, state, memory)
+      z_c, memory_c, took_c, _ = cover.track(params, state, memory_c)  # --track cover's read-out
       image, seg = observe(state, seg=True)
       spread = method.read(params, image, state.truth["hand_pos"], seg)[1]
       nxt = env.step(state, mpc_lib.expert_action(env, state, goal))
       nxt = jax.tree.map(lambda a, b: jnp.where(t == STEPS // 2 - 1, a, b), other, nxt)
-      return (nxt, memory), (z, took, z_frame, image, seg, spread)
+      return (nxt, memory, memory_c), ((z, took, z_frame, image, seg, spread), (z_c, took_c))
 
     memory = readout.track_init(k, size)
-    return jax.lax.scan(body, (state, memory), jnp.arange(STEPS))[1]
+    return jax.lax.scan(body, (state, memory, memory), jnp.arange(STEPS))[1]
 
-  out = jax.tree.map(np.asarray, drive(method.params, jax.random.PRNGKey(3)))
-  return dict(method=method, ds=ds, env=env, k=k, out=out, ref=ref)
+  out, cover_out = jax.tree.map(np.asarray, drive(method.params, jax.random.PRNGKey(3)))
+  return dict(method=method, ds=ds, env=env, k=k, out=out, cover=cover_out, ref=ref)
 
 
-def numpy_track(method, geoms, k, z_frame, images, segs, spreads):
-  """`encode --track sure`'s read-out of these frames (one episode), in numpy."""
+def numpy_track(method, geoms, k, z_frame, images, segs, spreads, gate="sure"):
+  """`encode --track sure`'s (or cover's) read-out of these frames (one episode), in numpy."""
   kp = z_frame[:, : 3 * k].reshape(len(z_frame), k, 3)
   K, c2w = (np.asarray(a, np.float64) for a in method.camera)
   uv = project(kp.astype(np.float64), K, c2w, xp=np)[0]
   robot = np.isin(segs, geom_ids(geoms, ROBOT_GEOMS))
   hold = metrics.unsure_where(spreads, method.spread_ref, SURE)
+  if gate == "cover":
+    hold = hold | metrics.covered_where(uv, robot)
   episode = np.zeros(len(kp), int)
   return metrics.track_changed(kp, uv, images, robot, episode, *TRACK, hold=hold)
 
@@ -110,6 +127,20 @@ def test_the_loop_reads_keypoints_as_encode_track_sure(loop):
   # The jump changed the image near some keypoints and the gate held some: both paths ran.
   assert took[0].all() and 0 < took[1:].mean() < 1, took
   assert metrics.unsure_where(spreads, method.spread_ref, SURE)[1:].any()
+
+
+@pytest.mark.slow
+def test_the_loop_reads_keypoints_as_encode_track_cover(loop):
+  """--track cover in the loop: the same frames through the numpy tracker with the sure gate and
+  the cover gate (held where the robot covers a keypoint's own pixel)."""
+  method, k = loop["method"], loop["k"]
+  _, _, z_frame, images, segs, spreads = loop["out"]
+  z_c, took_c = loop["cover"]
+  geoms = list(loop["ds"].meta["geoms"])
+  images8 = np.round(images * 255.0).astype(np.uint8)
+  want, want_took = numpy_track(method, geoms, k, z_frame, images8, segs, spreads, gate="cover")
+  np.testing.assert_array_equal(took_c, want_took)
+  np.testing.assert_allclose(z_c[:, : 3 * k].reshape(STEPS, k, 3), want, atol=1e-6)
 
 
 @pytest.mark.slow

@@ -25,6 +25,14 @@ Methods (`METHODS`, a table of `MethodSpec`):
   of the env's `tracked` geoms; `MPCConfig.oracle_bodies="objects"` drops the hand): what the
   image-goal protocol gives a keypoint representation that binds to every moving body and a
   perfect model.
+- `oracle_keypoints_dyn`: the perfect keypoints of the task's objects (and the robot's known
+  fingertip) with dynamics learned on them (`train-dyn --truth`): the first diagnostic row of where
+  a learned method's gap is lost, the learned dynamics kept and the learned keypoints replaced.
+- `kpnerf_sim`: a KP-NeRF run's learned keypoints with MJX as the model: each plan rolled out in
+  the simulator, every predicted frame rendered from the fixed camera and read by the run's
+  encoder (through the read-out's memory where `MPCConfig.track` has one, carried along the plan),
+  under eq. (9): the second diagnostic row, the learned keypoints kept and the learned dynamics
+  replaced. Both simulator-bound methods plan on the oracles' sample budget.
 - `expert`: the scripted push (`Env.expert_target`, the exploration policy's directed push aimed
   at the goal) with the true state: a ceiling that needs no planning.
 - `random`: uniform random actions, a lower bound.
@@ -106,7 +114,7 @@ class Method:
 @dataclasses.dataclass(frozen=True)
 class Controller:
   """How a trial's control step treats a method: `represent(params, state, image) -> z`, then
-  either `cost(params, state, z, goal, z_goal) -> (actions (H, A) -> ())` for a planner (with its
+  either `cost(params, state, z, goal, z_goal, memory) -> (actions (H, A) -> ())` for a planner (with its
   own sample budget, or the CEMConfig's where None) or `act(params, key, state, goal) -> action`."""
 
   represent: Callable
@@ -128,6 +136,7 @@ class MethodSpec:
   controller: Callable[[Env, Method, MPCConfig, Callable], Controller]
   kinds: tuple[str, ...] = ()  # the run kinds (Encoder.kind) a learned method accepts
   representation_cost: bool = False  # planned on eq. (9): the cost options apply
+  needs: tuple[str, ...] = ()  # what it loads: "run" (an encoder), "dyn" (learned dynamics)
 
 
 # ------------------------------------------------------------------------------------------ methods
@@ -138,33 +147,83 @@ def _simulated(name, run, dyn, ds) -> Method:
   return Method(name, keypoints=keypoints)
 
 
-def _learned(name, run, dyn, ds) -> Method:
-  if not run or not dyn:
-    raise KpnerfError(f"method {name} needs --run and --dyn")
-  from kpnerf_jax.train.dynamics import check_dyn_matches, load_dyn, load_encoder
+def _encoder_method(name, run, ds) -> Method:
+  """A method of a learned encoder (`--run`), no dynamics yet: z from the run's fixed camera."""
+  from kpnerf_jax.train.dynamics import load_encoder
 
   enc = load_encoder(run, ds)
   if enc.kind not in METHODS[name].kinds:
     raise KpnerfError(f"method {name} but --run {run} is a {enc.kind} run")
-  _, dmodel, dparams, norm, saved = load_dyn(dyn)
-  check_dyn_matches(saved, enc, run, ds.meta["config"]["env"])
-  params = {"enc": enc.params, "dyn": dparams, "norm": norm}
   read = None
   if enc.read is not None:
     read = lambda p, im, hand, seg=None: enc.read(p["enc"], im, hand, seg)
+  dim = jax.eval_shape(
+    lambda im, hand, seg: enc.encode(enc.params, im, hand, seg),
+    jax.ShapeDtypeStruct((enc.size, enc.size, 3), jnp.float32),
+    jax.ShapeDtypeStruct((3,), jnp.float32),
+    jax.ShapeDtypeStruct((enc.size, enc.size), jnp.int32),
+  ).shape[-1]
   return Method(
     name,
-    params=params,
+    params={"enc": enc.params},
     read=read,
     run=str(run),
     camera=tuple(np.asarray(a, np.float32) for a in ds.camera_matrices("fixed")),
     encode=lambda p, im, hand, seg=None: enc.encode(p["enc"], im, hand, seg),
-    predict=lambda p, z, a: rollout(dmodel, p["dyn"], p["norm"], z, a),
     encoder=enc,
-    dim=int(saved["dim"]),
-    dyn_step=int(saved["selected_step"]),
+    dim=int(dim),
     robot_dims=enc.robot_dims,
     keypoints=enc.kind in KEYPOINT_MODELS,
+  )
+
+
+def _learned(name, run, dyn, ds) -> Method:
+  if not run or not dyn:
+    raise KpnerfError(f"method {name} needs --run and --dyn")
+  from kpnerf_jax.train.dynamics import check_dyn_matches, load_dyn
+
+  method = _encoder_method(name, run, ds)
+  _, dmodel, dparams, norm, saved = load_dyn(dyn)
+  check_dyn_matches(saved, method.encoder, run, ds.meta["config"]["env"])
+  return dataclasses.replace(
+    method,
+    params={**method.params, "dyn": dparams, "norm": norm},
+    predict=lambda p, z, a: rollout(dmodel, p["dyn"], p["norm"], z, a),
+    dim=int(saved["dim"]),
+    dyn_step=int(saved["selected_step"]),
+  )
+
+
+def _sim_keypoints(name, run, dyn, ds) -> Method:
+  if not run or dyn:
+    raise KpnerfError(f"method {name} needs --run (a KP-NeRF run) and no --dyn: MJX is its model")
+  return _encoder_method(name, run, ds)
+
+
+def _truth_dyn(name, run, dyn, ds) -> Method:
+  if run or not dyn:
+    raise KpnerfError(f"method {name} needs --dyn (a train-dyn --truth run) and no --run")
+  from kpnerf_jax.train.dynamics import ROBOT_DIMS, TRUTH, load_dyn
+
+  _, dmodel, dparams, norm, saved = load_dyn(dyn)
+  if saved["model"] != TRUTH:
+    raise KpnerfError(
+      f"method {name} plans on dynamics of the true positions (train-dyn --truth); {dyn} was "
+      f"trained on {saved['model']} representations"
+    )
+  env = ds.meta["config"]["env"]
+  if saved.get("env") != env:
+    raise KpnerfError(f"the dynamics model was trained on the {saved.get('env')} task, not {env}")
+  k = (int(saved["dim"]) - ROBOT_DIMS) // 3
+  return Method(
+    name,
+    params={"dyn": dparams, "norm": norm},
+    predict=lambda p, z, a: rollout(dmodel, p["dyn"], p["norm"], z, a),
+    dim=int(saved["dim"]),
+    dyn_step=int(saved["selected_step"]),
+    robot_dims=ROBOT_DIMS,
+    keypoints=True,
+    object_keypoints=tuple(range(k)),  # every keypoint is an object's
   )
 
 
@@ -242,7 +301,26 @@ def _no_z(params, state, image=None):
   return jnp.zeros((1,))
 
 
-def _learned_controller(env, method, cfg, observe) -> Controller:
+def _model_cost(env: Env, method: Method, cfg: MPCConfig) -> Callable:
+  """cost(params, state, z, goal, z_goal, memory) -> (actions -> ()): eq. (9) (and its options) on
+  the method's learned dynamics rolled from z; the fingertip from the model's robot dims where z
+  has them, else the commanded path."""
+  rep_cost = representation_cost(method, cfg, method.dim)
+
+  def cost(params, state, z, goal, z_goal, memory=()):
+    def of(actions):
+      pred = method.predict(params, z, actions)
+      hand = pred[:, -3:] if method.robot_dims >= 3 else commanded_path(env, state, actions)
+      return rep_cost(pred, hand, z_goal)
+
+    return of
+
+  return cost
+
+
+def _encoder_represent(method: Method, observe: Callable) -> Callable:
+  """represent(params, state, image=None) -> z: the state's fixed-camera frame (or `image`)
+  through the method's encoder, with the fingertip (and the segmentation where it needs one)."""
   needs_seg = getattr(method.encoder, "needs_seg", False)
 
   def represent(params, state, image=None):
@@ -257,20 +335,58 @@ def _learned_controller(env, method, cfg, observe) -> Controller:
       method.encode(params, image, hand) if seg is None else method.encode(params, image, hand, seg)
     )
 
+  return represent
+
+
+def _learned_controller(env, method, cfg, observe) -> Controller:
+  track = None
+  if cfg.track != "none" and method.keypoints:
+    track = _tracker(env, method, cfg, observe)
+  return Controller(
+    _encoder_represent(method, observe), track=track, cost=_model_cost(env, method, cfg)
+  )
+
+
+def _truth_dyn_controller(env, method, cfg, observe) -> Controller:
+  keep = env.object_tracked()
+
+  def represent(params, state, image=None):  # the objects' true positions, then the fingertip
+    objects = env.tracked_positions(state.data)[keep].reshape(-1)
+    return jnp.concatenate([objects, state.truth["hand_pos"]])
+
+  return Controller(represent, cost=_model_cost(env, method, cfg))
+
+
+def _sim_keypoints_controller(env, method, cfg, observe) -> Controller:
+  represent = _encoder_represent(method, observe)
   track = None
   if cfg.track != "none" and method.keypoints:
     track = _tracker(env, method, cfg, observe)
   rep_cost = representation_cost(method, cfg, method.dim)
 
-  def cost(params, state, z, goal, z_goal):
+  def cost(params, state, z, goal, z_goal, memory=()):
     def of(actions):
-      pred = method.predict(params, z, actions)
-      hand = pred[:, -3:] if method.robot_dims >= 3 else commanded_path(env, state, actions)
-      return rep_cost(pred, hand, z_goal)
+      def body(carry, a):  # the plan in MJX, each frame rendered and read on from the memory
+        s, mem = carry
+        s = env.step(s, a)
+        if track is not None:
+          zs, mem = track(params, s, mem)[:2]
+        else:
+          zs = represent(params, s)
+        return (s, mem), (zs, s.truth["hand_pos"])
+
+      zs, hand = jax.lax.scan(body, (state, memory), actions)[1]
+      return rep_cost(zs, hand, z_goal)
 
     return of
 
-  return Controller(represent, track=track, cost=cost)
+  return Controller(
+    represent,
+    track=track,
+    cost=cost,
+    population=cfg.oracle_population,
+    iterations=cfg.oracle_iterations,
+  )
 
 
 def sure_reference(method: Method, data: str | pathlib.Path) -> np.ndarray:
@@ -284,20 +400,20 @@ def sure_reference(method: Method, data: str | pathlib.Path) -> np.ndarray:
 def _tracker(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> Callable:
   """track(params, state, memory) -> (z, memory, took, the frame's own z): the frame of `state`
   encoded, its learned keypoints through `readout.track_step` (the reach and threshold of `encode
-  --track`; the sure gate at SURE x `method.spread_ref` where cfg.track is "sure"), the robot's
-  state left as it is."""
+  --track`; the sure gate at SURE x `method.spread_ref` where cfg.track is "sure" or "cover", and
+  the cover gate, `readout.covered`, where it is "cover"), the robot's state left as it is."""
   from kpnerf_jax.envs.camera import project
   from kpnerf_jax.eval.render_eval import SURE, TRACK
   from kpnerf_jax.train.render import robot_mask
 
   if method.read is None:
     raise KpnerfError(f"--track {cfg.track}: method {method.name}'s encoder gives no spreads")
-  if cfg.track == "sure" and method.spread_ref is None:
+  if cfg.track in ("sure", "cover") and method.spread_ref is None:
     raise KpnerfError("--track sure needs the keypoints' reference spreads (sure_reference)")
   k = (method.dim - method.robot_dims) // 3
   K, c2w = (jnp.asarray(a) for a in method.camera)
   geoms = [env.mj_model.geom(i).name for i in range(env.mj_model.ngeom)]
-  ref = None if cfg.track != "sure" else jnp.asarray(method.spread_ref)
+  ref = None if cfg.track not in ("sure", "cover") else jnp.asarray(method.spread_ref)
   radius, threshold = TRACK
 
   def track(params, state, memory):
@@ -307,6 +423,8 @@ def _tracker(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> Cal
     uv = project(kp, K, c2w)[0]
     unsure = spread > SURE * ref if ref is not None else jnp.zeros(k, bool)
     robot = robot_mask(image, seg, geoms)  # the robot's geoms, as encode --track leaves out
+    if cfg.track == "cover":  # also held where the robot covers the frame's own pixel of it
+      unsure = unsure | readout.covered(robot, uv)
     memory, held, took = readout.track_step(memory, kp, uv, image, robot, unsure, radius, threshold)
     return z.at[: 3 * k].set(held.reshape(-1)), memory, took, z
 
@@ -343,7 +461,7 @@ def _oracle_keypoints_controller(env, method, cfg, observe) -> Controller:
 
   rep_cost = representation_cost(method, cfg, 3 * len(keep))
 
-  def cost(params, state, z, goal, z_goal):
+  def cost(params, state, z, goal, z_goal, memory=()):
     def of(actions):
       zs, hand = _mjx_rollout(
         env, state, actions, lambda s: (true_keypoints(s), s.truth["hand_pos"])
@@ -369,7 +487,7 @@ def _oracle_controller(env, method, cfg, observe) -> Controller:
   def step_cost(s, goal):  # the true cost, with the hand drawn to where it can push
     return env.success(s, goal)["error"] ** 2 + cfg.oracle_reach_weight * reach(s, goal)
 
-  def cost(params, state, z, goal, z_goal):
+  def cost(params, state, z, goal, z_goal, memory=()):
     def of(actions):
       return _horizon_cost(
         _mjx_rollout(env, state, actions, lambda s: step_cost(s, goal)), cfg.cem.cost
@@ -402,18 +520,34 @@ def _random_controller(env, method, cfg, observe) -> Controller:
 
 METHODS: dict[str, MethodSpec] = {
   "kpnerf": MethodSpec(
-    _learned, _learned_controller, ("kpnerf", "kpnerf_nolocal", "kpnerf_robot"), True
+    _learned,
+    _learned_controller,
+    ("kpnerf", "kpnerf_nolocal", "kpnerf_robot"),
+    True,
+    needs=("run", "dyn"),
   ),
-  "nerf": MethodSpec(_learned, _learned_controller, ("nerf", "nerf_lowdim"), True),
-  "vae": MethodSpec(_learned, _learned_controller, ("vae",), True),
+  "nerf": MethodSpec(
+    _learned, _learned_controller, ("nerf", "nerf_lowdim"), True, needs=("run", "dyn")
+  ),
+  "vae": MethodSpec(_learned, _learned_controller, ("vae",), True, needs=("run", "dyn")),
   "oracle": MethodSpec(_simulated, _oracle_controller),
   "oracle_keypoints": MethodSpec(_simulated, _oracle_keypoints_controller, (), True),
+  "oracle_keypoints_dyn": MethodSpec(_truth_dyn, _truth_dyn_controller, (), True, needs=("dyn",)),
+  "kpnerf_sim": MethodSpec(
+    _sim_keypoints,
+    _sim_keypoints_controller,
+    ("kpnerf", "kpnerf_nolocal", "kpnerf_robot"),
+    True,
+    needs=("run",),
+  ),
   "expert": MethodSpec(_simulated, _expert_controller),
   "random": MethodSpec(_simulated, _random_controller),
 }
 LEARNED = tuple(n for n, s in METHODS.items() if s.kinds)
-ORACLES = ("oracle", "oracle_keypoints")  # CEM with MJX as the model, on their own sample budget
-SIMULATED = tuple(n for n, s in METHODS.items() if not s.kinds)  # nothing to load
+# CEM with MJX as the model, on their own sample budget
+ORACLES = ("oracle", "oracle_keypoints", "kpnerf_sim")
+SIMULATED = tuple(n for n, s in METHODS.items() if not s.needs)  # nothing to load
+KEYPOINT_READERS = ("kpnerf", "kpnerf_sim")  # methods that read learned keypoints from frames
 
 
 def check_method_options(method_name: str, cfg: MPCConfig, keypoints: bool | None = None) -> None:
@@ -537,7 +671,12 @@ def make_episode(env: Env, method: Method, cfg: MPCConfig, observe: Callable) ->
       action, plan_cost = ctl.act(params, key, state, goal), jnp.zeros(())
     else:
       plan, plan_carry = planner.plan(
-        ctl.cost(params, state, z, goal, z_goal), key, plan_carry, c, ctl.population, ctl.iterations
+        ctl.cost(params, state, z, goal, z_goal, memory),
+        key,
+        plan_carry,
+        c,
+        ctl.population,
+        ctl.iterations,
       )
       action, plan_cost = plan.action[0], plan.action_cost
     action = jnp.clip(action, c.low, c.high)
@@ -784,7 +923,7 @@ def protocol_record(method_name: str, cfg: MPCConfig) -> dict[str, Any]:
     if spec.representation_cost
     else ("true" if method_name == "oracle" else None),
     # the read-out, for the methods that learn keypoints (the others have none to hold)
-    "track": cfg.track if method_name == "kpnerf" else None,
+    "track": cfg.track if method_name in KEYPOINT_READERS else None,
   }
 
 
@@ -904,10 +1043,11 @@ def evaluate_mpc(
   if (
     METHODS[method_name].representation_cost
     and method.keypoints
+    and method.object_keypoints is None  # oracle_keypoints_dyn's are all objects'
     and (cfg.keypoints == "objects" or cfg.reach_weight)
   ):
     method, head["robot_probe"] = probe_keypoints(env, method, cfg, ds)
-  if cfg.track == "sure" and method.read is not None:  # the sure gate's reference spreads
+  if cfg.track in ("sure", "cover") and method.read is not None:  # the sure gate's reference
     method = dataclasses.replace(method, spread_ref=sure_reference(method, data_dir))
     head["track_reference_spread"] = method.spread_ref.tolist()
   out = None if out is None else pathlib.Path(out)

@@ -56,6 +56,15 @@ def near_change(changed: jax.Array, uv: jax.Array, radius: int) -> jax.Array:
   return jax.vmap(lambda uu, vv: jnp.any(window(uu, vv)))(u, v)
 
 
+def covered(robot: jax.Array, uv: jax.Array) -> jax.Array:
+  """(k,) bool: whether the robot's pixels robot (H, W) cover the pixel of each of uv (k, 2)
+  (`metrics.covered_where` for one frame)."""
+  H, W = robot.shape
+  u = jnp.clip(jnp.floor(uv[:, 0]).astype(jnp.int32), 0, W - 1)
+  v = jnp.clip(jnp.floor(uv[:, 1]).astype(jnp.int32), 0, H - 1)
+  return robot[v, u]
+
+
 def track_step(
   ts: TrackState,
   kp: jax.Array,

@@ -132,6 +132,15 @@ class Env(abc.ABC):
     again: after `step`, `data.geom_xpos` still holds the poses from before the last substep."""
     return mjx.kinematics(self.mjx_model, data).geom_xpos[self.tracked_geoms]
 
+  def tracked_positions_at(self, qpos: jax.Array) -> jax.Array:
+    """`tracked_positions` at joint positions `qpos` (nq,) alone: kinematics from the model's
+    initial data, no reset or state needed (vmap it over frames)."""
+    return self.tracked_positions(self._data0.replace(qpos=qpos))
+
+  def object_tracked(self) -> np.ndarray:
+    """Indices into `tracked` of the objects' geoms: every tracked geom but the hand."""
+    return np.array([i for i, n in enumerate(self.tracked) if n != "hand"], np.int32)
+
   def set_configuration(self, state: State, qpos: jax.Array) -> State:
     """`state` moved to joint positions `qpos`, at rest, with the set point on the hand."""
     hand = qpos[self.hand_qadr]

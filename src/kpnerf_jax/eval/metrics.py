@@ -90,9 +90,16 @@ def hold_covered(
   covered (N, k)."""
   kp = np.asarray(kp)
   N, H, W = robot.shape
-  u, v = pixel_of(uv, H, W)
-  covered = robot[np.arange(N)[:, None], v, u]  # (N, k)
+  covered = covered_where(uv, robot)  # (N, k)
   return hold_where(kp, covered, episode), covered
+
+
+def covered_where(uv: np.ndarray, robot: np.ndarray) -> np.ndarray:
+  """(N, k) bool: where the robot's pixels robot (N, H, W) cover the pixel of each keypoint's
+  image position uv (N, k, 2) in its own frame (the cover gate of `kpnerf encode --track cover`)."""
+  N, H, W = robot.shape
+  u, v = pixel_of(np.asarray(uv), H, W)
+  return np.asarray(robot)[np.arange(N)[:, None], v, u]
 
 
 def hold_where(x: np.ndarray, hold: np.ndarray, episode: np.ndarray) -> np.ndarray:

@@ -45,7 +45,10 @@ TRACK = (2, 0.1)
 # its heatmap spread 5-6 fold), before any run it is scored on in `sure_binding` and
 # `sure_tracked_binding`.
 SURE = 3.0
-TRACK_GATES = ("change", "sure")  # `kpnerf encode --track`'s: the tracker alone, or with SURE
+# `kpnerf encode --track`'s: the tracker alone, with SURE, or with SURE and the cover gate (a
+# keypoint is also held in a frame where the robot covers the pixel its frame puts it at: where
+# the hand hides a block, a per-frame encoder's guess lands on the hand; not in the paper).
+TRACK_GATES = ("change", "sure", "cover")
 
 
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -191,10 +194,14 @@ def track_encoding(
   radius, threshold = TRACK
   about: dict[str, Any] = {"gate": gate}
   hold = None
-  if gate == "sure":
+  if gate in ("sure", "cover"):
     spread, reference = run_spreads(enc["meta"]["run"], data_dir)
     hold = metrics.unsure_where(spread, reference, factor)
     about.update(factor=factor, unsure=float(hold.mean()))
+  if gate == "cover":
+    covered = metrics.covered_where(uv, robot)
+    hold = hold | covered
+    about.update(covered=float(covered.mean()))
   tracked, took = metrics.track_changed(
     learned, uv, ds["fixed_rgb"][:], robot, episode, radius, threshold, hold=hold
   )
@@ -357,6 +364,10 @@ def binding_scores(
   sure_tracked, sure_took = metrics.track_changed(
     enc["keypoints"], enc["uv"], images, robot, runs, *TRACK, hold=unsure
   )
+  covered_now = metrics.covered_where(enc["uv"], robot)
+  cover_tracked, cover_took = metrics.track_changed(
+    enc["keypoints"], enc["uv"], images, robot, runs, *TRACK, hold=unsure | covered_now
+  )
 
   def probe(kp):  # R^2 per body of the probe fitted on the train frames' keypoints, on kp
     return {
@@ -400,6 +411,14 @@ def binding_scores(
       "held_fraction": float(1.0 - sure_took.mean()),
       "factor": SURE,
       "linear_probe_r2": probe(sure_tracked),
+    },
+    # ...and the cover gate too: also held where the robot covers the keypoint's frame pixel
+    "cover_tracked_binding": {
+      **summary(cover_tracked),
+      "held_fraction": float(1.0 - cover_took.mean()),
+      "covered_fraction": float(covered_now.mean()),
+      "factor": SURE,
+      "linear_probe_r2": probe(cover_tracked),
     },
     "heatmap_spread": {"per_keypoint": [float(x) for x in spread], "mean": float(spread.mean())},
     "linear_probe_r2": probe(enc["keypoints"]),

@@ -23,16 +23,33 @@ import numpy as np
 from flax import struct
 
 
+REL_SCALE = 0.1  # metres: the unit of the hand-relative inputs (`Dynamics.relative`)
+
+
+def hand_relative(z: jax.Array, relative: int) -> jax.Array:
+  """(relative * 3,) each of the first `relative` keypoints of z (D,) less the fingertip (z's last
+  three numbers), in units of REL_SCALE: where each object is from the hand that pushes it."""
+  kp = z[: 3 * relative].reshape(relative, 3)
+  return ((kp - z[-3:]) / REL_SCALE).reshape(-1)
+
+
 class Dynamics(nn.Module):
-  """An MLP (depth hidden layers of width, ReLU) from (whitened z, action) to the whitened dz."""
+  """An MLP (depth hidden layers of width, ReLU) from (whitened z, action) to the whitened dz.
+
+  `relative` k > 0 (not in the paper): the MLP also sees the first k keypoints less the
+  fingertip (`hand_relative`, from the raw z: a z of k keypoints then the fingertip), so contact,
+  which depends on where an object is from the hand, need not be learned from absolute positions."""
 
   dim: int
   width: int = 512
   depth: int = 4
+  relative: int = 0
 
   @nn.compact
-  def __call__(self, z: jax.Array, a: jax.Array) -> jax.Array:
+  def __call__(self, z: jax.Array, a: jax.Array, raw: jax.Array | None = None) -> jax.Array:
     h = jnp.concatenate([z, a], axis=-1)
+    if self.relative:
+      h = jnp.concatenate([h, hand_relative(z if raw is None else raw, self.relative)], axis=-1)
     for i in range(self.depth):
       h = nn.relu(nn.Dense(self.width, name=f"hidden_{i}")(h))
     # Start at "nothing changes": a zero last layer.
@@ -71,7 +88,7 @@ def predict(
   model: Dynamics, params: Any, norm: Normaliser, z: jax.Array, a: jax.Array
 ) -> jax.Array:
   """One step: z (D,), a (A,) -> z_{t+1} (D,)."""
-  out = model.apply(params, (z - norm.z_mean) / norm.z_std, (a - norm.a_mean) / norm.a_std)
+  out = model.apply(params, (z - norm.z_mean) / norm.z_std, (a - norm.a_mean) / norm.a_std, z)
   return z + out * norm.dz_std + norm.dz_mean
 
 

@@ -35,7 +35,7 @@ from kpnerf_jax._util import atomic_path, map_in_chunks, tree_norm
 from kpnerf_jax.config import DynConfig
 from kpnerf_jax.data import store
 from kpnerf_jax.errors import KpnerfError
-from kpnerf_jax.models.dynamics import Dynamics, Normaliser, multistep_loss
+from kpnerf_jax.models.dynamics import Dynamics, Normaliser, multistep_loss, rollout
 from kpnerf_jax.config import KEYPOINT_MODELS
 from kpnerf_jax.config import ROBOT_MODELS
 from kpnerf_jax.models.scene import SceneModel, robot_points
@@ -45,6 +45,8 @@ from kpnerf_jax.train.loop import check_run_folder, run_steps
 ENCODING = "encoded.npz"
 BEST = "best"  # orbax step of the lowest validation loss so far: {params, norm} (select="best_val")
 TRUTH_KEYS = ("hand_pos", "block_pos", "block_quat", "door_angle")
+# The representation of `train-dyn --truth` (`truth_encoding`): true object positions + fingertip.
+TRUTH = "truth"
 
 
 # --------------------------------------------------------------------------- representation
@@ -250,6 +252,20 @@ def encode_dataset(
   ds = store.load(data_dir)
   enc_ = load_encoder(run, ds)
   z = encode_dataset_images(enc_, ds, None, batch, progress)
+  return _encoding(
+    z,
+    ds,
+    data_dir,
+    run=str(pathlib.Path(run).resolve()),
+    run_step=enc_.step,
+    model=enc_.kind,
+    robot_dims=enc_.robot_dims,
+  )
+
+
+def _encoding(z: np.ndarray, ds: store.Dataset, data_dir, **meta: Any) -> dict[str, Any]:
+  """An encoding of every frame of `ds` as z (N, D): the frames' actions, episodes, steps, moved
+  flags and truth arrays beside it, and the meta (`meta` first: run, run_step, model, robot_dims)."""
   enc = {
     "z": z,
     "action": np.asarray(ds["action"]),
@@ -259,18 +275,44 @@ def encode_dataset(
   }
   enc.update({k: np.asarray(ds[k]) for k in TRUTH_KEYS if k in ds.arrays})
   enc["meta"] = {
-    "run": str(pathlib.Path(run).resolve()),
-    "run_step": enc_.step,
-    "model": enc_.kind,
+    **meta,
     "data": str(pathlib.Path(data_dir).resolve()),
     "env": ds.meta["config"]["env"],
     "dim": int(z.shape[-1]),
-    "robot_dims": enc_.robot_dims,
     "splits": ds.meta["splits"],
     "episode_steps": int(ds.meta["config"]["steps"]),
     "data_sha": {k: v["sha256"] for k, v in ds.meta["arrays"].items()},
   }
   return enc
+
+
+def truth_encoding(data_dir: str | os.PathLike, batch: int = 256) -> dict[str, Any]:
+  """The encoding of `train-dyn --truth` (not in the paper): for every frame of `data_dir`, the
+  true world positions of the task's tracked object geoms (`Env.object_tracked`: both blocks; the
+  door's panel and handle), from the frame's joint positions, flattened, then the fingertip (3,
+  the robot's known state, as a kpnerf_robot run's z ends). These are the perfect keypoints that
+  eval-mpc's `oracle_keypoints_dyn` plans on with dynamics learned on them: the diagnostic row
+  that keeps the learned dynamics and replaces the learned keypoints. Same keys as
+  `encode_dataset`, the meta's model "truth" and run None."""
+  from kpnerf_jax.envs import make_env
+
+  ds = store.load(data_dir)
+  env = make_env(ds.meta["config"]["env"])
+  keep = env.object_tracked()
+  fn = jax.jit(jax.vmap(lambda q: env.tracked_positions_at(q)[keep].reshape(-1)))
+  qpos = np.asarray(ds["qpos"], np.float32)
+  objects = map_in_chunks(fn, len(qpos), batch, qpos)
+  z = np.concatenate([objects, np.asarray(ds["hand_pos"], np.float32)], axis=-1)
+  return _encoding(
+    z.astype(np.float32),
+    ds,
+    data_dir,
+    run=None,
+    run_step=None,
+    model=TRUTH,
+    robot_dims=ROBOT_DIMS,
+    bodies=[env.tracked[i] for i in keep],
+  )
 
 
 def save_encoding(path: str | os.PathLike, enc: dict[str, Any]) -> None:
@@ -368,8 +410,18 @@ def make_optimizer(cfg: DynConfig) -> optax.GradientTransformation:
   return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx) if cfg.grad_clip > 0 else tx
 
 
-def build_dynamics(cfg: DynConfig, dim: int) -> Dynamics:
-  return Dynamics(dim=dim, width=cfg.width, depth=cfg.depth)
+def build_dynamics(cfg: DynConfig, dim: int, robot_dims: int = 0) -> Dynamics:
+  """F_dyn for a z of `dim` numbers whose last `robot_dims` are the fingertip; `cfg.relative`
+  needs them (a keypoint z with the robot's state: kpnerf_robot's, the truth's)."""
+  rel = 0
+  if cfg.relative:
+    if robot_dims != ROBOT_DIMS or (dim - robot_dims) % 3:
+      raise KpnerfError(
+        "--relative inputs each keypoint less the fingertip; this representation has no "
+        "keypoints with the robot's known state (a kpnerf_robot run, or train-dyn --truth)"
+      )
+    rel = (dim - robot_dims) // 3
+  return Dynamics(dim=dim, width=cfg.width, depth=cfg.depth, relative=rel)
 
 
 def initial_state(
@@ -400,13 +452,33 @@ def batch_loss(model: Dynamics, params: Any, norm: Normaliser, z0, actions, targ
   return jnp.mean(loss), jnp.mean(per_step, axis=0)
 
 
-def make_train_step(model: Dynamics, cfg: DynConfig, tx: optax.GradientTransformation) -> Callable:
+def shift_windows(key: jax.Array, z0: jax.Array, targets: jax.Array, shift: float):
+  """Windows (z0 (B, D), targets (B, H, D)) of 3-D points (D = 3n) each moved by its own (dx, dy,
+  0), dx and dy uniform in [-shift, shift]: the same scene elsewhere on the table."""
+  B, D = z0.shape
+  d = jax.random.uniform(key, (B, 2), minval=-shift, maxval=shift)
+  d = jnp.tile(jnp.concatenate([d, jnp.zeros((B, 1))], axis=-1), D // 3)  # (B, D)
+  return z0 + d, targets + d[:, None]
+
+
+def make_train_step(
+  model: Dynamics, cfg: DynConfig, tx: optax.GradientTransformation, points: bool = False
+) -> Callable:
+  """One jitted step; `points`: z is 3-D points throughout (keypoints and fingertip), which
+  `cfg.shift` needs."""
   base_key = jax.random.PRNGKey(cfg.seed + 1)
+  if cfg.shift and not points:
+    raise KpnerfError("--shift moves keypoints across the table; this representation has none")
 
   def step(state: DynState, data: DynData):
     key = jax.random.fold_in(base_key, state.step)
     pick = jax.random.randint(key, (cfg.batch,), 0, data.train_starts.shape[0])
     z0, actions, targets = gather_windows(data.z, data.action, data.train_starts[pick], cfg.horizon)
+    if cfg.shift:
+      z0, targets = shift_windows(jax.random.fold_in(key, 2), z0, targets, cfg.shift)
+    if cfg.start_noise:  # the start perturbed, the targets kept: the model learns to pull back
+      noise = jax.random.normal(jax.random.fold_in(key, 1), z0.shape) * cfg.start_noise
+      z0 = z0 + noise
     (loss, per_step), grads = jax.value_and_grad(
       lambda p: batch_loss(model, p, state.norm, z0, actions, targets), has_aux=True
     )(state.params)
@@ -432,10 +504,21 @@ def make_val_fn(model: Dynamics) -> Callable:
   return jax.jit(val)
 
 
+def moved_episodes(enc: dict[str, Any]) -> np.ndarray:
+  """The episodes of an encoding in which an object moved at some step (the dataset's `moved`)."""
+  if "moved" not in enc:
+    raise KpnerfError("episodes='moved' needs the frames' moved flags; this encoding has none")
+  return np.unique(enc["episode"][np.asarray(enc["moved"], bool)])
+
+
 def _dyn_data(enc: dict[str, Any], cfg: DynConfig, max_val: int = 512) -> DynData:
   train = window_starts(enc, "train", cfg.horizon)
+  if cfg.episodes == "moved":
+    train = train[np.isin(enc["episode"][train], moved_episodes(enc))]
   if len(train) == 0:
-    raise KpnerfError("the train split has no windows for this horizon")
+    raise KpnerfError(
+      f"the train split has no windows for this horizon{' in episodes where an object moved' if cfg.episodes == 'moved' else ''}"
+    )
   val = window_starts(enc, "val", cfg.horizon)
   if len(val) == 0:
     val = train  # tiny datasets may have no val episode
@@ -506,14 +589,15 @@ def train_dyn(
   check_run_folder(out, resume, resolved, DynConfig)
   data = _dyn_data(enc, cfg)
   norm = Normaliser.fit(*transitions(enc, "train"))
-  model = build_dynamics(cfg, enc["meta"]["dim"])
+  model = build_dynamics(cfg, enc["meta"]["dim"], int(enc["meta"].get("robot_dims", 0)))
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, norm, enc["action"].shape[-1])
   out.mkdir(parents=True, exist_ok=True)
   mgr, state, start = ckpt.open_run(out, resolved, state, resume)  # config first: a kill after it
   if not (out / ENCODING).exists():  # leaves a resumable folder
     save_encoding(out / ENCODING, enc)
-  step_fn = make_train_step(model, cfg, tx)
+  points = enc["meta"]["model"] in KEYPOINT_MODELS + (TRUTH,)
+  step_fn = make_train_step(model, cfg, tx, points)
   val_fn = make_val_fn(model)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
   keeper = (
@@ -547,6 +631,60 @@ def train_dyn(
   finally:
     if keeper is not None:
       keeper.close()
+
+
+def rollout_error(
+  dyn: str | os.PathLike,
+  split: str = "val",
+  horizon: int = 10,
+  keypoints: list[int] | None = None,
+  max_windows: int = 2000,
+) -> dict[str, Any]:
+  """How far a keypoint model's dynamics drift: from each `split` window of the encoding it was
+  trained on (DYN/encoded.npz), rolled `horizon` steps with the recorded actions, the mean distance
+  (metres) of each predicted keypoint from the encoded one per step, over the keypoints
+  `keypoints` (default: every keypoint, the robot's own numbers left out), beside holding the
+  first frame's keypoints (the no-motion floor). Also over the windows in which an object moved
+  (the pushes, which decide whether a plan moves a block)."""
+  dyn = pathlib.Path(dyn)
+  _, model, params, norm, saved = load_dyn(dyn)
+  enc = load_encoding(dyn / ENCODING)
+  r = int(enc["meta"].get("robot_dims", 0))
+  k = (int(enc["meta"]["dim"]) - r) // 3
+  if saved["model"] not in KEYPOINT_MODELS + (TRUTH,):
+    raise KpnerfError(f"{dyn} models {saved['model']} representations, which have no keypoints")
+  keep = np.arange(k) if keypoints is None else np.asarray(keypoints, int)
+  starts = window_starts(enc, split, horizon)
+  if len(starts) == 0:
+    raise KpnerfError(f"{dyn}: the {split} split has no windows of {horizon} steps")
+  starts = starts[np.linspace(0, len(starts) - 1, min(max_windows, len(starts))).astype(int)]
+  z0, actions, targets = gather_windows(
+    jnp.asarray(enc["z"]), jnp.asarray(enc["action"]), jnp.asarray(starts), horizon
+  )
+  pred = jax.jit(jax.vmap(lambda z, a: rollout(model, params, norm, z, a)))(z0, actions)
+  as_kp = lambda x: np.asarray(x)[..., : 3 * k].reshape(*x.shape[:-1], k, 3)[..., keep, :]
+  truth = as_kp(targets)
+  dist = np.linalg.norm(as_kp(pred) - truth, axis=-1).mean(-1)  # (W, H)
+  hold = np.linalg.norm(as_kp(z0)[:, None] - truth, axis=-1).mean(-1)
+  moved = np.asarray(enc["moved"], bool) if "moved" in enc else None
+  out = {
+    "split": split,
+    "horizon": horizon,
+    "windows": int(len(starts)),
+    "keypoints": [int(j) for j in keep],
+    "dyn_step": int(saved["selected_step"]),
+    "per_step_m": [float(x) for x in dist.mean(0)],
+    "hold_per_step_m": [float(x) for x in hold.mean(0)],
+  }
+  if moved is not None:
+    pushed = np.array([moved[s + 1 : s + 1 + horizon].any() for s in starts])
+    if pushed.any():
+      out.update(
+        pushed_windows=int(pushed.sum()),
+        pushed_per_step_m=[float(x) for x in dist[pushed].mean(0)],
+        pushed_hold_per_step_m=[float(x) for x in hold[pushed].mean(0)],
+      )
+  return out
 
 
 def check_dyn_matches(
@@ -604,7 +742,9 @@ def load_dyn(dyn: str | os.PathLike, step: int | None = None):
     raise KpnerfError(
       f"{dyn / ckpt.CONFIG} lacks the representation (dim, model) it was trained on"
     )
-  model = build_dynamics(cfg, saved["dim"])
+  model = build_dynamics(
+    cfg, saved["dim"], ROBOT_DIMS if saved["model"] == TRUTH else robot_dims(saved["model"])
+  )
   D, A = saved["dim"], saved.get("action_dim", 3)
   zero = Normaliser(*(jnp.zeros((n,)) for n in (D, D, A, A, D, D)))
   abstract = initial_state(model, cfg, make_optimizer(cfg), zero, A)
