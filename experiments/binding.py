@@ -329,13 +329,19 @@ BINDING_KEYS = (
   "tracked_binding",
   "sure_binding",
   "sure_tracked_binding",
+  "cover_tracked_binding",
 )
 # what evaluate_render gives of the images (None in a --binding-only row)
 IMAGE_KEYS = ("psnr", "object_psnr", "ssim", "static_floor_psnr")
 OBJECTS = {"block": ("block_target", "block_other"), "door": ("door_panel", "door_handle")}
 # the read-outs beside per frame that the bar is also read in: a row's KEY (binding_scores'
 # KEY_binding) and objects_KEY, and the markdown's label
-READ_OUTS = (("tracked", "tracked"), ("sure", "sure"), ("sure_tracked", "sure+tracked"))
+READ_OUTS = (
+  ("tracked", "tracked"),
+  ("sure", "sure"),
+  ("sure_tracked", "sure+tracked"),
+  ("cover_tracked", "cover+sure+tracked"),
+)
 
 
 def score(res: dict, task: str) -> dict[str, Any]:

@@ -15,6 +15,11 @@ kept in the JSON, so the same command continues an interrupted table.
 
 Learned rows: `--learned block:kpnerf=RUN,DYN` (a train-render or train-vae run and its train-dyn
 run) adds that method's rows on that task.
+
+`--collect TASK=DIR ... --machine M` adds eval-mpc JSONs made elsewhere (DIR/NAME_PROTOCOL_PRESET.json,
+as `experiments/closed_loop_gpu.sh`'s rows stage writes them) to the table's "closed_loop" part:
+one row per file, named by NAME (bound, paper_kpnerf, nerf, vae, perfect, perfect_dyn, bound_sim,
+...) with the protocol, the CEM budget and the machine it ran on.
 """
 
 from __future__ import annotations
@@ -138,12 +143,145 @@ def markdown(table: dict[str, Any]) -> str:
         cells = [f"**{c}**" for c in cells]
       lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
+  if table.get("closed_loop"):
+    lines += closed_loop_markdown(table["closed_loop"])
   return "\n".join(lines)
+
+
+# closed_loop_gpu.sh's row names: what each one is (the learned methods under their own dynamics).
+ROW_NAMES = {
+  "bound": "KP-NeRF, the bound recipe (learned keypoints, learned dynamics)",
+  "bound_big": "KP-NeRF, the bound recipe; the table's dynamics recipe",
+  "bound_cover_big": "the same, keypoints also held where the robot covers them (--track cover)",
+  "paper_kpnerf": "KP-NeRF as in the paper",
+  "paper_kpnerf_big": "KP-NeRF as in the paper; the table's dynamics recipe",
+  "nerf": "NeRF (128-d embedding)",
+  "nerf_big": "NeRF; the table's dynamics recipe",
+  "vae": "VAE (18-d latent)",
+  "vae_big": "VAE; the table's dynamics recipe",
+  "perfect": "perfect keypoints and the simulator (oracle_keypoints)",
+  "perfect_dyn": "perfect keypoints, learned dynamics (oracle_keypoints_dyn)",
+  "perfect_dyn_big": "perfect keypoints, the table's dynamics recipe",
+  "bound_sim": "the bound recipe's keypoints, the simulator as the model (kpnerf_sim)",
+  "expert": "expert (the scripted push, true state)",
+  "oracle": "oracle (CEM on MJX, the true cost)",
+  "random": "random actions",
+}
+
+
+def collected_row(name: str, protocol: str, preset: str, res: dict[str, Any]) -> dict[str, Any]:
+  """A closed-loop row from one eval-mpc JSON."""
+  cfg = res["config"]
+  oracle = res["method"] in ("oracle", "oracle_keypoints", "kpnerf_sim")
+  budget = (
+    f"{cfg['oracle_population']} x {cfg['oracle_iterations']}"
+    if oracle
+    else f"{cfg['cem']['population']} x {cfg['cem']['iterations']}"
+  )
+  return {
+    "task": res["task"],
+    "name": name,
+    "what": ROW_NAMES.get(name, name),
+    "method": res["method"],
+    "protocol": protocol,
+    "preset": preset,
+    "planner": res["protocol"]["planner"],
+    "goal_image": res["protocol"]["goal_image"],
+    "cost": res["protocol"]["cost"],
+    "track": res["protocol"]["track"],
+    "budget": f"{budget}, horizon {cfg['cem']['horizon']}",
+    "trials": res["trials"],
+    "steps": res["steps"],
+    "seed": cfg["seed"],
+    "success_rate": res["success_rate"],
+    "success_ci95": res["success_ci95"],
+    "final_error_mean": res["final_error_mean"],
+    "initial_error_mean": res["initial_error_mean"],
+    "error_unit": res["error_unit"].split()[0],
+    "dyn_step": res.get("dyn_step"),
+    "object_keypoints": (res.get("robot_probe") or {}).get("object_keypoints"),
+    "s_per_control_step": res["s_per_control_step"],
+  }
+
+
+def renamed(pairs: dict[str, str]) -> list[str]:
+  """How the path prefixes were rewritten, without an absolute path (dynamics_table.renamed)."""
+  return [f"{new} (was {old.lstrip('/')})" for old, new in pairs.items()]
+
+
+def collect(
+  table: dict[str, Any], items: list[str], machine: str, rename: dict[str, str] | None = None
+) -> dict[str, Any]:
+  """The rows of `items` (TASK=DIR of NAME_PROTOCOL_PRESET.json files) into table["closed_loop"],
+  each file's full JSON beside its row (`results`), the path prefixes of `rename` (OLD: NEW, the
+  machine's run folders) written as NEW in both."""
+  part = table.setdefault("closed_loop", {"rows": {}})
+  part.setdefault("results", {})
+  rename = rename or {}
+  if rename:
+    part["paths_renamed"] = sorted({*part.get("paths_renamed", []), *renamed(rename)})
+  for item in items:
+    task, _, folder = item.partition("=")
+    files = sorted(pathlib.Path(folder).glob("*.json"))
+    if not task or not files:
+      raise KpnerfError(f"--collect wants TASK=DIR of eval-mpc JSONs, got {item!r}")
+    for f in files:
+      name, protocol, preset = f.stem.rsplit("_", 2)
+      text = f.read_text()
+      for old, new in rename.items():
+        text = text.replace(old, new)
+      res = json.loads(text)
+      if res.get("interrupted") or res.get("task") != task:
+        raise KpnerfError(f"{f}: an interrupted run or not of the {task} task")
+      row = collected_row(name, protocol, preset, res)
+      row["machine"] = machine
+      row["commit"] = (res.get("provenance") or {}).get("git_commit")
+      key = f"{task}/{name}/{protocol}/{preset}"
+      part["rows"][key] = row
+      part["results"][key] = {k: v for k, v in res.items() if k != "per_trial"}
+  return table
+
+
+def closed_loop_markdown(part: dict[str, Any]) -> list[str]:
+  rows = list(part["rows"].values())
+  lines = [
+    "## From pixels: the learned methods, the diagnostic rows and the remedies",
+    "",
+    "Each row one eval-mpc JSON (trial seed 9001, never used in training), its machine and budget "
+    "in the columns; `best`: iCEM, the scripted push's last frame as the goal image, eq. (9) on "
+    "the object keypoints plus the reach term behind the object, keypoints read with memory "
+    "(for NeRF and VAE, whose z has no keypoints: eq. (9) on all of z, no reach term); "
+    "`paper`: the paper's protocol.",
+    "",
+  ]
+  for task in sorted({r["task"] for r in rows}):
+    for preset in ("tiny", "paper"):
+      sel = [r for r in rows if r["task"] == task and r["preset"] == preset]
+      if not sel:
+        continue
+      order = list(ROW_NAMES)
+      sel.sort(key=lambda r: (order.index(r["name"]) if r["name"] in order else 99, r["protocol"]))
+      unit = sel[0]["error_unit"]
+      lines += [
+        f"### {task}, the {preset} preset's CEM budget",
+        "",
+        f"| row | protocol | success | 95% CI | final error ({unit}; from) | trials x steps | budget | machine |",
+        "|---|---|---|---|---|---|---|---|",
+      ]
+      for r in sel:
+        lines.append(
+          f"| {r['what']} | {r['protocol']} | {r['success_rate']:.2f} | "
+          f"{r['success_ci95'][0]:.2f}-{r['success_ci95'][1]:.2f} | "
+          f"{r['final_error_mean']:.3f} ({r['initial_error_mean']:.3f}) | "
+          f"{r['trials']} x {r['steps']} | {r['budget']} | {r['machine']} |"
+        )
+      lines.append("")
+  return lines
 
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("--data", action="append", required=True, help="TASK=DATASET (single-view)")
+  p.add_argument("--data", action="append", default=[], help="TASK=DATASET (single-view)")
   p.add_argument("--tasks", nargs="+", default=["block", "door"])
   p.add_argument("--methods", nargs="+", default=["expert", "oracle", "oracle_keypoints", "random"])
   p.add_argument("--learned", action="append", default=[], help="TASK:METHOD=RUN,DYN")
@@ -156,6 +294,12 @@ def main(argv=None) -> int:
   p.add_argument("--machine", default="2-core CPU (shared with other jobs)")
   p.add_argument("--out", default="experiments/results/figure7")
   p.add_argument("--only", nargs="*", default=[], help="run only rows whose key contains these")
+  p.add_argument(
+    "--collect", nargs="+", default=[], help="TASK=DIR of eval-mpc JSONs to add (no trials run)"
+  )
+  p.add_argument(
+    "--rename", nargs="*", default=[], help="OLD=NEW path prefixes to rewrite in collected JSONs"
+  )
   args = p.parse_args(argv)
   enable_compilation_cache()
   return exit_status("figure7_protocols", run, args)
@@ -173,12 +317,17 @@ def run(args) -> int:
     if not (task and method and run_dir and dyn):
       raise KpnerfError(f"--learned wants TASK:METHOD=RUN,DYN, got {item!r}")
     learned[(task, method)] = (run_dir, dyn)
-  for task in args.tasks:
-    if task not in data:
-      raise KpnerfError(f"--data names no dataset of the {task} task")
   out = pathlib.Path(args.out)
   jpath, mpath = out / "figure7_protocols.json", out / "figure7_protocols.md"
   table = json.loads(jpath.read_text()) if jpath.exists() else {"rows": {}, "results": {}}
+  if args.collect:  # rows run elsewhere: nothing else changes
+    collect(table, args.collect, args.machine, dict(r.split("=", 1) for r in args.rename))
+    write_json(jpath, table)
+    write_text(mpath, markdown(table))
+    return 0
+  for task in args.tasks:
+    if task not in data:
+      raise KpnerfError(f"--data names no dataset of the {task} task")
   base = config.mpc_config("tiny", trials=args.trials, steps=args.steps, seed=args.seed)
   table.update(
     machine=args.machine,
