@@ -461,3 +461,55 @@ def test_table1_long_in_calls_packed_and_unpacked_equals_one_call(
   status["data_sha"]["block"] = {**status["data_sha"]["block"], "qpos": "0" * 64}
   (two / "status.json").write_text(json.dumps(status))
   assert call(two) == 2
+
+
+def test_figure7_collect_reads_rows_named_by_their_files_and_writes_no_absolute_path(tmp_path):
+  """figure7_protocols.py --collect: one row per NAME_PROTOCOL_PRESET.json, its protocol, budget
+  and success from the eval-mpc JSON, the machine's path prefix rewritten in row and result."""
+  import json
+
+  import figure7_protocols as f7
+
+  res = {
+    "task": "block",
+    "method": "kpnerf",
+    "run": "/tmp/x/runs/bound",
+    "trials": 4,
+    "steps": 40,
+    "config": {
+      "oracle_population": 16,
+      "oracle_iterations": 2,
+      "seed": 9001,
+      "cem": {"population": 32, "iterations": 2, "horizon": 10},
+    },
+    "protocol": {
+      "name": "best",
+      "planner": "icem",
+      "goal_image": "scripted",
+      "cost": "eq9-objects+reach-behind-sum",
+      "track": "sure",
+      "paper": False,
+    },
+    "success_rate": 0.75,
+    "success_ci95": [0.3, 0.95],
+    "final_error_mean": 0.05,
+    "initial_error_mean": 0.15,
+    "error_unit": "m (target block to goal)",
+    "s_per_control_step": 0.1,
+    "per_trial": {"success": [True] * 3 + [False]},
+  }
+  rows = tmp_path / "rows"
+  rows.mkdir()
+  (rows / "bound_big_best_tiny.json").write_text(json.dumps(res))
+  table = f7.collect({"rows": {}}, [f"block={rows}"], "a CPU", {"/tmp/x/": "runs/x/"})
+  row = table["closed_loop"]["rows"]["block/bound_big/best/tiny"]
+  assert row["budget"] == "32 x 2, horizon 10" and row["track"] == "sure"
+  assert row["success_rate"] == 0.75 and row["machine"] == "a CPU"
+  result = table["closed_loop"]["results"]["block/bound_big/best/tiny"]
+  assert result["run"] == "runs/x/runs/bound" and "per_trial" not in result
+  assert '"/tmp' not in json.dumps(table)
+  assert "| KP-NeRF, the bound recipe; the table's dynamics | best | 0.75 |" in "\n".join(
+    f7.closed_loop_markdown(table["closed_loop"])
+  )
+  with pytest.raises(KpnerfError, match="not of the door task"):
+    f7.collect({"rows": {}}, [f"door={rows}"], "a CPU")
