@@ -269,11 +269,12 @@ def closed_loop_markdown(part: dict[str, Any]) -> list[str]:
         "|---|---|---|---|---|---|---|---|",
       ]
       for r in sel:
+        planned = r["method"] not in ("expert", "random")  # no protocol, no budget
         lines.append(
-          f"| {r['what']} | {r['protocol']} | {r['success_rate']:.2f} | "
+          f"| {r['what']} | {r['protocol'] if planned else '-'} | {r['success_rate']:.2f} | "
           f"{r['success_ci95'][0]:.2f}-{r['success_ci95'][1]:.2f} | "
           f"{r['final_error_mean']:.3f} ({r['initial_error_mean']:.3f}) | "
-          f"{r['trials']} x {r['steps']} | {r['budget']} | {r['machine']} |"
+          f"{r['trials']} x {r['steps']} | {r['budget'] if planned else '-'} | {r['machine']} |"
         )
       lines.append("")
   return lines
