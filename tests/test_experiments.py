@@ -341,8 +341,8 @@ def test_binding_only_wants_binding_data_and_finished_folders(tmp_path, capsys):
 
 
 def test_binding_score_reads_each_read_out_against_the_bar():
-  """A task's objects count as followed in a read-out (per frame, tracked, sure, sure+tracked)
-  only when each object's best correlation >= 0.8 and probe R^2 >= 0.9 there (the hand is not
+  """A task's objects count as followed in a read-out (per frame, tracked, sure, sure+tracked,
+  cover+sure+tracked) only when each object's best correlation >= 0.8 and probe R^2 >= 0.9 there (the hand is not
   asked), and the markdown row says so per read-out."""
   import binding
 
@@ -365,13 +365,18 @@ def test_binding_score_reads_each_read_out_against_the_bar():
     "tracked_binding": entry(0.85, 0.8, r2=0.89),  # the probe under its bar
     "sure_binding": entry(0.8, 0.81),
     "sure_tracked_binding": entry(0.9, 0.7),
+    "cover_tracked_binding": entry(0.82, 0.81),
   }
   s = binding.score(res, "door")
   assert (s["objects_followed"], s["objects_tracked"]) == (False, False)
   assert (s["objects_sure"], s["objects_sure_tracked"]) == (True, False)
+  assert s["objects_cover_tracked"] is True
   row = {"task": "door", "variant": "paper", "seed": 0, **s}
   line = binding.markdown({"door/paper/seed0": row}, binding.VARIANTS).splitlines()[-1]
-  assert line.endswith("| no | no | yes | no |") and "0.80/0.95 sure;" in line
+  assert line.endswith("| no | no | yes | no | yes |") and "0.80/0.95 sure;" in line
+  old = {k: v for k, v in row.items() if k != "cover_tracked"}  # a row scored before the gate
+  line = binding.markdown({"door/paper/seed0": old}, binding.VARIANTS).splitlines()[-1]
+  assert line.endswith("| no | no | yes | no | - |")
   assert binding.score({**res, "sure_binding": None}, "door")["objects_sure"] is False
 
 
