@@ -43,13 +43,18 @@ def track_init(k: int, size: int) -> TrackState:
   )
 
 
+def pixel_of(uv: jax.Array, H: int, W: int) -> tuple[jax.Array, jax.Array]:
+  """Columns u and rows v (int32) of the pixels holding uv (k, 2), clipped to an H x W image
+  (`metrics.pixel_of`)."""
+  u = jnp.clip(jnp.floor(uv[:, 0]).astype(jnp.int32), 0, W - 1)
+  return u, jnp.clip(jnp.floor(uv[:, 1]).astype(jnp.int32), 0, H - 1)
+
+
 def near_change(changed: jax.Array, uv: jax.Array, radius: int) -> jax.Array:
   """(k,) bool: whether `changed` (H, W) holds a True pixel within `radius` pixels (a square,
   clipped at the border) of the pixel holding each of uv (k, 2): `metrics.dilate` then
   `metrics.pixel_of`, at the k pixels only."""
-  H, W = changed.shape
-  u = jnp.clip(jnp.floor(uv[:, 0]).astype(jnp.int32), 0, W - 1)
-  v = jnp.clip(jnp.floor(uv[:, 1]).astype(jnp.int32), 0, H - 1)
+  u, v = pixel_of(uv, *changed.shape)
   padded = jnp.pad(changed, radius)  # False beyond the border: no wrapping
   side = 2 * radius + 1
   window = lambda uu, vv: jax.lax.dynamic_slice(padded, (vv, uu), (side, side))
@@ -59,9 +64,7 @@ def near_change(changed: jax.Array, uv: jax.Array, radius: int) -> jax.Array:
 def covered(robot: jax.Array, uv: jax.Array) -> jax.Array:
   """(k,) bool: whether the robot's pixels robot (H, W) cover the pixel of each of uv (k, 2)
   (`metrics.covered_where` for one frame)."""
-  H, W = robot.shape
-  u = jnp.clip(jnp.floor(uv[:, 0]).astype(jnp.int32), 0, W - 1)
-  v = jnp.clip(jnp.floor(uv[:, 1]).astype(jnp.int32), 0, H - 1)
+  u, v = pixel_of(uv, *robot.shape)
   return robot[v, u]
 
 
