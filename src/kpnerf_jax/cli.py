@@ -37,6 +37,7 @@ from kpnerf_jax._options import Fields, Option, option
 from kpnerf_jax.config import (
   FIGURE7_METHODS,
   SAMPLERS,
+  TRACK_GATES,
   DataConfig,
   DynConfig,
   MPCConfig,
@@ -506,12 +507,13 @@ def _tracked_encoding(args, saved: dict | None, cfg: Any, out: pathlib.Path) -> 
   --track` reads them (auto: sure for a robot-aware run, whose dynamics eval-mpc --protocol best
   plans with on keypoints read that way; none for the others); None where train_dyn encodes (or
   reads --encoding, or resumes from the run folder's own) as it is."""
-  from kpnerf_jax.config import ROBOT_MODELS
+  from kpnerf_jax.config import MPC_TRACKS, ROBOT_MODELS
   from kpnerf_jax.train.dynamics import ENCODING, encode_dataset
   from kpnerf_jax.train.loop import check_run_folder
 
-  if args.track not in ("auto", "none", "change", "sure", "cover"):
-    raise KpnerfError(f"--track is one of auto, none, change, sure, cover; got {args.track!r}")
+  tracks = ("auto", *MPC_TRACKS)
+  if args.track not in tracks:
+    raise KpnerfError(f"--track is one of {', '.join(tracks)}; got {args.track!r}")
   if args.encoding is not None or saved is None or (args.resume and (out / ENCODING).exists()):
     return None
   model = _run_model(saved)
@@ -905,7 +907,7 @@ VERBS: dict[str, Verb] = {
           "--track",
           nargs="?",
           const="change",
-          choices=("change", "sure", "cover"),
+          choices=TRACK_GATES,
           help="keypoint models: each learned keypoint takes its frame's position only where "
           "the image changed near it, off the robot's pixels, and keeps its last one elsewhere "
           "(the change-gated tracker of eval-render's tracked_binding; not in the paper); "

@@ -1051,7 +1051,10 @@ MPC_PROTOCOLS: dict[str, dict[str, Any]] = {
     track="sure",
   ),
 }
-MPC_TRACKS = ("none", "change", "sure", "cover")  # MPCConfig.track
+# `kpnerf encode --track`'s read-outs (eval.render_eval): the tracker alone, with the sure gate, or
+# with the sure gate and the cover gate; the loop's (MPCConfig.track) add "none", each frame's own.
+TRACK_GATES = ("change", "sure", "cover")
+MPC_TRACKS = ("none", *TRACK_GATES)
 MPC_METHODS = (
   "kpnerf",
   "nerf",

@@ -157,12 +157,6 @@ def _encoder_method(name, run, ds) -> Method:
   read = None
   if enc.read is not None:
     read = lambda p, im, hand, seg=None: enc.read(p["enc"], im, hand, seg)
-  dim = jax.eval_shape(
-    lambda im, hand, seg: enc.encode(enc.params, im, hand, seg),
-    jax.ShapeDtypeStruct((enc.size, enc.size, 3), jnp.float32),
-    jax.ShapeDtypeStruct((3,), jnp.float32),
-    jax.ShapeDtypeStruct((enc.size, enc.size), jnp.int32),
-  ).shape[-1]
   return Method(
     name,
     params={"enc": enc.params},
@@ -171,7 +165,7 @@ def _encoder_method(name, run, ds) -> Method:
     camera=tuple(np.asarray(a, np.float32) for a in ds.camera_matrices("fixed")),
     encode=lambda p, im, hand, seg=None: enc.encode(p["enc"], im, hand, seg),
     encoder=enc,
-    dim=int(dim),
+    dim=enc.dim,
     robot_dims=enc.robot_dims,
     keypoints=enc.kind in KEYPOINT_MODELS,
   )
@@ -338,12 +332,17 @@ def _encoder_represent(method: Method, observe: Callable) -> Callable:
   return represent
 
 
+def _read_out(env, method, cfg, observe) -> Callable | None:
+  """The tracker of a method that reads learned keypoints (`_tracker`), None where it reads each
+  frame's own (cfg.track "none", or a z without keypoints)."""
+  return _tracker(env, method, cfg, observe) if cfg.track != "none" and method.keypoints else None
+
+
 def _learned_controller(env, method, cfg, observe) -> Controller:
-  track = None
-  if cfg.track != "none" and method.keypoints:
-    track = _tracker(env, method, cfg, observe)
   return Controller(
-    _encoder_represent(method, observe), track=track, cost=_model_cost(env, method, cfg)
+    _encoder_represent(method, observe),
+    track=_read_out(env, method, cfg, observe),
+    cost=_model_cost(env, method, cfg),
   )
 
 
@@ -359,9 +358,7 @@ def _truth_dyn_controller(env, method, cfg, observe) -> Controller:
 
 def _sim_keypoints_controller(env, method, cfg, observe) -> Controller:
   represent = _encoder_represent(method, observe)
-  track = None
-  if cfg.track != "none" and method.keypoints:
-    track = _tracker(env, method, cfg, observe)
+  track = _read_out(env, method, cfg, observe)
   rep_cost = representation_cost(method, cfg, method.dim)
 
   def cost(params, state, z, goal, z_goal, memory=()):
@@ -403,17 +400,17 @@ def _tracker(env: Env, method: Method, cfg: MPCConfig, observe: Callable) -> Cal
   --track`; the sure gate at SURE x `method.spread_ref` where cfg.track is "sure" or "cover", and
   the cover gate, `readout.covered`, where it is "cover"), the robot's state left as it is."""
   from kpnerf_jax.envs.camera import project
-  from kpnerf_jax.eval.render_eval import SURE, TRACK
+  from kpnerf_jax.eval.render_eval import SURE, SURE_GATES, TRACK
   from kpnerf_jax.train.render import robot_mask
 
   if method.read is None:
     raise KpnerfError(f"--track {cfg.track}: method {method.name}'s encoder gives no spreads")
-  if cfg.track in ("sure", "cover") and method.spread_ref is None:
+  if cfg.track in SURE_GATES and method.spread_ref is None:
     raise KpnerfError("--track sure needs the keypoints' reference spreads (sure_reference)")
   k = (method.dim - method.robot_dims) // 3
   K, c2w = (jnp.asarray(a) for a in method.camera)
   geoms = [env.mj_model.geom(i).name for i in range(env.mj_model.ngeom)]
-  ref = None if cfg.track not in ("sure", "cover") else jnp.asarray(method.spread_ref)
+  ref = None if cfg.track not in SURE_GATES else jnp.asarray(method.spread_ref)
   radius, threshold = TRACK
 
   def track(params, state, memory):
@@ -1047,7 +1044,9 @@ def evaluate_mpc(
     and (cfg.keypoints == "objects" or cfg.reach_weight)
   ):
     method, head["robot_probe"] = probe_keypoints(env, method, cfg, ds)
-  if cfg.track in ("sure", "cover") and method.read is not None:  # the sure gate's reference
+  from kpnerf_jax.eval.render_eval import SURE_GATES
+
+  if cfg.track in SURE_GATES and method.read is not None:  # the sure gate's reference
     method = dataclasses.replace(method, spread_ref=sure_reference(method, data_dir))
     head["track_reference_spread"] = method.spread_ref.tolist()
   out = None if out is None else pathlib.Path(out)

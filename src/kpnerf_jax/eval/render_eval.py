@@ -21,7 +21,7 @@ import numpy as np
 
 from kpnerf_jax._mjx import mujoco
 from kpnerf_jax._util import map_in_chunks, padded_chunks, provenance
-from kpnerf_jax.config import RenderConfig, from_dict
+from kpnerf_jax.config import TRACK_GATES, RenderConfig, from_dict
 from kpnerf_jax.data import store
 from kpnerf_jax.envs.base import make_env
 from kpnerf_jax.envs.camera import Camera, project
@@ -45,10 +45,11 @@ TRACK = (2, 0.1)
 # its heatmap spread 5-6 fold), before any run it is scored on in `sure_binding` and
 # `sure_tracked_binding`.
 SURE = 3.0
-# `kpnerf encode --track`'s: the tracker alone, with SURE, or with SURE and the cover gate (a
-# keypoint is also held in a frame where the robot covers the pixel its frame puts it at: where
-# the hand hides a block, a per-frame encoder's guess lands on the hand; not in the paper).
-TRACK_GATES = ("change", "sure", "cover")
+# `kpnerf encode --track`'s gates are config.TRACK_GATES: the tracker alone, with SURE, or with
+# SURE and the cover gate (a keypoint is also held in a frame where the robot covers the pixel its
+# frame puts it at: where the hand hides a block, a per-frame encoder's guess lands on the hand;
+# not in the paper).
+SURE_GATES = ("sure", "cover")  # the gates that hold an unsure keypoint (SURE x its reference)
 
 
 def geom_poses_from_qpos(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -194,7 +195,7 @@ def track_encoding(
   radius, threshold = TRACK
   about: dict[str, Any] = {"gate": gate}
   hold = None
-  if gate in ("sure", "cover"):
+  if gate in SURE_GATES:
     spread, reference = run_spreads(enc["meta"]["run"], data_dir)
     hold = metrics.unsure_where(spread, reference, factor)
     about.update(factor=factor, unsure=float(hold.mean()))

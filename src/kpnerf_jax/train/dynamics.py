@@ -47,6 +47,7 @@ BEST = "best"  # orbax step of the lowest validation loss so far: {params, norm}
 TRUTH_KEYS = ("hand_pos", "block_pos", "block_quat", "door_angle")
 # The representation of `train-dyn --truth` (`truth_encoding`): true object positions + fingertip.
 TRUTH = "truth"
+POINT_MODELS = KEYPOINT_MODELS + (TRUTH,)  # representations whose z is 3-D points throughout
 
 
 # --------------------------------------------------------------------------- representation
@@ -67,8 +68,9 @@ ROBOT_DIMS = 3  # kpnerf_robot's z ends with the fingertip position (x, y, z)
 
 
 def robot_dims(kind: str) -> int:
-  """How many trailing numbers of a `kind` representation are the robot's known state."""
-  return ROBOT_DIMS if kind in ROBOT_MODELS else 0
+  """How many trailing numbers of a `kind` representation are the robot's known state (the
+  truth's, `train-dyn --truth`, end with the fingertip too)."""
+  return ROBOT_DIMS if kind in ROBOT_MODELS or kind == TRUTH else 0
 
 
 def condition(model: SceneModel, z: jax.Array) -> jax.Array:
@@ -144,6 +146,18 @@ class Encoder:
   @property
   def robot_dims(self) -> int:
     return robot_dims(self.kind)
+
+  @property
+  def dim(self) -> int:
+    """The length D of the z this encoder gives (traced, nothing runs)."""
+    return int(
+      jax.eval_shape(
+        lambda im, robot, seg: self.encode(self.params, im, robot, seg),
+        jax.ShapeDtypeStruct((self.size, self.size, 3), jnp.float32),
+        jax.ShapeDtypeStruct((3,), jnp.float32),
+        jax.ShapeDtypeStruct((self.size, self.size), jnp.int32),
+      ).shape[-1]
+    )
 
 
 def load_encoder(run: str | os.PathLike, ds: store.Dataset) -> Encoder:
@@ -589,15 +603,14 @@ def train_dyn(
   check_run_folder(out, resume, resolved, DynConfig)
   data = _dyn_data(enc, cfg)
   norm = Normaliser.fit(*transitions(enc, "train"))
-  model = build_dynamics(cfg, enc["meta"]["dim"], int(enc["meta"].get("robot_dims", 0)))
+  model = build_dynamics(cfg, enc["meta"]["dim"], robot_dims(enc["meta"]["model"]))
   tx = make_optimizer(cfg)
   state = initial_state(model, cfg, tx, norm, enc["action"].shape[-1])
   out.mkdir(parents=True, exist_ok=True)
   mgr, state, start = ckpt.open_run(out, resolved, state, resume)  # config first: a kill after it
   if not (out / ENCODING).exists():  # leaves a resumable folder
     save_encoding(out / ENCODING, enc)
-  points = enc["meta"]["model"] in KEYPOINT_MODELS + (TRUTH,)
-  step_fn = make_train_step(model, cfg, tx, points)
+  step_fn = make_train_step(model, cfg, tx, enc["meta"]["model"] in POINT_MODELS)
   val_fn = make_val_fn(model)
   end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
   keeper = (
@@ -649,9 +662,8 @@ def rollout_error(
   dyn = pathlib.Path(dyn)
   _, model, params, norm, saved = load_dyn(dyn)
   enc = load_encoding(dyn / ENCODING)
-  r = int(enc["meta"].get("robot_dims", 0))
-  k = (int(enc["meta"]["dim"]) - r) // 3
-  if saved["model"] not in KEYPOINT_MODELS + (TRUTH,):
+  k = (int(enc["meta"]["dim"]) - robot_dims(saved["model"])) // 3
+  if saved["model"] not in POINT_MODELS:
     raise KpnerfError(f"{dyn} models {saved['model']} representations, which have no keypoints")
   keep = np.arange(k) if keypoints is None else np.asarray(keypoints, int)
   starts = window_starts(enc, split, horizon)
@@ -693,14 +705,7 @@ def check_dyn_matches(
   """A train-dyn model must have been trained on this run's representation: the same kind and
   size, the same task, and (when the run it recorded is still where it was) the same run at the
   same checkpoint step."""
-  dim = int(
-    jax.eval_shape(
-      lambda im, robot, seg: enc.encode(enc.params, im, robot, seg),
-      jax.ShapeDtypeStruct((enc.size, enc.size, 3), jnp.float32),
-      jax.ShapeDtypeStruct((3,), jnp.float32),
-      jax.ShapeDtypeStruct((enc.size, enc.size), jnp.int32),
-    ).shape[-1]
-  )
+  dim = enc.dim
   if dyn_saved["model"] != enc.kind:
     raise KpnerfError(
       f"the dynamics model was trained on {dyn_saved['model']} representations, not {enc.kind}"
@@ -742,9 +747,7 @@ def load_dyn(dyn: str | os.PathLike, step: int | None = None):
     raise KpnerfError(
       f"{dyn / ckpt.CONFIG} lacks the representation (dim, model) it was trained on"
     )
-  model = build_dynamics(
-    cfg, saved["dim"], ROBOT_DIMS if saved["model"] == TRUTH else robot_dims(saved["model"])
-  )
+  model = build_dynamics(cfg, saved["dim"], robot_dims(saved["model"]))
   D, A = saved["dim"], saved.get("action_dim", 3)
   zero = Normaliser(*(jnp.zeros((n,)) for n in (D, D, A, A, D, D)))
   abstract = initial_state(model, cfg, make_optimizer(cfg), zero, A)
