@@ -18,17 +18,16 @@ import json
 import pathlib
 from typing import Any
 
-from kpnerf_jax._util import provenance, write_json, write_text
+from kpnerf_jax._util import (
+  provenance,
+  renamed_prefixes,
+  rewrite_prefixes,
+  write_json,
+  write_text,
+)
 from kpnerf_jax.errors import KpnerfError, end_process, exit_status
 
 RECIPE_KEYS = ("width", "depth", "horizon", "batch", "steps", "episodes", "shift", "relative")
-
-
-def renamed(pairs) -> list[str]:
-  """How the path prefixes OLD=NEW were rewritten, said without an absolute path (a results JSON
-  records none): "NEW (was OLD without its leading slash)"."""
-  items = pairs.items() if isinstance(pairs, dict) else (p.split("=", 1) for p in pairs)
-  return [f"{new} (was {old.lstrip('/')})" for old, new in items]
 
 
 def table_row(label: str, dyn: str, mpc: str, horizon: int) -> dict[str, Any]:
@@ -121,12 +120,10 @@ def run(args) -> int:
     "rows": rows,
     "provenance": provenance(),
   }
-  text = json.dumps(table)
-  for old, new in (r.split("=", 1) for r in args.rename):
-    text = text.replace(old, new)
-  table = json.loads(text)
-  if args.rename:
-    table["paths_renamed"] = renamed(args.rename)
+  rename = dict(r.split("=", 1) for r in args.rename)
+  table = json.loads(rewrite_prefixes(json.dumps(table), rename))
+  if rename:
+    table["paths_renamed"] = renamed_prefixes(rename)
   out = pathlib.Path(args.out)
   write_json(out, table)
   write_text(out.with_suffix(".md"), markdown(table))

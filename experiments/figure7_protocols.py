@@ -34,7 +34,14 @@ from typing import Any
 import jax
 
 from kpnerf_jax import config
-from kpnerf_jax._util import enable_compilation_cache, provenance, write_json, write_text
+from kpnerf_jax._util import (
+  enable_compilation_cache,
+  provenance,
+  renamed_prefixes,
+  rewrite_prefixes,
+  write_json,
+  write_text,
+)
 from kpnerf_jax.errors import KpnerfError, end_process, exit_status
 
 # A row's protocol: (planner, goal image, cost). Cost names: "eq9-{all|objects}[+reach[-behind]]-
@@ -204,11 +211,6 @@ def collected_row(name: str, protocol: str, preset: str, res: dict[str, Any]) ->
   }
 
 
-def renamed(pairs: dict[str, str]) -> list[str]:
-  """How the path prefixes were rewritten, without an absolute path (dynamics_table.renamed)."""
-  return [f"{new} (was {old.lstrip('/')})" for old, new in pairs.items()]
-
-
 def collect(
   table: dict[str, Any], items: list[str], machine: str, rename: dict[str, str] | None = None
 ) -> dict[str, Any]:
@@ -219,7 +221,7 @@ def collect(
   part.setdefault("results", {})
   rename = rename or {}
   if rename:
-    part["paths_renamed"] = sorted({*part.get("paths_renamed", []), *renamed(rename)})
+    part["paths_renamed"] = sorted({*part.get("paths_renamed", []), *renamed_prefixes(rename)})
   for item in items:
     task, _, folder = item.partition("=")
     files = sorted(pathlib.Path(folder).glob("*.json"))
@@ -227,10 +229,7 @@ def collect(
       raise KpnerfError(f"--collect wants TASK=DIR of eval-mpc JSONs, got {item!r}")
     for f in files:
       name, protocol, preset = f.stem.rsplit("_", 2)
-      text = f.read_text()
-      for old, new in rename.items():
-        text = text.replace(old, new)
-      res = json.loads(text)
+      res = json.loads(rewrite_prefixes(f.read_text(), rename))
       if res.get("interrupted") or res.get("task") != task:
         raise KpnerfError(f"{f}: an interrupted run or not of the {task} task")
       row = collected_row(name, protocol, preset, res)

@@ -178,6 +178,20 @@ def repo_relative_fields(
   return result | {k: repo_relative(result[k]) for k in keys if result.get(k) is not None}
 
 
+def rewrite_prefixes(text: str, rename: dict[str, str]) -> str:
+  """`text` (a results JSON's) with each path prefix OLD of `rename` written as its NEW: a run
+  folder of the machine that made it (outside the repository) named as a relative one."""
+  for old, new in rename.items():
+    text = text.replace(old, new)
+  return text
+
+
+def renamed_prefixes(rename: dict[str, str]) -> list[str]:
+  """What `rewrite_prefixes` did, said without an absolute path (a results JSON records none):
+  "NEW (was OLD without its leading slash)"."""
+  return [f"{new} (was {old.lstrip('/')})" for old, new in rename.items()]
+
+
 def command_line(script: str, argv: list[str]) -> str:
   """The command that ran `script` with `argv`, absolute paths under the current directory
   written relative to it (for the `command` field of a results JSON)."""
